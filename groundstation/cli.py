@@ -1,0 +1,227 @@
+"""The ``groundstation`` command line.
+
+    groundstation --sitl                 dry run: the paper's scenario in the SITL world, live view
+    groundstation --config FILE          the service and the drivers the config names
+    groundstation service --config FILE  the service alone
+    groundstation sim --config FILE      the SITL world alone (connects to the service)
+    groundstation config                 print the built-in default config (the paper's example) as TOML
+    groundstation bench                  benchmarks (accuracy, lockstep speed, loop latency)
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import math
+import sys
+import threading
+from pathlib import Path
+
+from groundstation.config import Config, ConfigError, load, paper_scenario
+
+EPILOG = """examples:
+  groundstation --sitl                                  30 s of the paper's scenario with a live view
+  groundstation --sitl --speed max --steps 1000 --headless --out runs/long
+  groundstation --sitl --seed 7 --summary-json /tmp/s.json
+  groundstation config > my.toml && groundstation --sitl --config my.toml
+  groundstation service --config my.toml                the service alone (agents attach over Zenoh)
+  groundstation sim --config my.toml                    the SITL world alone, against that service
+
+Zenoh: peer mode, no router; the service listens on zenoh.listen (default tcp/127.0.0.1:7447),
+everything else connects there; multicast and gossip scouting are off. See docs/protocol.md.
+"""
+
+
+def _speed(text: str) -> float:
+    if text.lower() == "max":
+        return math.inf
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--speed must be a positive number or 'max', got {text!r}") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"--speed must be a positive number or 'max', got {text!r}")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {v}")
+    return v
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, metavar="FILE",
+                   help="TOML config (default: the built-in paper scenario; see `groundstation config`)")
+    p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                   help="log verbosity on stderr (default: WARNING)")
+
+
+def _add_run_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--steps", type=_positive_int, metavar="N", help="ticks to run (default: sim.steps, 300)")
+    p.add_argument("--seed", type=int, metavar="N", help="random seed of the target and sensors (default: sim.seed)")
+    p.add_argument("--speed", type=_speed, metavar="X|max",
+                   help="factor of real time, or 'max' for lockstep as fast as possible (default: 1)")
+    p.add_argument("--mode", choices=["lockstep", "realtime"],
+                   help="service mode (default: service.mode, lockstep); --speed max implies lockstep")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="groundstation",
+        description="Range-only encirclement of a moving target by a drone swarm, over Eclipse Zenoh.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sitl", action="store_true",
+                   help="dry run: the SITL world replaces the hardware (no vehicle is contacted)")
+    _add_common(p)
+    _add_run_flags(p)
+    p.add_argument("--out", type=Path, metavar="DIR",
+                   help="run folder for summary.json, plots and per-tick CSV (default: runs/sitl-<time>)")
+    p.add_argument("--summary-json", type=Path, metavar="PATH", help="also write summary.json here")
+    p.add_argument("--headless", action="store_true",
+                   help="no live view: a status line every 5 s on stderr and the summary at the end")
+    p.add_argument("--no-plots", action="store_true", help="skip errors.png and trajectory.png")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    s = sub.add_parser("service", help="run the TPE/DASC service alone", description="Run the service alone.")
+    _add_common(s)
+    s.add_argument("--mode", choices=["lockstep", "realtime"], help="service mode (default: service.mode)")
+    w = sub.add_parser("sim", help="run the SITL world alone (connects to the service)",
+                       description="Run the SITL world and its loopback drivers alone.")
+    _add_common(w)
+    _add_run_flags(w)
+    c = sub.add_parser("config", help="print the default config as TOML", description="Print a config as TOML.")
+    _add_common(c)
+    b = sub.add_parser("bench", help="run the benchmarks and print their tables",
+                       description="Benchmarks: accuracy over seeds, lockstep speed, real-time loop latency.")
+    b.add_argument("which", nargs="*", default=["all"], choices=["all", "accuracy", "speed", "latency"])
+    b.add_argument("--seeds", type=int, default=50, help="seeds for the accuracy benchmark (default 50)")
+    b.add_argument("--quick", action="store_true", help="fewer seeds and shorter runs (smoke test)")
+    b.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    return p
+
+
+def _load(args: argparse.Namespace) -> Config:
+    cfg = load(args.config) if args.config else paper_scenario()
+    sim = cfg.sim
+    if getattr(args, "steps", None) is not None:
+        sim = dataclasses.replace(sim, steps=args.steps)
+    if getattr(args, "seed", None) is not None:
+        sim = dataclasses.replace(sim, seed=args.seed)
+    cfg = cfg.replace(sim=sim)
+    mode = getattr(args, "mode", None)
+    if getattr(args, "speed", None) == math.inf:
+        if mode == "realtime":
+            raise ConfigError("--speed max runs in lockstep; use a number with --mode realtime")
+        mode = "lockstep"
+    if mode:
+        cfg = cfg.replace(service=dataclasses.replace(cfg.service, mode=mode))
+    return cfg
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=getattr(logging, args.log_level),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        if args.command == "bench":
+            from groundstation.bench import main as bench_main
+
+            return bench_main(args)
+        cfg = _load(args)
+        if args.command == "config":
+            from groundstation.config_toml import dump
+
+            sys.stdout.write(dump(cfg))
+            return 0
+        if args.command == "service":
+            return _run_service(cfg)
+        if args.command == "sim":
+            return _run_sim(cfg, args)
+        return _run_dry(cfg, args)
+    except ConfigError as exc:
+        print(f"groundstation: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run_dry(cfg: Config, args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from groundstation.liveview import print_summary
+    from groundstation.run import RunOptions, default_run_dir, resolve_dry_run_endpoint, run_sitl
+
+    if not args.sitl and not any(a.driver == "sitl" for a in cfg.agents):
+        print("groundstation: no driver in this config can run yet except 'sitl'; use --sitl for a dry run",
+              file=sys.stderr)
+        return 2
+    cfg = resolve_dry_run_endpoint(cfg)
+    out = args.out or default_run_dir()
+    opts = RunOptions(steps=cfg.sim.steps, speed=args.speed or 1.0, out_dir=out, summary_json=args.summary_json,
+                      headless=args.headless or not sys.stdout.isatty(), plots=not args.no_plots)
+    console = Console(stderr=False)
+    if not args.headless:
+        console.print(f"[bold]groundstation[/] dry run: {len(cfg.agents)} agents, {len(cfg.targets)} target(s), "
+                      f"{cfg.sim.steps} ticks of {cfg.dt_s} s, seed {cfg.sim.seed}, {cfg.service.mode}, "
+                      f"Zenoh {cfg.zenoh.mode} on {', '.join(cfg.zenoh.listen)}")
+    summary = run_sitl(cfg, opts, console)
+    if not summary:
+        return 1
+    print_summary(summary, console)
+    console.print(f"run folder: {out}")
+    return 0
+
+
+def _run_service(cfg: Config) -> int:
+    from groundstation.bus import Bus
+    from groundstation.protocol import Keys
+    from groundstation.service import Service
+
+    with Bus(cfg.zenoh, Keys(cfg.zenoh.prefix), name="service") as bus:
+        svc = Service(cfg, bus)
+        svc.start()
+        print(f"service: {cfg.service.mode} on {', '.join(cfg.zenoh.listen)} (Ctrl-C to stop: agents hold, then land)",
+              file=sys.stderr)
+        th = threading.Thread(target=svc.run, daemon=True)
+        th.start()
+        try:
+            while th.is_alive():
+                th.join(0.2)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            svc.stop_event.set()
+            th.join(5.0)
+            svc.shutdown("service stopped by the user")
+    return 0
+
+
+def _run_sim(cfg: Config, args: argparse.Namespace) -> int:
+    from groundstation.bus import Bus
+    from groundstation.protocol import Keys
+    from groundstation.run import peer_settings
+    from sitl.runner import SimRunner
+
+    speed = args.speed or 1.0
+    keys = Keys(cfg.zenoh.prefix)
+    with Bus(peer_settings(cfg.zenoh), keys, name="sim") as bus:
+        print(f"sim: waiting for the service on {', '.join(peer_settings(cfg.zenoh).connect)}", file=sys.stderr)
+        if not bus.wait_for_presence(keys.alive_service(), 30.0):
+            print("sim: no service answered within 30 s", file=sys.stderr)
+            return 1
+        runner = SimRunner(cfg, bus)
+        runner.start()
+        try:
+            if cfg.service.mode == "lockstep":
+                runner.run_lockstep(cfg.sim.steps, speed)
+            else:
+                runner.run_realtime(cfg.sim.steps, speed)
+        except KeyboardInterrupt:
+            runner.stop_event.set()
+        finally:
+            runner.close()
+    return 0

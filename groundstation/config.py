@@ -1,0 +1,410 @@
+"""Configuration: one TOML file, validated once at start. Pure (parsing only, no I/O but reading the file).
+
+The built-in default is the paper's numerical example (see ``docs/config.md``
+and ``groundstation/default.toml``, which is that default written out). Every
+error names the key and says what is wrong, for example::
+
+    config error in 'my.toml': service.rate_hz: must be > 0, got -5.0
+
+Units: SI, with the unit in each key's name (``_m``, ``_s``, ``_mps``, ``_hz``,
+``_rad``); per-tick quantities say ``per_tick``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from groundstation.controller import DascParams
+from groundstation.estimator import TpeParams
+from groundstation.protocol import ID_RE
+from sitl.target import GAP_DISTRIBUTIONS, TargetParams
+
+
+class ConfigError(ValueError):
+    """A configuration problem; the message names the key."""
+
+
+# --------------------------------------------------------------------------- sections
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How a session joins the bus.
+
+    mode: ``peer`` (default, no router needed) or ``client`` (through a router).
+    listen / connect: explicit endpoints such as ``tcp/127.0.0.1:7447``.
+    multicast_scouting / gossip_scouting: off by default: with them on, Zenoh
+        listens on every interface and multicasts to the LAN.
+    prefix: the first chunk of every key expression.
+    """
+
+    mode: str = "peer"
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    gossip_scouting: bool = False
+    prefix: str = "gs"
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """The central service.
+
+    mode: ``lockstep`` (tick k observations in, tick k commands out, then the SITL
+        world advances) or ``realtime`` (a fixed-rate loop on the freshest data).
+    rate_hz: loop rate in real-time mode; 0 means ``1 / dt_s``.
+    accept_new_agents: agents that appear on the bus but are not in the config join
+        the team of the target they range to.
+    stale_after_s: odometry or a range older than this is not used; an agent with
+        stale odometry is commanded to hold.
+    cmd_ttl_s: every command expires this long after the driver received it.
+    drop_after_s: an agent silent (or whose liveliness token is gone) this long leaves its team.
+    lockstep_timeout_s: in lockstep, how long (wall clock) the world waits for the
+        service before it advances anyway (the agents then run out their last command).
+    """
+
+    mode: str = "lockstep"
+    rate_hz: float = 0.0
+    accept_new_agents: bool = True
+    stale_after_s: float = 0.5
+    cmd_ttl_s: float = 0.25
+    drop_after_s: float = 2.0
+    lockstep_timeout_s: float = 2.0
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """Safety limits enforced centrally on every command (and again, speed only, in drivers).
+
+    max_axis_speed_mps: per-axis clamp of the horizontal velocity [m/s].
+    max_horizontal_speed_mps: clamp of the horizontal speed (norm) [m/s].
+    max_vertical_speed_mps: clamp of |vz| [m/s].
+    geofence_min_m / geofence_max_m: the box [m, world xyz] a vehicle may not leave:
+        a command that would take it further out is cut to zero on that axis.
+    altitude_m: flying altitude the service holds [m, world z].
+    """
+
+    max_axis_speed_mps: float = 5.0
+    max_horizontal_speed_mps: float = 7.5
+    max_vertical_speed_mps: float = 1.0
+    geofence_min_m: tuple[float, float, float] = (-1000.0, -1000.0, 0.0)
+    geofence_max_m: tuple[float, float, float] = (1000.0, 1000.0, 20.0)
+    altitude_m: float = 1.0
+
+
+@dataclass(frozen=True)
+class FailsafeConfig:
+    """Driver-side failsafe.
+
+    land_after_s: with no fresh command for this long (or the service gone this long), land.
+    """
+
+    land_after_s: float = 3.0
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The SITL world.
+
+    steps: ticks to run. seed: the random seed of target jumps and sensor noise.
+    range_noise_m: standard deviation of the Gaussian range noise [m].
+    dropout_probability: probability that one range reading is lost.
+    response_lag_s: first-order velocity response time constant [s] (0: none).
+    max_axis_speed_mps: the simulated vehicle's own per-axis speed limit [m/s].
+    substeps: physics substeps per tick (velocity commands take effect on arrival).
+    """
+
+    steps: int = 300
+    seed: int = 0
+    range_noise_m: float = 0.0
+    dropout_probability: float = 0.0
+    response_lag_s: float = 0.0
+    max_axis_speed_mps: float = 5.0
+    substeps: int = 10
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """One agent: its id, its driver and where it starts.
+
+    driver: ``sitl`` (the loopback driver in the SITL world); later issues add others.
+    initial_position_m: start position [m, world xy] (SITL) at ``limits.altitude_m``.
+    options: driver-specific settings, passed through.
+    """
+
+    id: str
+    driver: str = "sitl"
+    initial_position_m: tuple[float, float] = (0.0, 0.0)
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TargetConfig:
+    """One target and the team that encircles it.
+
+    agents: the team, in formation order (agent i gets offset R(2 pi i / N) zeta).
+    initial_estimate_m: ``s_hat(0)`` [m, world xy].
+    motion: the SITL target's motion (ignored with real hardware).
+    """
+
+    id: str
+    agents: tuple[str, ...] = ()
+    initial_estimate_m: tuple[float, float] = (0.0, 0.0)
+    motion: TargetParams = field(default_factory=TargetParams)
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration. ``dt_s`` is one control tick [s]."""
+
+    dt_s: float = 0.1
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    service: ServiceConfig = field(default_factory=ServiceConfig)
+    estimator: TpeParams = field(default_factory=TpeParams)
+    controller: DascParams = field(default_factory=DascParams)
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    agents: tuple[AgentConfig, ...] = ()
+    targets: tuple[TargetConfig, ...] = ()
+
+    @property
+    def rate_hz(self) -> float:
+        """The real-time loop rate [Hz]."""
+        return self.service.rate_hz if self.service.rate_hz > 0 else 1.0 / self.dt_s
+
+    def agent(self, agent_id: str) -> AgentConfig | None:
+        return next((a for a in self.agents if a.id == agent_id), None)
+
+    def replace(self, **changes: Any) -> Config:
+        return dataclasses.replace(self, **changes)
+
+
+def paper_scenario() -> Config:
+    """The paper's numerical example: two agents, one escaping target."""
+    return Config(
+        agents=(
+            AgentConfig(id="a1", initial_position_m=(0.0, 1.2)),
+            AgentConfig(id="a2", initial_position_m=(0.0, 2.4)),
+        ),
+        targets=(TargetConfig(id="target", agents=("a1", "a2")),),
+    )
+
+
+def multi_team_scenario(n_teams: int, agents_per_team: int = 2, spacing_m: float = 30.0) -> Config:
+    """``n_teams`` copies of the paper scenario side by side (benchmarks)."""
+    base = paper_scenario()
+    agents: list[AgentConfig] = []
+    targets: list[TargetConfig] = []
+    for t in range(n_teams):
+        ox = spacing_m * t
+        ids = []
+        for i in range(agents_per_team):
+            aid = f"t{t}a{i}"
+            ids.append(aid)
+            agents.append(AgentConfig(id=aid, initial_position_m=(ox, 1.2 * (i + 1))))
+        motion = dataclasses.replace(base.targets[0].motion, initial_m=(ox, 0.0))
+        targets.append(TargetConfig(id=f"target{t}", agents=tuple(ids), initial_estimate_m=(ox, 0.0), motion=motion))
+    return base.replace(agents=tuple(agents), targets=tuple(targets))
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _convert(value: Any, tp: Any, path: str) -> Any:
+    """Convert a TOML value to annotation ``tp``; raise ConfigError naming ``path``."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        errors = []
+        for alt in args:
+            try:
+                return _convert(value, alt, path)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(f"{path}: got {value!r}, which fits none of {' | '.join(_type_name(a) for a in args)}")
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}: must be a table, got {type(value).__name__}")
+        return _build(tp, value, path)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path}: must be true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{path}: must be an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{path}: must be a number, got {value!r}")
+        f = float(value)
+        if math.isnan(f):
+            raise ConfigError(f"{path}: must be a number, got nan")
+        return f
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path}: must be a string, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, list):
+            raise ConfigError(f"{path}: must be an array, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(v, args[0], f"{path}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{path}: must have {len(args)} elements, got {len(value)}")
+        return tuple(_convert(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
+    if origin is dict or tp is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}: must be a table, got {value!r}")
+        return dict(value)
+    raise ConfigError(f"{path}: unsupported type {tp!r}")  # pragma: no cover - a bug in this module
+
+
+def _build(cls: Any, data: dict[str, Any], path: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        where = f"{path}.{key}" if path else key
+        if key not in fields:
+            close = difflib.get_close_matches(key, list(fields), n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else f"; known keys: {', '.join(fields)}"
+            raise ConfigError(f"{where}: unknown key{hint}")
+        kwargs[key] = _convert(value, hints[key], where)
+    missing = [
+        n for n, f in fields.items()
+        if n not in kwargs and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    ]
+    if missing:
+        raise ConfigError(f"{path or 'top level'}: missing required key {missing[0]!r}")
+    return cls(**kwargs)
+
+
+def _require(cond: bool, path: str, what: str, value: Any) -> None:
+    if not cond:
+        raise ConfigError(f"{path}: {what}, got {value!r}")
+
+
+def check(cfg: Config) -> Config:
+    """Cross-field validation; raises ConfigError naming the key."""
+    _require(math.isfinite(cfg.dt_s) and cfg.dt_s > 0, "dt_s", "must be a positive number of seconds", cfg.dt_s)
+    z = cfg.zenoh
+    _require(z.mode in ("peer", "client"), "zenoh.mode", "must be 'peer' or 'client'", z.mode)
+    _require(bool(ID_RE.match(z.prefix)), "zenoh.prefix", "must match [A-Za-z0-9_-]+", z.prefix)
+    for name in ("listen", "connect"):
+        for i, ep in enumerate(getattr(z, name)):
+            _require("/" in ep, f"zenoh.{name}[{i}]", "must be an endpoint like 'tcp/127.0.0.1:7447'", ep)
+    s = cfg.service
+    _require(s.mode in ("lockstep", "realtime"), "service.mode", "must be 'lockstep' or 'realtime'", s.mode)
+    for name in ("stale_after_s", "cmd_ttl_s", "drop_after_s", "lockstep_timeout_s"):
+        v = getattr(s, name)
+        _require(math.isfinite(v) and v > 0, f"service.{name}", "must be > 0", v)
+    _require(s.cmd_ttl_s <= 10.0, "service.cmd_ttl_s", "must be at most 10 s", s.cmd_ttl_s)
+    _require(math.isfinite(s.rate_hz) and s.rate_hz >= 0, "service.rate_hz", "must be >= 0 (0: 1/dt_s)", s.rate_hz)
+    e = cfg.estimator
+    _require(0 < e.gamma1 <= 1, "estimator.gamma1", "must be in (0, 1]", e.gamma1)
+    _require(0 < e.gamma2 <= 1, "estimator.gamma2", "must be in (0, 1]", e.gamma2)
+    _require(e.excitation_threshold_m2 >= 0, "estimator.excitation_threshold_m2", "must be >= 0",
+             e.excitation_threshold_m2)
+    try:
+        import numpy as np
+
+        info0 = e.information0()
+        ok = bool(np.all(np.isfinite(info0)) and np.allclose(info0, info0.T)
+                  and np.linalg.eigvalsh(info0)[0] >= 0)
+    except Exception:  # noqa: BLE001
+        ok = False
+    _require(ok, "estimator.initial_information", "must be a number >= 0 or a symmetric PSD 2x2 array",
+             e.initial_information)
+    c = cfg.controller
+    _require(-2 < c.alpha < 0, "controller.alpha", "must be in (-2, 0) for the loop to converge", c.alpha)
+    _require(c.radius_m >= 0, "controller.radius_m", "must be >= 0", c.radius_m)
+    _require(c.max_step_m > 0, "controller.max_step_m", "must be > 0 (inf disables it)", c.max_step_m)
+    lim = cfg.limits
+    for name in ("max_axis_speed_mps", "max_horizontal_speed_mps", "max_vertical_speed_mps"):
+        v = getattr(lim, name)
+        _require(v > 0 and math.isfinite(v), f"limits.{name}", "must be a positive finite speed", v)
+    for i in range(3):
+        _require(lim.geofence_min_m[i] < lim.geofence_max_m[i], f"limits.geofence_min_m[{i}]",
+                 "must be below limits.geofence_max_m", lim.geofence_min_m[i])
+    _require(lim.geofence_min_m[2] <= lim.altitude_m <= lim.geofence_max_m[2], "limits.altitude_m",
+             "must lie inside the geofence's z range", lim.altitude_m)
+    _require(cfg.failsafe.land_after_s > 0, "failsafe.land_after_s", "must be > 0", cfg.failsafe.land_after_s)
+    sim = cfg.sim
+    _require(sim.steps >= 0, "sim.steps", "must be >= 0", sim.steps)
+    _require(sim.range_noise_m >= 0, "sim.range_noise_m", "must be >= 0", sim.range_noise_m)
+    _require(0 <= sim.dropout_probability <= 1, "sim.dropout_probability", "must be in [0, 1]",
+             sim.dropout_probability)
+    _require(sim.response_lag_s >= 0, "sim.response_lag_s", "must be >= 0", sim.response_lag_s)
+    _require(sim.max_axis_speed_mps > 0, "sim.max_axis_speed_mps", "must be > 0", sim.max_axis_speed_mps)
+    _require(sim.substeps >= 1, "sim.substeps", "must be >= 1", sim.substeps)
+
+    seen: set[str] = set()
+    for i, a in enumerate(cfg.agents):
+        _require(bool(ID_RE.match(a.id)), f"agents[{i}].id", "must match [A-Za-z0-9_-]{1,64}", a.id)
+        _require(a.id not in seen, f"agents[{i}].id", "is a duplicate", a.id)
+        seen.add(a.id)
+        _require(a.driver in KNOWN_DRIVERS, f"agents[{i}].driver", f"must be one of {sorted(KNOWN_DRIVERS)}",
+                 a.driver)
+    tseen: set[str] = set()
+    member: dict[str, str] = {}
+    for i, t in enumerate(cfg.targets):
+        _require(bool(ID_RE.match(t.id)), f"targets[{i}].id", "must match [A-Za-z0-9_-]{1,64}", t.id)
+        _require(t.id not in tseen, f"targets[{i}].id", "is a duplicate", t.id)
+        tseen.add(t.id)
+        for j, aid in enumerate(t.agents):
+            _require(aid in seen, f"targets[{i}].agents[{j}]", "names no agent in [[agents]]", aid)
+            _require(aid not in member, f"targets[{i}].agents[{j}]",
+                     f"is already in the team of target {member.get(aid)!r}", aid)
+            member[aid] = t.id
+        m = t.motion
+        _require(m.gap_distribution in GAP_DISTRIBUTIONS, f"targets[{i}].motion.gap_distribution",
+                 f"must be one of {list(GAP_DISTRIBUTIONS)}", m.gap_distribution)
+        _require(m.min_gap_ticks >= 1, f"targets[{i}].motion.min_gap_ticks", "must be >= 1", m.min_gap_ticks)
+        _require(m.extra_gap_mean_ticks >= 0, f"targets[{i}].motion.extra_gap_mean_ticks", "must be >= 0",
+                 m.extra_gap_mean_ticks)
+    _require(len(cfg.targets) > 0, "targets", "at least one [[targets]] entry is needed", [])
+    return cfg
+
+
+KNOWN_DRIVERS = frozenset({"sitl"})
+
+
+def from_dict(data: dict[str, Any]) -> Config:
+    """A config from a parsed TOML document; keys absent take the paper defaults (agents and
+    targets only if neither is given)."""
+    base = paper_scenario()
+    cfg = _build(Config, data, "")
+    if "agents" not in data and "targets" not in data:
+        cfg = cfg.replace(agents=base.agents, targets=base.targets)
+    return check(cfg)
+
+
+def load(path: str | Path) -> Config:
+    """Read and validate a TOML config file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"cannot read config file {str(p)!r}: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {str(p)!r} is not valid TOML: {exc}") from None
+    try:
+        return from_dict(data)
+    except ConfigError as exc:
+        raise ConfigError(f"config error in {str(p)!r}: {exc}") from None

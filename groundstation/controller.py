@@ -1,0 +1,140 @@
+"""Distributed anti-synchronization controller (DASC), eqs. (10)-(12). Pure numpy, no I/O.
+
+Frames and units: positions and displacements are in the ``world`` frame
+(x east, y north) in metres; yaw is counter-clockwise from +x in radians.
+Time is the integer control tick ``k``; one tick lasts ``dt_s`` seconds.
+
+Eq. (10) for two agents::
+
+    u1(k) = alpha (x1(k) - s_hat(k) + zeta(r, k))
+    u2(k) = alpha (x2(k) - s_hat(k) - zeta(r, k))
+
+with ``-1 < alpha < 0`` this drives agent 1 to ``s_hat - zeta`` and agent 2 to
+``s_hat + zeta``: the two sit on opposite ends of a rotating diameter. For N
+agents, agent i gets the offset ``R(2 pi i / N) zeta(r, k)``, N evenly spaced
+points on the circle; N = 2 gives the paper's +zeta / -zeta exactly.
+
+``zeta(r, k) = r [sin(omega k + phase), cos(omega k + phase)]``; the paper's
+example has r = 2 m and omega = pi/24 rad per tick.
+
+Eq. (11)'s yaw makes each agent face the estimate:
+``phi_i = atan2(s_hat_y - y_i, s_hat_x - x_i)``.
+
+NOTE on eq. (11)'s body-frame displacement: as printed it is not the inverse of
+eq. (1) (its two rows are swapped). :func:`world_to_body` implements the true
+inverse of eq. (1) (forward, left), tested by round trip.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class DascParams:
+    """DASC parameters.
+
+    alpha: controller gain per tick (the paper's example: -0.85).
+    radius_m: ``r``, the radius of the preset circle [m].
+    omega_rad_per_tick: rotation of ``zeta`` per tick [rad/tick] (paper: pi/24).
+    phase_rad: phase of ``zeta`` at k = 0 [rad].
+    max_step_m: per-axis saturation of the displacement per tick [m/tick]
+        (paper: 0.5); ``inf`` disables it.
+    """
+
+    alpha: float = -0.85
+    radius_m: float = 2.0
+    omega_rad_per_tick: float = math.pi / 24.0
+    phase_rad: float = 0.0
+    max_step_m: float = 0.5
+
+
+def zeta(k: int | float, params: DascParams) -> FloatArray:
+    """The preset rotating offset ``zeta(r, k)`` [m, world xy]."""
+    a = params.omega_rad_per_tick * k + params.phase_rad
+    return params.radius_m * np.array([math.sin(a), math.cos(a)])
+
+
+def rotation(angle_rad: float) -> FloatArray:
+    """2x2 counter-clockwise rotation matrix."""
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([[c, -s], [s, c]])
+
+
+def formation_offsets(k: int | float, n_agents: int, params: DascParams) -> FloatArray:
+    """(N, 2) offsets: agent i gets ``R(2 pi i / N) zeta(k)``; for N = 2, +zeta and -zeta."""
+    if n_agents < 1:
+        return np.zeros((0, 2))
+    z = zeta(k, params)
+    return np.array([rotation(2.0 * math.pi * i / n_agents) @ z for i in range(n_agents)])
+
+
+def facing_yaw(positions_m: FloatArray, s_hat_m: FloatArray) -> FloatArray:
+    """Eq. (11): yaw [rad] that makes each agent face the estimate, shape (N,)."""
+    d = np.asarray(s_hat_m, dtype=float).reshape(1, 2) - np.asarray(positions_m, dtype=float).reshape(-1, 2)
+    return np.arctan2(d[:, 1], d[:, 0])
+
+
+def dasc_raw(k: int | float, positions_m: FloatArray, s_hat_m: FloatArray, params: DascParams) -> FloatArray:
+    """Eq. (10) generalised to N agents, before saturation: (N, 2) displacement [m/tick]."""
+    x = np.asarray(positions_m, dtype=float).reshape(-1, 2)
+    offsets = formation_offsets(k, x.shape[0], params)
+    return params.alpha * (x - np.asarray(s_hat_m, dtype=float).reshape(1, 2) + offsets)
+
+
+def saturate(displacement_m: FloatArray, max_step_m: float) -> FloatArray:
+    """Per-axis clamp to ``[-max_step_m, max_step_m]`` (the paper's example)."""
+    if not math.isfinite(max_step_m):
+        return np.asarray(displacement_m, dtype=float)
+    return np.clip(displacement_m, -max_step_m, max_step_m)
+
+
+def dasc_step(
+    k: int | float, positions_m: FloatArray, s_hat_m: FloatArray, params: DascParams
+) -> tuple[FloatArray, FloatArray]:
+    """Saturated displacement (N, 2) [m/tick] and facing yaw (N,) [rad] for tick ``k``."""
+    u = saturate(dasc_raw(k, positions_m, s_hat_m, params), params.max_step_m)
+    return u, facing_yaw(positions_m, s_hat_m)
+
+
+def displacement_to_velocity(displacement_m: FloatArray, dt_s: float) -> FloatArray:
+    """Displacement per tick [m] to the velocity command [m/s] that realises it over ``dt_s``."""
+    if dt_s <= 0.0:
+        raise ValueError(f"dt_s must be positive, got {dt_s}")
+    return np.asarray(displacement_m, dtype=float) / dt_s
+
+
+def velocity_to_displacement(velocity_mps: FloatArray, dt_s: float) -> FloatArray:
+    """Inverse of :func:`displacement_to_velocity`."""
+    return np.asarray(velocity_mps, dtype=float) * dt_s
+
+
+def as_error(positions_m: FloatArray, target_m: FloatArray) -> FloatArray:
+    """Anti-synchronization error [m, world xy].
+
+    Paper: ``e_s = (x1 - s) + (x2 - s)``. For N agents we use ``(2/N) sum_i (x_i - s)``,
+    twice the offset of the formation's centroid from the target, which equals the
+    paper's definition for N = 2 and keeps the same scale for any N.
+    """
+    x = np.asarray(positions_m, dtype=float).reshape(-1, 2)
+    if x.shape[0] == 0:
+        return np.zeros(2)
+    return (2.0 / x.shape[0]) * np.sum(x - np.asarray(target_m, dtype=float).reshape(1, 2), axis=0)
+
+
+def world_to_body(vx_mps: float, vy_mps: float, yaw_rad: float) -> tuple[float, float]:
+    """World-frame horizontal velocity to body (forward, left) [m/s]: the inverse of eq. (1)."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return c * vx_mps + s * vy_mps, -s * vx_mps + c * vy_mps
+
+
+def body_to_world(forward_mps: float, left_mps: float, yaw_rad: float) -> tuple[float, float]:
+    """Body (forward, left) to world (x east, y north): eq. (1)."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return c * forward_mps - s * left_mps, s * forward_mps + c * left_mps

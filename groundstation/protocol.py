@@ -1,0 +1,397 @@
+"""The bus contract, version 1: key expressions and JSON payloads. Pure, no I/O.
+
+This module knows nothing of Zenoh: it builds key expressions, encodes message
+dicts to bytes and decodes/validates bytes to dicts. :mod:`groundstation.bus`
+is the only module that imports zenoh. ``docs/protocol.md`` is the human copy
+of this contract; keep the two in step.
+
+Every payload is a UTF-8 JSON object with ``"v": 1``, a timestamp ``t``
+[s, the sender's clock] and a per-sender sequence number ``seq``. Units are SI,
+angles radians, positions in the common ``world`` frame (x east, y north, z up).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+SCHEMA_VERSION = 1
+MAX_PAYLOAD_BYTES = 16 * 1024
+MAX_ID_LEN = 64
+ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+# Coordinates beyond this are certainly garbage (an SI-unit swarm spans metres to kilometres).
+MAX_ABS_POSITION_M = 1.0e6
+MAX_ABS_SPEED_MPS = 1.0e3
+MAX_RANGE_M = 1.0e5
+
+
+class ProtocolError(ValueError):
+    """A payload or key that breaks the contract. ``reason`` is a short stable tag for counting."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+# --------------------------------------------------------------------------- keys
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions under a configurable prefix (default ``gs``)."""
+
+    prefix: str = "gs"
+
+    def odom(self, agent: str) -> str:
+        return f"{self.prefix}/agent/{agent}/odom"
+
+    def range(self, agent: str, target: str) -> str:
+        return f"{self.prefix}/agent/{agent}/range/{target}"
+
+    def status(self, agent: str) -> str:
+        return f"{self.prefix}/agent/{agent}/status"
+
+    def cmd(self, agent: str) -> str:
+        return f"{self.prefix}/agent/{agent}/cmd"
+
+    def estimate(self, target: str) -> str:
+        return f"{self.prefix}/target/{target}/estimate"
+
+    def clock(self) -> str:
+        return f"{self.prefix}/clock"
+
+    def tick_done(self) -> str:
+        return f"{self.prefix}/service/tick_done"
+
+    def truth(self) -> str:
+        return f"{self.prefix}/sim/truth"
+
+    def event(self) -> str:
+        return f"{self.prefix}/event"
+
+    def alive_agent(self, agent: str) -> str:
+        return f"{self.prefix}/alive/agent/{agent}"
+
+    def alive_service(self) -> str:
+        return f"{self.prefix}/alive/service"
+
+    def alive_sim(self) -> str:
+        return f"{self.prefix}/alive/sim"
+
+    # wildcards
+    def all_agents(self) -> str:
+        return f"{self.prefix}/agent/**"
+
+    def all_estimates(self) -> str:
+        return f"{self.prefix}/target/*/estimate"
+
+    def all_alive_agents(self) -> str:
+        return f"{self.prefix}/alive/agent/*"
+
+    def classify(self, key: str) -> tuple[str, dict[str, str]]:
+        """Split a concrete key into (kind, ids). Raises ProtocolError for keys outside the contract.
+
+        kinds: odom, range, status, cmd, estimate, clock, tick_done, truth, event,
+        alive_agent, alive_service, alive_sim.
+        """
+        pre = self.prefix + "/"
+        if not key.startswith(pre):
+            raise ProtocolError("bad_key", f"key {key!r} is not under prefix {self.prefix!r}")
+        parts = key[len(pre) :].split("/")
+        fixed = {
+            ("clock",): "clock",
+            ("service", "tick_done"): "tick_done",
+            ("sim", "truth"): "truth",
+            ("event",): "event",
+            ("alive", "service"): "alive_service",
+            ("alive", "sim"): "alive_sim",
+        }
+        if tuple(parts) in fixed:
+            return fixed[tuple(parts)], {}
+        if len(parts) >= 3 and parts[0] == "agent":
+            agent = parts[1]
+            check_id(agent, "agent id in key " + repr(key))
+            if len(parts) == 3 and parts[2] in ("odom", "status", "cmd"):
+                return parts[2], {"agent": agent}
+            if len(parts) == 4 and parts[2] == "range":
+                check_id(parts[3], "target id in key " + repr(key))
+                return "range", {"agent": agent, "target": parts[3]}
+        if len(parts) == 3 and parts[0] == "target" and parts[2] == "estimate":
+            check_id(parts[1], "target id in key " + repr(key))
+            return "estimate", {"target": parts[1]}
+        if len(parts) == 3 and parts[:2] == ["alive", "agent"]:
+            check_id(parts[2], "agent id in key " + repr(key))
+            return "alive_agent", {"agent": parts[2]}
+        raise ProtocolError("bad_key", f"key {key!r} is not part of the v{SCHEMA_VERSION} contract")
+
+
+def check_id(value: object, where: str) -> str:
+    """An agent or target id: ``[A-Za-z0-9_-]{1,64}``."""
+    if not isinstance(value, str) or not ID_RE.match(value):
+        raise ProtocolError("bad_id", f"{where}: {value!r} is not an id matching [A-Za-z0-9_-]{{1,{MAX_ID_LEN}}}")
+    return value
+
+
+# --------------------------------------------------------------------------- field checks
+
+Check = Callable[[str, Any], Any]
+
+
+def _number(lo: float, hi: float) -> Check:
+    def check(name: str, value: Any) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ProtocolError("bad_type", f"field {name!r} must be a number, got {type(value).__name__}")
+        f = float(value)
+        if not math.isfinite(f):
+            raise ProtocolError("not_finite", f"field {name!r} is {value!r}")
+        if not lo <= f <= hi:
+            raise ProtocolError("out_of_range", f"field {name!r} = {f} is outside [{lo}, {hi}]")
+        return f
+
+    return check
+
+
+def _optional(inner: Check) -> Check:
+    def check(name: str, value: Any) -> Any:
+        return None if value is None else inner(name, value)
+
+    return check
+
+
+def _integer(lo: int, hi: int) -> Check:
+    def check(name: str, value: Any) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ProtocolError("bad_type", f"field {name!r} must be an integer, got {type(value).__name__}")
+        if not lo <= value <= hi:
+            raise ProtocolError("out_of_range", f"field {name!r} = {value} is outside [{lo}, {hi}]")
+        return value
+
+    return check
+
+
+def _boolean(name: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise ProtocolError("bad_type", f"field {name!r} must be true or false, got {type(value).__name__}")
+    return value
+
+
+def _string(max_len: int = 64) -> Check:
+    def check(name: str, value: Any) -> str:
+        if not isinstance(value, str):
+            raise ProtocolError("bad_type", f"field {name!r} must be a string, got {type(value).__name__}")
+        if len(value) > max_len:
+            raise ProtocolError("out_of_range", f"field {name!r} is longer than {max_len} characters")
+        return value
+
+    return check
+
+
+def _choice(*allowed: str) -> Check:
+    def check(name: str, value: Any) -> str:
+        if value not in allowed:
+            raise ProtocolError("bad_value", f"field {name!r} = {value!r} is not one of {list(allowed)}")
+        return value
+
+    return check
+
+
+def _id(name: str, value: Any) -> str:
+    return check_id(value, f"field {name!r}")
+
+
+def _id_list(max_len: int = 1024) -> Check:
+    def check(name: str, value: Any) -> list[str]:
+        if not isinstance(value, list) or len(value) > max_len:
+            raise ProtocolError("bad_type", f"field {name!r} must be a list of at most {max_len} ids")
+        return [check_id(v, f"field {name!r}[{i}]") for i, v in enumerate(value)]
+
+    return check
+
+
+def _matrix2(name: str, value: Any) -> list[list[float]]:
+    if not (isinstance(value, list) and len(value) == 2 and all(isinstance(r, list) and len(r) == 2 for r in value)):
+        raise ProtocolError("bad_type", f"field {name!r} must be a 2x2 list of numbers")
+    num = _number(-1e12, 1e12)
+    return [[num(f"{name}[{i}][{j}]", value[i][j]) for j in range(2)] for i in range(2)]
+
+
+def _point_map(max_items: int = 1024, with_z: bool = False) -> Check:
+    pos = _number(-MAX_ABS_POSITION_M, MAX_ABS_POSITION_M)
+
+    def check(name: str, value: Any) -> dict[str, dict[str, float]]:
+        if not isinstance(value, dict) or len(value) > max_items:
+            raise ProtocolError("bad_type", f"field {name!r} must be an object of at most {max_items} entries")
+        out: dict[str, dict[str, float]] = {}
+        for ident, point in value.items():
+            check_id(ident, f"field {name!r} key")
+            if not isinstance(point, dict):
+                raise ProtocolError("bad_type", f"field {name}.{ident} must be an object")
+            axes = ("x", "y", "z") if with_z else ("x", "y")
+            for a in axes:
+                if a not in point:
+                    raise ProtocolError("missing_field", f"field {name}.{ident}.{a} is missing")
+            out[ident] = {a: pos(f"{name}.{ident}.{a}", point[a]) for a in axes}
+        return out
+
+    return check
+
+
+_POS = _number(-MAX_ABS_POSITION_M, MAX_ABS_POSITION_M)
+_SPEED = _number(-MAX_ABS_SPEED_MPS, MAX_ABS_SPEED_MPS)
+_ANGLE = _number(-100.0, 100.0)  # radians; any wrap is accepted, a huge value is garbage
+_TIME = _number(-1e12, 1e12)
+_SEQ = _integer(0, 2**63 - 1)
+_TICK = _integer(0, 2**53)
+
+# name -> (check, required)
+Schema = Mapping[str, tuple[Check, bool]]
+
+_COMMON: dict[str, tuple[Check, bool]] = {"v": (_integer(0, 2**31), True), "t": (_TIME, True), "seq": (_SEQ, True)}
+
+SCHEMAS: dict[str, Schema] = {
+    "odom": {
+        **_COMMON,
+        "x": (_POS, True),
+        "y": (_POS, True),
+        "z": (_POS, True),
+        "yaw": (_ANGLE, True),
+        "vx": (_SPEED, True),
+        "vy": (_SPEED, True),
+        "vz": (_SPEED, True),
+        "frame": (_choice("world"), False),
+        "tick": (_TICK, False),
+    },
+    "range": {
+        **_COMMON,
+        "range_m": (_number(0.0, MAX_RANGE_M), True),
+        "sigma_m": (_number(0.0, MAX_RANGE_M), True),
+        "tick": (_TICK, False),
+    },
+    "status": {
+        **_COMMON,
+        "armed": (_boolean, True),
+        "flying": (_boolean, True),
+        "battery_pct": (_optional(_number(0.0, 100.0)), False),
+        "mode": (_string(), True),
+        "link_ok": (_boolean, True),
+        "holding": (_boolean, False),
+        "target": (_optional(_id), False),
+        "detail": (_string(256), False),
+    },
+    "cmd": {
+        **_COMMON,
+        "mode": (_choice("velocity", "hold", "land"), True),
+        "vx": (_SPEED, True),
+        "vy": (_SPEED, True),
+        "vz": (_SPEED, True),
+        "yaw": (_optional(_ANGLE), True),
+        "ttl_s": (_number(1e-3, 10.0), True),
+        "tick": (_TICK, False),
+    },
+    "estimate": {
+        **_COMMON,
+        "x": (_POS, True),
+        "y": (_POS, True),
+        "cov": (_matrix2, True),
+        "min_info_eig": (_number(0.0, 1e12), True),
+        "health": (_choice("ok", "unexcited", "no_baseline", "no_data"), True),
+        "agents": (_id_list(), True),
+        "team": (_id_list(), False),
+        "tick": (_TICK, False),
+        "estimator": (_string(), False),
+    },
+    "clock": {
+        **_COMMON,
+        "tick": (_TICK, True),
+        "dt_s": (_number(1e-6, 3600.0), True),
+        "agents": (_id_list(), True),
+    },
+    "tick_done": {**_COMMON, "tick": (_TICK, True)},
+    "truth": {
+        **_COMMON,
+        "tick": (_TICK, True),
+        "targets": (_point_map(), True),
+        "agents": (_point_map(with_z=True), True),
+        "jumped": (_id_list(), True),
+    },
+    "event": {
+        **_COMMON,
+        "level": (_choice("info", "warning", "error"), True),
+        "source": (_string(), True),
+        "text": (_string(512), True),
+        "tick": (_TICK, False),
+    },
+}
+
+
+def validate(kind: str, msg: object) -> dict[str, Any]:
+    """Validate a decoded payload against ``SCHEMAS[kind]``; returns the cleaned dict (numbers as float).
+
+    Unknown extra fields are dropped (forward compatible within v1).
+    """
+    schema = SCHEMAS.get(kind)
+    if schema is None:
+        raise ProtocolError("bad_key", f"no payload schema for {kind!r}")
+    if not isinstance(msg, dict):
+        raise ProtocolError("not_object", f"payload must be a JSON object, got {type(msg).__name__}")
+    v = msg.get("v")
+    if v != SCHEMA_VERSION or isinstance(v, bool):
+        raise ProtocolError("bad_version", f"schema version {v!r} is not supported (this end speaks v{SCHEMA_VERSION})")
+    out: dict[str, Any] = {}
+    for name, (check, required) in schema.items():
+        if name not in msg:
+            if required:
+                raise ProtocolError("missing_field", f"field {name!r} is missing")
+            continue
+        out[name] = check(name, msg[name])
+    return out
+
+
+def _reject_constant(token: str) -> float:
+    raise ProtocolError("not_finite", f"JSON constant {token} is not allowed")
+
+
+def decode(kind: str, payload: bytes) -> dict[str, Any]:
+    """Bytes to a validated dict. Raises ProtocolError naming what is wrong."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError("too_large", f"payload is {len(payload)} bytes, limit {MAX_PAYLOAD_BYTES}")
+    try:
+        text = payload.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ProtocolError("not_utf8", f"payload is not UTF-8 ({exc.reason} at byte {exc.start})") from None
+    try:
+        msg = json.loads(text, parse_constant=_reject_constant)
+    except ProtocolError:
+        raise
+    except (ValueError, RecursionError) as exc:
+        raise ProtocolError("not_json", f"payload is not JSON ({exc})") from None
+    return validate(kind, msg)
+
+
+def encode(kind: str, msg: Mapping[str, Any]) -> bytes:
+    """A dict to bytes; validates first so that we never publish what we would reject."""
+    clean = validate(kind, dict(msg))
+    data = json.dumps(clean, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError("too_large", f"{kind} payload is {len(data)} bytes, limit {MAX_PAYLOAD_BYTES}")
+    return data
+
+
+_CLASSIFY_CACHE: dict[tuple[str, str], tuple[str, dict[str, str]]] = {}
+
+
+def classify_kind_cached(keys: Keys, key: str) -> tuple[str, dict[str, str]]:
+    """:meth:`Keys.classify` with a bounded cache of the keys that passed (hot path)."""
+    tag = (keys.prefix, key)
+    hit = _CLASSIFY_CACHE.get(tag)
+    if hit is not None:
+        return hit
+    result = keys.classify(key)
+    if len(_CLASSIFY_CACHE) < 65_536:
+        _CLASSIFY_CACHE[tag] = result
+    return result

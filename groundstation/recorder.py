@@ -1,0 +1,218 @@
+"""The recorder: an observer on the bus that keeps every tick of a run and writes the run folder.
+
+It subscribes to ground truth (``<prefix>/sim/truth``), estimates, commands and
+ranges, joins them by tick and writes:
+
+- ``ticks.csv``: one row per tick per target (truth, estimate, errors, health, jump flag);
+- ``agents.csv``: one row per tick per agent (position, yaw, range, command).
+
+Both load with one line of pandas (``pd.read_csv(run / "ticks.csv")``). It never
+raises into the bus: bad messages are rejected by the bus layer before it sees them.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import threading
+from collections import defaultdict, deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from groundstation.bus import Bus
+from groundstation.controller import as_error
+from groundstation.status import AgentStatus, StatusSnapshot, TargetStatus
+
+TICK_COLUMNS = ["tick", "t_s", "target", "target_x_m", "target_y_m", "est_x_m", "est_y_m", "est_err_m",
+                "as_err_x_m", "as_err_y_m", "as_err_m", "health", "min_info_eig", "n_agents", "jump"]
+AGENT_COLUMNS = ["tick", "t_s", "agent", "target", "x_m", "y_m", "z_m", "yaw_rad", "range_m", "cmd_vx_mps",
+                 "cmd_vy_mps", "cmd_mode"]
+
+
+@dataclass
+class _Tick:
+    t_s: float = math.nan
+    truth: dict[str, Any] | None = None
+    estimates: dict[str, dict[str, Any]] = field(default_factory=dict)
+    cmds: dict[str, dict[str, Any]] = field(default_factory=dict)
+    ranges: dict[tuple[str, str], float] = field(default_factory=dict)
+    odom: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+
+class Recorder:
+    """Collects a run from the bus. Thread-safe; :meth:`write` produces the CSV files."""
+
+    def __init__(self, bus: Bus, teams: dict[str, list[str]] | None = None, max_events: int = 200) -> None:
+        self.bus = bus
+        self.teams: dict[str, list[str]] = {k: list(v) for k, v in (teams or {}).items()}
+        self._ticks: dict[int, _Tick] = defaultdict(_Tick)
+        self._lock = threading.Lock()
+        self.latest_truth_tick = -1
+        self.latest_estimate_tick: dict[str, int] = {}
+        self.jumps: dict[str, list[int]] = defaultdict(list)
+        self.events: deque[str] = deque(maxlen=max_events)
+        self._agent_target: dict[str, str] = {}
+        for tid, members in self.teams.items():
+            for a in members:
+                self._agent_target[a] = tid
+
+    def start(self) -> None:
+        keys = self.bus.keys
+        self.bus.subscribe(keys.truth(), self._on_msg)
+        self.bus.subscribe(keys.all_estimates(), self._on_msg)
+        self.bus.subscribe(f"{keys.prefix}/agent/*/cmd", self._on_msg)
+        self.bus.subscribe(f"{keys.prefix}/agent/*/range/*", self._on_msg)
+        self.bus.subscribe(f"{keys.prefix}/agent/*/odom", self._on_msg)
+        self.bus.subscribe(keys.event(), self._on_msg)
+
+    def _tick_of(self, msg: dict[str, Any]) -> int:
+        t = msg.get("tick")
+        return int(t) if t is not None else max(self.latest_truth_tick, 0)
+
+    def _on_msg(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+        with self._lock:
+            if kind == "truth":
+                k = int(msg["tick"])
+                rec = self._ticks[k]
+                rec.truth = msg
+                rec.t_s = float(msg["t"])
+                self.latest_truth_tick = max(self.latest_truth_tick, k)
+                for tid in msg["jumped"]:
+                    if k not in self.jumps[tid]:
+                        self.jumps[tid].append(k)
+                        self.events.append(f"tick {k}: target {tid!r} jumped")
+            elif kind == "estimate":
+                k = self._tick_of(msg)
+                tid = ids["target"]
+                self._ticks[k].estimates[tid] = msg
+                self.latest_estimate_tick[tid] = max(self.latest_estimate_tick.get(tid, -1), k)
+                team = msg.get("team")
+                if team:
+                    for a in team:
+                        if self._agent_target.get(a) != tid:
+                            self._agent_target[a] = tid
+                            self.events.append(f"tick {k}: agent {a!r} flies in the team of {tid!r}")
+                    self.teams[tid] = list(team)
+            elif kind == "cmd":
+                k = self._tick_of(msg)
+                prev = self._ticks[k].cmds.get(ids["agent"])
+                if prev is None or msg["mode"] == "velocity" or prev["mode"] != "velocity":
+                    self._ticks[k].cmds[ids["agent"]] = msg
+            elif kind == "range":
+                self._ticks[self._tick_of(msg)].ranges[(ids["agent"], ids["target"])] = float(msg["range_m"])
+            elif kind == "odom":
+                self._ticks[self._tick_of(msg)].odom[ids["agent"]] = msg
+            elif kind == "event":
+                self.events.append(f"{msg.get('source')}: {msg.get('text')}")
+
+    # ------------------------------------------------------------------ tables
+    def _target_rows(self, k: int, rec: _Tick) -> list[dict[str, Any]]:
+        rows = []
+        truth = rec.truth or {}
+        tpos = truth.get("targets", {})
+        apos = truth.get("agents", {})
+        for tid in sorted(set(tpos) | set(rec.estimates)):
+            est = rec.estimates.get(tid)
+            s = tpos.get(tid)
+            members = [a for a in self.teams.get(tid, []) if a in apos]
+            row: dict[str, Any] = {"tick": k, "t_s": rec.t_s, "target": tid,
+                                   "target_x_m": s["x"] if s else math.nan, "target_y_m": s["y"] if s else math.nan,
+                                   "est_x_m": est["x"] if est else math.nan, "est_y_m": est["y"] if est else math.nan,
+                                   "health": est["health"] if est else "", "n_agents": len(members),
+                                   "min_info_eig": est["min_info_eig"] if est else math.nan,
+                                   "jump": int(k in self.jumps.get(tid, []))}
+            row["est_err_m"] = math.hypot(s["x"] - est["x"], s["y"] - est["y"]) if s and est else math.nan
+            if s and members:
+                e = as_error(np.array([[apos[a]["x"], apos[a]["y"]] for a in members]), np.array([s["x"], s["y"]]))
+                row.update(as_err_x_m=float(e[0]), as_err_y_m=float(e[1]), as_err_m=float(np.hypot(*e)))
+            else:
+                row.update(as_err_x_m=math.nan, as_err_y_m=math.nan, as_err_m=math.nan)
+            rows.append(row)
+        return rows
+
+    def _agent_rows(self, k: int, rec: _Tick) -> list[dict[str, Any]]:
+        rows = []
+        apos = (rec.truth or {}).get("agents", {})
+        for aid in sorted(set(apos) | set(rec.odom)):
+            p = apos.get(aid) or rec.odom.get(aid, {})
+            od = rec.odom.get(aid, {})
+            tid = self._agent_target.get(aid, "")
+            cmd = rec.cmds.get(aid)
+            rows.append({"tick": k, "t_s": rec.t_s, "agent": aid, "target": tid, "x_m": p.get("x", math.nan),
+                         "y_m": p.get("y", math.nan), "z_m": p.get("z", math.nan), "yaw_rad": od.get("yaw", math.nan),
+                         "range_m": rec.ranges.get((aid, tid), math.nan),
+                         "cmd_vx_mps": cmd["vx"] if cmd else math.nan, "cmd_vy_mps": cmd["vy"] if cmd else math.nan,
+                         "cmd_mode": cmd["mode"] if cmd else ""})
+        return rows
+
+    def target_table(self) -> dict[str, dict[str, np.ndarray]]:
+        """Per target: arrays ``tick``, ``est_err_m``, ``as_err_m`` over ticks that have truth."""
+        with self._lock:
+            items = sorted((k, r) for k, r in self._ticks.items() if r.truth is not None)
+            rows = [row for k, r in items for row in self._target_rows(k, r)]
+        out: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+        for row in rows:
+            d = out[row["target"]]
+            for c in ("tick", "est_err_m", "as_err_m"):
+                d[c].append(row[c])
+        return {tid: {c: np.array(v) for c, v in d.items()} for tid, d in out.items()}
+
+    def write(self, run_dir: Path) -> tuple[Path, Path]:
+        """Write ``ticks.csv`` and ``agents.csv`` into ``run_dir``."""
+        run_dir.mkdir(parents=True, exist_ok=True)
+        with self._lock:
+            items = sorted((k, r) for k, r in self._ticks.items() if r.truth is not None or r.estimates)
+            trows = [row for k, r in items for row in self._target_rows(k, r)]
+            arows = [row for k, r in items for row in self._agent_rows(k, r)]
+        paths = (run_dir / "ticks.csv", run_dir / "agents.csv")
+        for path, cols, rows in ((paths[0], TICK_COLUMNS, trows), (paths[1], AGENT_COLUMNS, arows)):
+            with path.open("w", newline="") as fh:
+                w = csv.DictWriter(fh, fieldnames=cols)
+                w.writeheader()
+                for row in rows:
+                    w.writerow({c: _fmt(row.get(c)) for c in cols})
+        return paths
+
+    # ------------------------------------------------------------------ live view
+    def snapshot(self, steps: int | None, mode: str, wall_s: float, realtime_factor: float | None) -> StatusSnapshot:
+        with self._lock:
+            k = self.latest_truth_tick
+            rec = self._ticks.get(k)
+            est_rec = rec
+            if rec is not None and not rec.estimates and (k - 1) in self._ticks:
+                est_rec = self._ticks[k - 1]
+            if rec is None:
+                return StatusSnapshot(tick=max(k, 0), steps=steps, t_s=0.0, mode=mode, wall_s=wall_s,
+                                      events=tuple(self.events)[-6:], realtime_factor=realtime_factor)
+            merged = _Tick(t_s=rec.t_s, truth=rec.truth, estimates={**(est_rec.estimates if est_rec else {}),
+                                                                     **rec.estimates},
+                           cmds={**(est_rec.cmds if est_rec else {}), **rec.cmds},
+                           ranges={**(est_rec.ranges if est_rec else {}), **rec.ranges},
+                           odom={**(est_rec.odom if est_rec else {}), **rec.odom})
+            trows = self._target_rows(k, merged)
+            arows = self._agent_rows(k, merged)
+            events = tuple(self.events)[-6:]
+        targets = tuple(TargetStatus(
+            id=r["target"], true_x_m=_opt(r["target_x_m"]), true_y_m=_opt(r["target_y_m"]),
+            est_x_m=_opt(r["est_x_m"]), est_y_m=_opt(r["est_y_m"]), est_err_m=_opt(r["est_err_m"]),
+            as_err_m=_opt(r["as_err_m"]), health=r["health"] or None, min_info_eig=_opt(r["min_info_eig"]),
+            n_agents=r["n_agents"]) for r in trows)
+        agents = tuple(AgentStatus(
+            id=r["agent"], target=r["target"] or None, x_m=r["x_m"], y_m=r["y_m"], range_m=_opt(r["range_m"]),
+            cmd_vx_mps=_opt(r["cmd_vx_mps"]), cmd_vy_mps=_opt(r["cmd_vy_mps"]), cmd_mode=r["cmd_mode"] or None)
+            for r in arows)
+        return StatusSnapshot(tick=k, steps=steps, t_s=rec.t_s, mode=mode, wall_s=wall_s, targets=targets,
+                              agents=agents, events=events, realtime_factor=realtime_factor)
+
+
+def _opt(x: Any) -> float | None:
+    return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else float(x)
+
+
+def _fmt(x: Any) -> Any:
+    if isinstance(x, float):
+        return "" if not math.isfinite(x) else repr(x)
+    return x

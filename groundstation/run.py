@@ -1,0 +1,267 @@
+"""Run orchestration: the dry run (`groundstation --sitl`) and the standalone service and world.
+
+``run_sitl`` starts, in one process but in separate Zenoh sessions that talk
+only over loopback TCP, the service (with the recorder on its session) and the
+SITL world; drives the live view; and writes the run folder. Every way out
+(end of run, Ctrl-C, an exception) stops the world, whose driver host holds and
+lands the vehicles, and then the service, which commands hold and land.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import socket
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from groundstation.bus import Bus, BusStats, free_loopback_port
+from groundstation.config import Config, ZenohSettings
+from groundstation.metrics import target_summary, worst_of
+from groundstation.protocol import Keys
+from groundstation.recorder import Recorder
+from groundstation.service import Service
+from sitl.runner import SimRunner
+
+log = logging.getLogger("groundstation.run")
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """What the dry run does. ``speed``: factor of real time, ``inf`` for as fast as possible."""
+
+    steps: int
+    speed: float = 1.0
+    out_dir: Path | None = None
+    summary_json: Path | None = None
+    headless: bool = False
+    plots: bool = True
+    on_tick: Callable[[int], None] | None = None
+
+
+def _port_free(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def service_settings(z: ZenohSettings) -> ZenohSettings:
+    """The service's session: it listens on ``zenoh.listen`` and connects to ``zenoh.connect``."""
+    return z
+
+
+def peer_settings(z: ZenohSettings) -> ZenohSettings:
+    """Other components (world, drivers, observers) connect to ``zenoh.connect``, else to the service."""
+    return dataclasses.replace(z, listen=(), connect=z.connect or z.listen)
+
+
+def resolve_dry_run_endpoint(cfg: Config) -> Config:
+    """For the dry run: if the configured loopback port is taken, use a free one (and say so)."""
+    z = cfg.zenoh
+    if len(z.listen) == 1 and z.listen[0].startswith("tcp/127.0.0.1:"):
+        port = int(z.listen[0].rsplit(":", 1)[1])
+        if not _port_free("127.0.0.1", port):
+            new = f"tcp/127.0.0.1:{free_loopback_port()}"
+            log.warning("%s is in use (another run?); the dry run listens on %s instead", z.listen[0], new)
+            return cfg.replace(zenoh=dataclasses.replace(z, listen=(new,)))
+    return cfg
+
+
+def _sum_stats(*stats: BusStats) -> dict[str, int]:
+    return {k: sum(getattr(s, k) for s in stats) for k in ("published", "received", "rejected")}
+
+
+def build_summary(cfg: Config, recorder: Recorder, steps: int, wall_s: float, stats: dict[str, int],
+                  extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The ``summary.json`` dict (field names fixed by the spine issue)."""
+    tables = recorder.target_table()
+    per_target = {}
+    for t in cfg.targets:
+        tab = tables.get(t.id)
+        if tab is None:
+            continue
+        per_target[t.id] = target_summary(tab["tick"].astype(int), tab["est_err_m"], tab["as_err_m"],
+                                          recorder.jumps.get(t.id, []))
+    worst = worst_of(per_target) if per_target else {
+        "jumps": [], "estimation_error_m": {}, "as_error_m": {}, "recovery_ticks": []}
+    sim_s = steps * cfg.dt_s
+    summary: dict[str, Any] = {
+        "steps": steps,
+        "dt_s": cfg.dt_s,
+        "seed": cfg.sim.seed,
+        "agents": [a.id for a in cfg.agents] + [a for tid in recorder.teams for a in recorder.teams[tid]
+                                                if cfg.agent(a) is None],
+        "targets": [t.id for t in cfg.targets],
+        "jumps": worst["jumps"],
+        "estimation_error_m": worst["estimation_error_m"],
+        "as_error_m": worst["as_error_m"],
+        "recovery_ticks": worst["recovery_ticks"],
+        "wall_s": wall_s,
+        "realtime_factor": sim_s / wall_s if wall_s > 0 else None,
+        "bus": stats,
+        "mode": cfg.service.mode,
+        "estimator": "paper",
+        "lost_ticks": worst.get("lost_ticks", 0),
+    }
+    if len(per_target) > 1:
+        summary["per_target"] = per_target
+    if extra:
+        summary.update(extra)
+    return summary
+
+
+def default_run_dir() -> Path:
+    return Path("runs") / time.strftime("sitl-%Y%m%d-%H%M%S")
+
+
+def run_sitl(cfg: Config, opts: RunOptions, console: Any = None) -> dict[str, Any]:
+    """The dry run: service + recorder + SITL world over loopback Zenoh. Returns the summary."""
+    lockstep = cfg.service.mode == "lockstep"
+    if not lockstep and not math.isfinite(opts.speed):
+        raise ValueError("--speed max needs lockstep (service.mode = 'lockstep'); real time needs a number")
+    keys = Keys(cfg.zenoh.prefix)
+    svc_bus = Bus(service_settings(cfg.zenoh), keys, name="service").open()
+    sim_bus: Bus | None = None
+    threads: list[threading.Thread] = []
+    service: Service | None = None
+    runner: SimRunner | None = None
+    t_wall0 = time.monotonic()
+    wall_s = 0.0
+    summary: dict[str, Any] = {}
+    try:
+        recorder = Recorder(svc_bus, {t.id: list(t.agents) for t in cfg.targets})
+        recorder.start()
+        speed = opts.speed if math.isfinite(opts.speed) else 1.0
+        svc_clock: Callable[[], float] = time.monotonic if speed == 1.0 else (
+            lambda: (time.monotonic() - t_wall0) * speed)
+        service = Service(cfg, svc_bus, clock=svc_clock)
+        service.start()
+        sim_bus = Bus(peer_settings(cfg.zenoh), keys, name="sim").open()
+        if not sim_bus.wait_for_presence(keys.alive_service(), 10.0):
+            raise RuntimeError(f"the SITL world could not reach the service on {cfg.zenoh.listen}")
+        runner = SimRunner(cfg, sim_bus)
+        runner.on_tick = opts.on_tick
+        runner.start()
+        # the service must see the SITL agents before tick 0
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and not all(
+                service.agents[a].alive for a in runner.world.vehicles if a in service.agents):
+            time.sleep(0.005)
+        sim_done = threading.Event()
+
+        def sim_main() -> None:
+            try:
+                if lockstep:
+                    runner.run_lockstep(opts.steps, opts.speed)
+                else:
+                    runner.run_realtime(opts.steps, opts.speed)
+            except Exception:
+                log.exception("the SITL world failed")
+            finally:
+                sim_done.set()
+
+        svc_thread = threading.Thread(target=service.run, kwargs={"speed": speed}, name="service", daemon=True)
+        sim_thread = threading.Thread(target=sim_main, name="sitl", daemon=True)
+        threads = [svc_thread, sim_thread]
+        t_wall0 = time.monotonic()
+        svc_thread.start()
+        sim_thread.start()
+        _drive_view(cfg, opts, recorder, service, svc_bus, sim_bus, sim_done, t_wall0, console)
+        wall_s = time.monotonic() - t_wall0
+        # let the last estimates reach the recorder
+        last = runner.world.tick - 1
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline and lockstep and any(
+                recorder.latest_estimate_tick.get(t.id, -1) < last for t in cfg.targets if t.agents):
+            time.sleep(0.005)
+    except KeyboardInterrupt:
+        log.warning("interrupted: stopping the world (vehicles hold and land) and the service")
+        wall_s = time.monotonic() - t_wall0
+    finally:
+        if runner is not None:
+            runner.stop_event.set()
+        for th in threads[1:]:
+            th.join(timeout=5.0)
+        if service is not None:
+            service.stop_event.set()
+        if threads:
+            threads[0].join(timeout=5.0)
+        if service is not None:
+            service.shutdown("dry run ended")
+        steps_done = runner.world.tick if runner is not None else 0
+        if runner is not None:
+            summary = _finish(cfg, opts, recorder, steps_done, wall_s, svc_bus, sim_bus, runner, console)
+        if runner is not None:
+            runner.close()
+        if sim_bus is not None:
+            sim_bus.close()
+        svc_bus.close()
+    return summary
+
+
+def _drive_view(cfg: Config, opts: RunOptions, recorder: Recorder, service: Service, svc_bus: Bus,
+                sim_bus: Bus, sim_done: threading.Event, t_wall0: float, console: Any) -> None:
+    """Show the live view (or periodic status lines) until the world is done."""
+    from groundstation import liveview
+
+    def snap() -> Any:
+        wall = time.monotonic() - t_wall0
+        s = recorder.snapshot(opts.steps, cfg.service.mode, wall, None)
+        rtf = s.t_s / wall if wall > 0 else None
+        st = _sum_stats(svc_bus.stats, sim_bus.stats)
+        events = tuple(list(s.events) + service.events[-3:])[-6:]
+        return dataclasses.replace(s, realtime_factor=rtf, published=st["published"], received=st["received"],
+                                   rejected=st["rejected"], events=events)
+
+    if opts.headless:
+        next_line = time.monotonic() + 5.0
+        while not sim_done.wait(0.05):
+            if time.monotonic() >= next_line:
+                print(liveview.format_status_line(snap()), file=sys.stderr, flush=True)
+                next_line += 5.0
+        return
+    with liveview.LiveView(console) as view:
+        while not sim_done.wait(0.1):
+            view.update(snap())
+        view.update(snap())
+
+
+def _finish(cfg: Config, opts: RunOptions, recorder: Recorder, steps: int, wall_s: float, svc_bus: Bus,
+            sim_bus: Bus | None, runner: SimRunner, console: Any) -> dict[str, Any]:
+    stats = _sum_stats(svc_bus.stats, *([sim_bus.stats] if sim_bus else []))
+    reasons = svc_bus.stats.rejected_by_reason + (sim_bus.stats.rejected_by_reason if sim_bus else Counter())
+    extra = {"lockstep_timeouts": runner.timeouts, "rejected_by_reason": dict(reasons)}
+    summary = build_summary(cfg, recorder, steps, wall_s, stats, extra)
+    outputs: dict[str, str] = {}
+    if opts.out_dir is not None:
+        try:
+            ticks, agents = recorder.write(opts.out_dir)
+            outputs.update(ticks_csv=str(ticks), agents_csv=str(agents))
+            if opts.plots:
+                from groundstation.plots import write_plots
+
+                for p in write_plots(opts.out_dir):
+                    outputs[p.stem + "_png"] = str(p)
+        except Exception:
+            log.exception("writing the run folder %s failed", opts.out_dir)
+        summary["outputs"] = outputs
+        _write_json(opts.out_dir / "summary.json", summary)
+    if opts.summary_json is not None:
+        _write_json(opts.summary_json, summary)
+    return summary
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2, allow_nan=False, default=float) + "\n")

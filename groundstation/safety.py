@@ -1,0 +1,75 @@
+"""Central safety filter: every velocity command passes through here. Pure, no I/O.
+
+Units: velocities in m/s in the ``world`` frame (x east, y north, z up);
+positions in metres.
+
+Order of operations (each documented in ``docs/safety.md``):
+
+1. a non-finite component makes the whole command a hold (zero velocity);
+2. per-axis clamp of vx, vy to ``max_axis_speed_mps``;
+3. horizontal norm clamp to ``max_horizontal_speed_mps`` (direction kept);
+4. vz clamp to ``max_vertical_speed_mps``;
+5. geofence: on each axis, if the vehicle is at or beyond a wall, the velocity
+   component pointing further out is cut to zero; if it would cross the wall
+   within this tick, the component is reduced to reach the wall exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from groundstation.config import LimitsConfig
+
+
+@dataclass(frozen=True)
+class FilteredCommand:
+    """The filtered velocity [m/s] and what the filter changed (empty when nothing)."""
+
+    vx_mps: float
+    vy_mps: float
+    vz_mps: float
+    limited: tuple[str, ...] = ()
+
+
+def _clamp(v: float, lim: float) -> float:
+    return max(-lim, min(lim, v))
+
+
+def filter_velocity(
+    v_mps: tuple[float, float, float],
+    position_m: tuple[float, float, float],
+    dt_s: float,
+    limits: LimitsConfig,
+) -> FilteredCommand:
+    """Apply the limits to one command for a vehicle at ``position_m`` over one tick ``dt_s``."""
+    vx, vy, vz = (float(c) for c in v_mps)
+    limited: list[str] = []
+    if not all(math.isfinite(c) for c in (vx, vy, vz)):
+        return FilteredCommand(0.0, 0.0, 0.0, ("non_finite",))
+    a = limits.max_axis_speed_mps
+    cx, cy = _clamp(vx, a), _clamp(vy, a)
+    if (cx, cy) != (vx, vy):
+        limited.append("axis_speed")
+    vx, vy = cx, cy
+    h = math.hypot(vx, vy)
+    if h > limits.max_horizontal_speed_mps:
+        k = limits.max_horizontal_speed_mps / h
+        vx, vy = vx * k, vy * k
+        limited.append("horizontal_speed")
+    cz = _clamp(vz, limits.max_vertical_speed_mps)
+    if cz != vz:
+        limited.append("vertical_speed")
+    vz = cz
+    out = [vx, vy, vz]
+    if all(math.isfinite(p) for p in position_m):
+        for i in range(3):
+            lo, hi, p = limits.geofence_min_m[i], limits.geofence_max_m[i], float(position_m[i])
+            v = out[i]
+            if v > 0 and p + v * dt_s > hi:
+                out[i] = max(0.0, (hi - p) / dt_s)
+                limited.append("geofence")
+            elif v < 0 and p + v * dt_s < lo:
+                out[i] = min(0.0, (lo - p) / dt_s)
+                limited.append("geofence")
+    return FilteredCommand(out[0], out[1], out[2], tuple(dict.fromkeys(limited)))

@@ -1,0 +1,350 @@
+"""The central service: presence, teams, one TPE per target, the DASC per agent, the safety filter.
+
+It never touches a vehicle link: it reads ``odom``/``range``/``status`` from the
+bus and publishes ``cmd`` per agent and ``estimate`` per target.
+
+Teams: the config's ``[[targets]]`` list each team in formation order. With
+``service.accept_new_agents`` an agent that is not in the config joins, at run
+time, the team of the target it ranges to (or names in its status ``target``);
+an agent whose liveliness token disappears, or that stays silent for
+``service.drop_after_s``, leaves its formation, which re-spaces itself.
+
+Modes: ``lockstep`` answers each ``clock`` tick k with the commands of tick k
+and then ``tick_done``; ``realtime`` runs a fixed-rate loop on the freshest data
+(odometry and ranges older than ``service.stale_after_s`` are not used, and an
+agent whose odometry is stale is told to hold).
+
+Every exit path of :meth:`Service.run` ends in :meth:`Service.shutdown`, which
+commands every known agent to hold and then to land.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from groundstation.bus import Bus
+from groundstation.config import Config, TargetConfig
+from groundstation.controller import dasc_step, displacement_to_velocity
+from groundstation.estimator import Estimate, PaperTpe
+from groundstation.safety import filter_velocity
+
+log = logging.getLogger("groundstation.service")
+
+ALTITUDE_GAIN_PER_S = 1.0
+
+
+@dataclass
+class AgentTrack:
+    """What the service knows of one agent. Times are the service's clock [s]."""
+
+    id: str
+    configured: bool
+    team: str | None = None
+    odom: dict[str, Any] | None = None
+    odom_rx_s: float = -math.inf
+    ranges: dict[str, tuple[dict[str, Any], float]] = field(default_factory=dict)
+    used_range_seq: dict[str, int] = field(default_factory=dict)
+    status: dict[str, Any] | None = None
+    alive: bool = False
+    last_seen_s: float = -math.inf
+    ever_seen: bool = False
+
+
+@dataclass
+class Team:
+    """A target and the agents encircling it, in formation order."""
+
+    target: TargetConfig
+    members: list[str]
+    estimator: PaperTpe
+    estimate: Estimate | None = None
+    k: int = 0
+
+
+def make_estimator(cfg: Config, target: TargetConfig) -> PaperTpe:
+    """The estimator the config names (the paper's TPE for now)."""
+    return PaperTpe(cfg.estimator, target.initial_estimate_m)
+
+
+class Service:
+    """The TPE/DASC service on one bus session. ``clock()`` is in seconds."""
+
+    def __init__(self, cfg: Config, bus: Bus, clock: Callable[[], float] = time.monotonic) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.clock = clock
+        self._lock = threading.Lock()
+        self.agents: dict[str, AgentTrack] = {
+            a.id: AgentTrack(a.id, configured=True) for a in cfg.agents
+        }
+        self.teams: dict[str, Team] = {}
+        for t in cfg.targets:
+            self.teams[t.id] = Team(t, list(t.agents), make_estimator(cfg, t))
+            for aid in t.agents:
+                self.agents[aid].team = t.id
+        self._clock_q: queue.Queue[dict[str, Any]] = queue.Queue()
+        self._odom_cond = threading.Condition(self._lock)
+        self._seq: dict[str, int] = {}
+        self.stop_event = threading.Event()
+        self.ticks_done = 0
+        self.events: list[str] = []
+        self._shut = False
+
+    # ------------------------------------------------------------------ setup
+    def start(self) -> None:
+        keys = self.bus.keys
+        self.bus.declare_token(keys.alive_service())
+        self.bus.subscribe(keys.all_agents(), self._on_agent_msg)
+        self.bus.watch_presence(keys.all_alive_agents(), self._on_presence)
+        if self.cfg.service.mode == "lockstep":
+            self.bus.subscribe(keys.clock(), self._on_clock)
+
+    def _event(self, text: str) -> None:
+        log.info("%s", text)
+        self.events.append(text)
+        del self.events[:-100]
+
+    # ------------------------------------------------------------------ bus callbacks
+    def _track(self, agent_id: str, key: str, kind: str) -> AgentTrack | None:
+        tr = self.agents.get(agent_id)
+        if tr is None:
+            if not self.cfg.service.accept_new_agents:
+                self.bus.reject(key, "unknown_agent",
+                                f"{kind} from agent {agent_id!r}, which is not in the config "
+                                "(service.accept_new_agents is false)")
+                return None
+            tr = AgentTrack(agent_id, configured=False)
+            self.agents[agent_id] = tr
+            self._event(f"agent {agent_id!r} appeared on the bus")
+        return tr
+
+    def _on_agent_msg(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+        if kind == "cmd":
+            return  # our own output
+        aid = ids["agent"]
+        now = self.clock()
+        with self._lock:
+            keys = self.bus.keys
+            key = keys.range(aid, ids["target"]) if kind == "range" else f"{keys.prefix}/agent/{aid}/{kind}"
+            tr = self._track(aid, key, kind)
+            if tr is None:
+                return
+            tr.last_seen_s = now
+            tr.ever_seen = True
+            if kind == "odom":
+                tr.odom, tr.odom_rx_s = msg, now
+                self._odom_cond.notify_all()
+            elif kind == "range":
+                tid = ids["target"]
+                if tid not in self.teams:
+                    self.bus.reject(self.bus.keys.range(aid, tid), "unknown_target",
+                                    f"range from agent {aid!r} to target {tid!r}, which is not in the config")
+                    return
+                tr.ranges[tid] = (msg, now)
+                if tr.team is None:
+                    self._join(tr, tid)
+            elif kind == "status":
+                tr.status = msg
+                want = msg.get("target")
+                if tr.team is None and want in self.teams:
+                    self._join(tr, want)
+
+    def _join(self, tr: AgentTrack, target_id: str) -> None:
+        team = self.teams[target_id]
+        tr.team = target_id
+        if tr.id not in team.members:
+            team.members.append(tr.id)
+        self._event(f"agent {tr.id!r} joined the team of target {target_id!r}")
+
+    def _on_presence(self, key: str, alive: bool) -> None:
+        aid = key.rsplit("/", 1)[-1]
+        with self._lock:
+            tr = self.agents.get(aid)
+            if tr is None:
+                if not alive:
+                    return
+                tr = self._track(aid, key, "liveliness token")
+                if tr is None:
+                    return
+            was = tr.alive
+            tr.alive = alive
+            if alive and not was:
+                tr.last_seen_s = self.clock()
+            if not alive and was:
+                self._leave(tr, "its liveliness token is gone")
+
+    def _leave(self, tr: AgentTrack, why: str) -> None:
+        team = self.teams.get(tr.team) if tr.team else None
+        self._event(f"agent {tr.id!r} left" + (f" the team of target {team.target.id!r}" if team else "")
+                    + f" ({why})")
+        if team is not None and not tr.configured and tr.id in team.members:
+            team.members.remove(tr.id)
+            tr.team = None
+        tr.odom = None
+        tr.ranges.clear()
+
+    def _on_clock(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+        self._clock_q.put(msg)
+
+    # ------------------------------------------------------------------ the step
+    def _seq_for(self, key: str) -> int:
+        n = self._seq.get(key, 0)
+        self._seq[key] = n + 1
+        return n
+
+    def _active(self, tr: AgentTrack, now: float, tick: int | None) -> bool:
+        if tr.odom is None:
+            return False
+        if tick is not None:
+            return tr.odom.get("tick") == tick
+        return now - tr.odom_rx_s <= self.cfg.service.stale_after_s
+
+    def step(self, k: int, now: float, tick: int | None = None) -> None:
+        """Compute and publish one tick: estimates per target, commands per agent.
+
+        k: the controller's tick index (zeta(k)). tick: in lockstep, the SITL tick whose
+        observations must be used (others are ignored); None in real time (freshest data).
+        """
+        cfg = self.cfg
+        keys = self.bus.keys
+        out: list[tuple[str, str, dict[str, Any]]] = []
+        with self._lock:
+            for team in self.teams.values():
+                tid = team.target.id
+                members = [self.agents[a] for a in team.members if a in self.agents]
+                active = [tr for tr in members if self._active(tr, now, tick)]
+                for tr in members:
+                    if tr.odom is not None and tr not in active and tr.alive:
+                        out.append(("cmd", keys.cmd(tr.id), self._hold_cmd(now, tick)))
+                if not active:
+                    continue
+                pos = np.array([[tr.odom["x"], tr.odom["y"]] for tr in active])  # type: ignore[index]
+                rng = np.full(len(active), np.nan)
+                new_range = False
+                for i, tr in enumerate(active):
+                    got = tr.ranges.get(tid)
+                    if got is None:
+                        continue
+                    msg, rx = got
+                    fresh = msg.get("tick") == tick if tick is not None else now - rx <= cfg.service.stale_after_s
+                    if fresh:
+                        rng[i] = msg["range_m"]
+                        if tr.used_range_seq.get(tid) != msg["seq"]:
+                            new_range = True
+                            tr.used_range_seq[tid] = msg["seq"]
+                if new_range or team.estimate is None:
+                    team.estimate = team.estimator.update(pos, rng, now)
+                est = team.estimate
+                s_hat = est.position_m
+                out.append(("estimate", keys.estimate(tid), {
+                    "v": 1, "t": now, "seq": self._seq_for(tid), "x": float(s_hat[0]), "y": float(s_hat[1]),
+                    "cov": est.covariance.tolist(), "min_info_eig": est.min_information_eig,
+                    "health": est.health.value,
+                    "agents": [active[i].id for i in est.agents_used],
+                    "team": [tr.id for tr in active],
+                    "estimator": team.estimator.name,
+                    **({"tick": tick} if tick is not None else {}),
+                }))
+                u, yaw = dasc_step(k, pos, s_hat, cfg.controller)
+                v = displacement_to_velocity(u, cfg.dt_s)
+                for i, tr in enumerate(active):
+                    z = float(tr.odom["z"])  # type: ignore[index]
+                    vz = ALTITUDE_GAIN_PER_S * (cfg.limits.altitude_m - z)
+                    f = filter_velocity((float(v[i, 0]), float(v[i, 1]), vz), (float(pos[i, 0]), float(pos[i, 1]), z),
+                                        cfg.dt_s, cfg.limits)
+                    out.append(("cmd", keys.cmd(tr.id), {
+                        "v": 1, "t": now, "seq": self._seq_for(tr.id), "mode": "velocity",
+                        "vx": f.vx_mps, "vy": f.vy_mps, "vz": f.vz_mps, "yaw": float(yaw[i]),
+                        "ttl_s": cfg.service.cmd_ttl_s, **({"tick": tick} if tick is not None else {}),
+                    }))
+                team.k = k
+        for kind, key, msg in out:
+            try:
+                self.bus.publish(kind, key, msg)
+            except Exception:
+                log.exception("could not publish %s on %s", kind, key)
+        self.ticks_done += 1
+
+    def _hold_cmd(self, now: float, tick: int | None, mode: str = "hold") -> dict[str, Any]:
+        return {"v": 1, "t": now, "seq": 0, "mode": mode, "vx": 0.0, "vy": 0.0, "vz": 0.0, "yaw": None,
+                "ttl_s": self.cfg.service.cmd_ttl_s, **({"tick": tick} if tick is not None else {})}
+
+    def _drop_silent(self, now: float) -> None:
+        with self._lock:
+            for tr in self.agents.values():
+                if tr.ever_seen and tr.team and now - tr.last_seen_s > self.cfg.service.drop_after_s and (
+                        tr.odom is not None):
+                    self._leave(tr, f"silent for {now - tr.last_seen_s:.1f} s")
+
+    # ------------------------------------------------------------------ loops
+    def _have_odom(self, tick: int, agent_ids: list[str]) -> bool:
+        return all((self.agents[a].odom or {}).get("tick") == tick for a in agent_ids)
+
+    def run_lockstep(self) -> None:
+        """Answer clock ticks until :attr:`stop_event`; ends in :meth:`shutdown`."""
+        try:
+            while not self.stop_event.is_set():
+                try:
+                    msg = self._clock_q.get(timeout=0.05)
+                except queue.Empty:
+                    continue
+                tick = int(msg["tick"])
+                expected = [a for a in msg["agents"] if a in self.agents and self.agents[a].team]
+                with self._odom_cond:
+                    self._odom_cond.wait_for(lambda t=tick, e=expected: self._have_odom(t, e), timeout=0.2)
+                now = float(msg["t"])
+                self.step(tick, now, tick)
+                self.bus.publish("tick_done", self.bus.keys.tick_done(),
+                                 {"v": 1, "t": now, "seq": self._seq_for("tick_done"), "tick": tick})
+        finally:
+            self.shutdown("service stopped")
+
+    def run_realtime(self, speed: float = 1.0) -> None:
+        """Fixed-rate loop at ``rate_hz`` (scaled by ``speed``) until :attr:`stop_event`."""
+        period = 1.0 / (self.cfg.rate_hz * speed)
+        next_t = time.monotonic()
+        k = 0
+        try:
+            while not self.stop_event.is_set():
+                now = self.clock()
+                self._drop_silent(now)
+                self.step(k, now, None)
+                k += 1
+                next_t += period
+                delay = next_t - time.monotonic()
+                if delay > 0:
+                    self.stop_event.wait(delay)
+                else:
+                    next_t = time.monotonic()
+        finally:
+            self.shutdown("service stopped")
+
+    def run(self, speed: float = 1.0) -> None:
+        if self.cfg.service.mode == "lockstep":
+            self.run_lockstep()
+        else:
+            self.run_realtime(speed)
+
+    def shutdown(self, reason: str) -> None:
+        """Command every known agent to hold, then to land. Idempotent."""
+        if self._shut:
+            return
+        self._shut = True
+        now = self.clock()
+        ids = [a for a, tr in self.agents.items() if tr.ever_seen]
+        log.info("%s: commanding %d agents to hold and land", reason, len(ids))
+        for mode in ("hold", "land"):
+            for aid in ids:
+                try:
+                    self.bus.publish("cmd", self.bus.keys.cmd(aid), self._hold_cmd(now, None, mode))
+                except Exception:
+                    log.exception("could not send %s to %s", mode, aid)

@@ -1,0 +1,168 @@
+"""The SITL world on the bus: one Zenoh session, the world, a SITL driver per agent.
+
+Lockstep (``run_lockstep``), per tick k:
+
+1. every SITL driver publishes odometry and ranges of tick k (through the DriverHost);
+2. the world publishes ground truth ``<prefix>/sim/truth`` and ``<prefix>/clock`` (tick k);
+3. it waits (at most ``lockstep_timeout_s`` of wall time) for the service's
+   ``<prefix>/service/tick_done`` of tick k; the commands of tick k arrived before it;
+4. the hosts apply the commands (expiry is checked against simulated time) and
+   the world advances to k + 1, paced to ``speed`` times real time unless unpaced.
+
+Real time (``run_realtime``): physics substeps on the wall clock (scaled by
+``speed``), telemetry once per tick, commands applied at every substep as they
+arrive.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from drivers.host import DriverHost
+from drivers.sitl import SitlDriver
+from groundstation.bus import Bus
+from groundstation.config import Config
+from sitl.world import SimVehicle, SimWorld
+
+log = logging.getLogger("groundstation.sitl")
+
+
+def build_world(cfg: Config) -> SimWorld:
+    """The SITL world of a config: its ``sitl`` agents and every target's motion."""
+    vehicles = {
+        a.id: SimVehicle(
+            agent_id=a.id,
+            position_m=np.array([a.initial_position_m[0], a.initial_position_m[1], 0.0]),
+            response_lag_s=cfg.sim.response_lag_s,
+            max_axis_speed_mps=cfg.sim.max_axis_speed_mps,
+        )
+        for a in cfg.agents
+        if a.driver == "sitl"
+    }
+    targets = {t.id: t.motion for t in cfg.targets}
+    return SimWorld(
+        dt_s=cfg.dt_s,
+        vehicles=vehicles,
+        targets=targets,
+        seed=cfg.sim.seed,
+        range_noise_m=cfg.sim.range_noise_m,
+        dropout_probability=cfg.sim.dropout_probability,
+        substeps=cfg.sim.substeps,
+    )
+
+
+class SimRunner:
+    """Runs a :class:`SimWorld` against the bus. Create, :meth:`start`, then run one of the loops."""
+
+    def __init__(self, cfg: Config, bus: Bus, world: SimWorld | None = None) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.world = world or build_world(cfg)
+        self.drivers = [SitlDriver(aid, self.world) for aid in self.world.vehicles]
+        self.host = DriverHost(bus, self.drivers, clock=lambda: self.world.t_s,
+                               land_after_s=cfg.failsafe.land_after_s)
+        self._done_tick = -1
+        self._cond = threading.Condition()
+        self._seq = 0
+        self.stop_event = threading.Event()
+        self.timeouts = 0
+        self.on_tick: Callable[[int], None] | None = None
+
+    def start(self) -> None:
+        keys = self.bus.keys
+        self.bus.declare_token(keys.alive_sim())
+        self.bus.subscribe(keys.tick_done(), self._on_tick_done)
+        self.host.start()
+        self.host.takeoff_all(self.cfg.limits.altitude_m)
+
+    def _on_tick_done(self, kind: str, ids: dict[str, str], msg: dict[str, object]) -> None:
+        tick = int(msg["tick"])  # type: ignore[call-overload]
+        with self._cond:
+            if tick > self._done_tick:
+                self._done_tick = tick
+                self._cond.notify_all()
+
+    def _publish_tick(self) -> None:
+        w = self.world
+        keys = self.bus.keys
+        self.host.publish_telemetry(w.t_s)
+        truth = w.truth()
+        self.bus.publish("truth", keys.truth(), {"v": 1, "t": w.t_s, "seq": self._seq, **truth})
+        self.bus.publish("clock", keys.clock(), {"v": 1, "t": w.t_s, "seq": self._seq, "tick": w.tick,
+                                                  "dt_s": w.dt_s, "agents": list(w.vehicles)})
+        self._seq += 1
+
+    def wait_service(self, tick: int, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._done_tick < tick:
+                left = deadline - time.monotonic()
+                if left <= 0 or self.stop_event.is_set():
+                    return False
+                self._cond.wait(min(left, 0.05))
+        return True
+
+    def run_lockstep(self, steps: int, speed: float = math.inf) -> None:
+        """``steps`` ticks in lockstep; ``speed`` paces to that factor of real time (inf: as fast as possible)."""
+        w = self.world
+        timeout = self.cfg.service.lockstep_timeout_s
+        t0 = time.monotonic()
+        start_tick = w.tick
+        waiting_logged = False
+        try:
+            while w.tick < start_tick + steps and not self.stop_event.is_set():
+                k = w.tick
+                self._publish_tick()
+                if not self.wait_service(k, timeout):
+                    self.timeouts += 1
+                    if not waiting_logged and not self.stop_event.is_set():
+                        log.warning("tick %d: no answer from the service within %.1f s; advancing "
+                                    "(vehicles run out their last command, then hold)", k, timeout)
+                        waiting_logged = True
+                else:
+                    waiting_logged = False
+                self.host.apply(w.t_s)
+                w.advance()
+                if self.on_tick is not None:
+                    self.on_tick(k)
+                if math.isfinite(speed):
+                    due = t0 + (w.tick - start_tick) * w.dt_s / speed
+                    delay = due - time.monotonic()
+                    if delay > 0:
+                        self.stop_event.wait(delay)
+            if not self.stop_event.is_set():
+                self._publish_tick()  # the final state, so that observers see tick `steps`
+        finally:
+            self.host.shutdown("simulation ended")
+
+    def run_realtime(self, steps: int, speed: float = 1.0) -> None:
+        """``steps`` ticks against the wall clock scaled by ``speed``; commands act as they arrive."""
+        w = self.world
+        sub_wall_s = w.dt_s / w.substeps / speed
+        start_tick = w.tick
+        t0 = time.monotonic()
+        n = 0
+        try:
+            self._publish_tick()
+            while w.tick < start_tick + steps and not self.stop_event.is_set():
+                self.host.apply(w.t_s)
+                completed = w.substep()
+                n += 1
+                if completed:
+                    if self.on_tick is not None:
+                        self.on_tick(w.tick - 1)
+                    self._publish_tick()
+                delay = t0 + n * sub_wall_s - time.monotonic()
+                if delay > 0:
+                    self.stop_event.wait(delay)
+        finally:
+            self.host.shutdown("simulation ended")
+
+    def close(self) -> None:
+        self.host.close()

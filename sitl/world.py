@@ -1,0 +1,176 @@
+"""The simulated world: vehicles, targets and range sensors. Pure (no I/O), seeded.
+
+Frames and units: ``world`` frame (x east, y north, z up), metres, seconds,
+m/s. One tick lasts ``dt_s``; the physics integrates ``substeps`` steps per tick
+so that a command takes effect when it arrives (real-time mode) and, in
+lockstep, a constant velocity ``u / dt_s`` held over a tick moves a vehicle by
+exactly ``u`` (the paper's ``x(k+1) = x(k) + u(k)``).
+
+Randomness: one ``numpy.random.Generator`` per concern, all derived from the
+seed, so that (for instance) enabling range noise does not change the target's
+jumps.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sitl.target import EscapingTarget, TargetParams
+
+FloatArray = NDArray[np.float64]
+
+LANDING_SPEED_MPS = 0.5
+
+
+@dataclass
+class SimVehicle:
+    """A point-mass multirotor with velocity control.
+
+    position_m / velocity_mps: world frame. commanded_mps: the velocity set-point.
+    response_lag_s: first-order time constant of the velocity response (0: instant).
+    max_axis_speed_mps: the airframe's own per-axis limit.
+    """
+
+    agent_id: str
+    position_m: FloatArray
+    yaw_rad: float = math.pi / 2
+    velocity_mps: FloatArray = field(default_factory=lambda: np.zeros(3))
+    commanded_mps: FloatArray = field(default_factory=lambda: np.zeros(3))
+    commanded_yaw_rad: float | None = None
+    response_lag_s: float = 0.0
+    max_axis_speed_mps: float = 5.0
+    armed: bool = False
+    flying: bool = False
+    landing: bool = False
+    battery_pct: float = 100.0
+
+    def command(self, v_mps: tuple[float, float, float], yaw_rad: float | None) -> None:
+        lim = self.max_axis_speed_mps
+        self.commanded_mps = np.clip(np.array(v_mps, dtype=float), -lim, lim)
+        self.commanded_yaw_rad = yaw_rad
+
+    def integrate(self, dt_s: float) -> None:
+        if not self.flying:
+            self.velocity_mps = np.zeros(3)
+            return
+        target = self.commanded_mps
+        if self.landing:
+            target = np.array([0.0, 0.0, -LANDING_SPEED_MPS])
+        if self.response_lag_s > 0.0:
+            a = 1.0 - math.exp(-dt_s / self.response_lag_s)
+            self.velocity_mps = self.velocity_mps + a * (target - self.velocity_mps)
+        else:
+            self.velocity_mps = target.copy()
+        self.position_m = self.position_m + self.velocity_mps * dt_s
+        if self.commanded_yaw_rad is not None:
+            self.yaw_rad = self.commanded_yaw_rad
+        if self.landing and self.position_m[2] <= 0.0:
+            self.position_m[2] = 0.0
+            self.velocity_mps = np.zeros(3)
+            self.flying = False
+            self.armed = False
+            self.landing = False
+
+
+@dataclass(frozen=True)
+class RangeSample:
+    """What a range sensor produced at one tick: None when the reading dropped out."""
+
+    target_id: str
+    range_m: float | None
+    sigma_m: float
+    tick: int
+    t_s: float
+
+
+class SimWorld:
+    """Vehicles, targets and sensors, advanced one tick at a time."""
+
+    def __init__(
+        self,
+        dt_s: float,
+        vehicles: dict[str, SimVehicle],
+        targets: dict[str, TargetParams],
+        seed: int,
+        range_noise_m: float = 0.0,
+        dropout_probability: float = 0.0,
+        substeps: int = 1,
+    ) -> None:
+        self.dt_s = dt_s
+        self.substeps = max(1, int(substeps))
+        self.vehicles = vehicles
+        root = np.random.SeedSequence(seed)
+        target_seq, noise_seq, drop_seq = root.spawn(3)
+        tseeds = target_seq.spawn(max(1, len(targets)))
+        self.targets = {
+            tid: EscapingTarget(p, np.random.default_rng(s))
+            for (tid, p), s in zip(targets.items(), tseeds, strict=False)
+        }
+        self.range_noise_m = range_noise_m
+        self.dropout_probability = dropout_probability
+        self._noise_rng = np.random.default_rng(noise_seq)
+        self._drop_rng = np.random.default_rng(drop_seq)
+        self.tick = 0
+        self._substep = 0
+
+    @property
+    def t_s(self) -> float:
+        return (self.tick + self._substep / self.substeps) * self.dt_s
+
+    def sense(self, agent_id: str) -> list[RangeSample]:
+        """Range readings of one agent to every target at the current tick (draws noise)."""
+        veh = self.vehicles[agent_id]
+        out = []
+        for tid, tgt in self.targets.items():
+            d = float(np.linalg.norm(veh.position_m[:2] - tgt.position_m))
+            noise = float(self._noise_rng.normal(0.0, self.range_noise_m)) if self.range_noise_m > 0 else 0.0
+            dropped = self.dropout_probability > 0 and float(self._drop_rng.random()) < self.dropout_probability
+            out.append(RangeSample(tid, None if dropped else abs(d + noise), self.range_noise_m, self.tick, self.t_s))
+        return out
+
+    def jumping_now(self) -> list[str]:
+        """Targets whose displacement at the current tick includes a jump (the paper's k_m)."""
+        return [tid for tid, t in self.targets.items() if t.next_jump_tick == self.tick]
+
+    def substep(self) -> bool:
+        """Integrate one physics substep; returns True when that completed a tick."""
+        h = self.dt_s / self.substeps
+        for v in self.vehicles.values():
+            v.integrate(h)
+        self._substep += 1
+        if self._substep < self.substeps:
+            return False
+        self._finish_tick()
+        return True
+
+    def advance(self) -> None:
+        """Integrate the rest of the tick (lockstep: commands are constant over it)."""
+        if self._substep == 0 and all(v.response_lag_s == 0.0 for v in self.vehicles.values()):
+            # Constant velocity over the tick: one exact step, x(k+1) = x(k) + v dt.
+            for v in self.vehicles.values():
+                v.integrate(self.dt_s)
+            self._finish_tick()
+            return
+        while not self.substep():
+            pass
+
+    def _finish_tick(self) -> None:
+        self._substep = 0
+        for tgt in self.targets.values():
+            tgt.step(self.tick)
+        self.tick += 1
+
+    def truth(self) -> dict[str, object]:
+        """Ground truth of the current tick, shaped as the ``truth`` bus payload (without v/t/seq)."""
+        return {
+            "tick": self.tick,
+            "targets": {tid: {"x": float(t.position_m[0]), "y": float(t.position_m[1])}
+                        for tid, t in self.targets.items()},
+            "agents": {aid: {"x": float(v.position_m[0]), "y": float(v.position_m[1]), "z": float(v.position_m[2])}
+                       for aid, v in self.vehicles.items()},
+            "jumped": self.jumping_now(),
+        }
