@@ -88,6 +88,11 @@ class CommandGate:
         self._landed_reason = reason
 
     @property
+    def command(self) -> Command | None:
+        """The last command received (fresh or not)."""
+        return self._cmd
+
+    @property
     def landed(self) -> bool:
         return self._landed_reason is not None
 

@@ -67,6 +67,12 @@ class DriverHost:
     def gate(self, agent_id: str) -> CommandGate:
         return self._slots[agent_id].gate
 
+    def last_command_tick(self, agent_id: str) -> int | None:
+        """The ``tick`` of the last command received for ``agent_id`` (lockstep), if any."""
+        with self._lock:
+            cmd = self._slots[agent_id].gate.command
+        return cmd.tick if cmd is not None else None
+
     def last_action(self, agent_id: str) -> Action | None:
         return self._slots[agent_id].last_action
 
@@ -138,11 +144,16 @@ class DriverHost:
         slot.seq[key] = n + 1
         return n
 
-    def publish_telemetry(self, now_s: float | None = None) -> None:
-        """Publish each driver's odometry, new ranges and (every ``status_period_s``) status."""
+    def publish_telemetry(self, now_s: float | None = None) -> dict[str, list[str]]:
+        """Publish each driver's odometry, new ranges and (every ``status_period_s``) status.
+
+        Returns, per agent, the targets it published a range to (lockstep announces them).
+        """
         now = self.clock() if now_s is None else now_s
         keys = self.bus.keys
+        published: dict[str, list[str]] = {}
         for aid, slot in self._slots.items():
+            published[aid] = []
             odom = self._call(slot, "odometry", slot.driver.odometry)
             if odom is not None:
                 msg: dict[str, Any] = {
@@ -158,10 +169,12 @@ class DriverHost:
                                         "range_m": r.range_m, "sigma_m": r.sigma_m}
                 if r.tick is not None:
                     rmsg["tick"] = r.tick
-                self._publish(slot, "range", keys.range(aid, r.target_id), rmsg)
+                if self._publish(slot, "range", keys.range(aid, r.target_id), rmsg):
+                    published[aid].append(r.target_id)
             if now - slot.last_status_s >= self.status_period_s:
                 slot.last_status_s = now
                 self.publish_status(aid, now)
+        return published
 
     def publish_status(self, agent_id: str, now_s: float) -> None:
         slot = self._slots[agent_id]
@@ -175,15 +188,17 @@ class DriverHost:
         }
         self._publish(slot, "status", self.bus.keys.status(agent_id), msg)
 
-    def _publish(self, slot: _Slot, kind: str, key: str, msg: dict[str, Any]) -> None:
+    def _publish(self, slot: _Slot, kind: str, key: str, msg: dict[str, Any]) -> bool:
         try:
             self.bus.publish(kind, key, msg)
+            return True
         except Exception as exc:  # noqa: BLE001 - bad driver data must not stop the others
             slot.errors += 1
             text = f"{slot.driver.agent_id}: not publishing {kind}: {exc}"
             if text != slot.last_error:
                 log.error("%s", text)
             slot.last_error = text
+            return False
 
     def apply(self, now_s: float | None = None) -> None:
         """Ask every gate what to do now and do it."""

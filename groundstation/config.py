@@ -303,7 +303,7 @@ def check(cfg: Config) -> Config:
     _require(math.isfinite(cfg.dt_s) and cfg.dt_s > 0, "dt_s", "must be a positive number of seconds", cfg.dt_s)
     z = cfg.zenoh
     _require(z.mode in ("peer", "client"), "zenoh.mode", "must be 'peer' or 'client'", z.mode)
-    _require(bool(ID_RE.match(z.prefix)), "zenoh.prefix", "must match [A-Za-z0-9_-]+", z.prefix)
+    _require(bool(ID_RE.fullmatch(z.prefix)), "zenoh.prefix", "must match [A-Za-z0-9_-]+", z.prefix)
     for name in ("listen", "connect"):
         for i, ep in enumerate(getattr(z, name)):
             _require("/" in ep, f"zenoh.{name}[{i}]", "must be an endpoint like 'tcp/127.0.0.1:7447'", ep)
@@ -354,7 +354,7 @@ def check(cfg: Config) -> Config:
 
     seen: set[str] = set()
     for i, a in enumerate(cfg.agents):
-        _require(bool(ID_RE.match(a.id)), f"agents[{i}].id", "must match [A-Za-z0-9_-]{1,64}", a.id)
+        _require(bool(ID_RE.fullmatch(a.id)), f"agents[{i}].id", "must match [A-Za-z0-9_-]{1,64}", a.id)
         _require(a.id not in seen, f"agents[{i}].id", "is a duplicate", a.id)
         seen.add(a.id)
         _require(a.driver in KNOWN_DRIVERS, f"agents[{i}].driver", f"must be one of {sorted(KNOWN_DRIVERS)}",
@@ -362,7 +362,7 @@ def check(cfg: Config) -> Config:
     tseen: set[str] = set()
     member: dict[str, str] = {}
     for i, t in enumerate(cfg.targets):
-        _require(bool(ID_RE.match(t.id)), f"targets[{i}].id", "must match [A-Za-z0-9_-]{1,64}", t.id)
+        _require(bool(ID_RE.fullmatch(t.id)), f"targets[{i}].id", "must match [A-Za-z0-9_-]{1,64}", t.id)
         _require(t.id not in tseen, f"targets[{i}].id", "is a duplicate", t.id)
         tseen.add(t.id)
         for j, aid in enumerate(t.agents):
@@ -400,6 +400,8 @@ def load(path: str | Path) -> Config:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"cannot read config file {str(p)!r}: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config file {str(p)!r} is not UTF-8 text (byte {exc.start}: {exc.reason})") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

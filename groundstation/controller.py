@@ -62,8 +62,12 @@ def zeta(k: int | float, params: DascParams) -> FloatArray:
 
 
 def rotation(angle_rad: float) -> FloatArray:
-    """2x2 counter-clockwise rotation matrix."""
-    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    """2x2 counter-clockwise rotation matrix (exact at multiples of pi/2, so N = 2 gives exactly -zeta)."""
+    quarter = angle_rad / (math.pi / 2)
+    if abs(quarter - round(quarter)) < 1e-12:
+        c, s = ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))[round(quarter) % 4]
+    else:
+        c, s = math.cos(angle_rad), math.sin(angle_rad)
     return np.array([[c, -s], [s, c]])
 
 

@@ -43,6 +43,9 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 
+MAX_REGRESSOR_M2 = 1e100
+"""Pairs whose baseline squared exceeds this (1e50 m) are garbage and skipped (overflow guard)."""
+
 
 class EstimateHealth(enum.StrEnum):
     """How well the target is observed after an update."""
@@ -125,9 +128,14 @@ class Estimate:
 def pair_measurement(
     x_i_m: FloatArray, x_j_m: FloatArray, d_i_m: float, d_j_m: float
 ) -> tuple[FloatArray, float]:
-    """Eq. (5): the regressor ``p = x_i - x_j`` and ``varpi = p^T s`` from two ranges."""
+    """Eq. (5): the regressor ``p = x_i - x_j`` and ``varpi = p^T s`` from two ranges.
+
+    Computed as ``p^T x_j + (|p|^2 + d_j^2 - d_i^2) / 2``, which is eq. (5) rearranged
+    (substitute ``x_i = x_j + p``); it avoids the cancellation of ``|x_i|^2 - |x_j|^2``
+    far from the origin (eq. (5) as printed loses ~0.5 m at 1e8 m).
+    """
     p = x_i_m - x_j_m
-    varpi = -0.5 * (d_i_m * d_i_m - d_j_m * d_j_m - x_i_m @ x_i_m + x_j_m @ x_j_m)
+    varpi = p @ x_j_m + 0.5 * (p @ p + (d_j_m - d_i_m) * (d_j_m + d_i_m))
     return p, float(varpi)
 
 
@@ -178,7 +186,8 @@ def tpe_update(
     used: set[int] = set()
     for i, j in combinations(idx, 2):
         p, varpi = pair_measurement(positions_m[i], positions_m[j], ranges_m[i], ranges_m[j])
-        if float(np.hypot(p[0], p[1])) < params.min_baseline_m:
+        if float(np.hypot(p[0], p[1])) < params.min_baseline_m or not np.isfinite(varpi) or not (
+                float(p @ p) < MAX_REGRESSOR_M2):
             continue
         p_rows.append(p)
         varpis.append(varpi)
@@ -189,9 +198,13 @@ def tpe_update(
     if p_rows:
         P = np.array(p_rows)  # (M, 2)
         w = np.array(varpis)  # (M,)
-        information = information + (P.T @ P) / params.gamma2
+        new_information = information + (P.T @ P) / params.gamma2
         innovation = w - P @ s_hat  # (M,)
-        s_hat = s_hat + _solve_excited(information, P.T @ innovation) / params.gamma2
+        new_s_hat = s_hat + _solve_excited(new_information, P.T @ innovation) / params.gamma2
+        if np.all(np.isfinite(new_information)) and np.all(np.isfinite(new_s_hat)):
+            information, s_hat = new_information, new_s_hat
+        else:  # numerically unusable this tick (absurd magnitudes): keep the previous estimate
+            p_rows = []
     information = 0.5 * (information + information.T)
 
     eig = np.linalg.eigvalsh(information)

@@ -22,7 +22,7 @@ from typing import Any
 SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 16 * 1024
 MAX_ID_LEN = 64
-ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+ID_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")  # always used with fullmatch
 # Coordinates beyond this are certainly garbage (an SI-unit swarm spans metres to kilometres).
 MAX_ABS_POSITION_M = 1.0e6
 MAX_ABS_SPEED_MPS = 1.0e3
@@ -132,7 +132,7 @@ class Keys:
 
 def check_id(value: object, where: str) -> str:
     """An agent or target id: ``[A-Za-z0-9_-]{1,64}``."""
-    if not isinstance(value, str) or not ID_RE.match(value):
+    if not isinstance(value, str) or not ID_RE.fullmatch(value):
         raise ProtocolError("bad_id", f"{where}: {value!r} is not an id matching [A-Za-z0-9_-]{{1,{MAX_ID_LEN}}}")
     return value
 
@@ -146,7 +146,10 @@ def _number(lo: float, hi: float) -> Check:
     def check(name: str, value: Any) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ProtocolError("bad_type", f"field {name!r} must be a number, got {type(value).__name__}")
-        f = float(value)
+        try:
+            f = float(value)
+        except OverflowError:
+            raise ProtocolError("out_of_range", f"field {name!r} is an integer too large for a number") from None
         if not math.isfinite(f):
             raise ProtocolError("not_finite", f"field {name!r} is {value!r}")
         if not lo <= f <= hi:
@@ -209,6 +212,17 @@ def _id_list(max_len: int = 1024) -> Check:
         if not isinstance(value, list) or len(value) > max_len:
             raise ProtocolError("bad_type", f"field {name!r} must be a list of at most {max_len} ids")
         return [check_id(v, f"field {name!r}[{i}]") for i, v in enumerate(value)]
+
+    return check
+
+
+def _id_lists(max_items: int = 1024) -> Check:
+    lists = _id_list()
+
+    def check(name: str, value: Any) -> dict[str, list[str]]:
+        if not isinstance(value, dict) or len(value) > max_items:
+            raise ProtocolError("bad_type", f"field {name!r} must be an object of at most {max_items} entries")
+        return {check_id(k, f"field {name!r} key"): lists(f"{name}.{k}", v) for k, v in value.items()}
 
     return check
 
@@ -310,8 +324,9 @@ SCHEMAS: dict[str, Schema] = {
         "tick": (_TICK, True),
         "dt_s": (_number(1e-6, 3600.0), True),
         "agents": (_id_list(), True),
+        "ranges": (_id_lists(), False),
     },
-    "tick_done": {**_COMMON, "tick": (_TICK, True)},
+    "tick_done": {**_COMMON, "tick": (_TICK, True), "agents": (_id_list(), False)},
     "truth": {
         **_COMMON,
         "tick": (_TICK, True),

@@ -177,6 +177,14 @@ def run_sitl(cfg: Config, opts: RunOptions, console: Any = None) -> dict[str, An
         t_wall0 = time.monotonic()
         svc_thread.start()
         sim_thread.start()
+        def watchdog() -> None:  # a dead service must not leave the world waiting tick after tick
+            while not sim_done.wait(0.2):
+                if not svc_thread.is_alive():
+                    log.error("the service stopped unexpectedly: ending the run (vehicles hold and land)")
+                    runner.stop_event.set()
+                    return
+
+        threading.Thread(target=watchdog, name="watchdog", daemon=True).start()
         _drive_view(cfg, opts, recorder, service, svc_bus, sim_bus, sim_done, t_wall0, console)
         wall_s = time.monotonic() - t_wall0
         # let the last estimates reach the recorder
@@ -265,3 +273,9 @@ def _finish(cfg: Config, opts: RunOptions, recorder: Recorder, steps: int, wall_
 def _write_json(path: Path, data: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(data, indent=2, allow_nan=False, default=float) + "\n")
+
+
+def with_loopback_port(cfg: Config, port: int | None = None) -> Config:
+    """``cfg`` with the service listening on ``tcp/127.0.0.1:<port>`` (a free port if None); tests use it."""
+    ep = f"tcp/127.0.0.1:{port or free_loopback_port()}"
+    return cfg.replace(zenoh=dataclasses.replace(cfg.zenoh, listen=(ep,), connect=()))

@@ -93,6 +93,7 @@ class Service:
                 self.agents[aid].team = t.id
         self._clock_q: queue.Queue[dict[str, Any]] = queue.Queue()
         self._odom_cond = threading.Condition(self._lock)
+        self._odom_since_step: set[str] = set()
         self._seq: dict[str, int] = {}
         self.stop_event = threading.Event()
         self.ticks_done = 0
@@ -142,6 +143,7 @@ class Service:
             tr.ever_seen = True
             if kind == "odom":
                 tr.odom, tr.odom_rx_s = msg, now
+                self._odom_since_step.add(aid)
                 self._odom_cond.notify_all()
             elif kind == "range":
                 tid = ids["target"]
@@ -150,6 +152,7 @@ class Service:
                                     f"range from agent {aid!r} to target {tid!r}, which is not in the config")
                     return
                 tr.ranges[tid] = (msg, now)
+                self._odom_cond.notify_all()
                 if tr.team is None:
                     self._join(tr, tid)
             elif kind == "status":
@@ -208,7 +211,7 @@ class Service:
             return tr.odom.get("tick") == tick
         return now - tr.odom_rx_s <= self.cfg.service.stale_after_s
 
-    def step(self, k: int, now: float, tick: int | None = None) -> None:
+    def step(self, k: int, now: float, tick: int | None = None) -> list[str]:
         """Compute and publish one tick: estimates per target, commands per agent.
 
         k: the controller's tick index (zeta(k)). tick: in lockstep, the SITL tick whose
@@ -228,6 +231,10 @@ class Service:
                 if not active:
                     continue
                 pos = np.array([[tr.odom["x"], tr.odom["y"]] for tr in active])  # type: ignore[index]
+                # the tick the outputs answer: lockstep's, or in real time the newest SITL tick seen (if any)
+                label = tick if tick is not None else max(
+                    (tr.odom.get("tick", -1) for tr in active), default=-1)  # type: ignore[union-attr]
+                tick_field = {"tick": label} if label is not None and label >= 0 else {}
                 rng = np.full(len(active), np.nan)
                 new_range = False
                 for i, tr in enumerate(active):
@@ -252,7 +259,7 @@ class Service:
                     "agents": [active[i].id for i in est.agents_used],
                     "team": [tr.id for tr in active],
                     "estimator": team.estimator.name,
-                    **({"tick": tick} if tick is not None else {}),
+                    **tick_field,
                 }))
                 u, yaw = dasc_step(k, pos, s_hat, cfg.controller)
                 v = displacement_to_velocity(u, cfg.dt_s)
@@ -264,15 +271,19 @@ class Service:
                     out.append(("cmd", keys.cmd(tr.id), {
                         "v": 1, "t": now, "seq": self._seq_for(tr.id), "mode": "velocity",
                         "vx": f.vx_mps, "vy": f.vy_mps, "vz": f.vz_mps, "yaw": float(yaw[i]),
-                        "ttl_s": cfg.service.cmd_ttl_s, **({"tick": tick} if tick is not None else {}),
+                        "ttl_s": cfg.service.cmd_ttl_s, **tick_field,
                     }))
                 team.k = k
+        commanded: list[str] = []
         for kind, key, msg in out:
             try:
                 self.bus.publish(kind, key, msg)
+                if kind == "cmd":
+                    commanded.append(key.split("/")[-2])
             except Exception:
                 log.exception("could not publish %s on %s", kind, key)
         self.ticks_done += 1
+        return commanded
 
     def _hold_cmd(self, now: float, tick: int | None, mode: str = "hold") -> dict[str, Any]:
         return {"v": 1, "t": now, "seq": 0, "mode": mode, "vx": 0.0, "vy": 0.0, "vz": 0.0, "yaw": None,
@@ -286,8 +297,17 @@ class Service:
                     self._leave(tr, f"silent for {now - tr.last_seen_s:.1f} s")
 
     # ------------------------------------------------------------------ loops
-    def _have_odom(self, tick: int, agent_ids: list[str]) -> bool:
-        return all((self.agents[a].odom or {}).get("tick") == tick for a in agent_ids)
+    def _have_tick(self, tick: int, agent_ids: list[str], ranges: dict[str, list[str]]) -> bool:
+        """Odometry of ``tick`` from every agent, and every range the clock announced."""
+        for a in agent_ids:
+            tr = self.agents[a]
+            if (tr.odom or {}).get("tick") != tick:
+                return False
+            for tid in ranges.get(a, []):
+                got = tr.ranges.get(tid)
+                if tid in self.teams and (got is None or got[0].get("tick") != tick):
+                    return False
+        return True
 
     def run_lockstep(self) -> None:
         """Answer clock ticks until :attr:`stop_event`; ends in :meth:`shutdown`."""
@@ -299,32 +319,57 @@ class Service:
                     continue
                 tick = int(msg["tick"])
                 expected = [a for a in msg["agents"] if a in self.agents and self.agents[a].team]
+                announced = msg.get("ranges", {})
                 with self._odom_cond:
-                    self._odom_cond.wait_for(lambda t=tick, e=expected: self._have_odom(t, e), timeout=0.2)
+                    if not self._odom_cond.wait_for(
+                            lambda t=tick, e=expected, r=announced: self._have_tick(t, e, r), timeout=1.0):
+                        log.warning("tick %d: some observations announced by the clock did not arrive in 1 s", tick)
                 now = float(msg["t"])
-                self.step(tick, now, tick)
-                self.bus.publish("tick_done", self.bus.keys.tick_done(),
-                                 {"v": 1, "t": now, "seq": self._seq_for("tick_done"), "tick": tick})
+                try:
+                    commanded = self.step(tick, now, tick)
+                    self.bus.publish("tick_done", self.bus.keys.tick_done(),
+                                     {"v": 1, "t": now, "seq": self._seq_for("tick_done"), "tick": tick,
+                                      "agents": commanded})
+                except Exception:
+                    # A bug in one tick must not end the service: log it; the world times out and
+                    # the vehicles run out their last command, then hold.
+                    log.exception("tick %d failed", tick)
         finally:
             self.shutdown("service stopped")
 
+    def _round_complete(self) -> bool:
+        """Every agent flying in a team has sent odometry since the last step."""
+        waiting = [tr.id for team in self.teams.values() for a in team.members
+                   if (tr := self.agents.get(a)) is not None and tr.alive and tr.odom is not None]
+        return bool(waiting) and all(a in self._odom_since_step for a in waiting)
+
     def run_realtime(self, speed: float = 1.0) -> None:
-        """Fixed-rate loop at ``rate_hz`` (scaled by ``speed``) until :attr:`stop_event`."""
+        """Real-time loop until :attr:`stop_event`; ends in :meth:`shutdown`.
+
+        A step runs as soon as every agent of the teams has sent new odometry since the
+        previous step (lowest latency), and at the latest one period (``1 / rate_hz``,
+        scaled by ``speed``) after the previous step, so a silent agent delays nobody.
+        """
         period = 1.0 / (self.cfg.rate_hz * speed)
-        next_t = time.monotonic()
+        last = time.monotonic()
         k = 0
         try:
             while not self.stop_event.is_set():
+                with self._odom_cond:
+                    self._odom_cond.wait_for(
+                        lambda: self._round_complete() or self.stop_event.is_set(),
+                        timeout=max(0.0, last + period - time.monotonic()))
+                    self._odom_since_step.clear()
+                if self.stop_event.is_set():
+                    break
+                last = time.monotonic()
                 now = self.clock()
-                self._drop_silent(now)
-                self.step(k, now, None)
+                try:
+                    self._drop_silent(now)
+                    self.step(k, now, None)
+                except Exception:
+                    log.exception("real-time step %d failed", k)
                 k += 1
-                next_t += period
-                delay = next_t - time.monotonic()
-                if delay > 0:
-                    self.stop_event.wait(delay)
-                else:
-                    next_t = time.monotonic()
         finally:
             self.shutdown("service stopped")
 

@@ -21,6 +21,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -68,6 +69,7 @@ class SimRunner:
         self.host = DriverHost(bus, self.drivers, clock=lambda: self.world.t_s,
                                land_after_s=cfg.failsafe.land_after_s)
         self._done_tick = -1
+        self._done_agents: list[str] = []
         self._cond = threading.Condition()
         self._seq = 0
         self.stop_event = threading.Event()
@@ -79,29 +81,44 @@ class SimRunner:
         self.bus.declare_token(keys.alive_sim())
         self.bus.subscribe(keys.tick_done(), self._on_tick_done)
         self.host.start()
+        for aid in self.world.vehicles:  # wake the lockstep wait when a command lands
+            self.bus.subscribe(keys.cmd(aid), self._on_cmd_seen)
         self.host.takeoff_all(self.cfg.limits.altitude_m)
 
-    def _on_tick_done(self, kind: str, ids: dict[str, str], msg: dict[str, object]) -> None:
-        tick = int(msg["tick"])  # type: ignore[call-overload]
+    def _on_tick_done(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+        tick = int(msg["tick"])
         with self._cond:
             if tick > self._done_tick:
                 self._done_tick = tick
+                self._done_agents = [a for a in msg.get("agents", []) if a in self.world.vehicles]
                 self._cond.notify_all()
+
+    def _on_cmd_seen(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+        with self._cond:
+            self._cond.notify_all()
+
+    def _tick_answered(self, tick: int) -> bool:
+        """tick_done(tick) arrived and so did the tick-``tick`` command of every agent it names."""
+        if self._done_tick < tick:
+            return False
+        return all(self.host.last_command_tick(a) == tick for a in self._done_agents) or self._done_tick > tick
 
     def _publish_tick(self) -> None:
         w = self.world
         keys = self.bus.keys
-        self.host.publish_telemetry(w.t_s)
+        ranges = self.host.publish_telemetry(w.t_s)
         truth = w.truth()
         self.bus.publish("truth", keys.truth(), {"v": 1, "t": w.t_s, "seq": self._seq, **truth})
+        # The clock names what was published for this tick: Zenoh orders samples per
+        # subscriber, not across subscribers, so the service waits for exactly these.
         self.bus.publish("clock", keys.clock(), {"v": 1, "t": w.t_s, "seq": self._seq, "tick": w.tick,
-                                                  "dt_s": w.dt_s, "agents": list(w.vehicles)})
+                                                  "dt_s": w.dt_s, "agents": list(w.vehicles), "ranges": ranges})
         self._seq += 1
 
     def wait_service(self, tick: int, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
         with self._cond:
-            while self._done_tick < tick:
+            while not self._tick_answered(tick):
                 left = deadline - time.monotonic()
                 if left <= 0 or self.stop_event.is_set():
                     return False

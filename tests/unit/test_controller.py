@@ -122,11 +122,6 @@ def test_two_agent_offsets_are_plus_and_minus_zeta(k: int) -> None:
     np.testing.assert_allclose(off[1], -zeta(k, p), rtol=0, atol=1e-15)
 
 
-@pytest.mark.xfail(
-    reason="BUG controller.py formation_offsets: rotation(pi) has sin(pi)=1.22e-16, so agent 2's offset is "
-    "-zeta + 1.2e-16 * perp(zeta), not exactly -zeta as the docstring and the paper's eq. (10) say",
-    strict=True,
-)
 @pytest.mark.parametrize("k", [0, 7])
 def test_two_agent_offsets_are_exactly_minus_zeta(k: int) -> None:
     p = DascParams()
@@ -265,7 +260,7 @@ def test_as_error_two_agents_is_the_papers_definition() -> None:
 def test_as_error_n_agents_is_twice_centroid_offset() -> None:
     x = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
     np.testing.assert_allclose(as_error(x, np.zeros(2)), 0.0, atol=1e-15)
-    np.testing.assert_allclose(as_error(x + [0.5, 0.0], np.zeros(2)), [1.0, 0.0], atol=1e-15)
+    np.testing.assert_allclose(as_error(x + np.array([0.5, 0.0]), np.zeros(2)), [1.0, 0.0], atol=1e-15)
     np.testing.assert_array_equal(as_error(np.zeros((0, 2)), np.zeros(2)), [0.0, 0.0])
 
 

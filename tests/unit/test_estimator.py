@@ -248,30 +248,32 @@ def test_four_agents_is_not_just_the_first_pair() -> None:
     assert np.linalg.norm(est4.position_m - est2.position_m) > 1e-3
 
 
-def test_dropping_one_agents_range_uses_only_the_three_remaining_pairs() -> None:
+@pytest.mark.parametrize("dropped", [0, 1, 2, 3])
+def test_dropping_one_agents_range_uses_only_the_three_remaining_pairs(dropped: int) -> None:
     rng = np.random.default_rng(11)
     params = TpeParams()
     s = np.array([-1.0, 4.0])
     x = s + rng.normal(0.0, 3.0, (4, 2))
     d = ranges(x, s) + rng.normal(0.0, 0.05, 4)
     d_drop = d.copy()
-    d_drop[2] = np.nan
+    d_drop[dropped] = np.nan
+    kept = [i for i in range(4) if i != dropped]
 
     state0 = TpeState.initial(params, (1.0, 1.0))
     _, est = tpe_update(state0, x, d_drop, params)
     assert est.pairs_used == 3
-    assert est.agents_used == (0, 1, 3)
-    assert 2 not in est.agents_used
-    s_ref, info_ref = batch_reference(state0.s_hat_m, state0.information, x, d, [0, 1, 3], params)
+    assert est.agents_used == tuple(kept)
+    assert dropped not in est.agents_used
+    s_ref, info_ref = batch_reference(state0.s_hat_m, state0.information, x, d, kept, params)
     np.testing.assert_allclose(est.information, info_ref, rtol=1e-10)
     np.testing.assert_allclose(est.position_m, s_ref, rtol=1e-9, atol=1e-9)
 
     # the same as running on the three agents alone
-    _, est3 = tpe_update(state0, x[[0, 1, 3]], d[[0, 1, 3]], params)
+    _, est3 = tpe_update(state0, x[kept], d[kept], params)
     np.testing.assert_allclose(est.position_m, est3.position_m, rtol=1e-12, atol=1e-12)
     # and the dropped agent's position, however wild, has no effect
     x_wild = x.copy()
-    x_wild[2] = [1e3, -1e3]
+    x_wild[dropped] = [1e3, -1e3]
     _, est_wild = tpe_update(state0, x_wild, d_drop, params)
     np.testing.assert_array_equal(est_wild.position_m, est.position_m)
 
@@ -466,11 +468,6 @@ def test_huge_coordinates_stay_finite(scale: float) -> None:
             assert np.all(np.isfinite(state.s_hat_m))
 
 
-@pytest.mark.xfail(
-    reason="BUG estimator.py tpe_update/pair_measurement: a finite range >= ~1.4e154 m overflows d*d to inf, "
-    "varpi becomes -inf/NaN and s_hat turns NaN (health still 'ok') and stays NaN for ever",
-    strict=True,
-)
 def test_huge_finite_ranges_never_give_nan() -> None:
     params = TpeParams()
     state = TpeState.initial(params)
@@ -482,11 +479,6 @@ def test_huge_finite_ranges_never_give_nan() -> None:
     assert np.all(np.isfinite(state.s_hat_m))
 
 
-@pytest.mark.xfail(
-    reason="BUG estimator.py tpe_update: a finite baseline >= ~1e154 m overflows P^T P to inf; the information "
-    "matrix becomes inf for ever, min_information_eig is NaN and health is still 'ok'",
-    strict=True,
-)
 def test_huge_finite_baseline_is_flagged_not_nan() -> None:
     params = TpeParams()
     state = TpeState.initial(params)

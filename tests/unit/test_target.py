@@ -42,7 +42,7 @@ def test_defaults_are_the_papers_example() -> None:
 def test_seeded_determinism() -> None:
     a, ja, _ = run(TargetParams(), 123, 500)
     b, jb, _ = run(TargetParams(), 123, 500)
-    c, jc, _ = run(TargetParams(), 124, 500)
+    c, _, _ = run(TargetParams(), 124, 500)
     np.testing.assert_array_equal(a, b)
     assert ja == jb
     assert not np.array_equal(a, c)
