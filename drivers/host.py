@@ -59,6 +59,8 @@ class DriverHost:
         self._lock = threading.Lock()
         self._started = False
         self.commands_received = 0
+        self.on_command: Callable[[str, Command], None] | None = None
+        """Called (on Zenoh's thread) after a valid command for an agent was accepted."""
 
     @property
     def agent_ids(self) -> list[str]:
@@ -108,6 +110,8 @@ class DriverHost:
         with self._lock:
             slot.gate.receive(cmd)
             self.commands_received += 1
+        if self.on_command is not None:
+            self.on_command(slot.driver.agent_id, cmd)
 
     def _on_service_presence(self, key: str, alive: bool) -> None:
         now = self.clock()

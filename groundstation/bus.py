@@ -93,6 +93,7 @@ class Bus:
         self._lock = threading.Lock()
         self._logged: set[tuple[str, str]] = set()
         self.last_rejection: str | None = None
+        self._memo: dict[tuple[str, bytes], dict[str, Any]] = {}
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> Bus:
@@ -166,21 +167,45 @@ class Bus:
             log.warning("%s: rejected a message on %s: %s (further ones like it are counted, not logged)",
                         self.name, key, detail)
 
-    def subscribe(self, key_expr: str, handler: Handler) -> None:
-        """Deliver every valid sample under ``key_expr`` to ``handler(kind, ids, msg)``."""
+    def _decode(self, kind: str, key: str, data: bytes) -> dict[str, Any]:
+        """Decode with a small per-session memo: several subscribers of one session often get
+        the same sample (the service and the recorder, say), and it need be validated once."""
+        memo_key = (key, data)
+        hit = self._memo.get(memo_key)
+        if hit is not None:
+            return hit
+        msg = decode(kind, data)
+        if len(self._memo) >= 256:
+            self._memo.clear()
+        self._memo[memo_key] = msg
+        return msg
+
+    def subscribe(self, key_expr: str, handler: Handler, kinds: frozenset[str] | None = None) -> None:
+        """Deliver every valid sample under ``key_expr`` to ``handler(kind, ids, msg)``.
+
+        kinds: if given, samples of other kinds are skipped unread (neither received nor rejected);
+        keys outside the contract are still rejected. Handlers must not mutate ``msg``.
+        """
 
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
-            self.stats.received += 1
             try:
                 kind, ids = classify_kind_cached(self.keys, key)
-                msg = decode(kind, sample.payload.to_bytes())
+            except ProtocolError as exc:
+                self.stats.received += 1
+                self.reject(key, exc.reason, str(exc))
+                return
+            if kinds is not None and kind not in kinds:
+                return
+            self.stats.received += 1
+            try:
+                msg = self._decode(kind, key, sample.payload.to_bytes())
             except ProtocolError as exc:
                 self.reject(key, exc.reason, str(exc))
                 return
             try:
                 handler(kind, ids, msg)
-            except Exception:
+            except Exception:  # a handler bug must not kill Zenoh's thread
                 self.stats.handler_errors += 1
                 log.exception("%s: handler for %s failed", self.name, key)
 

@@ -104,7 +104,7 @@ class Service:
     def start(self) -> None:
         keys = self.bus.keys
         self.bus.declare_token(keys.alive_service())
-        self.bus.subscribe(keys.all_agents(), self._on_agent_msg)
+        self.bus.subscribe(keys.all_agents(), self._on_agent_msg, kinds=frozenset({"odom", "range", "status"}))
         self.bus.watch_presence(keys.all_alive_agents(), self._on_presence)
         if self.cfg.service.mode == "lockstep":
             self.bus.subscribe(keys.clock(), self._on_clock)
@@ -129,8 +129,6 @@ class Service:
         return tr
 
     def _on_agent_msg(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
-        if kind == "cmd":
-            return  # our own output
         aid = ids["agent"]
         now = self.clock()
         with self._lock:

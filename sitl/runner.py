@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.failsafe import Command
 from drivers.host import DriverHost
 from drivers.sitl import SitlDriver
 from groundstation.bus import Bus
@@ -80,9 +81,8 @@ class SimRunner:
         keys = self.bus.keys
         self.bus.declare_token(keys.alive_sim())
         self.bus.subscribe(keys.tick_done(), self._on_tick_done)
+        self.host.on_command = self._on_cmd_seen  # wakes the lockstep wait when a command lands
         self.host.start()
-        for aid in self.world.vehicles:  # wake the lockstep wait when a command lands
-            self.bus.subscribe(keys.cmd(aid), self._on_cmd_seen)
         self.host.takeoff_all(self.cfg.limits.altitude_m)
 
     def _on_tick_done(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
@@ -93,7 +93,7 @@ class SimRunner:
                 self._done_agents = [a for a in msg.get("agents", []) if a in self.world.vehicles]
                 self._cond.notify_all()
 
-    def _on_cmd_seen(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+    def _on_cmd_seen(self, agent_id: str, cmd: Command) -> None:
         with self._cond:
             self._cond.notify_all()
 
