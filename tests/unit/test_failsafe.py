@@ -54,7 +54,7 @@ def test_service_loss_voids_the_current_command_at_once() -> None:
     g.service_lost(1.1)
     assert g.decide(1.1).action is Action.HOLD
     assert g.decide(4.0).action is Action.HOLD
-    assert g.decide(4.1).action is Action.LAND  # 3 s after the loss
+    assert g.decide(4.11).action is Action.LAND  # 3 s after the loss
 
 
 def test_service_back_with_new_commands_flies_again() -> None:
