@@ -69,6 +69,12 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
                    help="factor of real time, or 'max' for lockstep as fast as possible (default: 1)")
     p.add_argument("--mode", choices=["lockstep", "realtime"],
                    help="service mode (default: service.mode, lockstep); --speed max implies lockstep")
+    p.add_argument("--estimator", choices=["paper", "window"],
+                   help="target estimator (default: estimator.kind): the paper's RLS TPE or the window estimator")
+    p.add_argument("--range-noise", type=float, metavar="SIGMA_M",
+                   help="SITL range noise standard deviation [m] (default: sim.range_noise_m)")
+    p.add_argument("--dropout", type=float, metavar="P",
+                   help="SITL probability that a range reading is lost (default: sim.dropout_probability)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -112,6 +118,16 @@ def _load(args: argparse.Namespace) -> Config:
         sim = dataclasses.replace(sim, steps=args.steps)
     if getattr(args, "seed", None) is not None:
         sim = dataclasses.replace(sim, seed=args.seed)
+    if getattr(args, "range_noise", None) is not None:
+        if not (args.range_noise >= 0 and math.isfinite(args.range_noise)):
+            raise ConfigError(f"--range-noise must be a number of metres >= 0, got {args.range_noise}")
+        sim = dataclasses.replace(sim, range_noise_m=args.range_noise)
+    if getattr(args, "dropout", None) is not None:
+        if not 0 <= args.dropout <= 1:
+            raise ConfigError(f"--dropout must be a probability in [0, 1], got {args.dropout}")
+        sim = dataclasses.replace(sim, dropout_probability=args.dropout)
+    if getattr(args, "estimator", None):
+        cfg = cfg.replace(estimator=dataclasses.replace(cfg.estimator, kind=args.estimator))
     cfg = cfg.replace(sim=sim)
     mode = getattr(args, "mode", None)
     if getattr(args, "speed", None) == math.inf:

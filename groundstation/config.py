@@ -25,6 +25,7 @@ from typing import Any
 from groundstation.controller import DascParams
 from groundstation.estimator import TpeParams
 from groundstation.protocol import ID_RE
+from groundstation.window_estimator import WindowParams
 from sitl.target import GAP_DISTRIBUTIONS, TargetParams
 
 
@@ -52,6 +53,23 @@ class ZenohSettings:
     multicast_scouting: bool = False
     gossip_scouting: bool = False
     prefix: str = "gs"
+
+
+ESTIMATORS = ("paper", "window")
+
+
+@dataclass(frozen=True)
+class EstimatorConfig(TpeParams):
+    """The target estimator: ``kind`` picks it; the paper TPE's parameters sit at the top
+    of ``[estimator]`` (they also anchor the window estimator), ``[estimator.window]`` holds
+    the window estimator's.
+
+    kind: ``paper`` (the paper's RLS TPE, eqs. 6-8) or ``window`` (sliding-window range-only
+        least squares with jump detection, ``groundstation/window_estimator.py``).
+    """
+
+    kind: str = "paper"
+    window: WindowParams = field(default_factory=WindowParams)
 
 
 @dataclass(frozen=True)
@@ -168,7 +186,7 @@ class Config:
     dt_s: float = 0.1
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
     service: ServiceConfig = field(default_factory=ServiceConfig)
-    estimator: TpeParams = field(default_factory=TpeParams)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     controller: DascParams = field(default_factory=DascParams)
     limits: LimitsConfig = field(default_factory=LimitsConfig)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
@@ -315,6 +333,13 @@ def check(cfg: Config) -> Config:
     _require(s.cmd_ttl_s <= 10.0, "service.cmd_ttl_s", "must be at most 10 s", s.cmd_ttl_s)
     _require(math.isfinite(s.rate_hz) and s.rate_hz >= 0, "service.rate_hz", "must be >= 0 (0: 1/dt_s)", s.rate_hz)
     e = cfg.estimator
+    _require(e.kind in ESTIMATORS, "estimator.kind", f"must be one of {list(ESTIMATORS)}", e.kind)
+    w = e.window
+    _require(w.window_ticks >= 2, "estimator.window.window_ticks", "must be >= 2", w.window_ticks)
+    for name in ("sigma_m", "sigma_v_mps", "jump_gate", "ambiguity_chi2"):
+        v = getattr(w, name)
+        _require(math.isfinite(v) and v > 0, f"estimator.window.{name}", "must be > 0", v)
+    _require(w.iterations >= 1, "estimator.window.iterations", "must be >= 1", w.iterations)
     _require(0 < e.gamma1 <= 1, "estimator.gamma1", "must be in (0, 1]", e.gamma1)
     _require(0 < e.gamma2 <= 1, "estimator.gamma2", "must be in (0, 1]", e.gamma2)
     _require(e.excitation_threshold_m2 >= 0, "estimator.excitation_threshold_m2", "must be >= 0",

@@ -58,6 +58,9 @@ class EstimateHealth(enum.StrEnum):
     """The agents with valid ranges coincide (or fewer than two): no information this tick."""
     NO_DATA = "no_data"
     """No information at all has been gathered yet (or it has all been forgotten)."""
+    AMBIGUOUS = "ambiguous"
+    """Two mirror-image positions fit the ranges equally (right after a jump): the estimate is
+    their midpoint on the baseline until the agents' motion tells them apart."""
 
 
 @dataclass(frozen=True)
@@ -233,8 +236,8 @@ def tpe_update(
 class PaperTpe:
     """The paper's TPE as a stateful object (the service holds one per target).
 
-    ``update(positions_m, ranges_m, t_s)`` returns an :class:`Estimate`; ``t_s`` is
-    accepted for the common estimator interface and unused by this static-target RLS.
+    ``update(positions_m, ranges_m, t_s, sigma_m)`` returns an :class:`Estimate`; ``t_s``
+    and ``sigma_m`` are accepted for the common estimator interface and unused by this RLS.
     """
 
     name = "paper"
@@ -248,6 +251,7 @@ class PaperTpe:
     def position_m(self) -> FloatArray:
         return self.state.s_hat_m
 
-    def update(self, positions_m: FloatArray, ranges_m: FloatArray, t_s: float | None = None) -> Estimate:
+    def update(self, positions_m: FloatArray, ranges_m: FloatArray, t_s: float | None = None,
+               sigma_m: float | None = None) -> Estimate:
         self.state, self.last = tpe_update(self.state, positions_m, ranges_m, self.params)
         return self.last

@@ -313,7 +313,7 @@ SCHEMAS: dict[str, Schema] = {
         "y": (_POS, True),
         "cov": (_matrix2, True),
         "min_info_eig": (_number(0.0, 1e12), True),
-        "health": (_choice("ok", "unexcited", "no_baseline", "no_data"), True),
+        "health": (_choice("ok", "unexcited", "no_baseline", "no_data", "ambiguous"), True),
         "agents": (_id_list(), True),
         "team": (_id_list(), False),
         "tick": (_TICK, False),

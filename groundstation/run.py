@@ -111,7 +111,7 @@ def build_summary(cfg: Config, recorder: Recorder, steps: int, wall_s: float, st
         "realtime_factor": sim_s / wall_s if wall_s > 0 else None,
         "bus": stats,
         "mode": cfg.service.mode,
-        "estimator": "paper",
+        "estimator": cfg.estimator.kind,
         "lost_ticks": worst.get("lost_ticks", 0),
     }
     if len(per_target) > 1:

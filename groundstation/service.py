@@ -36,6 +36,7 @@ from groundstation.config import Config, TargetConfig
 from groundstation.controller import dasc_step, displacement_to_velocity
 from groundstation.estimator import Estimate, PaperTpe
 from groundstation.safety import filter_velocity
+from groundstation.window_estimator import WindowEstimator
 
 log = logging.getLogger("groundstation.service")
 
@@ -65,13 +66,15 @@ class Team:
 
     target: TargetConfig
     members: list[str]
-    estimator: PaperTpe
+    estimator: PaperTpe | WindowEstimator
     estimate: Estimate | None = None
     k: int = 0
 
 
-def make_estimator(cfg: Config, target: TargetConfig) -> PaperTpe:
-    """The estimator the config names (the paper's TPE for now)."""
+def make_estimator(cfg: Config, target: TargetConfig) -> PaperTpe | WindowEstimator:
+    """The estimator ``estimator.kind`` names, for one target."""
+    if cfg.estimator.kind == "window":
+        return WindowEstimator(cfg.estimator.window, target.initial_estimate_m, tpe=cfg.estimator)
     return PaperTpe(cfg.estimator, target.initial_estimate_m)
 
 
@@ -234,6 +237,7 @@ class Service:
                     (tr.odom.get("tick", -1) for tr in active), default=-1)  # type: ignore[union-attr]
                 tick_field = {"tick": label} if label is not None and label >= 0 else {}
                 rng = np.full(len(active), np.nan)
+                sigma = 0.0
                 new_range = False
                 for i, tr in enumerate(active):
                     got = tr.ranges.get(tid)
@@ -243,11 +247,12 @@ class Service:
                     fresh = msg.get("tick") == tick if tick is not None else now - rx <= cfg.service.stale_after_s
                     if fresh:
                         rng[i] = msg["range_m"]
+                        sigma = max(sigma, msg["sigma_m"])
                         if tr.used_range_seq.get(tid) != msg["seq"]:
                             new_range = True
                             tr.used_range_seq[tid] = msg["seq"]
                 if new_range or team.estimate is None:
-                    team.estimate = team.estimator.update(pos, rng, now)
+                    team.estimate = team.estimator.update(pos, rng, now, sigma)
                 est = team.estimate
                 s_hat = est.position_m
                 out.append(("estimate", keys.estimate(tid), {

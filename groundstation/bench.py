@@ -1,0 +1,681 @@
+"""``groundstation bench``: accuracy over seeds, lockstep speed, real-time loop latency.
+
+Every benchmark runs end to end: the service and the SITL world in separate Zenoh
+sessions of this process, talking over loopback TCP only (an explicit
+``tcp/127.0.0.1:<free port>`` endpoint, scouting off), and every session is closed
+at the end of its run.
+
+- accuracy: the paper's scenario (300 ticks, lockstep, as fast as possible) over
+  ``--seeds`` seeds, through :func:`groundstation.run.run_sitl` (so with the
+  recorder), against the paper's settled bounds (0.12 m and 0.38 m);
+- speed: lockstep ticks per second of :func:`~groundstation.run.run_sitl` for 2,
+  8 and 64 agents (1, 4 and 32 two-agent teams); the goal is 300 ticks in under
+  1 s with 2 agents;
+- latency: in real time, from the instant the world starts publishing the
+  tick-k telemetry (just before its first odometry, see
+  :attr:`sitl.runner.SimRunner.on_published`) to the arrival, on the world's own
+  session, of each agent's first command stamped ``tick == k`` (same process,
+  so one clock). Goals: p99 under 3 ms (2 agents, 50 Hz) and 10 ms (64 agents,
+  20 Hz).
+
+Multi-team scenarios: the stock SITL world ranges every agent to every target
+("all" ranging: agents x targets range messages a tick). With 32 targets that
+makes the clock message larger than the protocol's 16 KiB limit and the world
+fails at tick 0. The speed benchmark therefore measures every multi-team size
+both with the stock world and with each agent ranging to its own team's target
+only ("team" ranging, :func:`team_ranging_world`); the latency benchmark falls
+back to team ranging when the stock world fails, and says so.
+
+Exit code: 0 when every benchmark produced its figures (goals met or not: the
+tables say), 1 when some case could not be measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import importlib.metadata
+import io
+import logging
+import math
+import os
+import platform
+import statistics
+import sys
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+from groundstation.config import Config, multi_team_scenario, paper_scenario
+from groundstation.metrics import LOST_TARGET_M, SETTLE_AFTER_JUMP_TICKS
+from sitl.runner import build_world as _stock_build_world
+
+log = logging.getLogger("groundstation.bench")
+
+PAPER_EST_ERR_BOUND_M = 0.12
+PAPER_AS_ERR_BOUND_M = 0.38
+
+ACCURACY_STEPS = 300
+SPEED_TEAMS = (1, 4, 32)
+SPEED_STEPS = 300
+SPEED_GOAL_S = 1.0  # 300 ticks, 2 agents
+SPEED_REPS = 3
+
+
+@dataclass(frozen=True)
+class LatencyCase:
+    """One real-time latency case: ``teams`` two-agent teams, ticks of ``dt_s`` at ``rate_hz``."""
+
+    teams: int
+    dt_s: float
+    rate_hz: float
+    goal_p99_ms: float
+
+    @property
+    def agents(self) -> int:
+        return 2 * self.teams
+
+
+LATENCY_CASES = (LatencyCase(1, 0.02, 50.0, 3.0), LatencyCase(32, 0.05, 20.0, 10.0))
+LATENCY_S = 10.0
+LATENCY_WARMUP_TICKS = 10
+
+
+# --------------------------------------------------------------------------- machine
+
+
+def machine_info() -> dict[str, str]:
+    """CPU model, cores, OS, Python, zenoh and numpy versions."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        usable = os.cpu_count() or 0
+
+    def ver(dist: str) -> str:
+        try:
+            return importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            return "not installed"
+
+    try:
+        load = "{:.2f} / {:.2f} / {:.2f}".format(*os.getloadavg())
+    except OSError:
+        load = "n/a"
+    return {
+        "cpu": cpu,
+        "cores": f"{os.cpu_count()} logical ({usable} usable by this process)",
+        "os": platform.platform(),
+        "python": f"{platform.python_implementation()} {platform.python_version()}",
+        "eclipse-zenoh": ver("eclipse-zenoh"),
+        "numpy": ver("numpy"),
+        "load average (1/5/15 min) at start": load,
+    }
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+class _Progress:
+    """A rich progress bar on a terminal, else a line on stderr every ``every`` items."""
+
+    def __init__(self, console: Console, label: str, total: int, every: int = 1) -> None:
+        self.console, self.label, self.total, self.every = console, label, total, max(1, every)
+        self.done = 0
+        self.t0 = time.monotonic()
+        self._bar: Any = None
+        self._task: Any = None
+
+    def __enter__(self) -> _Progress:
+        if self.console.is_terminal:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                                 TimeElapsedColumn(), console=self.console, transient=True)
+            self._bar.start()
+            self._task = self._bar.add_task(self.label, total=self.total)
+        return self
+
+    def advance(self, note: str = "") -> None:
+        self.done += 1
+        if self._bar is not None:
+            self._bar.update(self._task, advance=1, description=f"{self.label} {note}".rstrip())
+        elif self.done % self.every == 0 or self.done == self.total:
+            print(f"bench: {self.label}: {self.done}/{self.total} done ({time.monotonic() - self.t0:.0f} s)"
+                  + (f" {note}" if note else ""), file=sys.stderr, flush=True)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+
+
+class _WorldFailure(logging.Filter):
+    """Catches run_sitl's 'the SITL world failed' record (keeps the reason, drops the traceback)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.reason: str | None = None
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.getMessage().startswith("the SITL world failed"):
+            exc = record.exc_info[1] if record.exc_info else None
+            self.reason = f"{type(exc).__name__}: {exc}" if exc else "the SITL world failed"
+            return False
+        return True
+
+
+def team_ranging_world(cfg: Config) -> Any:
+    """The SITL world of ``cfg`` with each agent ranging to its own team's target only."""
+    world = _stock_build_world(cfg)
+    team_of = {a: t.id for t in cfg.targets for a in t.agents}
+    stock_sense = world.sense
+
+    def sense(agent_id: str) -> list[Any]:
+        everything = world.targets
+        tid = team_of.get(agent_id)
+        if tid not in everything:
+            return stock_sense(agent_id)
+        world.targets = {tid: everything[tid]}
+        try:
+            return stock_sense(agent_id)
+        finally:
+            world.targets = everything
+
+    world.sense = sense
+    return world
+
+
+@contextlib.contextmanager
+def _ranging(mode: str) -> Iterator[None]:
+    """Within the block, SimRunner builds worlds with ``mode`` ranging ("all": stock, "team": own target only)."""
+    if mode == "all":
+        yield
+        return
+    import sitl.runner as runner_mod
+
+    stock = runner_mod.build_world
+    runner_mod.build_world = team_ranging_world
+    try:
+        yield
+    finally:
+        runner_mod.build_world = stock
+
+
+def _lockstep_run(cfg: Config, steps: int, ranging: str = "all") -> tuple[dict[str, Any], str | None]:
+    """One headless lockstep run as fast as possible through run_sitl; (summary, failure or None)."""
+    from groundstation.run import RunOptions, run_sitl, with_loopback_port
+
+    cfg = with_loopback_port(cfg.replace(service=dataclasses.replace(cfg.service, mode="lockstep")))
+    catcher = _WorldFailure()
+    run_log = logging.getLogger("groundstation.run")
+    run_log.addFilter(catcher)
+    status = io.StringIO()
+    try:
+        # run_sitl's headless mode prints a status line every 5 s on stderr: keep our progress readable
+        with _ranging(ranging), contextlib.redirect_stderr(status):
+            summary = run_sitl(cfg, RunOptions(steps=steps, speed=math.inf, headless=True, plots=False))
+    except Exception as exc:  # noqa: BLE001 - a failed case is reported, the others go on
+        return {}, f"{type(exc).__name__}: {exc}"
+    finally:
+        run_log.removeFilter(catcher)
+        other = [ln for ln in status.getvalue().splitlines() if ln and not ln.startswith("tick ")]
+        if other:
+            print("\n".join(other), file=sys.stderr)
+    if catcher.reason or not summary or summary.get("steps") != steps:
+        done = summary.get("steps") if summary else 0
+        return summary, catcher.reason or f"the run ended after {done} of {steps} ticks"
+    return summary, None
+
+
+def _q(values: Sequence[float], pct: float) -> float:
+    return float(np.percentile(np.asarray(values, dtype=float), pct)) if len(values) else math.nan
+
+
+def _fmt(x: float | None, digits: int = 3) -> str:
+    return "n/a" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
+
+
+def _yes(ok: bool) -> str:
+    return "[green]met[/]" if ok else "[red]NOT met[/]"
+
+
+# --------------------------------------------------------------------------- accuracy
+
+
+@dataclass
+class AccuracyResult:
+    seeds: int
+    failed: dict[int, str] = field(default_factory=dict)
+    stats: dict[str, list[float]] = field(default_factory=dict)
+    per_seed: list[dict[str, Any]] = field(default_factory=list)
+    recovery: list[int] = field(default_factory=list)
+    judged_jumps: int = 0
+    unrecovered: int = 0
+    lost_seeds: list[int] = field(default_factory=list)
+    transient_seeds: list[int] = field(default_factory=list)
+    timeouts: int = 0
+
+
+ACC_ROWS = (
+    ("estimation_error_m", "settled_max", "|ê| settled max [m]", PAPER_EST_ERR_BOUND_M),
+    ("estimation_error_m", "settled_p95", "|ê| settled p95 [m]", PAPER_EST_ERR_BOUND_M),
+    ("as_error_m", "settled_max", "|e_s| settled max [m]", PAPER_AS_ERR_BOUND_M),
+    ("as_error_m", "settled_p95", "|e_s| settled p95 [m]", PAPER_AS_ERR_BOUND_M),
+)
+
+
+def bench_accuracy(seeds: int, console: Console, err: Console, steps: int = ACCURACY_STEPS) -> AccuracyResult:
+    res = AccuracyResult(seeds=seeds, stats={f"{b}.{s}": [] for b, s, _, _ in ACC_ROWS})
+    with _Progress(err, "accuracy", seeds, every=max(1, seeds // 10)) as prog:
+        for seed in range(seeds):
+            cfg = paper_scenario()
+            cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, seed=seed, steps=steps))
+            summary, failure = _lockstep_run(cfg, steps)
+            prog.advance(f"seed {seed}")
+            if failure:
+                res.failed[seed] = failure
+                continue
+            row: dict[str, Any] = {"seed": seed}
+            for block, stat, _, _ in ACC_ROWS:
+                v = summary.get(block, {}).get(stat)
+                row[f"{block}.{stat}"] = v
+                if v is not None:
+                    res.stats[f"{block}.{stat}"].append(float(v))
+            res.per_seed.append(row)
+            jumps = summary.get("jumps", [])
+            rec = summary.get("recovery_ticks", [])
+            for km, r in zip(jumps, rec, strict=False):
+                if r is not None:
+                    res.recovery.append(int(r))
+                if km + SETTLE_AFTER_JUMP_TICKS <= steps:  # a jump near the end cannot be judged
+                    res.judged_jumps += 1
+                    res.unrecovered += r is None
+            est_max = summary.get("estimation_error_m", {}).get("settled_max")
+            if est_max is not None and est_max > LOST_TARGET_M:
+                res.lost_seeds.append(seed)
+            if summary.get("lost_ticks", 0) > 0:
+                res.transient_seeds.append(seed)
+            res.timeouts += int(summary.get("lockstep_timeouts", 0) or 0)
+    _print_accuracy(res, console, steps)
+    return res
+
+
+def _print_accuracy(res: AccuracyResult, console: Console, steps: int) -> None:
+    n_ok = res.seeds - len(res.failed)
+    t = Table(title=f"accuracy: paper scenario, {steps} ticks, lockstep, {n_ok} seeds (0..{res.seeds - 1})")
+    for col in ("metric", "median", "p90", "max", "paper", "seeds within paper"):
+        t.add_column(col, justify="left" if col == "metric" else "right")
+    for block, stat, label, bound in ACC_ROWS:
+        vals = res.stats[f"{block}.{stat}"]
+        within = sum(v <= bound for v in vals)
+        t.add_row(escape(label), _fmt(_q(vals, 50)), _fmt(_q(vals, 90)), _fmt(max(vals) if vals else None),
+                  f"{bound:.2f}", f"{within}/{len(vals)}")
+    console.print(t)
+    rec = res.recovery
+    t2 = Table(title="accuracy: jumps and losses", show_header=False)
+    t2.add_column("what")
+    t2.add_column("value", justify="right")
+    t2.add_row("recovery ticks (recovered jumps): median / p90 / max",
+               f"{_fmt(statistics.median(rec), 1) if rec else 'n/a'} / {_fmt(_q(rec, 90), 1)} / "
+               f"{max(rec) if rec else 'n/a'}")
+    frac = res.unrecovered / res.judged_jumps if res.judged_jumps else math.nan
+    t2.add_row(f"jumps never recovered (of jumps ≥ {SETTLE_AFTER_JUMP_TICKS} ticks before the end)",
+               f"{res.unrecovered}/{res.judged_jumps} = {_fmt(100 * frac, 1)} %")
+    t2.add_row(f"seeds with the estimate lost (settled |ê| > {LOST_TARGET_M:g} m)",
+               f"{len(res.lost_seeds)}/{n_ok}" + (escape(f" {res.lost_seeds[:10]}") if res.lost_seeds else ""))
+    t2.add_row(f"seeds with |ê| > {LOST_TARGET_M:g} m at any tick (summary lost_ticks > 0; transients after jumps)",
+               f"{len(res.transient_seeds)}/{n_ok}")
+    t2.add_row("lockstep timeouts (all seeds)", str(res.timeouts))
+    failed = escape(f" {dict(list(res.failed.items())[:3])}") if res.failed else ""
+    t2.add_row("failed runs", f"{len(res.failed)}{failed}")
+    console.print(t2)
+    key = "estimation_error_m.settled_max"
+    worst = sorted((r for r in res.per_seed if r.get(key) is not None), key=lambda r: -r[key])[:5]
+    if worst:
+        console.print("worst seeds by settled |ê| max: " + ", ".join(f"{r['seed']} ({r[key]:.3f} m)" for r in worst)
+                      + "  (replay: groundstation --sitl --speed max --headless --seed N)")
+
+
+# --------------------------------------------------------------------------- speed
+
+
+@dataclass
+class SpeedResult:
+    teams: int
+    agents: int
+    steps: int
+    ranging: str = "all"
+    walls_s: list[float] = field(default_factory=list)
+    timeouts: int = 0
+    failure: str | None = None
+
+    @property
+    def wall_s(self) -> float:
+        return statistics.median(self.walls_s) if self.walls_s else math.nan
+
+    @property
+    def ticks_per_s(self) -> float:
+        return self.steps / self.wall_s if self.walls_s and self.wall_s > 0 else math.nan
+
+
+def bench_speed(teams: Sequence[int], steps: int, reps: int, console: Console, err: Console) -> list[SpeedResult]:
+    """Lockstep speed per team count; multi-team sizes with the stock world and with team ranging."""
+    plan = [(n, rg) for n in teams for rg in (("all",) if n == 1 else ("all", "team"))]
+    results: list[SpeedResult] = []
+    with _Progress(err, "speed", len(plan) * reps) as prog:
+        for n, ranging in plan:
+            r = SpeedResult(teams=n, agents=2 * n, steps=steps, ranging=ranging)
+            results.append(r)
+            cfg = multi_team_scenario(n, 2)
+            for i in range(reps):
+                summary, failure = _lockstep_run(cfg, steps, ranging)
+                if failure:
+                    r.failure = failure
+                    for _ in range(i, reps):
+                        prog.advance(f"{r.agents} agents ({ranging} ranging): failed")
+                    break
+                r.walls_s.append(float(summary["wall_s"]))
+                r.timeouts += int(summary.get("lockstep_timeouts", 0) or 0)
+                prog.advance(f"{r.agents} agents ({ranging} ranging), run {i + 1}: "
+                             f"{steps / summary['wall_s']:.0f} ticks/s")
+    _print_speed(results, reps, console)
+    return results
+
+
+def speed_ok(results: Sequence[SpeedResult]) -> bool:
+    """Every size was measured with at least one kind of ranging."""
+    sizes = {r.teams for r in results}
+    return all(any(r.teams == n and r.failure is None for r in results) for n in sizes)
+
+
+def _print_speed(results: list[SpeedResult], reps: int, console: Console) -> None:
+    t = Table(title=f"speed: lockstep, speed=max, headless, no plots, median of {reps} run(s)")
+    for col in ("agents", "teams", "ranging", "ticks", "wall [s]", "ticks/s", "ms/tick", "300 ticks [s]",
+                "runs [s]", "timeouts", "goal"):
+        t.add_column(escape(col), justify="left" if col in ("ranging", "goal") else "right")
+    for r in results:
+        if r.failure:
+            t.add_row(str(r.agents), str(r.teams), r.ranging, str(r.steps), "-", "-", "-", "-", "-", "-",
+                      "[red]failed (see below)[/]")
+            continue
+        per300 = 300 / r.ticks_per_s
+        goal = ""
+        if r.agents == 2:
+            goal = f"300 ticks < {SPEED_GOAL_S:g} s: {_yes(per300 < SPEED_GOAL_S)}"
+        t.add_row(str(r.agents), str(r.teams), r.ranging, str(r.steps), _fmt(r.wall_s), f"{r.ticks_per_s:.1f}",
+                  f"{1000 / r.ticks_per_s:.2f}", _fmt(per300, 2), " ".join(f"{w:.2f}" for w in r.walls_s),
+                  str(r.timeouts), goal)
+    console.print(t)
+    console.print("ranging: 'all' is the stock SITL world (every agent ranges to every target: agents x targets "
+                  "range messages a tick); 'team': each agent ranges to its own team's target only. wall: the tick "
+                  "loop (summary wall_s), without opening and closing the sessions.")
+    for r in results:
+        if r.failure:
+            console.print(f"[red]failed[/]: {r.agents} agents, {r.ranging} ranging: {escape(r.failure)}")
+
+
+# --------------------------------------------------------------------------- latency
+
+
+class _LatencyProbe:
+    """Publication instants per tick (world side) and first command arrival per (agent, tick)."""
+
+    def __init__(self) -> None:
+        self.published: dict[int, float] = {}
+        self.publish_span_s: dict[int, float] = {}
+        self.arrived: dict[tuple[str, int], float] = {}
+        self.other_cmds = 0
+
+    def on_published(self, tick: int, t: float) -> None:
+        self.publish_span_s.setdefault(tick, time.perf_counter() - t)
+        self.published.setdefault(tick, t)
+
+    def on_cmd(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+        t = time.perf_counter()
+        tick = msg.get("tick")
+        if kind != "cmd" or tick is None:
+            self.other_cmds += 1
+            return
+        self.arrived.setdefault((ids["agent"], int(tick)), t)
+
+
+@dataclass
+class LatencyResult:
+    case: LatencyCase
+    ticks: int
+    ranging: str = "all"
+    stock_failure: str | None = None
+    failure: str | None = None
+    latencies_ms: list[float] = field(default_factory=list)
+    expected: int = 0
+    publish_span_ms: list[float] = field(default_factory=list)
+    service_steps: int = 0
+
+    def q(self, pct: float) -> float:
+        return _q(self.latencies_ms, pct)
+
+
+def _latency_run(cfg: Config, steps: int, ranging: str) -> tuple[_LatencyProbe, int, str | None]:
+    """One real-time run built by hand (two sessions, two threads); (probe, service steps, failure)."""
+    from groundstation.bus import Bus
+    from groundstation.protocol import Keys
+    from groundstation.run import peer_settings, service_settings, with_loopback_port
+    from groundstation.service import Service
+    from sitl.runner import SimRunner
+
+    cfg = with_loopback_port(cfg)
+    keys = Keys(cfg.zenoh.prefix)
+    probe = _LatencyProbe()
+    failure: list[str] = []
+    svc_bus = Bus(service_settings(cfg.zenoh), keys, name="service").open()
+    sim_bus: Bus | None = None
+    service: Service | None = None
+    runner: SimRunner | None = None
+    svc_thread: threading.Thread | None = None
+    sim_thread: threading.Thread | None = None
+    try:
+        service = Service(cfg, svc_bus)
+        service.start()
+        sim_bus = Bus(peer_settings(cfg.zenoh), keys, name="sim").open()
+        if not sim_bus.wait_for_presence(keys.alive_service(), 10.0):
+            return probe, 0, f"the world could not reach the service on {cfg.zenoh.listen}"
+        sim_bus.subscribe(f"{keys.prefix}/agent/*/cmd", probe.on_cmd)
+        world = _stock_build_world(cfg) if ranging == "all" else team_ranging_world(cfg)
+        runner = SimRunner(cfg, sim_bus, world=world)
+        runner.on_published = probe.on_published
+        runner.start()
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and not all(
+                service.agents[a].alive for a in runner.world.vehicles if a in service.agents):
+            time.sleep(0.005)
+
+        def sim_main() -> None:
+            try:
+                runner.run_realtime(steps, 1.0)
+            except Exception as exc:  # noqa: BLE001 - reported as the case's failure
+                failure.append(f"{type(exc).__name__}: {exc}")
+
+        svc_thread = threading.Thread(target=service.run, kwargs={"speed": 1.0}, name="bench-service", daemon=True)
+        sim_thread = threading.Thread(target=sim_main, name="bench-sitl", daemon=True)
+        svc_thread.start()
+        sim_thread.start()
+        sim_thread.join(steps * cfg.dt_s + 30.0)
+        if sim_thread.is_alive():
+            failure.append("the world did not finish in time")
+        elif not svc_thread.is_alive():
+            failure.append("the service stopped during the run")
+    finally:
+        if runner is not None:
+            runner.stop_event.set()
+        if sim_thread is not None:
+            sim_thread.join(5.0)
+        if service is not None:
+            service.stop_event.set()
+        if svc_thread is not None:
+            svc_thread.join(5.0)
+        if service is not None:
+            service.shutdown("benchmark ended")
+        if runner is not None:
+            runner.close()
+        if sim_bus is not None:
+            sim_bus.close()
+        svc_bus.close()
+    return probe, service.ticks_done if service is not None else 0, failure[0] if failure else None
+
+
+def _latency_case(case: LatencyCase, duration_s: float) -> LatencyResult:
+    cfg = multi_team_scenario(case.teams, 2) if case.teams > 1 else paper_scenario()
+    steps = max(LATENCY_WARMUP_TICKS + 10, round(duration_s / case.dt_s))
+    cfg = cfg.replace(dt_s=case.dt_s, service=dataclasses.replace(cfg.service, mode="realtime", rate_hz=case.rate_hz),
+                      sim=dataclasses.replace(cfg.sim, steps=steps))
+    res = LatencyResult(case=case, ticks=steps)
+    probe, svc_steps, failure = _latency_run(cfg, steps, res.ranging)
+    if failure and not probe.published:  # the stock world failed at tick 0 (the clock message)
+        res.stock_failure, res.ranging = failure, "team"
+        print(f"bench: latency, {case.agents} agents, stock world: {failure}; running again with team ranging",
+              file=sys.stderr, flush=True)
+        probe, svc_steps, failure = _latency_run(cfg, steps, res.ranging)
+    res.failure = failure
+    res.service_steps = svc_steps
+    agents = [a.id for a in cfg.agents]
+    ticks = [k for k in probe.published if k >= LATENCY_WARMUP_TICKS and k < steps]  # tick `steps` is never answered
+    res.expected = len(ticks) * len(agents)
+    for k in ticks:
+        t0 = probe.published[k]
+        res.publish_span_ms.append(1000 * probe.publish_span_s[k])
+        for a in agents:
+            t1 = probe.arrived.get((a, k))
+            if t1 is not None:
+                res.latencies_ms.append(1000 * (t1 - t0))
+    if not res.latencies_ms and not res.failure:
+        res.failure = "no command carried the tick of a published observation"
+    return res
+
+
+def bench_latency(cases: Sequence[LatencyCase], duration_s: float, console: Console,
+                  err: Console) -> list[LatencyResult]:
+    results = []
+    with _Progress(err, "latency", len(cases)) as prog:
+        for case in cases:
+            r = _latency_case(case, duration_s)
+            results.append(r)
+            prog.advance(f"{case.agents} agents at {case.rate_hz:g} Hz: p99 {_fmt(r.q(99), 2)} ms")
+    _print_latency(results, duration_s, console)
+    return results
+
+
+def _print_latency(results: list[LatencyResult], duration_s: float, console: Console) -> None:
+    t = Table(title=escape(f"latency: real time, speed 1, ~{duration_s:g} s per case; tick-k odometry published -> "
+                           "tick-k command received [ms]"))
+    for col in ("agents", "rate", "ranging", "samples", "answered", "p50", "p90", "p99", "max", "publish p50",
+                "goal"):
+        t.add_column(escape(col), justify="left" if col in ("ranging", "goal") else "right")
+    for r in results:
+        c = r.case
+        goal = f"p99 < {c.goal_p99_ms:g} ms: {_yes(r.q(99) < c.goal_p99_ms)}" if r.latencies_ms else "n/a"
+        if r.failure:
+            goal = "[red]failed (see below)[/]" + ("" if not r.latencies_ms else f"; {goal}")
+        answered = f"{100 * len(r.latencies_ms) / r.expected:.1f} %" if r.expected else "-"
+        t.add_row(str(c.agents), f"{c.rate_hz:g} Hz", r.ranging, str(len(r.latencies_ms)), answered,
+                  _fmt(r.q(50), 2), _fmt(r.q(90), 2), _fmt(r.q(99), 2),
+                  _fmt(max(r.latencies_ms) if r.latencies_ms else None, 2), _fmt(_q(r.publish_span_ms, 50), 2), goal)
+    console.print(t)
+    console.print(f"samples: one per agent per tick (the first command stamped with that tick), ticks < "
+                  f"{LATENCY_WARMUP_TICKS} left out as warm-up; answered: share of (agent, tick) pairs that got one; "
+                  "publish p50: time the world takes to publish one tick's telemetry, truth and clock.")
+    for r in results:
+        if r.stock_failure:
+            console.print(f"[yellow]note[/]: {r.case.agents} agents with the stock world failed: "
+                          f"{escape(r.stock_failure)}; "
+                          "measured with team ranging (each agent ranges to its own target).")
+        if r.failure:
+            console.print(f"[red]failed[/]: {r.case.agents} agents at {r.case.rate_hz:g} Hz: {escape(r.failure)}")
+
+
+# --------------------------------------------------------------------------- main
+
+
+def print_machine(console: Console) -> dict[str, str]:
+    info = machine_info()
+    t = Table(title="machine", show_header=False)
+    t.add_column("what")
+    t.add_column("value")
+    for k, v in info.items():
+        t.add_row(k, v)
+    console.print(t)
+    return info
+
+
+def run(which: Sequence[str], seeds: int = 50, quick: bool = False, speed_teams: Sequence[int] | None = None,
+        console: Console | None = None) -> dict[str, Any]:
+    """Run the named benchmarks and print their tables; returns the results (``ok``: all were measured)."""
+    console = console or Console()
+    if not console.is_terminal:
+        console.width = max(console.width, 150)
+    err = Console(stderr=True)
+    chosen = {"accuracy", "speed", "latency"} if "all" in which else set(which)
+    out: dict[str, Any] = {"machine": print_machine(console), "ok": True}
+    n_seeds = max(1, min(seeds, 5) if quick else seeds)
+    speed_steps, reps, lat_s = (60, 1, 2.0) if quick else (SPEED_STEPS, SPEED_REPS, LATENCY_S)
+    flags = (f" --seeds {seeds}" if seeds != 50 else "") + (" --quick" if quick else "")
+    console.print(escape(f"command: groundstation bench {' '.join(which)}{flags}"))
+    console.print("settings: " + "; ".join(
+        ([f"accuracy {n_seeds} seeds x {ACCURACY_STEPS} ticks"] if "accuracy" in chosen else [])
+        + ([f"speed {speed_steps} ticks x {reps} run(s)"] if "speed" in chosen else [])
+        + ([f"latency ~{lat_s:g} s per case"] if "latency" in chosen else [])))
+    t0 = time.monotonic()
+    if "accuracy" in chosen:
+        acc = bench_accuracy(n_seeds, console, err)
+        out["accuracy"] = acc
+        out["ok"] &= len(acc.failed) == 0
+    if "speed" in chosen:
+        sp = bench_speed(tuple(speed_teams or SPEED_TEAMS), speed_steps, reps, console, err)
+        out["speed"] = sp
+        out["ok"] &= speed_ok(sp)
+    if "latency" in chosen:
+        lat = bench_latency(LATENCY_CASES, lat_s, console, err)
+        out["latency"] = lat
+        out["ok"] &= all(r.failure is None for r in lat)
+    try:
+        load = "{:.2f} / {:.2f} / {:.2f}".format(*os.getloadavg())
+    except OSError:
+        load = "n/a"
+    console.print(f"benchmarks took {time.monotonic() - t0:.0f} s; load average (1/5/15 min) at the end: {load}")
+    return out
+
+
+def main(args: argparse.Namespace) -> int:
+    """``groundstation bench [all|accuracy|speed|latency] [--seeds N] [--quick]``; 0 when every figure was measured.
+
+    ``args.speed_teams`` (optional, not on the command line): team counts for the speed benchmark.
+    """
+    which = getattr(args, "which", None) or ["all"]
+    which = [which] if isinstance(which, str) else list(which)  # argparse gives a str for a str default
+    seeds = int(getattr(args, "seeds", 50) or 50)
+    if seeds < 1:
+        print("groundstation bench: --seeds must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        result = run(which, seeds=seeds, quick=bool(getattr(args, "quick", False)),
+                     speed_teams=getattr(args, "speed_teams", None))
+    except KeyboardInterrupt:
+        print("groundstation bench: interrupted", file=sys.stderr)
+        return 130
+    return 0 if result["ok"] else 1
+

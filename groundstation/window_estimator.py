@@ -1,0 +1,286 @@
+"""Sliding-window range-only estimator with jump detection. Pure numpy, no I/O.
+
+Unlike the paper's TPE, which folds the two ranges of a tick into one linear
+measurement along the baseline, this estimator uses every range on its own and
+over time:
+
+    minimise over (s, v):  sum_{ticks j in window} sum_i ( d_i(j) - | x_i(j) - s - v (t_j - t) | )^2 / sigma^2
+                           + |v - v_prior|^2 / sigma_v^2
+
+with the target's position ``s`` at the newest tick ``t`` and its drift velocity
+``v`` [m/s] (a constant-velocity model over the window: the paper's target drifts
+slowly between jumps). Gauss-Newton from several starts (the prediction, both
+intersections of the two newest range circles, and the paper's linear solution
+along the baseline) picks the lowest cost, so the estimate does not stay on the
+mirror image of the target across the baseline once the baseline has moved.
+
+Jumps: the newest ranges are tested against the prediction (normalised
+innovation squared against a chi-square gate). A failed test starts a new
+segment: older ticks are dropped from the window (the jump is an unknown
+displacement, so they say nothing about where the target is now), the velocity
+is kept, and the solution restarts from the circle intersections.
+
+Health: the Fisher information of ``s`` from the window (``J^T J / sigma^2``)
+gives the covariance and its smallest eigenvalue, the excitation figure. Right
+after a jump, with both intersections fitting the data equally, the estimate is
+flagged ``ambiguous`` and reported at the midpoint of the two candidates (the
+point on the baseline both agree on) so that the controller does not commit to
+either mirror image.
+
+Frames and units: world xy [m], time [s], ranges [m].
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from groundstation.estimator import Estimate, EstimateHealth, TpeParams, TpeState, tpe_update
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class WindowParams:
+    """Parameters of the window estimator.
+
+    window_ticks: observation ticks kept in the window.
+    sigma_m: range noise assumed by the estimator [m] (a floor: the readings' own
+        ``sigma_m`` is used when larger).
+    sigma_v_mps: prior spread of the drift velocity's change over the window [m/s].
+    jump_gate: chi-square threshold of the innovation test (per tick, summed over ranges).
+    jump_min_m: a range residual below this never counts as a jump [m] (robustness to
+        model error when the noise is tiny).
+    ambiguity_chi2: two distinct solutions are "ambiguous" while their costs (chi-square)
+        differ by less than this (9: three sigma).
+    iterations: Gauss-Newton iterations per start.
+    velocity: estimate a drift velocity (else a static target per window).
+    excitation_threshold_m2: smallest information eigenvalue [1/m^2] below which the
+        estimate is flagged ``unexcited``.
+    """
+
+    window_ticks: int = 16
+    sigma_m: float = 0.01
+    sigma_v_mps: float = 0.05
+    jump_gate: float = 30.0
+    jump_min_m: float = 0.05
+    ambiguity_chi2: float = 9.0
+    iterations: int = 8
+    velocity: bool = True
+    excitation_threshold_m2: float = 1.0
+
+
+@dataclass
+class _Obs:
+    t_s: float
+    positions_m: FloatArray  # (N, 2), only agents with a valid range
+    ranges_m: FloatArray  # (N,)
+    sigma_m: float
+
+
+def circle_intersections(c1: FloatArray, r1: float, c2: FloatArray, r2: float) -> list[FloatArray]:
+    """The (up to two) points at range r1 from c1 and r2 from c2 [m]; the closest approach when
+    the circles do not meet (so noisy ranges still give candidates)."""
+    d_vec = c2 - c1
+    d = float(math.hypot(d_vec[0], d_vec[1]))
+    if d < 1e-9:
+        return []
+    a = (r1 * r1 - r2 * r2 + d * d) / (2 * d)
+    h2 = r1 * r1 - a * a
+    e = d_vec / d
+    base = c1 + a * e
+    if h2 <= 0:
+        return [base]
+    h = math.sqrt(h2)
+    perp = np.array([-e[1], e[0]])
+    return [base + h * perp, base - h * perp]
+
+
+class WindowEstimator:
+    """Stateful sliding-window estimator; same interface as :class:`groundstation.estimator.PaperTpe`."""
+
+    name = "window"
+
+    def __init__(self, params: WindowParams, s_hat0_m: tuple[float, float] = (0.0, 0.0),
+                 tpe: TpeParams | None = None) -> None:
+        self.params = params
+        self.s_m = np.array(s_hat0_m, dtype=float)
+        self.v_mps = np.zeros(2)
+        self.t_s: float | None = None
+        self._obs: deque[_Obs] = deque(maxlen=max(2, params.window_ticks))
+        self._tpe_params = tpe or TpeParams()
+        self._tpe = TpeState.initial(self._tpe_params, s_hat0_m)
+        self.jumps_detected = 0
+        self._mirror_m: FloatArray | None = None
+        self._stacked: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None = None
+        self._since_jump = 0
+        self.last: Estimate | None = None
+        self.last_jump = False
+
+    @property
+    def position_m(self) -> FloatArray:
+        return self.s_m
+
+    # ------------------------------------------------------------------ model
+    def _stack(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """The window as arrays: positions (M, 2), ranges (M,), times (M,), weights 1/sigma (M,)."""
+        if self._stacked is None:
+            obs = list(self._obs)
+            self._stacked = (
+                np.vstack([o.positions_m for o in obs]),
+                np.concatenate([o.ranges_m for o in obs]),
+                np.concatenate([np.full(len(o.ranges_m), o.t_s) for o in obs]),
+                np.concatenate([np.full(len(o.ranges_m), 1.0 / o.sigma_m) for o in obs]),
+            )
+        return self._stacked
+
+    def _residuals(self, s: FloatArray, v: FloatArray, t_now: float) -> tuple[FloatArray, FloatArray]:
+        """Stacked whitened residuals (M,) and Jacobian (M, 4) w.r.t. (s, v) over the window."""
+        if not self._obs:
+            return np.zeros(0), np.zeros((0, 4))
+        X, D, T, W = self._stack()
+        dt = T - t_now
+        diff = s[None, :] + dt[:, None] * v[None, :] - X
+        dist = np.maximum(np.sqrt(np.einsum("ij,ij->i", diff, diff)), 1e-9)
+        u = diff / dist[:, None]
+        # residual r = (d - dist) w; d(dist)/ds = u, d(dist)/dv = u dt
+        J = np.empty((len(D), 4))
+        J[:, :2] = -u * W[:, None]
+        J[:, 2:] = J[:, :2] * dt[:, None]
+        return (D - dist) * W, J
+
+    def _solve(self, s0: FloatArray, v_prior: FloatArray, t_now: float,
+               fit_v: bool) -> tuple[FloatArray, FloatArray, float]:
+        p = self.params
+        s, v = s0.copy(), v_prior.copy()
+        wv = 1.0 / p.sigma_v_mps
+        for _ in range(p.iterations):
+            r, J = self._residuals(s, v, t_now)
+            if fit_v:
+                # prior on v: residual (v_prior - v) * wv, jacobian -I * wv
+                r_all = np.concatenate([r, (v_prior - v) * wv])
+                J_all = np.vstack([J, np.hstack([np.zeros((2, 2)), -np.eye(2) * wv])])
+            else:
+                r_all, J_all = r, J[:, :2]
+            H = J_all.T @ J_all + 1e-9 * np.eye(J_all.shape[1])
+            try:
+                step = -np.linalg.solve(H, J_all.T @ r_all)
+            except np.linalg.LinAlgError:
+                break
+            # damp huge steps (far-off starts): at most 2 m per iteration
+            n = float(np.linalg.norm(step[:2]))
+            if n > 2.0:
+                step = step * (2.0 / n)
+            s = s + step[:2]
+            if fit_v:
+                v = v + step[2:]
+            if n < 1e-6 and float(np.linalg.norm(step[2:])) < 1e-5 if fit_v else n < 1e-6:
+                break
+        r, _ = self._residuals(s, v, t_now)
+        if fit_v:
+            r = np.concatenate([r, (v_prior - v) * wv])
+        return s, v, float(r @ r)
+
+    # ------------------------------------------------------------------ update
+    def update(self, positions_m: FloatArray, ranges_m: FloatArray, t_s: float | None = None,
+               sigma_m: float | None = None) -> Estimate:
+        """One tick of observations: positions (N, 2) [m], ranges (N,) [m] (NaN: missing), time [s]."""
+        p = self.params
+        positions_m = np.asarray(positions_m, dtype=float).reshape(-1, 2)
+        ranges_m = np.asarray(ranges_m, dtype=float).reshape(-1)
+        t = float(t_s) if t_s is not None else (self.t_s + 1.0 if self.t_s is not None else 0.0)
+        valid = np.isfinite(ranges_m) & np.all(np.isfinite(positions_m), axis=1)
+        self._tpe, tpe_est = tpe_update(self._tpe, positions_m, ranges_m, self._tpe_params)
+        sig = max(p.sigma_m, float(sigma_m or 0.0))
+        dt = 0.0 if self.t_s is None else t - self.t_s
+        s_pred = self.s_m + self.v_mps * dt
+        self.last_jump = False
+        if not valid.any():
+            if self._mirror_m is not None:
+                self._mirror_m = self._mirror_m + self.v_mps * dt
+            # nothing new: propagate the prediction, information decays with the window
+            self.s_m, self.t_s = s_pred, t
+            return self._estimate(t, EstimateHealth.NO_DATA, (), positions_m.shape[0])
+        ob = _Obs(t, positions_m[valid], ranges_m[valid], sig)
+        # innovation test against the prediction of every live hypothesis (the best and, while
+        # ambiguous, its mirror image): a jump only when none of them explains the new ranges
+        if self._obs:
+            hyps = [s_pred] + ([self._mirror_m + self.v_mps * dt] if self._mirror_m is not None else [])
+            nis_min, res_max = math.inf, math.inf
+            for h in hyps:
+                pred_d = np.sqrt(np.sum((h[None, :] - ob.positions_m) ** 2, axis=1))
+                res = ob.ranges_m - pred_d
+                nis = float(np.sum(res * res)) / (sig * sig)
+                if nis < nis_min:
+                    nis_min, res_max = nis, float(np.max(np.abs(res)))
+            if nis_min > p.jump_gate * len(ob.ranges_m) and res_max > p.jump_min_m:
+                self._obs.clear()
+                self._since_jump = 0
+                self.jumps_detected += 1
+                self.last_jump = True
+        self._obs.append(ob)
+        self._stacked = None
+        self._since_jump += 1
+        # starts: prediction, circle intersections of the newest tick, the linear TPE solution
+        starts = [s_pred]
+        # Several starts only while a mirror image can still fit: after a jump (until the window
+        # has refilled) or while ambiguous; otherwise the warm start is already in the right basin.
+        if self._mirror_m is not None or self._since_jump < p.window_ticks:
+            if self._mirror_m is not None:
+                starts.append(self._mirror_m + self.v_mps * dt)
+            if ob.positions_m.shape[0] >= 2:
+                i, j = self._widest_pair(ob.positions_m)
+                starts += circle_intersections(ob.positions_m[i], ob.ranges_m[i], ob.positions_m[j],
+                                               ob.ranges_m[j])
+            starts.append(tpe_est.position_m)
+        fit_v = p.velocity and len(self._obs) >= 3
+        v_prior = self.v_mps
+        sols = [self._solve(s0, v_prior, t, fit_v) for s0 in starts]
+        sols.sort(key=lambda x: x[2])
+        best = sols[0]
+        self._mirror_m = None
+        # another, distinct solution that fits (almost) as well: the mirror image
+        for other in sols[1:]:
+            if float(np.linalg.norm(other[0] - best[0])) > 3 * sig + 0.05:
+                if other[2] - best[2] < p.ambiguity_chi2:
+                    self._mirror_m = other[0]
+                break
+        self.s_m, self.v_mps, self.t_s = best[0], best[1], t
+        health = EstimateHealth.AMBIGUOUS if self._mirror_m is not None else EstimateHealth.OK
+        used = tuple(int(k) for k in np.flatnonzero(valid))
+        return self._estimate(t, health, used, positions_m.shape[0])
+
+    @staticmethod
+    def _widest_pair(pos: FloatArray) -> tuple[int, int]:
+        best, pair = -1.0, (0, 1)
+        for a in range(pos.shape[0]):
+            for b in range(a + 1, pos.shape[0]):
+                d = float(np.sum((pos[a] - pos[b]) ** 2))
+                if d > best:
+                    best, pair = d, (a, b)
+        return pair
+
+    def _estimate(self, t: float, health: EstimateHealth, used: tuple[int, ...], n: int) -> Estimate:
+        p = self.params
+        if self._obs:
+            _, J = self._residuals(self.s_m, self.v_mps, t)
+            info = J[:, :2].T @ J[:, :2]
+        else:
+            info = np.zeros((2, 2))
+        info = 0.5 * (info + info.T)
+        eig = np.linalg.eigvalsh(info)
+        min_eig = float(max(eig[0], 0.0))
+        if health is EstimateHealth.OK and min_eig < p.excitation_threshold_m2:
+            health = EstimateHealth.UNEXCITED
+        try:
+            cov = np.linalg.inv(info) if min_eig > 1e-12 else np.linalg.pinv(info)
+        except np.linalg.LinAlgError:
+            cov = np.zeros((2, 2))
+        shown = self.s_m if self._mirror_m is None else 0.5 * (self.s_m + self._mirror_m)
+        self.last = Estimate(position_m=shown.copy(), covariance=cov, information=info, min_information_eig=min_eig,
+                             health=health, pairs_used=max(0, len(used) - 1), agents_used=used)
+        return self.last
