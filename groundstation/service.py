@@ -36,6 +36,7 @@ from groundstation.config import Config, TargetConfig
 from groundstation.controller import dasc_step, displacement_to_velocity
 from groundstation.estimator import Estimate, PaperTpe
 from groundstation.safety import filter_velocity
+from groundstation.timealign import PoseHistory
 from groundstation.window_estimator import WindowEstimator
 
 log = logging.getLogger("groundstation.service")
@@ -55,6 +56,7 @@ class AgentTrack:
     ranges: dict[str, tuple[dict[str, Any], float]] = field(default_factory=dict)
     used_range_seq: dict[str, int] = field(default_factory=dict)
     status: dict[str, Any] | None = None
+    history: PoseHistory = field(default_factory=PoseHistory)
     alive: bool = False
     last_seen_s: float = -math.inf
     ever_seen: bool = False
@@ -144,6 +146,7 @@ class Service:
             tr.ever_seen = True
             if kind == "odom":
                 tr.odom, tr.odom_rx_s = msg, now
+                tr.history.add(msg["t"], msg["x"], msg["y"], msg["vx"], msg["vy"])
                 self._odom_since_step.add(aid)
                 self._odom_cond.notify_all()
             elif kind == "range":
@@ -237,6 +240,7 @@ class Service:
                     (tr.odom.get("tick", -1) for tr in active), default=-1)  # type: ignore[union-attr]
                 tick_field = {"tick": label} if label is not None and label >= 0 else {}
                 rng = np.full(len(active), np.nan)
+                pos_at_range = pos.copy()  # each agent where it was when its range was taken
                 sigma = 0.0
                 new_range = False
                 for i, tr in enumerate(active):
@@ -248,11 +252,14 @@ class Service:
                     if fresh:
                         rng[i] = msg["range_m"]
                         sigma = max(sigma, msg["sigma_m"])
+                        at = tr.history.at(msg["t"])
+                        if at is not None:
+                            pos_at_range[i] = at
                         if tr.used_range_seq.get(tid) != msg["seq"]:
                             new_range = True
                             tr.used_range_seq[tid] = msg["seq"]
                 if new_range or team.estimate is None:
-                    team.estimate = team.estimator.update(pos, rng, now, sigma)
+                    team.estimate = team.estimator.update(pos_at_range, rng, now, sigma)
                 est = team.estimate
                 s_hat = est.position_m
                 out.append(("estimate", keys.estimate(tid), {
