@@ -128,7 +128,7 @@ class DriverHost:
     # ------------------------------------------------------------------ driving
     def _call(self, slot: _Slot, what: str, fn: Callable[[], Any]) -> Any:
         try:
-            return fn()
+            result = fn()
         except DriverError as exc:
             slot.errors += 1
             text = f"{slot.driver.agent_id}: {what} failed: {exc}"
@@ -141,6 +141,11 @@ class DriverHost:
             if text != slot.last_error:
                 log.exception("%s", text)
             slot.last_error = text
+        else:
+            if slot.last_error is not None and slot.last_error.startswith(f"{slot.driver.agent_id}: {what} "):
+                log.info("%s: %s works again", slot.driver.agent_id, what)
+                slot.last_error = None
+            return result
         return None
 
     def _next_seq(self, slot: _Slot, key: str) -> int:

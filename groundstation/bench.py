@@ -441,10 +441,17 @@ class _LatencyProbe:
         self.publish_span_s: dict[int, float] = {}
         self.arrived: dict[tuple[str, int], float] = {}
         self.other_cmds = 0
+        self.odom_in: dict[int, list[float]] = {}  # tick -> arrival instants of its odometry at the service session
 
     def on_published(self, tick: int, t: float) -> None:
         self.publish_span_s.setdefault(tick, time.perf_counter() - t)
         self.published.setdefault(tick, t)
+
+    def on_odom_at_service(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+        t = time.perf_counter()
+        tick = msg.get("tick")
+        if kind == "odom" and tick is not None:
+            self.odom_in.setdefault(int(tick), []).append(t)
 
     def on_cmd(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
         t = time.perf_counter()
@@ -465,6 +472,7 @@ class LatencyResult:
     latencies_ms: list[float] = field(default_factory=list)
     expected: int = 0
     publish_span_ms: list[float] = field(default_factory=list)
+    obs_in_ms: list[float] = field(default_factory=list)
     service_steps: int = 0
 
     def q(self, pct: float) -> float:
@@ -492,6 +500,7 @@ def _latency_run(cfg: Config, steps: int, ranging: str) -> tuple[_LatencyProbe, 
     try:
         service = Service(cfg, svc_bus)
         service.start()
+        svc_bus.subscribe(f"{keys.prefix}/agent/*/odom", probe.on_odom_at_service)
         sim_bus = Bus(peer_settings(cfg.zenoh), keys, name="sim").open()
         if not sim_bus.wait_for_presence(keys.alive_service(), 10.0):
             return probe, 0, f"the world could not reach the service on {cfg.zenoh.listen}"
@@ -559,6 +568,9 @@ def _latency_case(case: LatencyCase, duration_s: float) -> LatencyResult:
     for k in ticks:
         t0 = probe.published[k]
         res.publish_span_ms.append(1000 * probe.publish_span_s[k])
+        got = probe.odom_in.get(k, [])
+        if len(got) == len(agents):
+            res.obs_in_ms.append(1000 * (max(got) - t0))
         for a in agents:
             t1 = probe.arrived.get((a, k))
             if t1 is not None:
@@ -584,7 +596,7 @@ def _print_latency(results: list[LatencyResult], duration_s: float, console: Con
     t = Table(title=escape(f"latency: real time, speed 1, ~{duration_s:g} s per case; tick-k odometry published -> "
                            "tick-k command received [ms]"))
     for col in ("agents", "rate", "ranging", "samples", "answered", "p50", "p90", "p99", "max", "publish p50",
-                "goal"):
+                "obs in p50", "goal"):
         t.add_column(escape(col), justify="left" if col in ("ranging", "goal") else "right")
     for r in results:
         c = r.case
@@ -594,11 +606,13 @@ def _print_latency(results: list[LatencyResult], duration_s: float, console: Con
         answered = f"{100 * len(r.latencies_ms) / r.expected:.1f} %" if r.expected else "-"
         t.add_row(str(c.agents), f"{c.rate_hz:g} Hz", r.ranging, str(len(r.latencies_ms)), answered,
                   _fmt(r.q(50), 2), _fmt(r.q(90), 2), _fmt(r.q(99), 2),
-                  _fmt(max(r.latencies_ms) if r.latencies_ms else None, 2), _fmt(_q(r.publish_span_ms, 50), 2), goal)
+                  _fmt(max(r.latencies_ms) if r.latencies_ms else None, 2), _fmt(_q(r.publish_span_ms, 50), 2),
+                  _fmt(_q(r.obs_in_ms, 50), 2), goal)
     console.print(t)
     console.print(f"samples: one per agent per tick (the first command stamped with that tick), ticks < "
                   f"{LATENCY_WARMUP_TICKS} left out as warm-up; answered: share of (agent, tick) pairs that got one; "
-                  "publish p50: time the world takes to publish one tick's telemetry, truth and clock.")
+                  "publish p50: time the world takes to publish one tick's telemetry, truth and clock; obs in p50: "
+                  "until the tick's last odometry reached the service's session (the service steps then).")
     for r in results:
         if r.stock_failure:
             console.print(f"[yellow]note[/]: {r.case.agents} agents with the stock world failed: "

@@ -161,9 +161,8 @@ class Bus:
         self.stats.rejected_by_reason[reason] += 1
         self.last_rejection = f"{key}: {detail}"
         tag = (key, reason)
-        if tag not in self._logged:
-            if len(self._logged) < 10_000:
-                self._logged.add(tag)
+        if tag not in self._logged and len(self._logged) < 10_000:  # beyond that: counted only
+            self._logged.add(tag)
             log.warning("%s: rejected a message on %s: %s (further ones like it are counted, not logged)",
                         self.name, key, detail)
 

@@ -104,7 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(c)
     b = sub.add_parser("bench", help="run the benchmarks and print their tables",
                        description="Benchmarks: accuracy over seeds, lockstep speed, real-time loop latency.")
-    b.add_argument("which", nargs="*", default=["all"], choices=["all", "accuracy", "speed", "latency"])
+    b.add_argument("which", nargs="*", metavar="WHICH",
+                   help="any of: all (default), accuracy, speed, latency")
     b.add_argument("--seeds", type=int, default=50, help="seeds for the accuracy benchmark (default 50)")
     b.add_argument("--quick", action="store_true", help="fewer seeds and shorter runs (smoke test)")
     b.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
@@ -148,6 +149,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "bench":
             from groundstation.bench import main as bench_main
 
+            bad = [w for w in args.which if w not in ("all", "accuracy", "speed", "latency")]
+            if bad:
+                parser.error(f"bench: unknown benchmark {bad[0]!r} (choose from all, accuracy, speed, latency)")
             return bench_main(args)
         cfg = _load(args)
         if args.command == "config":

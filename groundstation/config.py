@@ -1,7 +1,7 @@
 """Configuration: one TOML file, validated once at start. Pure (parsing only, no I/O but reading the file).
 
-The built-in default is the paper's numerical example (see ``docs/config.md``
-and ``groundstation/default.toml``, which is that default written out). Every
+The built-in default is the paper's numerical example (``groundstation config``
+prints it as TOML; ``docs/config.md`` explains every key). Every
 error names the key and says what is wrong, for example::
 
     config error in 'my.toml': service.rate_hz: must be > 0, got -5.0

@@ -46,6 +46,9 @@ class DascParams:
     phase_rad: phase of ``zeta`` at k = 0 [rad].
     max_step_m: per-axis saturation of the displacement per tick [m/tick]
         (paper: 0.5); ``inf`` disables it.
+    excitation_boost_rad_per_tick: extra rotation of the formation per tick while the
+        estimator reports the target poorly observed (unexcited, ambiguous, no baseline):
+        a turning baseline observes the axis a frozen one misses. 0 disables it.
     """
 
     alpha: float = -0.85
@@ -53,6 +56,7 @@ class DascParams:
     omega_rad_per_tick: float = math.pi / 24.0
     phase_rad: float = 0.0
     max_step_m: float = 0.5
+    excitation_boost_rad_per_tick: float = math.pi / 24.0
 
 
 def zeta(k: int | float, params: DascParams) -> FloatArray:

@@ -117,7 +117,9 @@ class Recorder:
         for tid in sorted(set(tpos) | set(rec.estimates)):
             est = rec.estimates.get(tid)
             s = tpos.get(tid)
-            members = [a for a in self.teams.get(tid, []) if a in apos]
+            # every team member: true position when the SITL world simulates it, else its own odometry
+            pts = {a: apos.get(a) or rec.odom.get(a) for a in self.teams.get(tid, [])}
+            members = [a for a, pt in pts.items() if pt is not None]
             row: dict[str, Any] = {"tick": k, "t_s": rec.t_s, "target": tid,
                                    "target_x_m": s["x"] if s else math.nan, "target_y_m": s["y"] if s else math.nan,
                                    "est_x_m": est["x"] if est else math.nan, "est_y_m": est["y"] if est else math.nan,
@@ -126,7 +128,8 @@ class Recorder:
                                    "jump": int(k in self.jumps.get(tid, []))}
             row["est_err_m"] = math.hypot(s["x"] - est["x"], s["y"] - est["y"]) if s and est else math.nan
             if s and members:
-                e = as_error(np.array([[apos[a]["x"], apos[a]["y"]] for a in members]), np.array([s["x"], s["y"]]))
+                e = as_error(np.array([[pts[a]["x"], pts[a]["y"]] for a in members]),  # type: ignore[index]
+                             np.array([s["x"], s["y"]]))
                 row.update(as_err_x_m=float(e[0]), as_err_y_m=float(e[1]), as_err_m=float(np.hypot(*e)))
             else:
                 row.update(as_err_x_m=math.nan, as_err_y_m=math.nan, as_err_m=math.nan)

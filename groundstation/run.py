@@ -113,6 +113,7 @@ def build_summary(cfg: Config, recorder: Recorder, steps: int, wall_s: float, st
         "mode": cfg.service.mode,
         "estimator": cfg.estimator.kind,
         "lost_ticks": worst.get("lost_ticks", 0),
+        "settled_ticks": worst.get("settled_ticks", 0),
     }
     if len(per_target) > 1:
         summary["per_target"] = per_target

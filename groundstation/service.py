@@ -20,6 +20,7 @@ commands every known agent to hold and then to land.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import queue
@@ -34,7 +35,7 @@ import numpy as np
 from groundstation.bus import Bus
 from groundstation.config import Config, TargetConfig
 from groundstation.controller import dasc_step, displacement_to_velocity
-from groundstation.estimator import Estimate, PaperTpe
+from groundstation.estimator import Estimate, EstimateHealth, PaperTpe
 from groundstation.safety import filter_velocity
 from groundstation.timealign import PoseHistory
 from groundstation.window_estimator import WindowEstimator
@@ -42,6 +43,7 @@ from groundstation.window_estimator import WindowEstimator
 log = logging.getLogger("groundstation.service")
 
 ALTITUDE_GAIN_PER_S = 1.0
+POORLY_OBSERVED = frozenset({EstimateHealth.UNEXCITED, EstimateHealth.AMBIGUOUS, EstimateHealth.NO_BASELINE})
 
 
 @dataclass
@@ -71,6 +73,8 @@ class Team:
     estimator: PaperTpe | WindowEstimator
     estimate: Estimate | None = None
     k: int = 0
+    extra_phase_rad: float = 0.0
+    boosting: bool = False
 
 
 def make_estimator(cfg: Config, target: TargetConfig) -> PaperTpe | WindowEstimator:
@@ -215,14 +219,17 @@ class Service:
             return tr.odom.get("tick") == tick
         return now - tr.odom_rx_s <= self.cfg.service.stale_after_s
 
-    def step(self, k: int, now: float, tick: int | None = None) -> list[str]:
+    def step(self, k: int, now: float, tick: int | None = None, step_s: float | None = None) -> list[str]:
         """Compute and publish one tick: estimates per target, commands per agent.
 
         k: the controller's tick index (zeta(k)). tick: in lockstep, the SITL tick whose
         observations must be used (others are ignored); None in real time (freshest data).
+        step_s: the duration of one controller tick [s], which turns the DASC's displacement
+        per tick into a velocity: ``dt_s`` in lockstep, ``1 / rate_hz`` in real time.
         """
         cfg = self.cfg
         keys = self.bus.keys
+        step_s = step_s or cfg.dt_s
         out: list[tuple[str, str, dict[str, Any]]] = []
         with self._lock:
             for team in self.teams.values():
@@ -231,7 +238,7 @@ class Service:
                 active = [tr for tr in members if self._active(tr, now, tick)]
                 for tr in members:
                     if tr.odom is not None and tr not in active and tr.alive:
-                        out.append(("cmd", keys.cmd(tr.id), self._hold_cmd(now, tick)))
+                        out.append(("cmd", keys.cmd(tr.id), self._hold_cmd(tr.id, now, tick)))
                 if not active:
                     continue
                 pos = np.array([[tr.odom["x"], tr.odom["y"]] for tr in active])  # type: ignore[index]
@@ -263,7 +270,8 @@ class Service:
                 est = team.estimate
                 s_hat = est.position_m
                 out.append(("estimate", keys.estimate(tid), {
-                    "v": 1, "t": now, "seq": self._seq_for(tid), "x": float(s_hat[0]), "y": float(s_hat[1]),
+                    "v": 1, "t": now, "seq": self._seq_for(keys.estimate(tid)),
+                    "x": float(s_hat[0]), "y": float(s_hat[1]),
                     "cov": est.covariance.tolist(), "min_info_eig": est.min_information_eig,
                     "health": est.health.value,
                     "agents": [active[i].id for i in est.agents_used],
@@ -271,15 +279,24 @@ class Service:
                     "estimator": team.estimator.name,
                     **tick_field,
                 }))
-                u, yaw = dasc_step(k, pos, s_hat, cfg.controller)
-                v = displacement_to_velocity(u, cfg.dt_s)
+                poor = est.health in POORLY_OBSERVED
+                if poor:
+                    team.extra_phase_rad += cfg.controller.excitation_boost_rad_per_tick
+                if poor != team.boosting and cfg.controller.excitation_boost_rad_per_tick > 0:
+                    team.boosting = poor
+                    self._event(f"target {tid!r} {est.health.value}: turning the formation faster" if poor
+                                else f"target {tid!r} observed again")
+                params = cfg.controller if team.extra_phase_rad == 0.0 else dataclasses.replace(
+                    cfg.controller, phase_rad=cfg.controller.phase_rad + team.extra_phase_rad)
+                u, yaw = dasc_step(k, pos, s_hat, params)
+                v = displacement_to_velocity(u, step_s)
                 for i, tr in enumerate(active):
                     z = float(tr.odom["z"])  # type: ignore[index]
                     vz = ALTITUDE_GAIN_PER_S * (cfg.limits.altitude_m - z)
                     f = filter_velocity((float(v[i, 0]), float(v[i, 1]), vz), (float(pos[i, 0]), float(pos[i, 1]), z),
-                                        cfg.dt_s, cfg.limits)
+                                        step_s, cfg.limits)
                     out.append(("cmd", keys.cmd(tr.id), {
-                        "v": 1, "t": now, "seq": self._seq_for(tr.id), "mode": "velocity",
+                        "v": 1, "t": now, "seq": self._seq_for(keys.cmd(tr.id)), "mode": "velocity",
                         "vx": f.vx_mps, "vy": f.vy_mps, "vz": f.vz_mps, "yaw": float(yaw[i]),
                         "ttl_s": cfg.service.cmd_ttl_s, **tick_field,
                     }))
@@ -295,9 +312,10 @@ class Service:
         self.ticks_done += 1
         return commanded
 
-    def _hold_cmd(self, now: float, tick: int | None, mode: str = "hold") -> dict[str, Any]:
-        return {"v": 1, "t": now, "seq": 0, "mode": mode, "vx": 0.0, "vy": 0.0, "vz": 0.0, "yaw": None,
-                "ttl_s": self.cfg.service.cmd_ttl_s, **({"tick": tick} if tick is not None else {})}
+    def _hold_cmd(self, agent_id: str, now: float, tick: int | None, mode: str = "hold") -> dict[str, Any]:
+        return {"v": 1, "t": now, "seq": self._seq_for(self.bus.keys.cmd(agent_id)), "mode": mode,
+                "vx": 0.0, "vy": 0.0, "vz": 0.0, "yaw": None, "ttl_s": self.cfg.service.cmd_ttl_s,
+                **({"tick": tick} if tick is not None else {})}
 
     def _drop_silent(self, now: float) -> None:
         with self._lock:
@@ -332,13 +350,15 @@ class Service:
                 announced = msg.get("ranges", {})
                 with self._odom_cond:
                     if not self._odom_cond.wait_for(
-                            lambda t=tick, e=expected, r=announced: self._have_tick(t, e, r), timeout=1.0):
-                        log.warning("tick %d: some observations announced by the clock did not arrive in 1 s", tick)
+                            lambda t=tick, e=expected, r=announced: self._have_tick(t, e, r),
+                            timeout=self.cfg.service.lockstep_timeout_s):
+                        log.warning("tick %d: some observations the clock announced did not arrive within %.1f s",
+                                    tick, self.cfg.service.lockstep_timeout_s)
                 now = float(msg["t"])
                 try:
                     commanded = self.step(tick, now, tick)
                     self.bus.publish("tick_done", self.bus.keys.tick_done(),
-                                     {"v": 1, "t": now, "seq": self._seq_for("tick_done"), "tick": tick,
+                                     {"v": 1, "t": now, "seq": self._seq_for(self.bus.keys.tick_done()), "tick": tick,
                                       "agents": commanded})
                 except Exception:
                     # A bug in one tick must not end the service: log it; the world times out and
@@ -376,7 +396,7 @@ class Service:
                 now = self.clock()
                 try:
                     self._drop_silent(now)
-                    self.step(k, now, None)
+                    self.step(k, now, None, step_s=1.0 / self.cfg.rate_hz)
                 except Exception:
                     log.exception("real-time step %d failed", k)
                 k += 1
@@ -400,6 +420,6 @@ class Service:
         for mode in ("hold", "land"):
             for aid in ids:
                 try:
-                    self.bus.publish("cmd", self.bus.keys.cmd(aid), self._hold_cmd(now, None, mode))
+                    self.bus.publish("cmd", self.bus.keys.cmd(aid), self._hold_cmd(aid, now, None, mode))
                 except Exception:
                     log.exception("could not send %s to %s", mode, aid)

@@ -66,7 +66,9 @@ class SimRunner:
         self.cfg = cfg
         self.bus = bus
         self.world = world or build_world(cfg)
-        self.drivers = [SitlDriver(aid, self.world) for aid in self.world.vehicles]
+        # the driver's last-line clamp is the central limit; the airframe has its own (sim.max_axis_speed_mps)
+        self.drivers = [SitlDriver(aid, self.world, max_axis_speed_mps=cfg.limits.max_axis_speed_mps)
+                        for aid in self.world.vehicles]
         self.host = DriverHost(bus, self.drivers, clock=lambda: self.world.t_s,
                                land_after_s=cfg.failsafe.land_after_s)
         self._done_tick = -1
@@ -76,6 +78,9 @@ class SimRunner:
         self.stop_event = threading.Event()
         self.timeouts = 0
         self.on_tick: Callable[[int], None] | None = None
+        # Instrumentation (benchmarks): called as on_published(tick, t) once a tick's telemetry, truth and clock
+        # are published, with t = time.perf_counter() taken just before the tick's first odometry was published.
+        self.on_published: Callable[[int, float], None] | None = None
 
     def start(self) -> None:
         keys = self.bus.keys
@@ -106,6 +111,7 @@ class SimRunner:
     def _publish_tick(self) -> None:
         w = self.world
         keys = self.bus.keys
+        t_pub = time.perf_counter()
         ranges = self.host.publish_telemetry(w.t_s)
         truth = w.truth()
         self.bus.publish("truth", keys.truth(), {"v": 1, "t": w.t_s, "seq": self._seq, **truth})
@@ -114,6 +120,8 @@ class SimRunner:
         self.bus.publish("clock", keys.clock(), {"v": 1, "t": w.t_s, "seq": self._seq, "tick": w.tick,
                                                   "dt_s": w.dt_s, "agents": list(w.vehicles), "ranges": ranges})
         self._seq += 1
+        if self.on_published is not None:
+            self.on_published(w.tick, t_pub)
 
     def wait_service(self, tick: int, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
