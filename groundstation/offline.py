@@ -1,0 +1,89 @@
+"""Offline simulation: the service's math and the SITL world in one loop, without the bus.
+
+For parameter sweeps and the estimator benchmark (hundreds of seeds x thousands of
+ticks), where the bus would only add time. It runs the same pieces as a lockstep
+dry run (the SITL world and its sensors, the configured estimator, the excitation
+boost, the DASC, the safety filter, the driver's clamp) in the same order, and a
+test checks that it reproduces a lockstep run over Zenoh tick for tick. Pure: no I/O.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from groundstation.config import Config
+from groundstation.controller import as_error, dasc_step, displacement_to_velocity
+from groundstation.safety import filter_velocity
+from groundstation.service import ALTITUDE_GAIN_PER_S, POORLY_OBSERVED, make_estimator
+from sitl.runner import build_world
+
+
+@dataclass
+class TargetTrace:
+    """Per-tick errors of one target [m], ticks 0 .. steps - 1, and its jump ticks."""
+
+    est_err_m: np.ndarray
+    as_err_m: np.ndarray
+    jumps: list[int]
+    health: list[str]
+
+
+def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
+    """Run ``steps`` ticks (default ``sim.steps``) of the config's scenario; per-target traces."""
+    steps = cfg.sim.steps if steps is None else steps
+    world = build_world(cfg)
+    for v in world.vehicles.values():  # take-off, as the SITL driver does it
+        v.armed, v.flying = True, True
+        v.position_m[2] = cfg.limits.altitude_m
+    teams = {t.id: (t, make_estimator(cfg, t)) for t in cfg.targets}
+    extra = {t.id: 0.0 for t in cfg.targets}
+    last: dict[str, Any] = {t.id: None for t in cfg.targets}
+    est_err = {t.id: np.full(steps, np.nan) for t in cfg.targets}
+    as_err = {t.id: np.full(steps, np.nan) for t in cfg.targets}
+    health: dict[str, list[str]] = {t.id: [] for t in cfg.targets}
+    lim = cfg.limits.max_axis_speed_mps
+    for k in range(steps):
+        t_s = world.t_s
+        sensed = {aid: {s.target_id: s for s in world.sense(aid)} for aid in world.vehicles}
+        for tid, (tcfg, estimator) in teams.items():
+            members = [a for a in tcfg.agents if a in world.vehicles]
+            if not members:
+                continue
+            pos = np.array([world.vehicles[a].position_m[:2] for a in members])
+            rng = np.array([(sensed[a][tid].range_m if sensed[a][tid].range_m is not None else np.nan)
+                            for a in members])
+            if np.any(np.isfinite(rng)) or last[tid] is None:  # as the service: update on new ranges
+                last[tid] = estimator.update(pos, rng, t_s, cfg.sim.range_noise_m)
+            est = last[tid]
+            truth = world.targets[tid].position_m
+            est_err[tid][k] = float(np.linalg.norm(truth - est.position_m))
+            as_err[tid][k] = float(np.linalg.norm(as_error(pos, truth)))
+            health[tid].append(est.health.value)
+            if est.health in POORLY_OBSERVED:
+                extra[tid] += cfg.controller.excitation_boost_rad_per_tick
+            params = cfg.controller if extra[tid] == 0.0 else dataclasses.replace(
+                cfg.controller, phase_rad=cfg.controller.phase_rad + extra[tid])
+            u, yaw = dasc_step(k, pos, est.position_m, params)
+            vel = displacement_to_velocity(u, cfg.dt_s)
+            for i, a in enumerate(members):
+                veh = world.vehicles[a]
+                z = float(veh.position_m[2])
+                vz = ALTITUDE_GAIN_PER_S * (cfg.limits.altitude_m - z)
+                f = filter_velocity((float(vel[i, 0]), float(vel[i, 1]), vz), (float(pos[i, 0]), float(pos[i, 1]), z),
+                                    cfg.dt_s, cfg.limits)
+                veh.command((max(-lim, min(lim, f.vx_mps)), max(-lim, min(lim, f.vy_mps)),
+                             max(-lim, min(lim, f.vz_mps))), float(yaw[i]))
+        world.advance()
+    return {tid: TargetTrace(est_err[tid], as_err[tid], list(world.targets[tid].jump_ticks), health[tid])
+            for tid in teams}
+
+
+def lost(trace: TargetTrace, settled: np.ndarray, threshold_m: float = 5.0) -> bool:
+    """The target counts as lost when a settled tick has |e_hat| above ``threshold_m``."""
+    e = trace.est_err_m
+    return bool(np.any(np.where(settled, e, 0.0) > threshold_m)) or not math.isfinite(float(np.nanmax(e)))
