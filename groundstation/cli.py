@@ -105,8 +105,11 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="run the benchmarks and print their tables",
                        description="Benchmarks: accuracy over seeds, lockstep speed, real-time loop latency.")
     b.add_argument("which", nargs="*", metavar="WHICH",
-                   help="any of: all (default), accuracy, speed, latency")
-    b.add_argument("--seeds", type=int, default=50, help="seeds for the accuracy benchmark (default 50)")
+                   help="any of: all (default: accuracy, speed, latency), accuracy, speed, latency, "
+                        "estimators (paper TPE vs window estimator, ~10 min)")
+    b.add_argument("--seeds", type=int, default=None,
+                   help="seeds (default: 50 for accuracy, 100 for estimators)")
+    b.add_argument("--ticks", type=int, default=1000, help="ticks per run of the estimators benchmark (default 1000)")
     b.add_argument("--quick", action="store_true", help="fewer seeds and shorter runs (smoke test)")
     b.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
@@ -149,9 +152,20 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "bench":
             from groundstation.bench import main as bench_main
 
-            bad = [w for w in args.which if w not in ("all", "accuracy", "speed", "latency")]
+            bad = [w for w in args.which if w not in ("all", "accuracy", "speed", "latency", "estimators")]
             if bad:
-                parser.error(f"bench: unknown benchmark {bad[0]!r} (choose from all, accuracy, speed, latency)")
+                parser.error(f"bench: unknown benchmark {bad[0]!r} "
+                             "(choose from all, accuracy, speed, latency, estimators)")
+            if "estimators" in args.which:
+                from groundstation.bench_estimators import main as est_main
+
+                seeds = args.seeds or (10 if args.quick else 100)
+                code = est_main(seeds, 300 if args.quick else args.ticks)
+                args.which = [w for w in args.which if w != "estimators"]
+                if not args.which:
+                    return code
+            if args.seeds is None:
+                args.seeds = 50
             return bench_main(args)
         cfg = _load(args)
         if args.command == "config":

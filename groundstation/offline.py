@@ -31,6 +31,10 @@ class TargetTrace:
     as_err_m: np.ndarray
     jumps: list[int]
     health: list[str]
+    agents_m: np.ndarray
+    """(steps, N, 2) team positions [m, world xy] at each tick."""
+    target_m: np.ndarray
+    """(steps, 2) true target position [m]."""
 
 
 def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
@@ -46,6 +50,8 @@ def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
     est_err = {t.id: np.full(steps, np.nan) for t in cfg.targets}
     as_err = {t.id: np.full(steps, np.nan) for t in cfg.targets}
     health: dict[str, list[str]] = {t.id: [] for t in cfg.targets}
+    agents_m = {t.id: np.full((steps, len(t.agents), 2), np.nan) for t in cfg.targets}
+    target_m = {t.id: np.full((steps, 2), np.nan) for t in cfg.targets}
     lim = cfg.limits.max_axis_speed_mps
     for k in range(steps):
         t_s = world.t_s
@@ -64,6 +70,8 @@ def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
             est_err[tid][k] = float(np.linalg.norm(truth - est.position_m))
             as_err[tid][k] = float(np.linalg.norm(as_error(pos, truth)))
             health[tid].append(est.health.value)
+            agents_m[tid][k, : len(members)] = pos
+            target_m[tid][k] = truth
             if est.health in POORLY_OBSERVED:
                 extra[tid] += cfg.controller.excitation_boost_rad_per_tick
             params = cfg.controller if extra[tid] == 0.0 else dataclasses.replace(
@@ -79,8 +87,8 @@ def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
                 veh.command((max(-lim, min(lim, f.vx_mps)), max(-lim, min(lim, f.vy_mps)),
                              max(-lim, min(lim, f.vz_mps))), float(yaw[i]))
         world.advance()
-    return {tid: TargetTrace(est_err[tid], as_err[tid], list(world.targets[tid].jump_ticks), health[tid])
-            for tid in teams}
+    return {tid: TargetTrace(est_err[tid], as_err[tid], list(world.targets[tid].jump_ticks), health[tid],
+                             agents_m[tid], target_m[tid]) for tid in teams}
 
 
 def lost(trace: TargetTrace, settled: np.ndarray, threshold_m: float = 5.0) -> bool:

@@ -1,0 +1,180 @@
+"""Estimator benchmark: the paper's TPE against the window estimator in the paper's scenario.
+
+``groundstation bench estimators`` runs, for each condition (range noise 0 and
+0.05 m, with and without 10 % range dropouts) and each estimator, ``--seeds``
+seeds (default 100) of ``--ticks`` ticks (default 1000) with the offline loop
+(:mod:`groundstation.offline`, which reproduces a lockstep run tick for tick),
+in parallel worker processes, and prints per estimator:
+
+- lost-target rate: fraction of seeds with a settled tick where |e_hat| > 5 m;
+- settled p95 of |e_hat| and |e_s| over all settled ticks of all seeds [m];
+- recovery ticks after jumps (median, p90) and the fraction never recovered;
+- the Cramer-Rao bound of the range-only geometry: for each settled tick, the
+  smallest RMS error any unbiased estimator could reach from the ranges of the
+  last ``CRB_WINDOW_TICKS`` ticks with the target's motion known (a lower bound
+  for the window estimator; an unknown drift velocity only raises it), reported
+  as the median over ticks and as a p95 radius (x 2.45 / sqrt 2 for a 2-D
+  Gaussian); only where the range noise is non-zero.
+
+The paper's TPE appears as published (gamma1 = 0.3, no excitation boost), at the
+best gamma1 of a sweep (``GAMMA1_SWEEP``, a quarter of the seeds, noise-free,
+chosen by lost-target rate and then settled p95) when that is not 0.3, and with the
+controller's excitation boost; the window estimator runs with the boost (the default).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+
+from groundstation.config import Config, paper_scenario
+from groundstation.metrics import recovery_ticks, settled_mask
+from groundstation.offline import lost, simulate
+
+CONDITIONS = ((0.0, 0.0), (0.0, 0.1), (0.05, 0.0), (0.05, 0.1))
+GAMMA1_SWEEP = (0.3, 0.45, 0.6, 0.75, 0.9)
+CRB_WINDOW_TICKS = 16
+P95_RADIUS = 2.45 / math.sqrt(2.0)
+
+
+Job = tuple[str, float, bool, float, float, int, int]
+"""(estimator kind, gamma1, excitation boost on, noise [m], dropout, seed, ticks)"""
+
+
+def _config(estimator: str, gamma1: float, boost: bool, noise_m: float, dropout: float, seed: int,
+            ticks: int) -> Config:
+    cfg = paper_scenario()
+    return cfg.replace(
+        estimator=dataclasses.replace(cfg.estimator, kind=estimator, gamma1=gamma1),
+        controller=cfg.controller if boost else dataclasses.replace(cfg.controller,
+                                                                     excitation_boost_rad_per_tick=0.0),
+        sim=dataclasses.replace(cfg.sim, seed=seed, steps=ticks, range_noise_m=noise_m,
+                                dropout_probability=dropout),
+    )
+
+
+def crb_rms_m(agents_m: np.ndarray, target_m: np.ndarray, k: int, sigma_m: float, window: int) -> float:
+    """RMS-error CRB [m] of the target position at tick ``k`` from ranges of ticks k-window+1..k."""
+    info = np.zeros((2, 2))
+    for j in range(max(0, k - window + 1), k + 1):
+        d = target_m[j][None, :] - agents_m[j]
+        n = np.linalg.norm(d, axis=1)
+        ok = n > 1e-9
+        u = d[ok] / n[ok][:, None]
+        info += u.T @ u
+    info /= sigma_m * sigma_m
+    if np.linalg.eigvalsh(info)[0] <= 1e-12:
+        return math.inf
+    return float(math.sqrt(np.trace(np.linalg.inv(info))))
+
+
+def run_one(job: Job) -> dict[str, Any]:
+    """One seed of one setting; returns its raw figures."""
+    estimator, gamma1, boost, noise, dropout, seed, ticks = job
+    trace = simulate(_config(estimator, gamma1, boost, noise, dropout, seed, ticks))["target"]
+    t = np.arange(ticks)
+    settled = settled_mask(t, trace.jumps)
+    out: dict[str, Any] = {
+        "lost": lost(trace, settled),
+        "est": trace.est_err_m[settled].tolist(),
+        "as": trace.as_err_m[settled].tolist(),
+        "recovery": recovery_ticks(t, trace.est_err_m, trace.as_err_m, trace.jumps),
+        "crb": [],
+    }
+    if noise > 0:
+        idx = np.flatnonzero(settled)[:: max(1, int(settled.sum()) // 50)]  # a sample of settled ticks
+        out["crb"] = [crb_rms_m(trace.agents_m, trace.target_m, int(k), noise, CRB_WINDOW_TICKS) for k in idx]
+    return out
+
+
+def _aggregate(results: list[dict[str, Any]]) -> dict[str, Any]:
+    est = np.concatenate([np.array(r["est"]) for r in results]) if results else np.zeros(0)
+    as_ = np.concatenate([np.array(r["as"]) for r in results]) if results else np.zeros(0)
+    rec = [x for r in results for x in r["recovery"]]
+    got = [x for x in rec if x is not None]
+    crb = [x for r in results for x in r["crb"] if math.isfinite(x)]
+    return {
+        "seeds": len(results),
+        "lost_rate": float(np.mean([r["lost"] for r in results])) if results else math.nan,
+        "est_p95_m": float(np.percentile(est, 95)) if est.size else math.nan,
+        "as_p95_m": float(np.percentile(as_, 95)) if as_.size else math.nan,
+        "recovery_median": float(np.median(got)) if got else math.nan,
+        "recovery_p90": float(np.percentile(got, 90)) if got else math.nan,
+        "never_recovered": (len(rec) - len(got)) / len(rec) if rec else math.nan,
+        "crb_rms_m": float(np.median(crb)) if crb else None,
+    }
+
+
+def _map(jobs: list[Job], workers: int, label: str) -> list[dict[str, Any]]:
+    t0 = time.monotonic()
+    out: list[dict[str, Any]] = []
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        for i, r in enumerate(pool.map(run_one, jobs, chunksize=4), 1):
+            out.append(r)
+            if i % max(1, len(jobs) // 10) == 0 or i == len(jobs):
+                print(f"  {label}: {i}/{len(jobs)} runs ({time.monotonic() - t0:.0f} s)", file=sys.stderr, flush=True)
+    return out
+
+
+def run(seeds: int = 100, ticks: int = 1000, workers: int | None = None) -> dict[str, Any]:
+    """The whole benchmark; returns ``{"best_gamma1": g, "rows": [...]}``."""
+    workers = workers or max(1, min(4, os.cpu_count() or 1))
+    sweep_seeds = max(4, seeds // 4)
+    scores = []
+    for g in GAMMA1_SWEEP:
+        res = _aggregate(_map([("paper", g, False, 0.0, 0.0, s, ticks) for s in range(sweep_seeds)], workers,
+                              f"gamma1 sweep {g}"))
+        scores.append((res["lost_rate"], res["est_p95_m"], g))
+    best_g = min(scores)[2]
+    setups: list[tuple[str, str, float, bool]] = [("paper, gamma1 0.3 (as published)", "paper", 0.3, False)]
+    if best_g != 0.3:
+        setups.append((f"paper, gamma1 {best_g} (best of sweep)", "paper", best_g, False))
+    setups += [("paper, gamma1 0.3 + excitation boost", "paper", 0.3, True),
+               ("window + excitation boost", "window", 0.3, True)]
+    rows = []
+    for noise, drop in CONDITIONS:
+        for name, kind, g, boost in setups:
+            res = _aggregate(_map([(kind, g, boost, noise, drop, s, ticks) for s in range(seeds)], workers,
+                                  f"{name}, noise {noise} m, dropout {drop}"))
+            rows.append({"estimator": name, "noise_m": noise, "dropout": drop, **res})
+    return {"best_gamma1": best_g, "sweep": [{"gamma1": g, "lost_rate": lr, "est_p95_m": p} for lr, p, g in scores],
+            "rows": rows, "seeds": seeds, "ticks": ticks}
+
+
+def print_table(result: dict[str, Any], console: Any = None) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = console or Console(width=max(160, Console().width))
+    sweep = Table(title=f"paper TPE gamma1 sweep (noise-free, {max(4, result['seeds'] // 4)} seeds)")
+    for c in ("gamma1", "lost rate", "settled p95 |e_hat| [m]"):
+        sweep.add_column(c, justify="right")
+    for s in result["sweep"]:
+        sweep.add_row(f"{s['gamma1']}", f"{s['lost_rate']:.2f}", f"{s['est_p95_m']:.3f}")
+    console.print(sweep)
+    t = Table(title=f"estimators, paper scenario, {result['seeds']} seeds x {result['ticks']} ticks")
+    for c in ("estimator", "noise [m]", "dropout", "lost rate", "p95 |e_hat| [m]", "p95 |e_s| [m]",
+              "recovery median", "recovery p90", "never recovered", "CRB rms [m]", "CRB p95 [m]"):
+        t.add_column(c, justify="right")
+    for r in result["rows"]:
+        crb = r["crb_rms_m"]
+        t.add_row(r["estimator"], f"{r['noise_m']}", f"{r['dropout']:.0%}", f"{r['lost_rate']:.2f}",
+                  f"{r['est_p95_m']:.3f}", f"{r['as_p95_m']:.3f}", f"{r['recovery_median']:.1f}",
+                  f"{r['recovery_p90']:.1f}", f"{r['never_recovered']:.1%}",
+                  "—" if crb is None else f"{crb:.3f}", "—" if crb is None else f"{crb * P95_RADIUS:.3f}")
+    console.print(t)
+    console.print("goals: lost rate 0; p95 |e_hat| <= 0.03 m (noise 0) and <= 0.06 m (noise 0.05 m); "
+                  "median recovery <= 5 ticks. The paper reports |e_hat| <= 0.12 m noise-free.")
+
+
+def main(seeds: int, ticks: int) -> int:
+    result = run(seeds=seeds, ticks=ticks)
+    print_table(result)
+    return 0
