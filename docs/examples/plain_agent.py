@@ -139,7 +139,7 @@ class Agent:
         """What to fly now: (action, vx, vy, vz) [m/s, world]."""
         with self.lock:
             if not self.landed and now - self.fresh_until_s >= self.args.land_after:
-                self.landed = True
+                self.landed = True  # no fresh command for --land-after seconds
             if self.landed:
                 return "land", 0.0, 0.0, -LANDING_SPEED_MPS
             cmd = self.cmd
@@ -149,7 +149,7 @@ class Agent:
                 if cmd["yaw"] is not None:
                     self.yaw = float(cmd["yaw"])
                 return ("velocity", *(max(-lim, min(lim, float(cmd[a]))) for a in ("vx", "vy", "vz")))
-            return "hold", 0.0, 0.0, 0.0
+            return "hold", 0.0, 0.0, 0.0  # a hold command, expired, none yet, or the service gone
 
     def integrate(self, action: str, v: tuple[float, float, float], dt: float) -> None:
         if not self.flying:
