@@ -64,6 +64,8 @@ class SitlDriver(Driver):
         v = self._vehicle
         if not all(math.isfinite(c) for c in (vx_mps, vy_mps, vz_mps)):
             raise DriverError(f"SITL vehicle {self.agent_id!r}: non-finite velocity {(vx_mps, vy_mps, vz_mps)}")
+        if yaw_rad is not None and not math.isfinite(yaw_rad):
+            raise DriverError(f"SITL vehicle {self.agent_id!r}: non-finite yaw {yaw_rad}")
         lim = self._max_axis_speed_mps
         v.command((max(-lim, min(lim, vx_mps)), max(-lim, min(lim, vy_mps)), max(-lim, min(lim, vz_mps))), yaw_rad)
 

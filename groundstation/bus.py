@@ -152,7 +152,7 @@ class Bus:
 
     def put_raw(self, key: str, data: bytes) -> None:
         """Put bytes without any validation (tests use it to inject garbage)."""
-        self.session.put(key, data)
+        self.session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
 
     # ------------------------------------------------------------------ receiving
     def reject(self, key: str, reason: str, detail: str) -> None:

@@ -188,8 +188,8 @@ def run_sitl(cfg: Config, opts: RunOptions, console: Any = None) -> dict[str, An
         threading.Thread(target=watchdog, name="watchdog", daemon=True).start()
         _drive_view(cfg, opts, recorder, service, svc_bus, sim_bus, sim_done, t_wall0, console)
         wall_s = time.monotonic() - t_wall0
-        # let the last estimates reach the recorder
-        last = runner.world.tick - 1
+        # let the last estimates (of the final tick the world published) reach the recorder
+        last = runner.world.tick
         deadline = time.monotonic() + 1.0
         while time.monotonic() < deadline and lockstep and any(
                 recorder.latest_estimate_tick.get(t.id, -1) < last for t in cfg.targets if t.agents):

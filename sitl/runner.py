@@ -48,7 +48,7 @@ def build_world(cfg: Config) -> SimWorld:
         if a.driver == "sitl"
     }
     targets = {t.id: t.motion for t in cfg.targets}
-    return SimWorld(
+    world = SimWorld(
         dt_s=cfg.dt_s,
         vehicles=vehicles,
         targets=targets,
@@ -57,6 +57,12 @@ def build_world(cfg: Config) -> SimWorld:
         dropout_probability=cfg.sim.dropout_probability,
         substeps=cfg.sim.substeps,
     )
+    # an agent's range sensor measures its own team's target (an agent in no team: every target)
+    for t in cfg.targets:
+        for aid in t.agents:
+            if aid in vehicles:
+                world.range_targets[aid] = (*world.range_targets.get(aid, ()), t.id)
+    return world
 
 
 class SimRunner:

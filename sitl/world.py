@@ -116,16 +116,22 @@ class SimWorld:
         self._drop_rng = np.random.default_rng(drop_seq)
         self.tick = 0
         self._substep = 0
+        self.range_targets: dict[str, tuple[str, ...]] = {}
+        """Per agent, the targets its range sensor measures (absent: every target)."""
 
     @property
     def t_s(self) -> float:
         return (self.tick + self._substep / self.substeps) * self.dt_s
 
     def sense(self, agent_id: str) -> list[RangeSample]:
-        """Range readings of one agent to every target at the current tick (draws noise)."""
+        """Range readings of one agent at the current tick (draws noise): to the targets in
+        ``range_targets[agent_id]`` (the target of its team), or to every target if unset."""
         veh = self.vehicles[agent_id]
         out = []
+        wanted = self.range_targets.get(agent_id)
         for tid, tgt in self.targets.items():
+            if wanted is not None and tid not in wanted:
+                continue
             d = float(np.linalg.norm(veh.position_m[:2] - tgt.position_m))
             noise = float(self._noise_rng.normal(0.0, self.range_noise_m)) if self.range_noise_m > 0 else 0.0
             dropped = self.dropout_probability > 0 and float(self._drop_rng.random()) < self.dropout_probability

@@ -1,0 +1,1 @@
+"""Integration tests: real Zenoh sessions on loopback."""

@@ -1,0 +1,29 @@
+"""Smoke test of ``groundstation bench``: the speed benchmark, quick settings, 2 agents only.
+
+Behaviour only (it returns 0 and prints a table with a ticks-per-second figure); no timing
+is asserted, the machine may be slow or busy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+
+import pytest
+
+from groundstation import bench
+
+
+@pytest.mark.timeout(60)
+def test_quick_speed_bench_prints_ticks_per_second(capsys: pytest.CaptureFixture[str]) -> None:
+    args = argparse.Namespace(which=["speed"], seeds=5, quick=True, log_level="WARNING", speed_teams=[1])
+    assert bench.main(args) == 0
+    out = capsys.readouterr().out
+    assert "machine" in out and "eclipse-zenoh" in out
+    assert "speed: lockstep" in out and "ticks/s" in out
+    # the 2-agent row: agents, teams, ranging, ticks, wall [s], ticks/s, ...
+    row = re.search(r"^\W*2\W+1\W+all\W+60\W+(\d+\.\d+)\W+(\d+\.\d+)\W", out, re.MULTILINE)
+    assert row is not None, out
+    wall_s, ticks_per_s = float(row.group(1)), float(row.group(2))
+    assert wall_s > 0 and ticks_per_s > 0
+    assert ticks_per_s == pytest.approx(60 / wall_s, rel=0.01)
