@@ -64,11 +64,12 @@ class EstimatorConfig(TpeParams):
     of ``[estimator]`` (they also anchor the window estimator), ``[estimator.window]`` holds
     the window estimator's.
 
-    kind: ``paper`` (the paper's RLS TPE, eqs. 6-8) or ``window`` (sliding-window range-only
-        least squares with jump detection, ``groundstation/window_estimator.py``).
+    kind: ``window`` (default: sliding-window range-only least squares with jump detection,
+        ``groundstation/window_estimator.py``; the best measured, see docs/benchmarks.md) or
+        ``paper`` (the paper's RLS TPE, eqs. 6-8, for reproduction).
     """
 
-    kind: str = "paper"
+    kind: str = "window"
     window: WindowParams = field(default_factory=WindowParams)
 
 

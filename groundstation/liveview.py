@@ -540,8 +540,11 @@ def format_status_line(snapshot: StatusSnapshot) -> str:
         targets = tuple(snapshot.targets)
         if len(targets) == 1:
             parts.append(_target_status(targets[0]))
-        else:
+        elif len(targets) <= 4:
             parts.extend(f"[{t.id} {_target_status(t)}]" for t in targets)
+        else:  # many teams: the worst target only, so the line stays a line
+            worst = max(targets, key=lambda t: _finite(t.est_err_m) or 0.0)
+            parts.append(f"{len(targets)} targets, worst [{worst.id} {_target_status(worst)}]")
         dropouts = sum(1 for a in snapshot.agents if _finite(a.range_m) is None)
         if dropouts:
             parts.append(f"dropouts={dropouts}")

@@ -75,6 +75,7 @@ class Team:
     k: int = 0
     extra_phase_rad: float = 0.0
     boosting: bool = False
+    estimate_agents: list[str] = field(default_factory=list)
 
 
 def make_estimator(cfg: Config, target: TargetConfig) -> PaperTpe | WindowEstimator:
@@ -267,6 +268,8 @@ class Service:
                             tr.used_range_seq[tid] = msg["seq"]
                 if new_range or team.estimate is None:
                     team.estimate = team.estimator.update(pos_at_range, rng, now, sigma)
+                    # ids now: the indices refer to this step's list of active agents
+                    team.estimate_agents = [active[i].id for i in team.estimate.agents_used]
                 est = team.estimate
                 s_hat = est.position_m
                 out.append(("estimate", keys.estimate(tid), {
@@ -274,7 +277,7 @@ class Service:
                     "x": float(s_hat[0]), "y": float(s_hat[1]),
                     "cov": est.covariance.tolist(), "min_info_eig": est.min_information_eig,
                     "health": est.health.value,
-                    "agents": [active[i].id for i in est.agents_used],
+                    "agents": team.estimate_agents,
                     "team": [tr.id for tr in active],
                     "estimator": team.estimator.name,
                     **tick_field,

@@ -27,14 +27,16 @@ SEEDS = range(10)
 ERROR_BLOCK_KEYS = ("settled_max", "settled_p95", "rms", "peak")
 
 
-def seeded(seed: int) -> Config:
+def seeded(seed: int, estimator: str = "paper") -> Config:
+    """The paper's scenario with the paper's estimator (unless told otherwise)."""
     cfg = with_loopback_port(paper_scenario())
-    return cfg.replace(sim=dataclasses.replace(cfg.sim, seed=seed))
+    return cfg.replace(sim=dataclasses.replace(cfg.sim, seed=seed),
+                       estimator=dataclasses.replace(cfg.estimator, kind=estimator))
 
 
-def run(seed: int, out_dir: Path | None = None, plots: bool = False) -> dict[str, Any]:
-    return run_sitl(seeded(seed), RunOptions(steps=STEPS, speed=math.inf, headless=True, out_dir=out_dir,
-                                             plots=plots))
+def run(seed: int, out_dir: Path | None = None, plots: bool = False, estimator: str = "paper") -> dict[str, Any]:
+    return run_sitl(seeded(seed, estimator), RunOptions(steps=STEPS, speed=math.inf, headless=True, out_dir=out_dir,
+                                                        plots=plots))
 
 
 @pytest.fixture(scope="module")
@@ -60,6 +62,15 @@ def test_median_settled_errors_over_ten_seeds(runs: dict[int, tuple[dict[str, An
     assert all(_is_number(e) and math.isfinite(e) for e in est + as_), (est, as_)
     assert statistics.median(est) <= 0.2, est
     assert statistics.median(as_) <= 0.5, as_
+
+
+def test_window_estimator_beats_the_paper_over_ten_seeds() -> None:
+    """The default estimator, over the bus: well inside the paper's 0.12 m / 0.38 m."""
+    sums = [run(s, estimator="window") for s in SEEDS]
+    assert all(x["estimator"] == "window" for x in sums)
+    assert statistics.median(x["estimation_error_m"]["settled_max"] for x in sums) <= 0.05
+    assert statistics.median(x["as_error_m"]["settled_max"] for x in sums) <= 0.12
+    assert all(x["lost_ticks"] == 0 for x in sums)
 
 
 # --------------------------------------------------------------------------- summary shape
