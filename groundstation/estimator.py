@@ -142,25 +142,16 @@ def pair_measurement(
     return p, float(varpi)
 
 
-def _solve_excited(information: FloatArray, rhs: FloatArray, rel_tol: float = 1e-12) -> FloatArray:
-    """``information^+ rhs`` on the subspace whose eigenvalues exceed ``rel_tol * max``."""
+def _eig_pinv(information: FloatArray, rel_tol: float = 1e-12) -> tuple[FloatArray, FloatArray]:
+    """Eigenvalues (ascending) and the pseudo-inverse of a symmetric PSD matrix, restricted to
+    the subspace whose eigenvalues exceed ``rel_tol * max`` (one decomposition for both)."""
     eigval, eigvec = np.linalg.eigh(information)
     top = float(eigval[-1])
     if top <= 0.0 or not np.isfinite(top):
-        return np.zeros_like(rhs)
+        return eigval, np.zeros_like(information)
     keep = eigval > rel_tol * top
     inv = np.where(keep, 1.0 / np.where(keep, eigval, 1.0), 0.0)
-    return eigvec @ (inv * (eigvec.T @ rhs))
-
-
-def _pseudo_inverse(information: FloatArray, rel_tol: float = 1e-12) -> FloatArray:
-    eigval, eigvec = np.linalg.eigh(information)
-    top = float(eigval[-1])
-    if top <= 0.0 or not np.isfinite(top):
-        return np.zeros((2, 2))
-    keep = eigval > rel_tol * top
-    inv = np.where(keep, 1.0 / np.where(keep, eigval, 1.0), 0.0)
-    return (eigvec * inv) @ eigvec.T
+    return eigval, (eigvec * inv) @ eigvec.T
 
 
 def tpe_update(
@@ -198,19 +189,20 @@ def tpe_update(
 
     information = params.gamma1 * state.information
     s_hat = state.s_hat_m
+    eig, pinv = _eig_pinv(information)
     if p_rows:
         P = np.array(p_rows)  # (M, 2)
         w = np.array(varpis)  # (M,)
         new_information = information + (P.T @ P) / params.gamma2
+        new_information = 0.5 * (new_information + new_information.T)
         innovation = w - P @ s_hat  # (M,)
-        new_s_hat = s_hat + _solve_excited(new_information, P.T @ innovation) / params.gamma2
+        new_eig, new_pinv = _eig_pinv(new_information)
+        new_s_hat = s_hat + new_pinv @ (P.T @ innovation) / params.gamma2
         if np.all(np.isfinite(new_information)) and np.all(np.isfinite(new_s_hat)):
-            information, s_hat = new_information, new_s_hat
+            information, s_hat, eig, pinv = new_information, new_s_hat, new_eig, new_pinv
         else:  # numerically unusable this tick (absurd magnitudes): keep the previous estimate
             p_rows = []
-    information = 0.5 * (information + information.T)
 
-    eig = np.linalg.eigvalsh(information)
     min_eig = float(max(eig[0], 0.0))
     if float(eig[-1]) <= params.excitation_threshold_m2 * 1e-6:
         health = EstimateHealth.NO_DATA
@@ -223,7 +215,7 @@ def tpe_update(
     new_state = TpeState(s_hat_m=s_hat, information=information, updates=state.updates + 1)
     estimate = Estimate(
         position_m=s_hat.copy(),
-        covariance=_pseudo_inverse(information),
+        covariance=pinv,
         information=information.copy(),
         min_information_eig=min_eig,
         health=health,

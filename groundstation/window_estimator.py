@@ -155,35 +155,45 @@ class WindowEstimator:
 
     def _solve(self, s0: FloatArray, v_prior: FloatArray, t_now: float,
                fit_v: bool) -> tuple[FloatArray, FloatArray, float]:
+        """Gauss-Newton from ``s0``; returns (s, v, cost) with cost the chi-square at the end."""
         p = self.params
         s, v = s0.copy(), v_prior.copy()
-        wv = 1.0 / p.sigma_v_mps
+        wv2 = 1.0 / (p.sigma_v_mps * p.sigma_v_mps)
+        cost = math.inf
+        n = math.inf
         for _ in range(p.iterations):
             r, J = self._residuals(s, v, t_now)
+            dv = v - v_prior
+            cost = float(r @ r) + (wv2 * float(dv @ dv) if fit_v else 0.0)
             if fit_v:
-                # prior on v: residual (v_prior - v) * wv, jacobian -I * wv
-                r_all = np.concatenate([r, (v_prior - v) * wv])
-                J_all = np.vstack([J, np.hstack([np.zeros((2, 2)), -np.eye(2) * wv])])
+                # normal equations with the prior on v: residual (v_prior - v) / sigma_v
+                H = J.T @ J
+                H[2, 2] += wv2
+                H[3, 3] += wv2
+                g = J.T @ r
+                g[2:] += wv2 * dv
             else:
-                r_all, J_all = r, J[:, :2]
-            H = J_all.T @ J_all + 1e-9 * np.eye(J_all.shape[1])
+                J2 = J[:, :2]
+                H, g = J2.T @ J2, J2.T @ r
+            H[np.diag_indices_from(H)] += 1e-9
             try:
-                step = -np.linalg.solve(H, J_all.T @ r_all)
+                step = -np.linalg.solve(H, g)
             except np.linalg.LinAlgError:
                 break
             # damp huge steps (far-off starts): at most 2 m per iteration
-            n = float(np.linalg.norm(step[:2]))
+            n = float(math.hypot(step[0], step[1]))
             if n > 2.0:
                 step = step * (2.0 / n)
             s = s + step[:2]
             if fit_v:
                 v = v + step[2:]
-            if n < 1e-6 and float(np.linalg.norm(step[2:])) < 1e-5 if fit_v else n < 1e-6:
+            if n < 1e-6:
                 break
-        r, _ = self._residuals(s, v, t_now)
-        if fit_v:
-            r = np.concatenate([r, (v_prior - v) * wv])
-        return s, v, float(r @ r)
+        if n > 1e-4:  # the last step moved: the cost of where it ended
+            r, _ = self._residuals(s, v, t_now)
+            dv = v - v_prior
+            cost = float(r @ r) + (wv2 * float(dv @ dv) if fit_v else 0.0)
+        return s, v, cost
 
     # ------------------------------------------------------------------ update
     def update(self, positions_m: FloatArray, ranges_m: FloatArray, t_s: float | None = None,
