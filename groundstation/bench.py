@@ -270,6 +270,7 @@ class AccuracyResult:
     lost_seeds: list[int] = field(default_factory=list)
     transient_seeds: list[int] = field(default_factory=list)
     timeouts: int = 0
+    estimator: str = "paper"
 
 
 ACC_ROWS = (
@@ -280,12 +281,15 @@ ACC_ROWS = (
 )
 
 
-def bench_accuracy(seeds: int, console: Console, err: Console, steps: int = ACCURACY_STEPS) -> AccuracyResult:
+def bench_accuracy(seeds: int, console: Console, err: Console, steps: int = ACCURACY_STEPS,
+                   estimator: str = "paper") -> AccuracyResult:
     res = AccuracyResult(seeds=seeds, stats={f"{b}.{s}": [] for b, s, _, _ in ACC_ROWS})
-    with _Progress(err, "accuracy", seeds, every=max(1, seeds // 10)) as prog:
+    res.estimator = estimator
+    with _Progress(err, f"accuracy ({estimator})", seeds, every=max(1, seeds // 10)) as prog:
         for seed in range(seeds):
             cfg = paper_scenario()
-            cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, seed=seed, steps=steps))
+            cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, seed=seed, steps=steps),
+                              estimator=dataclasses.replace(cfg.estimator, kind=estimator))
             summary, failure = _lockstep_run(cfg, steps)
             prog.advance(f"seed {seed}")
             if failure:
@@ -318,7 +322,8 @@ def bench_accuracy(seeds: int, console: Console, err: Console, steps: int = ACCU
 
 def _print_accuracy(res: AccuracyResult, console: Console, steps: int) -> None:
     n_ok = res.seeds - len(res.failed)
-    t = Table(title=f"accuracy: paper scenario, {steps} ticks, lockstep, {n_ok} seeds (0..{res.seeds - 1})")
+    t = Table(title=f"accuracy: paper scenario, estimator {res.estimator!r}, {steps} ticks, lockstep, "
+                    f"{n_ok} seeds (0..{res.seeds - 1})")
     for col in ("metric", "median", "p90", "max", "paper", "seeds within paper"):
         t.add_column(col, justify="left" if col == "metric" else "right")
     for block, stat, label, bound in ACC_ROWS:
@@ -376,7 +381,9 @@ class SpeedResult:
 
 def bench_speed(teams: Sequence[int], steps: int, reps: int, console: Console, err: Console) -> list[SpeedResult]:
     """Lockstep speed per team count; multi-team sizes with the stock world and with team ranging."""
-    plan = [(n, rg) for n in teams for rg in (("all",) if n == 1 else ("all", "team"))]
+    # The stock SITL world now ranges each agent to its own team's target (the "team" mode the
+    # benchmark used to add), so one variant per size.
+    plan = [(n, "all") for n in teams]
     results: list[SpeedResult] = []
     with _Progress(err, "speed", len(plan) * reps) as prog:
         for n, ranging in plan:
@@ -655,9 +662,10 @@ def run(which: Sequence[str], seeds: int = 50, quick: bool = False, speed_teams:
         + ([f"latency ~{lat_s:g} s per case"] if "latency" in chosen else [])))
     t0 = time.monotonic()
     if "accuracy" in chosen:
-        acc = bench_accuracy(n_seeds, console, err)
-        out["accuracy"] = acc
-        out["ok"] &= len(acc.failed) == 0
+        for est in ("paper", "window"):  # the paper's TPE (its own figures) and the default estimator
+            acc = bench_accuracy(n_seeds, console, err, estimator=est)
+            out[f"accuracy_{est}"] = acc
+            out["ok"] &= len(acc.failed) == 0
     if "speed" in chosen:
         sp = bench_speed(tuple(speed_teams or SPEED_TEAMS), speed_steps, reps, console, err)
         out["speed"] = sp
