@@ -78,13 +78,16 @@ class LatencyCase:
     dt_s: float
     rate_hz: float
     goal_p99_ms: float
+    split: bool = False
+    """The world in its own process (as drivers are in a deployment) instead of a thread."""
 
     @property
     def agents(self) -> int:
         return 2 * self.teams
 
 
-LATENCY_CASES = (LatencyCase(1, 0.02, 50.0, 3.0), LatencyCase(32, 0.05, 20.0, 10.0))
+LATENCY_CASES = (LatencyCase(1, 0.02, 50.0, 3.0), LatencyCase(1, 0.02, 50.0, 3.0, split=True),
+                 LatencyCase(32, 0.05, 20.0, 10.0), LatencyCase(32, 0.05, 20.0, 10.0, split=True))
 LATENCY_S = 10.0
 LATENCY_WARMUP_TICKS = 10
 
@@ -555,14 +558,98 @@ def _latency_run(cfg: Config, steps: int, ranging: str) -> tuple[_LatencyProbe, 
     return probe, service.ticks_done if service is not None else 0, failure[0] if failure else None
 
 
+def _world_process(cfg: Config, steps: int, conn: Any) -> None:
+    """Child process of :func:`_latency_run_split`: the SITL world and the driver-side probe."""
+    from groundstation.bus import Bus
+    from groundstation.protocol import Keys
+    from groundstation.run import peer_settings
+    from sitl.runner import SimRunner
+
+    keys = Keys(cfg.zenoh.prefix)
+    probe = _LatencyProbe()
+    failure = None
+    try:
+        with Bus(peer_settings(cfg.zenoh), keys, name="sim") as bus:
+            if not bus.wait_for_presence(keys.alive_service(), 10.0):
+                failure = f"the world could not reach the service on {cfg.zenoh.listen}"
+            else:
+                bus.subscribe(f"{keys.prefix}/agent/*/cmd", probe.on_cmd)
+                runner = SimRunner(cfg, bus)
+                runner.on_published = probe.on_published
+                runner.start()
+                conn.send("started")
+                conn.recv()  # the service has seen the agents
+                try:
+                    runner.run_realtime(steps, 1.0)
+                finally:
+                    runner.close()
+    except Exception as exc:  # noqa: BLE001 - reported as the case's failure
+        failure = f"{type(exc).__name__}: {exc}"
+    conn.send((probe.published, probe.publish_span_s, probe.arrived, failure))
+    conn.close()
+
+
+def _latency_run_split(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str | None]:
+    """As :func:`_latency_run`, but the world runs in its own process (spawned), as drivers would
+    in a deployment: no GIL shared between the world and the service. ``time.perf_counter`` is
+    CLOCK_MONOTONIC on Linux, so the two processes' instants compare."""
+    import multiprocessing as mp
+
+    from groundstation.bus import Bus
+    from groundstation.protocol import Keys
+    from groundstation.run import service_settings, with_loopback_port
+    from groundstation.service import Service
+
+    cfg = with_loopback_port(cfg)
+    keys = Keys(cfg.zenoh.prefix)
+    probe = _LatencyProbe()
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe()
+    failure: str | None = None
+    with Bus(service_settings(cfg.zenoh), keys, name="service") as svc_bus:
+        service = Service(cfg, svc_bus)
+        service.start()
+        svc_bus.subscribe(f"{keys.prefix}/agent/*/odom", probe.on_odom_at_service)
+        proc = ctx.Process(target=_world_process, args=(cfg, steps, child), daemon=True)
+        proc.start()
+        svc_thread = threading.Thread(target=service.run, kwargs={"speed": 1.0}, name="bench-service", daemon=True)
+        try:
+            if not parent.poll(30.0):
+                failure = "the world process did not start"
+            else:
+                msg = parent.recv()
+                if msg == "started":
+                    deadline = time.monotonic() + 10.0
+                    while time.monotonic() < deadline and not all(tr.alive for tr in service.agents.values()):
+                        time.sleep(0.005)
+                    svc_thread.start()
+                    parent.send("go")
+                    if parent.poll(steps * cfg.dt_s + 60.0):
+                        msg = parent.recv()
+                if isinstance(msg, tuple):
+                    probe.published, probe.publish_span_s, probe.arrived, failure = msg
+                elif failure is None:
+                    failure = "the world process did not report"
+        finally:
+            service.stop_event.set()
+            if svc_thread.is_alive():
+                svc_thread.join(5.0)
+            service.shutdown("benchmark ended")
+            proc.join(10.0)
+            if proc.is_alive():
+                proc.kill()
+    return probe, service.ticks_done, failure
+
+
 def _latency_case(case: LatencyCase, duration_s: float) -> LatencyResult:
     cfg = multi_team_scenario(case.teams, 2) if case.teams > 1 else paper_scenario()
     steps = max(LATENCY_WARMUP_TICKS + 10, round(duration_s / case.dt_s))
     cfg = cfg.replace(dt_s=case.dt_s, service=dataclasses.replace(cfg.service, mode="realtime", rate_hz=case.rate_hz),
                       sim=dataclasses.replace(cfg.sim, steps=steps))
     res = LatencyResult(case=case, ticks=steps)
-    probe, svc_steps, failure = _latency_run(cfg, steps, res.ranging)
-    if failure and not probe.published:  # the stock world failed at tick 0 (the clock message)
+    probe, svc_steps, failure = (_latency_run_split(cfg, steps) if case.split
+                                 else _latency_run(cfg, steps, res.ranging))
+    if failure and not probe.published and not case.split:  # the stock world failed at tick 0 (the clock message)
         res.stock_failure, res.ranging = failure, "team"
         print(f"bench: latency, {case.agents} agents, stock world: {failure}; running again with team ranging",
               file=sys.stderr, flush=True)
@@ -602,16 +689,17 @@ def bench_latency(cases: Sequence[LatencyCase], duration_s: float, console: Cons
 def _print_latency(results: list[LatencyResult], duration_s: float, console: Console) -> None:
     t = Table(title=escape(f"latency: real time, speed 1, ~{duration_s:g} s per case; tick-k odometry published -> "
                            "tick-k command received [ms]"))
-    for col in ("agents", "rate", "ranging", "samples", "answered", "p50", "p90", "p99", "max", "publish p50",
+    for col in ("agents", "rate", "world", "samples", "answered", "p50", "p90", "p99", "max", "publish p50",
                 "obs in p50", "goal"):
-        t.add_column(escape(col), justify="left" if col in ("ranging", "goal") else "right")
+        t.add_column(escape(col), justify="left" if col in ("world", "goal") else "right")
     for r in results:
         c = r.case
         goal = f"p99 < {c.goal_p99_ms:g} ms: {_yes(r.q(99) < c.goal_p99_ms)}" if r.latencies_ms else "n/a"
         if r.failure:
             goal = "[red]failed (see below)[/]" + ("" if not r.latencies_ms else f"; {goal}")
         answered = f"{100 * len(r.latencies_ms) / r.expected:.1f} %" if r.expected else "-"
-        t.add_row(str(c.agents), f"{c.rate_hz:g} Hz", r.ranging, str(len(r.latencies_ms)), answered,
+        t.add_row(str(c.agents), f"{c.rate_hz:g} Hz", "own process" if c.split else "same process",
+                  str(len(r.latencies_ms)), answered,
                   _fmt(r.q(50), 2), _fmt(r.q(90), 2), _fmt(r.q(99), 2),
                   _fmt(max(r.latencies_ms) if r.latencies_ms else None, 2), _fmt(_q(r.publish_span_ms, 50), 2),
                   _fmt(_q(r.obs_in_ms, 50), 2), goal)

@@ -35,6 +35,7 @@ step), which for N = 2 is exactly the paper's recursion.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 from itertools import combinations
 
@@ -142,16 +143,33 @@ def pair_measurement(
     return p, float(varpi)
 
 
-def _eig_pinv(information: FloatArray, rel_tol: float = 1e-12) -> tuple[FloatArray, FloatArray]:
-    """Eigenvalues (ascending) and the pseudo-inverse of a symmetric PSD matrix, restricted to
-    the subspace whose eigenvalues exceed ``rel_tol * max`` (one decomposition for both)."""
-    eigval, eigvec = np.linalg.eigh(information)
-    top = float(eigval[-1])
-    if top <= 0.0 or not np.isfinite(top):
-        return eigval, np.zeros_like(information)
-    keep = eigval > rel_tol * top
-    inv = np.where(keep, 1.0 / np.where(keep, eigval, 1.0), 0.0)
-    return eigval, (eigvec * inv) @ eigvec.T
+def eig_pinv_2x2(information: FloatArray, rel_tol: float = 1e-12) -> tuple[FloatArray, FloatArray]:
+    """Eigenvalues (ascending) and the pseudo-inverse of a symmetric PSD 2x2 matrix, restricted to
+    the subspace whose eigenvalues exceed ``rel_tol * max``. Closed form in floats: this runs
+    every tick for every target, and numpy's per-call overhead dominated it."""
+    a, b, c = float(information[0, 0]), float(0.5 * (information[0, 1] + information[1, 0])), float(information[1, 1])
+    if not (math.isfinite(a) and math.isfinite(b) and math.isfinite(c)):
+        return np.array([math.nan, math.nan]), np.zeros((2, 2))
+    half_tr, half_diff = 0.5 * (a + c), 0.5 * (a - c)
+    r = math.hypot(half_diff, b)
+    lo, hi = half_tr - r, half_tr + r
+    eig = np.array([lo, hi])
+    if hi <= 0.0:
+        return eig, np.zeros((2, 2))
+    if lo > rel_tol * hi:  # both directions: the ordinary inverse
+        det = a * c - b * b
+        if det > 0.0:
+            return eig, np.array([[c / det, -b / det], [-b / det, a / det]])
+    # rank one: 1/hi along the top eigenvector
+    if r == 0.0:
+        vx, vy = 1.0, 0.0
+    elif half_diff >= 0.0:
+        vx, vy = half_diff + r, b
+    else:
+        vx, vy = b, r - half_diff
+    n2 = vx * vx + vy * vy
+    k = 1.0 / (hi * n2)
+    return eig, np.array([[vx * vx * k, vx * vy * k], [vx * vy * k, vy * vy * k]])
 
 
 def tpe_update(
@@ -189,14 +207,14 @@ def tpe_update(
 
     information = params.gamma1 * state.information
     s_hat = state.s_hat_m
-    eig, pinv = _eig_pinv(information)
+    eig, pinv = eig_pinv_2x2(information)
     if p_rows:
         P = np.array(p_rows)  # (M, 2)
         w = np.array(varpis)  # (M,)
         new_information = information + (P.T @ P) / params.gamma2
         new_information = 0.5 * (new_information + new_information.T)
         innovation = w - P @ s_hat  # (M,)
-        new_eig, new_pinv = _eig_pinv(new_information)
+        new_eig, new_pinv = eig_pinv_2x2(new_information)
         new_s_hat = s_hat + new_pinv @ (P.T @ innovation) / params.gamma2
         if np.all(np.isfinite(new_information)) and np.all(np.isfinite(new_s_hat)):
             information, s_hat, eig, pinv = new_information, new_s_hat, new_eig, new_pinv

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from groundstation.estimator import Estimate, EstimateHealth, TpeParams, TpeState, tpe_update
+from groundstation.estimator import Estimate, EstimateHealth, TpeParams, TpeState, eig_pinv_2x2, tpe_update
 
 FloatArray = NDArray[np.float64]
 
@@ -80,6 +80,10 @@ class _Obs:
     positions_m: FloatArray  # (N, 2), only agents with a valid range
     ranges_m: FloatArray  # (N,)
     sigma_m: float
+
+    def __post_init__(self) -> None:
+        self.t_arr = np.full(len(self.ranges_m), self.t_s)
+        self.w_arr = np.full(len(self.ranges_m), 1.0 / self.sigma_m)
 
 
 def circle_intersections(c1: FloatArray, r1: float, c2: FloatArray, r2: float) -> list[FloatArray]:
@@ -133,8 +137,8 @@ class WindowEstimator:
             self._stacked = (
                 np.vstack([o.positions_m for o in obs]),
                 np.concatenate([o.ranges_m for o in obs]),
-                np.concatenate([np.full(len(o.ranges_m), o.t_s) for o in obs]),
-                np.concatenate([np.full(len(o.ranges_m), 1.0 / o.sigma_m) for o in obs]),
+                np.concatenate([o.t_arr for o in obs]),
+                np.concatenate([o.w_arr for o in obs]),
             )
         return self._stacked
 
@@ -154,13 +158,15 @@ class WindowEstimator:
         return (D - dist) * W, J
 
     def _solve(self, s0: FloatArray, v_prior: FloatArray, t_now: float,
-               fit_v: bool) -> tuple[FloatArray, FloatArray, float]:
-        """Gauss-Newton from ``s0``; returns (s, v, cost) with cost the chi-square at the end."""
+               fit_v: bool) -> tuple[FloatArray, FloatArray, float, FloatArray]:
+        """Gauss-Newton from ``s0``; returns (s, v, cost, J): the chi-square at the end and the
+        Jacobian of the last evaluation (for the Fisher information)."""
         p = self.params
         s, v = s0.copy(), v_prior.copy()
         wv2 = 1.0 / (p.sigma_v_mps * p.sigma_v_mps)
         cost = math.inf
         n = math.inf
+        J = np.zeros((0, 4))
         for _ in range(p.iterations):
             r, J = self._residuals(s, v, t_now)
             dv = v - v_prior
@@ -190,10 +196,10 @@ class WindowEstimator:
             if n < 1e-6:
                 break
         if n > 1e-4:  # the last step moved: the cost of where it ended
-            r, _ = self._residuals(s, v, t_now)
+            r, J = self._residuals(s, v, t_now)
             dv = v - v_prior
             cost = float(r @ r) + (wv2 * float(dv @ dv) if fit_v else 0.0)
-        return s, v, cost
+        return s, v, cost, J
 
     # ------------------------------------------------------------------ update
     def update(self, positions_m: FloatArray, ranges_m: FloatArray, t_s: float | None = None,
@@ -262,7 +268,7 @@ class WindowEstimator:
         self.s_m, self.v_mps, self.t_s = best[0], best[1], t
         health = EstimateHealth.AMBIGUOUS if self._mirror_m is not None else EstimateHealth.OK
         used = tuple(int(k) for k in np.flatnonzero(valid))
-        return self._estimate(t, health, used, positions_m.shape[0])
+        return self._estimate(t, health, used, positions_m.shape[0], best[3])
 
     @staticmethod
     def _widest_pair(pos: FloatArray) -> tuple[int, int]:
@@ -274,22 +280,16 @@ class WindowEstimator:
                     best, pair = d, (a, b)
         return pair
 
-    def _estimate(self, t: float, health: EstimateHealth, used: tuple[int, ...], n: int) -> Estimate:
+    def _estimate(self, t: float, health: EstimateHealth, used: tuple[int, ...], n: int,
+                  J: FloatArray | None = None) -> Estimate:
         p = self.params
-        if self._obs:
+        if J is None and self._obs:
             _, J = self._residuals(self.s_m, self.v_mps, t)
-            info = J[:, :2].T @ J[:, :2]
-        else:
-            info = np.zeros((2, 2))
-        info = 0.5 * (info + info.T)
-        eig = np.linalg.eigvalsh(info)
-        min_eig = float(max(eig[0], 0.0))
+        info = J[:, :2].T @ J[:, :2] if J is not None and len(J) else np.zeros((2, 2))
+        eig, cov = eig_pinv_2x2(info)
+        min_eig = float(max(eig[0], 0.0)) if math.isfinite(float(eig[0])) else 0.0
         if health is EstimateHealth.OK and min_eig < p.excitation_threshold_m2:
             health = EstimateHealth.UNEXCITED
-        try:
-            cov = np.linalg.inv(info) if min_eig > 1e-12 else np.linalg.pinv(info)
-        except np.linalg.LinAlgError:
-            cov = np.zeros((2, 2))
         shown = self.s_m if self._mirror_m is None else 0.5 * (self.s_m + self._mirror_m)
         self.last = Estimate(position_m=shown.copy(), covariance=cov, information=info, min_information_eig=min_eig,
                              health=health, pairs_used=max(0, len(used) - 1), agents_used=used)
