@@ -14,6 +14,7 @@ import argparse
 import dataclasses
 import logging
 import math
+import signal
 import sys
 import threading
 from pathlib import Path
@@ -143,9 +144,16 @@ def _load(args: argparse.Namespace) -> Config:
     return cfg
 
 
+def _sigterm_as_interrupt(signum: int, frame: object) -> None:
+    """SIGTERM takes the same path as Ctrl-C: vehicles hold, then land; the run folder is written."""
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     logging.basicConfig(level=getattr(logging, args.log_level),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
