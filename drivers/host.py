@@ -219,8 +219,11 @@ class DriverHost:
             slot.last_action = decision.action
             if decision.action is Action.VELOCITY and decision.command is not None:
                 c = decision.command
+                errors_before = slot.errors
                 self._call(slot, "send_velocity",
                            lambda s=slot, c=c: s.driver.send_velocity(c.vx_mps, c.vy_mps, c.vz_mps, c.yaw_rad))
+                if slot.errors > errors_before:  # refused: never leave the previous velocity standing
+                    self._call(slot, "hold", slot.driver.hold)
             elif decision.action is Action.HOLD:
                 if prev is not Action.HOLD:
                     log.info("%s: holding (%s)", slot.driver.agent_id, decision.reason)
