@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
@@ -46,7 +45,6 @@ def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
         v.position_m[2] = cfg.limits.altitude_m
     teams = {t.id: (t, make_estimator(cfg, t)) for t in cfg.targets}
     extra = {t.id: 0.0 for t in cfg.targets}
-    last: dict[str, Any] = {t.id: None for t in cfg.targets}
     est_err = {t.id: np.full(steps, np.nan) for t in cfg.targets}
     as_err = {t.id: np.full(steps, np.nan) for t in cfg.targets}
     health: dict[str, list[str]] = {t.id: [] for t in cfg.targets}
@@ -63,9 +61,7 @@ def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
             pos = np.array([world.vehicles[a].position_m[:2] for a in members])
             rng = np.array([(sensed[a][tid].range_m if sensed[a][tid].range_m is not None else np.nan)
                             for a in members])
-            if np.any(np.isfinite(rng)) or last[tid] is None:  # as the service: update on new ranges
-                last[tid] = estimator.update(pos, rng, t_s, cfg.sim.range_noise_m)
-            est = last[tid]
+            est = estimator.update(pos, rng, t_s, cfg.sim.range_noise_m)  # as the service in lockstep
             truth = world.targets[tid].position_m
             est_err[tid][k] = float(np.linalg.norm(truth - est.position_m))
             as_err[tid][k] = float(np.linalg.norm(as_error(pos, truth)))

@@ -266,7 +266,10 @@ class Service:
                         if tr.used_range_seq.get(tid) != msg["seq"]:
                             new_range = True
                             tr.used_range_seq[tid] = msg["seq"]
-                if new_range or team.estimate is None:
+                # lockstep: once per tick, even when every range dropped out (the estimator then
+                # predicts and its health figure falls); real time: only on new ranges, so that
+                # a range is never counted twice
+                if new_range or tick is not None or team.estimate is None:
                     team.estimate = team.estimator.update(pos_at_range, rng, now, sigma)
                     # ids now: the indices refer to this step's list of active agents
                     team.estimate_agents = [active[i].id for i in team.estimate.agents_used]

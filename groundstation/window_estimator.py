@@ -218,8 +218,12 @@ class WindowEstimator:
         if not valid.any():
             if self._mirror_m is not None:
                 self._mirror_m = self._mirror_m + self.v_mps * dt
-            # nothing new: propagate the prediction, information decays with the window
+            # nothing new: propagate the prediction; the window is counted in ticks, so an empty
+            # tick pushes out the oldest observation and the information (the health figure) falls
             self.s_m, self.t_s = s_pred, t
+            if len(self._obs) > 1:
+                self._obs.popleft()
+                self._stacked = None
             return self._estimate(t, EstimateHealth.NO_DATA, (), positions_m.shape[0])
         ob = _Obs(t, positions_m[valid], ranges_m[valid], sig)
         # innovation test against the prediction of every live hypothesis (the best and, while
