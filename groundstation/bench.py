@@ -18,13 +18,8 @@ at the end of its run.
   so one clock). Goals: p99 under 3 ms (2 agents, 50 Hz) and 10 ms (64 agents,
   20 Hz).
 
-Multi-team scenarios: the stock SITL world ranges every agent to every target
-("all" ranging: agents x targets range messages a tick). With 32 targets that
-makes the clock message larger than the protocol's 16 KiB limit and the world
-fails at tick 0. The speed benchmark therefore measures every multi-team size
-both with the stock world and with each agent ranging to its own team's target
-only ("team" ranging, :func:`team_ranging_world`); the latency benchmark falls
-back to team ranging when the stock world fails, and says so.
+Multi-team scenarios: each SITL agent ranges to its own team's target
+(:func:`sitl.runner.build_world`).
 
 Exit code: 0 when every benchmark produced its figures (goals met or not: the
 tables say), 1 when some case could not be measured.
@@ -45,7 +40,7 @@ import statistics
 import sys
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -56,7 +51,6 @@ from rich.table import Table
 
 from groundstation.config import Config, multi_team_scenario, paper_scenario
 from groundstation.metrics import LOST_TARGET_M, SETTLE_AFTER_JUMP_TICKS
-from sitl.runner import build_world as _stock_build_world
 
 log = logging.getLogger("groundstation.bench")
 
@@ -183,44 +177,7 @@ class _WorldFailure(logging.Filter):
         return True
 
 
-def team_ranging_world(cfg: Config) -> Any:
-    """The SITL world of ``cfg`` with each agent ranging to its own team's target only."""
-    world = _stock_build_world(cfg)
-    team_of = {a: t.id for t in cfg.targets for a in t.agents}
-    stock_sense = world.sense
-
-    def sense(agent_id: str) -> list[Any]:
-        everything = world.targets
-        tid = team_of.get(agent_id)
-        if tid not in everything:
-            return stock_sense(agent_id)
-        world.targets = {tid: everything[tid]}
-        try:
-            return stock_sense(agent_id)
-        finally:
-            world.targets = everything
-
-    world.sense = sense
-    return world
-
-
-@contextlib.contextmanager
-def _ranging(mode: str) -> Iterator[None]:
-    """Within the block, SimRunner builds worlds with ``mode`` ranging ("all": stock, "team": own target only)."""
-    if mode == "all":
-        yield
-        return
-    import sitl.runner as runner_mod
-
-    stock = runner_mod.build_world
-    runner_mod.build_world = team_ranging_world
-    try:
-        yield
-    finally:
-        runner_mod.build_world = stock
-
-
-def _lockstep_run(cfg: Config, steps: int, ranging: str = "all") -> tuple[dict[str, Any], str | None]:
+def _lockstep_run(cfg: Config, steps: int) -> tuple[dict[str, Any], str | None]:
     """One headless lockstep run as fast as possible through run_sitl; (summary, failure or None)."""
     from groundstation.run import RunOptions, run_sitl, with_loopback_port
 
@@ -231,7 +188,7 @@ def _lockstep_run(cfg: Config, steps: int, ranging: str = "all") -> tuple[dict[s
     status = io.StringIO()
     try:
         # run_sitl's headless mode prints a status line every 5 s on stderr: keep our progress readable
-        with _ranging(ranging), contextlib.redirect_stderr(status):
+        with contextlib.redirect_stderr(status):
             summary = run_sitl(cfg, RunOptions(steps=steps, speed=math.inf, headless=True, plots=False))
     except Exception as exc:  # noqa: BLE001 - a failed case is reported, the others go on
         return {}, f"{type(exc).__name__}: {exc}"
@@ -368,7 +325,6 @@ class SpeedResult:
     teams: int
     agents: int
     steps: int
-    ranging: str = "all"
     walls_s: list[float] = field(default_factory=list)
     timeouts: int = 0
     failure: str | None = None
@@ -383,61 +339,54 @@ class SpeedResult:
 
 
 def bench_speed(teams: Sequence[int], steps: int, reps: int, console: Console, err: Console) -> list[SpeedResult]:
-    """Lockstep speed per team count; multi-team sizes with the stock world and with team ranging."""
-    # The stock SITL world now ranges each agent to its own team's target (the "team" mode the
-    # benchmark used to add), so one variant per size.
-    plan = [(n, "all") for n in teams]
+    """Lockstep speed per team count (median of ``reps`` runs)."""
     results: list[SpeedResult] = []
-    with _Progress(err, "speed", len(plan) * reps) as prog:
-        for n, ranging in plan:
-            r = SpeedResult(teams=n, agents=2 * n, steps=steps, ranging=ranging)
+    with _Progress(err, "speed", len(teams) * reps) as prog:
+        for n in teams:
+            r = SpeedResult(teams=n, agents=2 * n, steps=steps)
             results.append(r)
             cfg = multi_team_scenario(n, 2)
             for i in range(reps):
-                summary, failure = _lockstep_run(cfg, steps, ranging)
+                summary, failure = _lockstep_run(cfg, steps)
                 if failure:
                     r.failure = failure
                     for _ in range(i, reps):
-                        prog.advance(f"{r.agents} agents ({ranging} ranging): failed")
+                        prog.advance(f"{r.agents} agents: failed")
                     break
                 r.walls_s.append(float(summary["wall_s"]))
                 r.timeouts += int(summary.get("lockstep_timeouts", 0) or 0)
-                prog.advance(f"{r.agents} agents ({ranging} ranging), run {i + 1}: "
-                             f"{steps / summary['wall_s']:.0f} ticks/s")
+                prog.advance(f"{r.agents} agents, run {i + 1}: {steps / summary['wall_s']:.0f} ticks/s")
     _print_speed(results, reps, console)
     return results
 
 
 def speed_ok(results: Sequence[SpeedResult]) -> bool:
-    """Every size was measured with at least one kind of ranging."""
-    sizes = {r.teams for r in results}
-    return all(any(r.teams == n and r.failure is None for r in results) for n in sizes)
+    """Every size was measured."""
+    return all(r.failure is None for r in results)
 
 
 def _print_speed(results: list[SpeedResult], reps: int, console: Console) -> None:
     t = Table(title=f"speed: lockstep, speed=max, headless, no plots, median of {reps} run(s)")
-    for col in ("agents", "teams", "ranging", "ticks", "wall [s]", "ticks/s", "ms/tick", "300 ticks [s]",
+    for col in ("agents", "teams", "ticks", "wall [s]", "ticks/s", "ms/tick", "300 ticks [s]",
                 "runs [s]", "timeouts", "goal"):
-        t.add_column(escape(col), justify="left" if col in ("ranging", "goal") else "right")
+        t.add_column(escape(col), justify="left" if col == "goal" else "right")
     for r in results:
         if r.failure:
-            t.add_row(str(r.agents), str(r.teams), r.ranging, str(r.steps), "-", "-", "-", "-", "-", "-",
+            t.add_row(str(r.agents), str(r.teams), str(r.steps), "-", "-", "-", "-", "-", "-",
                       "[red]failed (see below)[/]")
             continue
         per300 = 300 / r.ticks_per_s
         goal = ""
         if r.agents == 2:
             goal = f"300 ticks < {SPEED_GOAL_S:g} s: {_yes(per300 < SPEED_GOAL_S)}"
-        t.add_row(str(r.agents), str(r.teams), r.ranging, str(r.steps), _fmt(r.wall_s), f"{r.ticks_per_s:.1f}",
+        t.add_row(str(r.agents), str(r.teams), str(r.steps), _fmt(r.wall_s), f"{r.ticks_per_s:.1f}",
                   f"{1000 / r.ticks_per_s:.2f}", _fmt(per300, 2), " ".join(f"{w:.2f}" for w in r.walls_s),
                   str(r.timeouts), goal)
     console.print(t)
-    console.print("ranging: 'all' is the stock SITL world (every agent ranges to every target: agents x targets "
-                  "range messages a tick); 'team': each agent ranges to its own team's target only. wall: the tick "
-                  "loop (summary wall_s), without opening and closing the sessions.")
+    console.print("wall: the tick loop (summary wall_s), without opening and closing the sessions.")
     for r in results:
         if r.failure:
-            console.print(f"[red]failed[/]: {r.agents} agents, {r.ranging} ranging: {escape(r.failure)}")
+            console.print(f"[red]failed[/]: {r.agents} agents: {escape(r.failure)}")
 
 
 # --------------------------------------------------------------------------- latency
@@ -476,8 +425,6 @@ class _LatencyProbe:
 class LatencyResult:
     case: LatencyCase
     ticks: int
-    ranging: str = "all"
-    stock_failure: str | None = None
     failure: str | None = None
     latencies_ms: list[float] = field(default_factory=list)
     expected: int = 0
@@ -489,7 +436,7 @@ class LatencyResult:
         return _q(self.latencies_ms, pct)
 
 
-def _latency_run(cfg: Config, steps: int, ranging: str) -> tuple[_LatencyProbe, int, str | None]:
+def _latency_run(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str | None]:
     """One real-time run built by hand (two sessions, two threads); (probe, service steps, failure)."""
     from groundstation.bus import Bus
     from groundstation.protocol import Keys
@@ -515,8 +462,7 @@ def _latency_run(cfg: Config, steps: int, ranging: str) -> tuple[_LatencyProbe, 
         if not sim_bus.wait_for_presence(keys.alive_service(), 10.0):
             return probe, 0, f"the world could not reach the service on {cfg.zenoh.listen}"
         sim_bus.subscribe(f"{keys.prefix}/agent/*/cmd", probe.on_cmd)
-        world = _stock_build_world(cfg) if ranging == "all" else team_ranging_world(cfg)
-        runner = SimRunner(cfg, sim_bus, world=world)
+        runner = SimRunner(cfg, sim_bus)
         runner.on_published = probe.on_published
         runner.start()
         deadline = time.monotonic() + 10.0
@@ -647,13 +593,7 @@ def _latency_case(case: LatencyCase, duration_s: float) -> LatencyResult:
     cfg = cfg.replace(dt_s=case.dt_s, service=dataclasses.replace(cfg.service, mode="realtime", rate_hz=case.rate_hz),
                       sim=dataclasses.replace(cfg.sim, steps=steps))
     res = LatencyResult(case=case, ticks=steps)
-    probe, svc_steps, failure = (_latency_run_split(cfg, steps) if case.split
-                                 else _latency_run(cfg, steps, res.ranging))
-    if failure and not probe.published and not case.split:  # the stock world failed at tick 0 (the clock message)
-        res.stock_failure, res.ranging = failure, "team"
-        print(f"bench: latency, {case.agents} agents, stock world: {failure}; running again with team ranging",
-              file=sys.stderr, flush=True)
-        probe, svc_steps, failure = _latency_run(cfg, steps, res.ranging)
+    probe, svc_steps, failure = _latency_run_split(cfg, steps) if case.split else _latency_run(cfg, steps)
     res.failure = failure
     res.service_steps = svc_steps
     agents = [a.id for a in cfg.agents]
@@ -709,10 +649,6 @@ def _print_latency(results: list[LatencyResult], duration_s: float, console: Con
                   "publish p50: time the world takes to publish one tick's telemetry, truth and clock; obs in p50: "
                   "until the tick's last odometry reached the service's session (the service steps then).")
     for r in results:
-        if r.stock_failure:
-            console.print(f"[yellow]note[/]: {r.case.agents} agents with the stock world failed: "
-                          f"{escape(r.stock_failure)}; "
-                          "measured with team ranging (each agent ranges to its own target).")
         if r.failure:
             console.print(f"[red]failed[/]: {r.case.agents} agents at {r.case.rate_hz:g} Hz: {escape(r.failure)}")
 

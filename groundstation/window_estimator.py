@@ -224,7 +224,7 @@ class WindowEstimator:
             if len(self._obs) > 1:
                 self._obs.popleft()
                 self._stacked = None
-            return self._estimate(t, EstimateHealth.NO_DATA, (), positions_m.shape[0])
+            return self._estimate(t, EstimateHealth.NO_DATA, ())
         ob = _Obs(t, positions_m[valid], ranges_m[valid], sig)
         # innovation test against the prediction of every live hypothesis (the best and, while
         # ambiguous, its mirror image): a jump only when none of them explains the new ranges
@@ -272,7 +272,7 @@ class WindowEstimator:
         self.s_m, self.v_mps, self.t_s = best[0], best[1], t
         health = EstimateHealth.AMBIGUOUS if self._mirror_m is not None else EstimateHealth.OK
         used = tuple(int(k) for k in np.flatnonzero(valid))
-        return self._estimate(t, health, used, positions_m.shape[0], best[3])
+        return self._estimate(t, health, used, best[3])
 
     @staticmethod
     def _widest_pair(pos: FloatArray) -> tuple[int, int]:
@@ -284,7 +284,7 @@ class WindowEstimator:
                     best, pair = d, (a, b)
         return pair
 
-    def _estimate(self, t: float, health: EstimateHealth, used: tuple[int, ...], n: int,
+    def _estimate(self, t: float, health: EstimateHealth, used: tuple[int, ...],
                   J: FloatArray | None = None) -> Estimate:
         p = self.params
         if J is None and self._obs:

@@ -87,11 +87,6 @@ def check_odometry(od: object) -> Odometry:
     return od
 
 
-def xfail_for_sitl(request: pytest.FixtureRequest, h: Harness, reason: str) -> None:
-    if h.name.startswith("sitl"):
-        request.applymarker(pytest.mark.xfail(reason=reason, strict=True))
-
-
 # --------------------------------------------------------------------------- part 1: the driver alone
 
 
@@ -289,7 +284,7 @@ def test_non_finite_velocity_raises_driver_error_and_changes_nothing(
 
 
 def test_non_finite_yaw_raises_driver_error_and_changes_nothing(
-        driver_env: tuple[Driver, Harness], request: pytest.FixtureRequest) -> None:
+        driver_env: tuple[Driver, Harness]) -> None:
     d, h = driver_env
     airborne(d, h)
     yaw0 = check_odometry(d.odometry()).yaw_rad

@@ -21,8 +21,8 @@ def test_quick_speed_bench_prints_ticks_per_second(capsys: pytest.CaptureFixture
     out = capsys.readouterr().out
     assert "machine" in out and "eclipse-zenoh" in out
     assert "speed: lockstep" in out and "ticks/s" in out
-    # the 2-agent row: agents, teams, ranging, ticks, wall [s], ticks/s, ...
-    row = re.search(r"^\W*2\W+1\W+all\W+60\W+(\d+\.\d+)\W+(\d+\.\d+)\W", out, re.MULTILINE)
+    # the 2-agent row: agents, teams, ticks, wall [s], ticks/s, ...
+    row = re.search(r"^\W*2\W+1\W+60\W+(\d+\.\d+)\W+(\d+\.\d+)\W", out, re.MULTILINE)
     assert row is not None, out
     wall_s, ticks_per_s = float(row.group(1)), float(row.group(2))
     assert wall_s > 0 and ticks_per_s > 0
