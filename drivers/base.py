@@ -4,7 +4,7 @@ A driver owns one vehicle link. It reports SI-unit odometry in the swarm's
 common ``world`` frame (x east, y north, z up; yaw counter-clockwise from +x,
 radians), produces range readings from whatever sensor the vehicle has, and
 executes velocity commands. It never computes the encirclement, and it does not
-talk to the bus: :class:`drivers.host.DriverHost` does that, and applies the
+talk to the bus: :class:`groundstation.drivers.host.DriverHost` does that, and applies the
 command expiry and the hold-then-land failsafe that are the same for every
 driver.
 

@@ -2,7 +2,7 @@
 
 For each driver it publishes odometry, ranges and status, holds a liveliness
 token ``<prefix>/alive/agent/<id>``, receives ``cmd`` messages and, through a
-:class:`drivers.failsafe.CommandGate`, turns them into ``send_velocity``,
+:class:`groundstation.core.failsafe.CommandGate`, turns them into ``send_velocity``,
 ``hold`` or ``land`` calls. The same host runs in two ways:
 
 - driven: the caller (the SITL world in lockstep) calls :meth:`publish_telemetry`
@@ -23,9 +23,10 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-from drivers.base import Driver, DriverError
-from drivers.failsafe import Action, Command, CommandGate
+from groundstation.drivers.base import Driver, DriverError
+
 from groundstation.bus import Bus
+from groundstation.core.failsafe import Action, Command, CommandGate
 
 log = logging.getLogger("groundstation.drivers")
 

@@ -1,5 +1,5 @@
-"""The SITL loopback driver: a :class:`drivers.base.Driver` whose vehicle is a
-:class:`sitl.world.SimVehicle` in an in-process :class:`sitl.world.SimWorld`.
+"""The SITL loopback driver: a :class:`groundstation.drivers.base.Driver` whose vehicle is a
+:class:`groundstation.sitl.world.SimVehicle` in an in-process :class:`groundstation.sitl.world.SimWorld`.
 
 It is just another driver: the host publishes its odometry and ranges and feeds
 it commands exactly as for hardware (expiry, hold, land). Its "link" is the
@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import math
 
-from drivers.base import Driver, DriverError, Odometry, RangeReading, VehicleStatus
-from sitl.world import SimVehicle, SimWorld
+from groundstation.drivers.base import Driver, DriverError, Odometry, RangeReading, VehicleStatus
+from groundstation.sitl.world import SimVehicle, SimWorld
 
 
 class SitlDriver(Driver):

@@ -1,6 +1,6 @@
 """The Zenoh edge: the one module that imports ``zenoh``.
 
-A :class:`Bus` is one Zenoh session plus the contract of :mod:`groundstation.protocol`:
+A :class:`Bus` is one Zenoh session plus the contract of :mod:`groundstation.wire.protocol`:
 every publication is encoded (and so validated) by the protocol, every received
 sample is decoded and validated before a handler sees it. A rejected sample is
 counted, logged once per (key, reason), and dropped; the handler is not called and
@@ -26,7 +26,7 @@ from typing import Any
 import zenoh
 
 from groundstation.config import ZenohSettings
-from groundstation.protocol import Keys, ProtocolError, classify_kind_cached, decode, encode
+from groundstation.wire.protocol import Keys, ProtocolError, classify_kind_cached, decode, encode
 
 log = logging.getLogger("groundstation.bus")
 

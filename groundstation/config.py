@@ -22,11 +22,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from groundstation.controller import DascParams
-from groundstation.estimator import TpeParams
-from groundstation.protocol import ID_RE
-from groundstation.window_estimator import WindowParams
-from sitl.target import GAP_DISTRIBUTIONS, TargetParams
+from groundstation.core.controller import DascParams
+from groundstation.core.estimator import TpeParams
+from groundstation.core.safety import SafetyLimits
+from groundstation.core.target import GAP_DISTRIBUTIONS, TargetParams
+from groundstation.core.window_estimator import WindowParams
+from groundstation.wire.protocol import ID_RE
 
 
 class ConfigError(ValueError):
@@ -55,7 +56,7 @@ class ZenohSettings:
     prefix: str = "gs"
 
 
-ESTIMATORS = ("paper", "window")
+from groundstation.core.encircle import ESTIMATORS  # noqa: E402 - kept beside EstimatorConfig
 
 
 @dataclass(frozen=True)
@@ -65,7 +66,7 @@ class EstimatorConfig(TpeParams):
     the window estimator's.
 
     kind: ``window`` (default: sliding-window range-only least squares with jump detection,
-        ``groundstation/window_estimator.py``; the best measured, see docs/benchmarks.md) or
+        ``groundstation/core/window_estimator.py``; the best measured, see docs/benchmarks.md) or
         ``paper`` (the paper's RLS TPE, eqs. 6-8, for reproduction).
     """
 
@@ -97,26 +98,6 @@ class ServiceConfig:
     cmd_ttl_s: float = 0.25
     drop_after_s: float = 2.0
     lockstep_timeout_s: float = 2.0
-
-
-@dataclass(frozen=True)
-class LimitsConfig:
-    """Safety limits enforced centrally on every command (and again, speed only, in drivers).
-
-    max_axis_speed_mps: per-axis clamp of the horizontal velocity [m/s].
-    max_horizontal_speed_mps: clamp of the horizontal speed (norm) [m/s].
-    max_vertical_speed_mps: clamp of |vz| [m/s].
-    geofence_min_m / geofence_max_m: the box [m, world xyz] a vehicle may not leave:
-        a command that would take it further out is cut to zero on that axis.
-    altitude_m: flying altitude the service holds [m, world z].
-    """
-
-    max_axis_speed_mps: float = 5.0
-    max_horizontal_speed_mps: float = 7.5
-    max_vertical_speed_mps: float = 1.0
-    geofence_min_m: tuple[float, float, float] = (-1000.0, -1000.0, 0.0)
-    geofence_max_m: tuple[float, float, float] = (1000.0, 1000.0, 20.0)
-    altitude_m: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -189,7 +170,7 @@ class Config:
     service: ServiceConfig = field(default_factory=ServiceConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     controller: DascParams = field(default_factory=DascParams)
-    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    limits: SafetyLimits = field(default_factory=SafetyLimits)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     agents: tuple[AgentConfig, ...] = ()

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from sitl.target import EscapingTarget, TargetParams
+from groundstation.core.target import EscapingTarget, TargetParams
 
 FloatArray = NDArray[np.float64]
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 
 import pytest
+from groundstation.drivers.base import Driver
 
 from contract.factories import DRIVER_FACTORIES, Harness
-from drivers.base import Driver
 
 
 def _fleet(factory: Callable[[int], tuple[list[Driver], Harness]], n: int) -> Iterator[tuple[list[Driver], Harness]]:

@@ -16,11 +16,11 @@ from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
+from groundstation.drivers.base import Driver
+from groundstation.drivers.sitl import SitlDriver
+from groundstation.sitl.world import SimVehicle, SimWorld
 
-from drivers.base import Driver
-from drivers.sitl import SitlDriver
-from sitl.target import TargetParams
-from sitl.world import SimVehicle, SimWorld
+from groundstation.core.target import TargetParams
 
 
 class Harness(Protocol):

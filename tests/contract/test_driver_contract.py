@@ -1,8 +1,8 @@
 """The driver contract (``drivers/base.py``): every driver must pass this suite.
 
 Part 1 exercises a driver alone against its harness (see ``conftest.py`` for the factories).
-Part 2 puts drivers behind a :class:`drivers.host.DriverHost` on a real loopback Zenoh session
-and checks the failsafe shared by all drivers (:class:`drivers.failsafe.CommandGate`):
+Part 2 puts drivers behind a :class:`groundstation.drivers.host.DriverHost` on a real loopback Zenoh session
+and checks the failsafe shared by all drivers (:class:`groundstation.core.failsafe.CommandGate`):
 expiry, land, loss of the service, shutdown.
 """
 
@@ -15,14 +15,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import pytest
+from groundstation.drivers.base import Driver, DriverError, Odometry, RangeReading, VehicleStatus
+from groundstation.drivers.host import DriverHost
 
 from contract.factories import Harness, wait_until
-from drivers.base import Driver, DriverError, Odometry, RangeReading, VehicleStatus
-from drivers.failsafe import Action
-from drivers.host import DriverHost
 from groundstation.bus import Bus, free_loopback_port
 from groundstation.config import ZenohSettings
-from groundstation.protocol import ID_RE, Keys
+from groundstation.core.failsafe import Action
+from groundstation.wire.protocol import ID_RE, Keys
 
 ALTITUDE_M = 1.5
 SPEED_MPS = 0.5

@@ -16,12 +16,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from groundstation.drivers.sitl_runner import SimRunner
+
+from groundstation.app.run import peer_settings, service_settings
 from groundstation.bus import Bus
 from groundstation.config import Config
-from groundstation.protocol import Keys
-from groundstation.run import peer_settings, service_settings
-from groundstation.service import Service
-from sitl.runner import SimRunner
+from groundstation.service.service import Service
+from groundstation.wire.protocol import Keys
 
 
 def wait_until(pred: Callable[[], bool], timeout_s: float = 10.0, period_s: float = 0.005) -> bool:

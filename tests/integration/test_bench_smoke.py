@@ -11,7 +11,7 @@ import re
 
 import pytest
 
-from groundstation import bench
+from groundstation.app import bench
 
 
 @pytest.mark.timeout(60)

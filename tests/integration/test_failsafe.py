@@ -19,11 +19,11 @@ from typing import Any
 
 import numpy as np
 
-from drivers.failsafe import Action, Command
+from groundstation.app.run import RunOptions, peer_settings, run_sitl, with_loopback_port
 from groundstation.bus import Bus
 from groundstation.config import Config, paper_scenario
-from groundstation.protocol import Keys
-from groundstation.run import RunOptions, peer_settings, run_sitl, with_loopback_port
+from groundstation.core.failsafe import Action, Command
+from groundstation.wire.protocol import Keys
 from integration.stack_helpers import Stack, wait_until
 
 CRASH_TICK = 40

@@ -20,16 +20,16 @@ from typing import Any
 
 import numpy as np
 import pytest
+from groundstation.drivers.host import DriverHost
+from groundstation.drivers.sitl import SitlDriver
+from groundstation.sitl.world import SimVehicle, SimWorld
 
-from drivers.host import DriverHost
-from drivers.sitl import SitlDriver
+from groundstation.app.run import RunOptions, peer_settings, run_sitl, with_loopback_port
 from groundstation.bus import Bus, free_loopback_port
 from groundstation.config import Config, ZenohSettings, paper_scenario
-from groundstation.protocol import MAX_PAYLOAD_BYTES, Keys, ProtocolError, decode
-from groundstation.run import RunOptions, peer_settings, run_sitl, with_loopback_port
+from groundstation.core.target import TargetParams
+from groundstation.wire.protocol import MAX_PAYLOAD_BYTES, Keys, ProtocolError, decode
 from integration.stack_helpers import assert_same_run_file, wait_until
-from sitl.target import TargetParams
-from sitl.world import SimVehicle, SimWorld
 
 SEED = 3
 STEPS = 150

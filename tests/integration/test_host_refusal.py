@@ -5,12 +5,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from groundstation.drivers.host import DriverHost
+from groundstation.drivers.sitl import SitlDriver
+from groundstation.sitl.world import SimVehicle, SimWorld
 
-from drivers.failsafe import Command
-from drivers.host import DriverHost
-from drivers.sitl import SitlDriver
 from groundstation.bus import Bus, loopback_pair
-from sitl.world import SimVehicle, SimWorld
+from groundstation.core.failsafe import Command
 
 
 def test_refused_velocity_is_followed_by_hold() -> None:

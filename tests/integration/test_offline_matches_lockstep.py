@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from groundstation.app.offline import simulate
+from groundstation.app.run import RunOptions, run_sitl, with_loopback_port
 from groundstation.config import paper_scenario
-from groundstation.offline import simulate
-from groundstation.run import RunOptions, run_sitl, with_loopback_port
 
 
 @pytest.mark.parametrize("kind", ["paper", "window"])

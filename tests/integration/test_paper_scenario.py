@@ -18,8 +18,8 @@ from typing import Any
 
 import pytest
 
+from groundstation.app.run import RunOptions, run_sitl, with_loopback_port
 from groundstation.config import Config, paper_scenario
-from groundstation.run import RunOptions, run_sitl, with_loopback_port
 from integration.stack_helpers import assert_same_run_file
 
 STEPS = 300

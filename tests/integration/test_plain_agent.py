@@ -17,10 +17,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from groundstation.app.run import RunOptions, peer_settings, run_sitl, with_loopback_port
 from groundstation.bus import Bus
 from groundstation.config import paper_scenario
-from groundstation.protocol import Keys
-from groundstation.run import RunOptions, peer_settings, run_sitl, with_loopback_port
+from groundstation.wire.protocol import Keys
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "docs" / "examples" / "plain_agent.py"

@@ -18,10 +18,10 @@ from typing import Any
 
 import pytest
 
+from groundstation.app.run import peer_settings, with_loopback_port
 from groundstation.bus import Bus
 from groundstation.config import Config, paper_scenario
-from groundstation.protocol import Keys
-from groundstation.run import peer_settings, with_loopback_port
+from groundstation.wire.protocol import Keys
 from integration.stack_helpers import Stack, wait_until
 
 X1 = "x1"

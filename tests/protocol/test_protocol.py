@@ -1,4 +1,4 @@
-"""Tests of the bus contract v1, ``groundstation/protocol.py``: keys, validation, encode/decode."""
+"""Tests of the bus contract v1, ``groundstation/wire/protocol.py``: keys, validation, encode/decode."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from typing import Any
 
 import pytest
 
-from groundstation.protocol import (
+from groundstation.wire.protocol import (
     MAX_PAYLOAD_BYTES,
     SCHEMA_VERSION,
     SCHEMAS,

@@ -17,9 +17,9 @@ from groundstation.config import (
     multi_team_scenario,
     paper_scenario,
 )
-from groundstation.controller import DascParams
-from groundstation.estimator import TpeParams
-from sitl.target import TargetParams
+from groundstation.core.controller import DascParams
+from groundstation.core.estimator import TpeParams
+from groundstation.core.target import TargetParams
 
 
 def team(*ids: str, target: str = "t1") -> dict[str, Any]:

@@ -1,4 +1,4 @@
-"""Unit tests of the DASC controller, ``groundstation/controller.py`` (paper eqs. (1), (10)-(12))."""
+"""Unit tests of the DASC controller, ``groundstation/core/controller.py`` (paper eqs. (1), (10)-(12))."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from groundstation.controller import (
+from groundstation.core.controller import (
     DascParams,
     as_error,
     body_to_world,
@@ -22,8 +22,8 @@ from groundstation.controller import (
     world_to_body,
     zeta,
 )
-from groundstation.estimator import TpeParams, TpeState, tpe_update
-from sitl.target import EscapingTarget, TargetParams
+from groundstation.core.estimator import TpeParams, TpeState, tpe_update
+from groundstation.core.target import EscapingTarget, TargetParams
 
 NO_SAT = DascParams(max_step_m=math.inf)
 

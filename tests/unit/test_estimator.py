@@ -1,4 +1,4 @@
-"""Unit tests of the target position estimator (TPE), ``groundstation/estimator.py``.
+"""Unit tests of the target position estimator (TPE), ``groundstation/core/estimator.py``.
 
 The reference implementations below are written from the paper's equations
 (5)-(8) independently of the module under test.
@@ -13,7 +13,7 @@ from itertools import combinations
 import numpy as np
 import pytest
 
-from groundstation.estimator import (
+from groundstation.core.estimator import (
     EstimateHealth,
     TpeParams,
     TpeState,

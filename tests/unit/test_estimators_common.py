@@ -8,8 +8,8 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from groundstation.estimator import EstimateHealth, PaperTpe, TpeParams
-from groundstation.window_estimator import WindowEstimator, WindowParams
+from groundstation.core.estimator import EstimateHealth, PaperTpe, TpeParams
+from groundstation.core.window_estimator import WindowEstimator, WindowParams
 
 DT = 0.1
 Factory = Callable[[tuple[float, float]], PaperTpe | WindowEstimator]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from drivers.failsafe import Action, Command, CommandGate
+from groundstation.core.failsafe import Action, Command, CommandGate
 
 
 def cmd(received_s: float, ttl_s: float = 0.25, mode: str = "velocity", vx: float = 1.0) -> Command:

@@ -8,9 +8,9 @@ import logging
 import pytest
 from rich.console import Console
 
-from groundstation import liveview
-from groundstation.liveview import LiveView, format_status_line, print_summary, render, summary_table
-from groundstation.status import AgentStatus, StatusSnapshot, TargetStatus
+from groundstation.app import liveview
+from groundstation.app.liveview import LiveView, format_status_line, print_summary, render, summary_table
+from groundstation.app.status import AgentStatus, StatusSnapshot, TargetStatus
 
 
 def make_console() -> Console:
@@ -123,13 +123,14 @@ def test_liveview_swallows_render_errors(
         raise RuntimeError("render exploded")
 
     monkeypatch.setattr(liveview, "render", boom)
-    with caplog.at_level(logging.WARNING, logger="groundstation.liveview"), LiveView(console=make_console()) as view:
+    with caplog.at_level(logging.WARNING, logger="groundstation.app.liveview"), \
+            LiveView(console=make_console()) as view:
         view.update(snapshot)  # must not raise
         assert not view.enabled
         view.update(snapshot)  # disabled: no-op, no second log
         view.update(snapshot)
     assert len(calls) == 1
-    logged = [r for r in caplog.records if r.name == "groundstation.liveview"]
+    logged = [r for r in caplog.records if r.name == "groundstation.app.liveview"]
     assert len(logged) == 1 and "render exploded" in logged[0].getMessage()
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from groundstation.metrics import error_stats, recovery_ticks, settled_mask, target_summary, worst_of
+from groundstation.core.metrics import error_stats, recovery_ticks, settled_mask, target_summary, worst_of
 
 
 def test_settled_needs_tick_30_and_20_ticks_after_the_latest_jump() -> None:

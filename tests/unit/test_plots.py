@@ -1,4 +1,4 @@
-"""Tests of groundstation.plots on a synthetic run folder (no SITL, no bus)."""
+"""Tests of groundstation.app.plots on a synthetic run folder (no SITL, no bus)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from groundstation import plots
+from groundstation.app import plots
 
 TICK_COLUMNS = (
     "tick,t_s,target,target_x_m,target_y_m,est_x_m,est_y_m,est_err_m,as_err_x_m,as_err_y_m,as_err_m,health,"
@@ -190,7 +190,7 @@ def test_write_plots_never_raises_on_bad_data(tmp_path: Path, caplog: pytest.Log
     garbage.mkdir()
     (garbage / "ticks.csv").write_bytes(bytes(range(256)) * 8)
     (garbage / "agents.csv").write_text('tick,agent\n"unterminated,\x00\nfoo,bar,baz\n')
-    with caplog.at_level(logging.WARNING, logger="groundstation.plots"):
+    with caplog.at_level(logging.WARNING, logger="groundstation.app.plots"):
         assert plots.write_plots(garbage) == []
     assert any("could not write" in r.getMessage() for r in caplog.records)
 
@@ -204,5 +204,5 @@ def test_write_plots_never_raises_on_bad_data(tmp_path: Path, caplog: pytest.Log
 
 
 def test_import_has_no_side_effects() -> None:
-    code = "import sys, groundstation.plots; assert 'matplotlib' not in sys.modules, 'matplotlib imported'"
+    code = "import sys, groundstation.app.plots; assert 'matplotlib' not in sys.modules, 'matplotlib imported'"
     subprocess.run([sys.executable, "-c", code], check=True)

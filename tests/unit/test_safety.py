@@ -1,4 +1,4 @@
-"""Unit tests of the central safety filter, ``groundstation/safety.py``."""
+"""Unit tests of the central safety filter, ``groundstation/core/safety.py``."""
 
 from __future__ import annotations
 
@@ -6,10 +6,10 @@ import math
 
 import pytest
 
-from groundstation.config import LimitsConfig
-from groundstation.safety import FilteredCommand, filter_velocity
+from groundstation.config import SafetyLimits
+from groundstation.core.safety import FilteredCommand, filter_velocity
 
-LIM = LimitsConfig(
+LIM = SafetyLimits(
     max_axis_speed_mps=2.0,
     max_horizontal_speed_mps=2.5,
     max_vertical_speed_mps=0.5,
@@ -48,7 +48,7 @@ def test_norm_clamp_keeps_direction() -> None:
     assert out.limited == ("horizontal_speed",)
     out = filter_velocity((1.9, -1.2, 0.0), MID, DT, LIM)  # norm 2.247 < 2.5
     assert out.limited == ()
-    lim = LimitsConfig(max_axis_speed_mps=10.0, max_horizontal_speed_mps=2.0)
+    lim = SafetyLimits(max_axis_speed_mps=10.0, max_horizontal_speed_mps=2.0)
     out = filter_velocity((3.0, -4.0, 0.0), MID, DT, lim)
     assert (out.vx_mps, out.vy_mps) == pytest.approx((1.2, -1.6), rel=1e-12)
 

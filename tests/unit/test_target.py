@@ -1,4 +1,4 @@
-"""Unit tests of the paper's escaping target, ``sitl/target.py`` (eq. (3) and the numerical example)."""
+"""Unit tests of the paper's escaping target, ``groundstation/core/target.py`` (eq. (3) and the numerical example)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from sitl.target import GAP_DISTRIBUTIONS, EscapingTarget, TargetParams
+from groundstation.core.target import GAP_DISTRIBUTIONS, EscapingTarget, TargetParams
 
 
 def run(params: TargetParams, seed: int, ticks: int) -> tuple[np.ndarray, list[int], list[np.ndarray]]:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from groundstation.timealign import PoseHistory
+from groundstation.core.timealign import PoseHistory
 
 
 def test_interpolates_between_samples() -> None:

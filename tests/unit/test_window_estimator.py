@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from groundstation.controller import DascParams, dasc_step
-from groundstation.estimator import EstimateHealth
-from groundstation.window_estimator import WindowEstimator, WindowParams, circle_intersections
-from sitl.target import EscapingTarget, TargetParams
+from groundstation.core.controller import DascParams, dasc_step
+from groundstation.core.estimator import EstimateHealth
+from groundstation.core.target import EscapingTarget, TargetParams
+from groundstation.core.window_estimator import WindowEstimator, WindowParams, circle_intersections
 
 DT = 0.1
 

@@ -23,46 +23,16 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
+from groundstation.drivers.host import DriverHost
+from groundstation.drivers.sitl import SitlDriver
+from groundstation.sitl.build import build_world
+from groundstation.sitl.world import SimWorld
 
-from drivers.failsafe import Command
-from drivers.host import DriverHost
-from drivers.sitl import SitlDriver
 from groundstation.bus import Bus
 from groundstation.config import Config
-from sitl.world import SimVehicle, SimWorld
+from groundstation.core.failsafe import Command
 
 log = logging.getLogger("groundstation.sitl")
-
-
-def build_world(cfg: Config) -> SimWorld:
-    """The SITL world of a config: its ``sitl`` agents and every target's motion."""
-    vehicles = {
-        a.id: SimVehicle(
-            agent_id=a.id,
-            position_m=np.array([a.initial_position_m[0], a.initial_position_m[1], 0.0]),
-            response_lag_s=cfg.sim.response_lag_s,
-            max_axis_speed_mps=cfg.sim.max_axis_speed_mps,
-        )
-        for a in cfg.agents
-        if a.driver == "sitl"
-    }
-    targets = {t.id: t.motion for t in cfg.targets}
-    world = SimWorld(
-        dt_s=cfg.dt_s,
-        vehicles=vehicles,
-        targets=targets,
-        seed=cfg.sim.seed,
-        range_noise_m=cfg.sim.range_noise_m,
-        dropout_probability=cfg.sim.dropout_probability,
-        substeps=cfg.sim.substeps,
-    )
-    # an agent's range sensor measures its own team's target (an agent in no team: every target)
-    for t in cfg.targets:
-        for aid in t.agents:
-            if aid in vehicles:
-                world.range_targets[aid] = (*world.range_targets.get(aid, ()), t.id)
-    return world
 
 
 class SimRunner:

@@ -4,7 +4,7 @@ Definitions (also in ``docs/metrics.md``):
 
 - ``|e_hat|(k) = |s(k) - s_hat(k)|`` [m], with ``s_hat(k)`` the estimate computed
   from the tick-k observations;
-- ``|e_s|(k)`` the anti-synchronization error (see :func:`groundstation.controller.as_error`);
+- ``|e_s|(k)`` the anti-synchronization error (see :func:`groundstation.core.controller.as_error`);
 - a jump at tick ``k_m`` changes ``s(k_m + 1)``; tick ``k`` is *settled* when
   ``k >= 30`` and at least ``20`` ticks (the minimum jump interval) have passed since
   the latest jump ``k_m < k``;

@@ -19,7 +19,26 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from groundstation.config import LimitsConfig
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Safety limits enforced centrally on every command (and again, speed only, in drivers).
+
+    max_axis_speed_mps: per-axis clamp of the horizontal velocity [m/s].
+    max_horizontal_speed_mps: clamp of the horizontal speed (norm) [m/s].
+    max_vertical_speed_mps: clamp of |vz| [m/s].
+    geofence_min_m / geofence_max_m: the box [m, world xyz] a vehicle may not leave:
+        a command that would take it further out is cut to zero on that axis.
+    altitude_m: flying altitude the service holds [m, world z].
+    """
+
+    max_axis_speed_mps: float = 5.0
+    max_horizontal_speed_mps: float = 7.5
+    max_vertical_speed_mps: float = 1.0
+    geofence_min_m: tuple[float, float, float] = (-1000.0, -1000.0, 0.0)
+    geofence_max_m: tuple[float, float, float] = (1000.0, 1000.0, 20.0)
+    altitude_m: float = 1.0
+
 
 
 @dataclass(frozen=True)
@@ -40,7 +59,7 @@ def filter_velocity(
     v_mps: tuple[float, float, float],
     position_m: tuple[float, float, float],
     dt_s: float,
-    limits: LimitsConfig,
+    limits: SafetyLimits,
 ) -> FilteredCommand:
     """Apply the limits to one command for a vehicle at ``position_m`` over one tick ``dt_s``."""
     vx, vy, vz = (float(c) for c in v_mps)

@@ -6,20 +6,20 @@ sessions of this process, talking over loopback TCP only (an explicit
 at the end of its run.
 
 - accuracy: the paper's scenario (300 ticks, lockstep, as fast as possible) over
-  ``--seeds`` seeds, through :func:`groundstation.run.run_sitl` (so with the
+  ``--seeds`` seeds, through :func:`groundstation.app.run.run_sitl` (so with the
   recorder), against the paper's settled bounds (0.12 m and 0.38 m);
-- speed: lockstep ticks per second of :func:`~groundstation.run.run_sitl` for 2,
+- speed: lockstep ticks per second of :func:`~groundstation.app.run.run_sitl` for 2,
   8 and 64 agents (1, 4 and 32 two-agent teams); the goal is 300 ticks in under
   1 s with 2 agents;
 - latency: in real time, from the instant the world starts publishing the
   tick-k telemetry (just before its first odometry, see
-  :attr:`sitl.runner.SimRunner.on_published`) to the arrival, on the world's own
+  :attr:`groundstation.drivers.sitl_runner.SimRunner.on_published`) to the arrival, on the world's own
   session, of each agent's first command stamped ``tick == k`` (same process,
   so one clock). Goals: p99 under 3 ms (2 agents, 50 Hz) and 10 ms (64 agents,
   20 Hz).
 
 Multi-team scenarios: each SITL agent ranges to its own team's target
-(:func:`sitl.runner.build_world`).
+(:func:`groundstation.sitl.build.build_world`).
 
 Exit code: 0 when every benchmark produced its figures (goals met or not: the
 tables say), 1 when some case could not be measured.
@@ -50,9 +50,9 @@ from rich.markup import escape
 from rich.table import Table
 
 from groundstation.config import Config, multi_team_scenario, paper_scenario
-from groundstation.metrics import LOST_TARGET_M, SETTLE_AFTER_JUMP_TICKS
+from groundstation.core.metrics import LOST_TARGET_M, SETTLE_AFTER_JUMP_TICKS
 
-log = logging.getLogger("groundstation.bench")
+log = logging.getLogger("groundstation.app.bench")
 
 PAPER_EST_ERR_BOUND_M = 0.12
 PAPER_AS_ERR_BOUND_M = 0.38
@@ -179,11 +179,11 @@ class _WorldFailure(logging.Filter):
 
 def _lockstep_run(cfg: Config, steps: int) -> tuple[dict[str, Any], str | None]:
     """One headless lockstep run as fast as possible through run_sitl; (summary, failure or None)."""
-    from groundstation.run import RunOptions, run_sitl, with_loopback_port
+    from groundstation.app.run import RunOptions, run_sitl, with_loopback_port
 
     cfg = with_loopback_port(cfg.replace(service=dataclasses.replace(cfg.service, mode="lockstep")))
     catcher = _WorldFailure()
-    run_log = logging.getLogger("groundstation.run")
+    run_log = logging.getLogger("groundstation.app.run")
     run_log.addFilter(catcher)
     status = io.StringIO()
     try:
@@ -438,11 +438,11 @@ class LatencyResult:
 
 def _latency_run(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str | None]:
     """One real-time run built by hand (two sessions, two threads); (probe, service steps, failure)."""
+    from groundstation.app.run import peer_settings, service_settings, with_loopback_port
     from groundstation.bus import Bus
-    from groundstation.protocol import Keys
-    from groundstation.run import peer_settings, service_settings, with_loopback_port
-    from groundstation.service import Service
-    from sitl.runner import SimRunner
+    from groundstation.drivers.sitl_runner import SimRunner
+    from groundstation.service.service import Service
+    from groundstation.wire.protocol import Keys
 
     cfg = with_loopback_port(cfg)
     keys = Keys(cfg.zenoh.prefix)
@@ -506,10 +506,10 @@ def _latency_run(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str | Non
 
 def _world_process(cfg: Config, steps: int, conn: Any) -> None:
     """Child process of :func:`_latency_run_split`: the SITL world and the driver-side probe."""
+    from groundstation.app.run import peer_settings
     from groundstation.bus import Bus
-    from groundstation.protocol import Keys
-    from groundstation.run import peer_settings
-    from sitl.runner import SimRunner
+    from groundstation.drivers.sitl_runner import SimRunner
+    from groundstation.wire.protocol import Keys
 
     keys = Keys(cfg.zenoh.prefix)
     probe = _LatencyProbe()
@@ -541,10 +541,10 @@ def _latency_run_split(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str
     CLOCK_MONOTONIC on Linux, so the two processes' instants compare."""
     import multiprocessing as mp
 
+    from groundstation.app.run import service_settings, with_loopback_port
     from groundstation.bus import Bus
-    from groundstation.protocol import Keys
-    from groundstation.run import service_settings, with_loopback_port
-    from groundstation.service import Service
+    from groundstation.service.service import Service
+    from groundstation.wire.protocol import Keys
 
     cfg = with_loopback_port(cfg)
     keys = Keys(cfg.zenoh.prefix)

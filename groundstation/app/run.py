@@ -23,15 +23,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from groundstation.app.recorder import Recorder
 from groundstation.bus import Bus, BusStats, free_loopback_port
 from groundstation.config import Config, ZenohSettings
-from groundstation.metrics import target_summary, worst_of
-from groundstation.protocol import Keys
-from groundstation.recorder import Recorder
-from groundstation.service import Service
-from sitl.runner import SimRunner
+from groundstation.core.metrics import target_summary, worst_of
+from groundstation.drivers.sitl_runner import SimRunner
+from groundstation.service.service import Service
+from groundstation.wire.protocol import Keys
 
-log = logging.getLogger("groundstation.run")
+log = logging.getLogger("groundstation.app.run")
 
 
 @dataclass(frozen=True)
@@ -222,7 +222,7 @@ def run_sitl(cfg: Config, opts: RunOptions, console: Any = None) -> dict[str, An
 def _drive_view(cfg: Config, opts: RunOptions, recorder: Recorder, service: Service, svc_bus: Bus,
                 sim_bus: Bus, sim_done: threading.Event, t_wall0: float, console: Any) -> None:
     """Show the live view (or periodic status lines) until the world is done."""
-    from groundstation import liveview
+    from groundstation.app import liveview
 
     def snap() -> Any:
         wall = time.monotonic() - t_wall0
@@ -258,7 +258,7 @@ def _finish(cfg: Config, opts: RunOptions, recorder: Recorder, steps: int, wall_
             ticks, agents = recorder.write(opts.out_dir)
             outputs.update(ticks_csv=str(ticks), agents_csv=str(agents))
             if opts.plots:
-                from groundstation.plots import write_plots
+                from groundstation.app.plots import write_plots
 
                 for p in write_plots(opts.out_dir):
                     outputs[p.stem + "_png"] = str(p)

@@ -20,7 +20,6 @@ commands every known agent to hold and then to land.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import queue
@@ -34,16 +33,14 @@ import numpy as np
 
 from groundstation.bus import Bus
 from groundstation.config import Config, TargetConfig
-from groundstation.controller import dasc_step, displacement_to_velocity
-from groundstation.estimator import Estimate, EstimateHealth, PaperTpe
-from groundstation.safety import filter_velocity
-from groundstation.timealign import PoseHistory
-from groundstation.window_estimator import WindowEstimator
+from groundstation.core.encircle import BoostState, team_commands
+from groundstation.core.encircle import make_estimator as core_make_estimator
+from groundstation.core.estimator import Estimate, PaperTpe
+from groundstation.core.timealign import PoseHistory
+from groundstation.core.window_estimator import WindowEstimator
 
-log = logging.getLogger("groundstation.service")
+log = logging.getLogger("groundstation.service.service")
 
-ALTITUDE_GAIN_PER_S = 1.0
-POORLY_OBSERVED = frozenset({EstimateHealth.UNEXCITED, EstimateHealth.AMBIGUOUS, EstimateHealth.NO_BASELINE})
 
 
 @dataclass
@@ -73,16 +70,14 @@ class Team:
     estimator: PaperTpe | WindowEstimator
     estimate: Estimate | None = None
     k: int = 0
-    extra_phase_rad: float = 0.0
-    boosting: bool = False
+    boost: BoostState = field(default_factory=BoostState)
     estimate_agents: list[str] = field(default_factory=list)
 
 
 def make_estimator(cfg: Config, target: TargetConfig) -> PaperTpe | WindowEstimator:
     """The estimator ``estimator.kind`` names, for one target."""
-    if cfg.estimator.kind == "window":
-        return WindowEstimator(cfg.estimator.window, target.initial_estimate_m, tpe=cfg.estimator)
-    return PaperTpe(cfg.estimator, target.initial_estimate_m)
+    e = cfg.estimator
+    return core_make_estimator(e.kind, e, e.window, target.initial_estimate_m)
 
 
 class Service:
@@ -285,25 +280,15 @@ class Service:
                     "estimator": team.estimator.name,
                     **tick_field,
                 }))
-                poor = est.health in POORLY_OBSERVED
-                if poor:
-                    team.extra_phase_rad += cfg.controller.excitation_boost_rad_per_tick
-                if poor != team.boosting and cfg.controller.excitation_boost_rad_per_tick > 0:
-                    team.boosting = poor
-                    self._event(f"target {tid!r} {est.health.value}: turning the formation faster" if poor
-                                else f"target {tid!r} observed again")
-                params = cfg.controller if team.extra_phase_rad == 0.0 else dataclasses.replace(
-                    cfg.controller, phase_rad=cfg.controller.phase_rad + team.extra_phase_rad)
-                u, yaw = dasc_step(k, pos, s_hat, params)
-                v = displacement_to_velocity(u, step_s)
-                for i, tr in enumerate(active):
-                    z = float(tr.odom["z"])  # type: ignore[index]
-                    vz = ALTITUDE_GAIN_PER_S * (cfg.limits.altitude_m - z)
-                    f = filter_velocity((float(v[i, 0]), float(v[i, 1]), vz), (float(pos[i, 0]), float(pos[i, 1]), z),
-                                        step_s, cfg.limits)
+                tc = team_commands(k, pos, [float(tr.odom["z"]) for tr in active],  # type: ignore[index]
+                                   s_hat, est.health, team.boost, cfg.controller, cfg.limits, step_s)
+                if tc.boost_changed is not None:
+                    self._event(f"target {tid!r} {est.health.value}: turning the formation faster"
+                                if tc.boost_changed else f"target {tid!r} observed again")
+                for tr, f, yaw in zip(active, tc.commands, tc.yaw_rad, strict=True):
                     out.append(("cmd", keys.cmd(tr.id), {
                         "v": 1, "t": now, "seq": self._seq_for(keys.cmd(tr.id)), "mode": "velocity",
-                        "vx": f.vx_mps, "vy": f.vy_mps, "vz": f.vz_mps, "yaw": float(yaw[i]),
+                        "vx": f.vx_mps, "vy": f.vy_mps, "vz": f.vz_mps, "yaw": float(yaw),
                         "ttl_s": cfg.service.cmd_ttl_s, **tick_field,
                     }))
                 team.k = k

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from groundstation.estimator import Estimate, EstimateHealth, TpeParams, TpeState, eig_pinv_2x2, tpe_update
+from groundstation.core.estimator import Estimate, EstimateHealth, TpeParams, TpeState, eig_pinv_2x2, tpe_update
 
 FloatArray = NDArray[np.float64]
 
@@ -105,7 +105,7 @@ def circle_intersections(c1: FloatArray, r1: float, c2: FloatArray, r2: float) -
 
 
 class WindowEstimator:
-    """Stateful sliding-window estimator; same interface as :class:`groundstation.estimator.PaperTpe`."""
+    """Stateful sliding-window estimator; same interface as :class:`groundstation.core.estimator.PaperTpe`."""
 
     name = "window"
 

@@ -9,17 +9,15 @@ test checks that it reproduces a lockstep run over Zenoh tick for tick. Pure: no
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from groundstation.config import Config
-from groundstation.controller import as_error, dasc_step, displacement_to_velocity
-from groundstation.safety import filter_velocity
-from groundstation.service import ALTITUDE_GAIN_PER_S, POORLY_OBSERVED, make_estimator
-from sitl.runner import build_world
+from groundstation.core.controller import as_error
+from groundstation.core.encircle import BoostState, make_estimator, team_commands
+from groundstation.sitl.build import build_world
 
 
 @dataclass
@@ -43,8 +41,9 @@ def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
     for v in world.vehicles.values():  # take-off, as the SITL driver does it
         v.armed, v.flying = True, True
         v.position_m[2] = cfg.limits.altitude_m
-    teams = {t.id: (t, make_estimator(cfg, t)) for t in cfg.targets}
-    extra = {t.id: 0.0 for t in cfg.targets}
+    teams = {t.id: (t, make_estimator(cfg.estimator.kind, cfg.estimator, cfg.estimator.window,
+                                          t.initial_estimate_m)) for t in cfg.targets}
+    boost = {t.id: BoostState() for t in cfg.targets}
     est_err = {t.id: np.full(steps, np.nan) for t in cfg.targets}
     as_err = {t.id: np.full(steps, np.nan) for t in cfg.targets}
     health: dict[str, list[str]] = {t.id: [] for t in cfg.targets}
@@ -68,20 +67,11 @@ def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
             health[tid].append(est.health.value)
             agents_m[tid][k, : len(members)] = pos
             target_m[tid][k] = truth
-            if est.health in POORLY_OBSERVED:
-                extra[tid] += cfg.controller.excitation_boost_rad_per_tick
-            params = cfg.controller if extra[tid] == 0.0 else dataclasses.replace(
-                cfg.controller, phase_rad=cfg.controller.phase_rad + extra[tid])
-            u, yaw = dasc_step(k, pos, est.position_m, params)
-            vel = displacement_to_velocity(u, cfg.dt_s)
-            for i, a in enumerate(members):
-                veh = world.vehicles[a]
-                z = float(veh.position_m[2])
-                vz = ALTITUDE_GAIN_PER_S * (cfg.limits.altitude_m - z)
-                f = filter_velocity((float(vel[i, 0]), float(vel[i, 1]), vz), (float(pos[i, 0]), float(pos[i, 1]), z),
-                                    cfg.dt_s, cfg.limits)
-                veh.command((max(-lim, min(lim, f.vx_mps)), max(-lim, min(lim, f.vy_mps)),
-                             max(-lim, min(lim, f.vz_mps))), float(yaw[i]))
+            tc = team_commands(k, pos, [float(world.vehicles[a].position_m[2]) for a in members], est.position_m,
+                               est.health, boost[tid], cfg.controller, cfg.limits, cfg.dt_s)
+            for a, f, yaw in zip(members, tc.commands, tc.yaw_rad, strict=True):
+                world.vehicles[a].command((max(-lim, min(lim, f.vx_mps)), max(-lim, min(lim, f.vy_mps)),
+                                           max(-lim, min(lim, f.vz_mps))), float(yaw))
         world.advance()
     return {tid: TargetTrace(est_err[tid], as_err[tid], list(world.targets[tid].jump_ticks), health[tid],
                              agents_m[tid], target_m[tid]) for tid in teams}

@@ -3,7 +3,7 @@
 ``groundstation bench estimators`` runs, for each condition (range noise 0 and
 0.05 m, with and without 10 % range dropouts) and each estimator, ``--seeds``
 seeds (default 100) of ``--ticks`` ticks (default 1000) with the offline loop
-(:mod:`groundstation.offline`, which reproduces a lockstep run tick for tick),
+(:mod:`groundstation.app.offline`, which reproduces a lockstep run tick for tick),
 in parallel worker processes, and prints per estimator:
 
 - lost-target rate: fraction of seeds with a settled tick where |e_hat| > 5 m;
@@ -34,9 +34,9 @@ from typing import Any
 
 import numpy as np
 
+from groundstation.app.offline import lost, simulate
 from groundstation.config import Config, paper_scenario
-from groundstation.metrics import recovery_ticks, settled_mask
-from groundstation.offline import lost, simulate
+from groundstation.core.metrics import recovery_ticks, settled_mask
 
 CONDITIONS = ((0.0, 0.0), (0.0, 0.1), (0.05, 0.0), (0.05, 0.1))
 GAMMA1_SWEEP = (0.3, 0.45, 0.6, 0.75, 0.9)

@@ -158,14 +158,14 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         if args.command == "bench":
-            from groundstation.bench import main as bench_main
+            from groundstation.app.bench import main as bench_main
 
             bad = [w for w in args.which if w not in ("all", "accuracy", "speed", "latency", "estimators")]
             if bad:
                 parser.error(f"bench: unknown benchmark {bad[0]!r} "
                              "(choose from all, accuracy, speed, latency, estimators)")
             if "estimators" in args.which:
-                from groundstation.bench_estimators import main as est_main
+                from groundstation.app.bench_estimators import main as est_main
 
                 seeds = args.seeds or (10 if args.quick else 100)
                 code = est_main(seeds, 300 if args.quick else args.ticks)
@@ -177,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
             return bench_main(args)
         cfg = _load(args)
         if args.command == "config":
-            from groundstation.config_toml import dump
+            from groundstation.app.config_toml import dump
 
             sys.stdout.write(dump(cfg))
             return 0
@@ -194,8 +194,8 @@ def main(argv: list[str] | None = None) -> int:
 def _run_dry(cfg: Config, args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from groundstation.liveview import print_summary
-    from groundstation.run import RunOptions, default_run_dir, resolve_dry_run_endpoint, run_sitl
+    from groundstation.app.liveview import print_summary
+    from groundstation.app.run import RunOptions, default_run_dir, resolve_dry_run_endpoint, run_sitl
 
     if not args.sitl and not any(a.driver == "sitl" for a in cfg.agents):
         print("groundstation: no driver in this config can run yet except 'sitl'; use --sitl for a dry run",
@@ -220,8 +220,8 @@ def _run_dry(cfg: Config, args: argparse.Namespace) -> int:
 
 def _run_service(cfg: Config) -> int:
     from groundstation.bus import Bus
-    from groundstation.protocol import Keys
-    from groundstation.service import Service
+    from groundstation.service.service import Service
+    from groundstation.wire.protocol import Keys
 
     with Bus(cfg.zenoh, Keys(cfg.zenoh.prefix), name="service") as bus:
         svc = Service(cfg, bus)
@@ -243,10 +243,10 @@ def _run_service(cfg: Config) -> int:
 
 
 def _run_sim(cfg: Config, args: argparse.Namespace) -> int:
+    from groundstation.app.run import peer_settings
     from groundstation.bus import Bus
-    from groundstation.protocol import Keys
-    from groundstation.run import peer_settings
-    from sitl.runner import SimRunner
+    from groundstation.drivers.sitl_runner import SimRunner
+    from groundstation.wire.protocol import Keys
 
     speed = args.speed or 1.0
     keys = Keys(cfg.zenoh.prefix)

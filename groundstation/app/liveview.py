@@ -3,7 +3,7 @@
 Units shown: positions [m, world xy], ranges [m], commanded velocities [m/s], errors [m], times [s].
 
 Nothing here may crash the flight loop: :class:`LiveView` catches every rendering or terminal error, logs it once
-on the ``groundstation.liveview`` logger and switches itself off. :func:`format_status_line` is the plain-text
+on the ``groundstation.app.liveview`` logger and switches itself off. :func:`format_status_line` is the plain-text
 fallback for headless / non-TTY logs.
 """
 
@@ -24,9 +24,9 @@ from rich.progress_bar import ProgressBar
 from rich.table import Table
 from rich.text import Text
 
-from groundstation.status import AgentStatus, StatusSnapshot, TargetStatus
+from groundstation.app.status import AgentStatus, StatusSnapshot, TargetStatus
 
-log = logging.getLogger("groundstation.liveview")
+log = logging.getLogger("groundstation.app.liveview")
 
 EST_ERR_WARN_M = 0.15
 """|e_hat| above this is shown as not settled (yellow; red above twice it) [m]."""
@@ -245,7 +245,7 @@ class LiveView:
 
     Rendering happens in the caller's thread (``rich.live.Live`` with auto refresh off), throttled to
     ``refresh_hz``, so every rendering error can be caught here: the first one is logged on the
-    ``groundstation.liveview`` logger, the display is stopped and the view disables itself; later calls are no-ops.
+    ``groundstation.app.liveview`` logger, the display is stopped and the view disables itself; later calls are no-ops.
     :meth:`update` never raises.
 
     Usage::

@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
+from groundstation.app.status import AgentStatus, StatusSnapshot, TargetStatus
 from groundstation.bus import Bus
-from groundstation.controller import as_error
-from groundstation.status import AgentStatus, StatusSnapshot, TargetStatus
+from groundstation.core.controller import as_error
 
 TICK_COLUMNS = ["tick", "t_s", "target", "target_x_m", "target_y_m", "est_x_m", "est_y_m", "est_err_m",
                 "as_err_x_m", "as_err_y_m", "as_err_m", "health", "min_info_eig", "n_agents", "jump"]

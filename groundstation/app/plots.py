@@ -30,7 +30,7 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-log = logging.getLogger("groundstation.plots")
+log = logging.getLogger("groundstation.app.plots")
 
 TICKS_CSV = "ticks.csv"
 AGENTS_CSV = "agents.csv"
@@ -394,7 +394,7 @@ def write_plots(run_dir: Path) -> list[Path]:
     """Write ``errors.png`` and ``trajectory.png`` into ``run_dir``; never raises.
 
     A plot that fails (missing, truncated or garbage CSV, plotting error) is logged as a warning on the
-    ``groundstation.plots`` logger and skipped, so a bad plot never costs a run its other outputs.
+    ``groundstation.app.plots`` logger and skipped, so a bad plot never costs a run its other outputs.
 
     Returns:
         The PNG paths that were written (possibly empty).

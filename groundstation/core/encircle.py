@@ -1,0 +1,87 @@
+"""One team's step from an estimate to velocity commands. Pure: time, state and parameters are arguments.
+
+The service (over the bus) and the offline loop (benchmarks, no bus) both call
+:func:`team_commands`, so the two cannot drift apart: estimate health -> excitation
+boost -> DASC (eq. 10, N evenly spaced offsets) -> displacement per tick to velocity
+-> altitude hold -> the central safety filter.
+
+Frames and units: positions [m] and velocities [m/s] in the ``world`` frame (x east,
+y north, z up); yaw [rad, counter-clockwise from +x]; ``step_s`` is one controller tick [s].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from groundstation.core.controller import DascParams, dasc_step, displacement_to_velocity
+from groundstation.core.estimator import EstimateHealth, PaperTpe, TpeParams
+from groundstation.core.safety import FilteredCommand, SafetyLimits, filter_velocity
+from groundstation.core.window_estimator import WindowEstimator, WindowParams
+
+ALTITUDE_GAIN_PER_S = 1.0
+"""Proportional gain of the altitude hold [1/s]: vz = gain * (altitude_m - z)."""
+
+POORLY_OBSERVED = frozenset({EstimateHealth.UNEXCITED, EstimateHealth.AMBIGUOUS, EstimateHealth.NO_BASELINE})
+"""Estimate health values for which the formation turns faster (the excitation boost)."""
+
+ESTIMATORS = ("paper", "window")
+
+
+def make_estimator(kind: str, tpe: TpeParams, window: WindowParams,
+                   initial_estimate_m: tuple[float, float]) -> PaperTpe | WindowEstimator:
+    """The estimator ``kind`` names (``window`` or ``paper``) for one target, starting at ``initial_estimate_m``."""
+    if kind == "window":
+        return WindowEstimator(window, initial_estimate_m, tpe=tpe)
+    if kind == "paper":
+        return PaperTpe(tpe, initial_estimate_m)
+    raise ValueError(f"unknown estimator kind {kind!r} (one of {list(ESTIMATORS)})")
+
+
+@dataclass
+class BoostState:
+    """A team's excitation boost: extra formation phase accumulated while poorly observed [rad]."""
+
+    extra_phase_rad: float = 0.0
+    boosting: bool = False
+
+
+@dataclass(frozen=True)
+class TeamCommands:
+    """Filtered velocity commands of a team (one per agent, in order) and their facing yaw [rad].
+
+    ``boost_changed``: None, or the new boosting state when it changed at this step (for an event).
+    """
+
+    commands: list[FilteredCommand]
+    yaw_rad: NDArray[np.float64]
+    boost_changed: bool | None
+
+
+def team_commands(k: int, positions_m: NDArray[np.float64], altitudes_m: list[float], s_hat_m: NDArray[np.float64],
+                  health: EstimateHealth, boost: BoostState, controller: DascParams, limits: SafetyLimits,
+                  step_s: float) -> TeamCommands:
+    """Commands of tick ``k`` for a team at ``positions_m`` (N, 2) [m] and ``altitudes_m`` (N) [m, world z].
+
+    Updates ``boost`` in place.
+    """
+    poor = health in POORLY_OBSERVED
+    if poor:
+        boost.extra_phase_rad += controller.excitation_boost_rad_per_tick
+    changed: bool | None = None
+    if poor != boost.boosting and controller.excitation_boost_rad_per_tick > 0:
+        boost.boosting = poor
+        changed = poor
+    params = controller if boost.extra_phase_rad == 0.0 else dataclasses.replace(
+        controller, phase_rad=controller.phase_rad + boost.extra_phase_rad)
+    u, yaw = dasc_step(k, positions_m, s_hat_m, params)
+    v = displacement_to_velocity(u, step_s)
+    out = []
+    for i, z in enumerate(altitudes_m):
+        vz = ALTITUDE_GAIN_PER_S * (limits.altitude_m - z)
+        out.append(filter_velocity((float(v[i, 0]), float(v[i, 1]), vz),
+                                   (float(positions_m[i, 0]), float(positions_m[i, 1]), z), step_s, limits))
+    return TeamCommands(out, yaw, changed)
