@@ -2,15 +2,26 @@
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
+# The stamp of the test install (the dev and hardware extras). It is not $(BIN)/groundstation:
+# README's dry-run command makes .venv with the core alone, and `make test` must still install
+# the extras after it. Redone whenever pyproject.toml or setup.py (the extras) change.
+STAMP := $(VENV)/.installed-dev-hardware
 
 .PHONY: test venv lint sitl bench clean
 
-$(BIN)/groundstation: pyproject.toml
-	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install -q -e '.[dev]'
+# A venv from before the opencv-python stand-in (drivers/_packaging/opencv_python_shim, see
+# setup.py) may hold the real opencv-python over opencv-python-headless in one cv2/ folder;
+# replacing it would delete files headless needs, so both go first and headless comes afresh.
+$(STAMP): pyproject.toml setup.py
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	@$(BIN)/python -c "import importlib.metadata as m; \
+		v = {(d.metadata['Name'] or '').lower(): d.version for d in m.distributions()}.get('opencv-python', 'shim'); \
+		raise SystemExit('shim' not in v)" \
+		|| $(BIN)/pip uninstall -q -y opencv-python opencv-python-headless
+	$(BIN)/pip install -q -e '.[dev,hardware]'
 	@touch $@
 
-venv: $(BIN)/groundstation
+venv: $(STAMP)
 
 test: venv
 	$(BIN)/ruff check .
