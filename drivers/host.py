@@ -1,17 +1,20 @@
-"""DriverHost: puts one or more drivers on the bus. The I/O edge between drivers and Zenoh.
+"""DriverHost: puts the vehicles of one or more links on the bus. The I/O edge between drivers and Zenoh.
 
-For each driver it publishes odometry, ranges and status, holds a liveliness
-token ``<prefix>/alive/agent/<id>``, receives ``cmd`` messages and, through a
-:class:`groundstation.core.failsafe.CommandGate`, turns them into ``send_velocity``,
-``hold`` or ``land`` calls. The same host runs in two ways:
+Per vehicle it publishes what the vehicle pushes (odometry mapped to the ``world`` frame
+through the agent's :class:`groundstation.core.frames.VehicleFrame`, ranges, status),
+holds a liveliness token ``<prefix>/alive/agent/<id>``, and turns ``cmd`` messages, through
+a :class:`groundstation.core.failsafe.CommandGate`, into vehicle calls **as they arrive**:
+a velocity command goes down with its deadline (received + ``ttl_s``, host clock), which the
+link's own watchdog enforces whatever this host does.
 
-- driven: the caller (the SITL world in lockstep) calls :meth:`publish_telemetry`
-  and :meth:`apply` at the instants it chooses, with its own clock;
-- free-running: :meth:`run` loops at a fixed rate on the wall clock until stopped.
+Lifecycle calls (connect, pre-flight, take off, land) run for all vehicles at once, each in
+its own thread with a timeout; a vehicle's gate is armed (its failsafe clock starts) when
+its own take-off ends. Commands for a vehicle whose gate is not armed are not flown.
 
-A driver that raises is logged (once per message), its status reports the link as
-bad, and the other vehicles carry on. :meth:`shutdown` holds and then lands every
-vehicle; it is what every exit path ends in.
+:meth:`tick` (driven by the SITL world in lockstep, or by :meth:`run`, the free-running
+loop on the wall clock) applies what the gates decide over time: hold when a command
+expires or the service goes away, land after ``land_after_s``; and publishes status.
+:meth:`shutdown` holds and then lands every vehicle, all at once; every exit path ends in it.
 """
 
 from __future__ import annotations
@@ -23,248 +26,426 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-from groundstation.drivers.base import Driver, DriverError
-
 from groundstation.bus import Bus
 from groundstation.core.failsafe import Action, Command, CommandGate
+from groundstation.core.frames import IDENTITY, VehicleFrame
+from groundstation.drivers.base import (
+    DriverError,
+    LandedState,
+    Odometry,
+    PreflightCheck,
+    RangeReading,
+    Vehicle,
+    VehicleStatus,
+    VelocityCommand,
+)
 
 log = logging.getLogger("groundstation.drivers")
 
 
+@dataclass(frozen=True)
+class PhaseResult:
+    """How one vehicle's lifecycle phase ended: ``ok``, or the error; ``duration_s`` of wall time."""
+
+    agent_id: str
+    phase: str
+    ok: bool
+    detail: str
+    duration_s: float
+
+
 @dataclass
 class _Slot:
-    driver: Driver
+    vehicle: Vehicle
+    frame: VehicleFrame
     gate: CommandGate
     seq: dict[str, int] = field(default_factory=dict)
+    flight_armed: bool = False
     last_action: Action | None = None
     last_error: str | None = None
     errors: int = 0
     last_status_s: float = -1e18
+    last_cmd_tick: int | None = None
+    ignored_before_takeoff: int = 0
+    preflight: tuple[PreflightCheck, ...] = ()
+    last_status: VehicleStatus | None = None
 
 
 class DriverHost:
-    """Bridges drivers to the bus. ``clock()`` returns seconds (wall or simulated)."""
+    """Bridges vehicles to the bus. ``clock()`` returns seconds (wall or simulated): the host clock that every
+    timestamp and deadline of its vehicles is on."""
 
-    def __init__(
-        self,
-        bus: Bus,
-        drivers: Iterable[Driver],
-        clock: Callable[[], float] = time.monotonic,
-        land_after_s: float = 3.0,
-        status_period_s: float = 0.5,
-    ) -> None:
+    def __init__(self, bus: Bus, clock: Callable[[], float] = time.monotonic, land_after_s: float = 3.0,
+                 status_period_s: float = 0.5) -> None:
         self.bus = bus
         self.clock = clock
+        self.land_after_s = land_after_s
         self.status_period_s = status_period_s
-        self._slots: dict[str, _Slot] = {d.agent_id: _Slot(d, CommandGate(land_after_s)) for d in drivers}
-        self._lock = threading.Lock()
-        self._started = False
+        self._slots: dict[str, _Slot] = {}
+        self._lock = threading.RLock()
+        self._pub_lock = threading.Lock()
+        self._published_ranges: dict[str, list[str]] = {}
         self.commands_received = 0
         self.on_command: Callable[[str, Command], None] | None = None
-        """Called (on Zenoh's thread) after a valid command for an agent was accepted."""
+        """Called (on Zenoh's thread) after a valid command for an agent was accepted and applied."""
+        self.on_phase: Callable[[PhaseResult], None] | None = None
+        """Called after each vehicle's lifecycle phase (for a line per vehicle and phase)."""
+
+    # ------------------------------------------------------------------ setup
+    def add(self, vehicle: Vehicle, frame: VehicleFrame = IDENTITY) -> None:
+        """Serve ``vehicle`` (before :meth:`start`), mapping its native frame to the world through ``frame``."""
+        self._slots[vehicle.agent_id] = _Slot(vehicle, frame, CommandGate(self.land_after_s))
+
+    def add_all(self, vehicles: Iterable[Vehicle], frames: dict[str, VehicleFrame] | None = None) -> None:
+        for v in vehicles:
+            self.add(v, (frames or {}).get(v.agent_id, IDENTITY))
 
     @property
     def agent_ids(self) -> list[str]:
         return list(self._slots)
 
+    def vehicle(self, agent_id: str) -> Vehicle:
+        return self._slots[agent_id].vehicle
+
     def gate(self, agent_id: str) -> CommandGate:
         return self._slots[agent_id].gate
 
     def last_command_tick(self, agent_id: str) -> int | None:
-        """The ``tick`` of the last command received for ``agent_id`` (lockstep), if any."""
+        """The ``tick`` of the last command applied for ``agent_id`` (lockstep), if any."""
         with self._lock:
-            cmd = self._slots[agent_id].gate.command
-        return cmd.tick if cmd is not None else None
+            return self._slots[agent_id].last_cmd_tick
 
     def last_action(self, agent_id: str) -> Action | None:
         return self._slots[agent_id].last_action
 
-    # ------------------------------------------------------------------ setup
-    def start(self, connect: bool = True) -> None:
-        """Connect the drivers, declare presence, subscribe to commands and the service's presence."""
+    def start(self) -> None:
+        """Declare presence, subscribe to commands and watch the service's presence."""
         keys = self.bus.keys
-        for aid, slot in self._slots.items():
-            if connect:
-                slot.driver.connect()
+        for aid in self._slots:
             self.bus.declare_token(keys.alive_agent(aid))
             self.bus.subscribe(keys.cmd(aid), self._on_cmd)
         self.bus.watch_presence(keys.alive_service(), self._on_service_presence)
-        self._started = True
 
-    def takeoff_all(self, altitude_m: float) -> None:
-        now = self.clock()
-        for slot in self._slots.values():
-            self._call(slot, "arm", slot.driver.arm)
-            self._call(slot, "takeoff", lambda s=slot: s.driver.takeoff(altitude_m))
+    # ------------------------------------------------------------------ lifecycle, all vehicles at once
+    def _parallel(self, phase: str, fn: Callable[[_Slot], Any], timeout_s: float,
+                  ids: Iterable[str] | None = None) -> dict[str, PhaseResult]:
+        """Run ``fn(slot)`` for every vehicle in its own thread; a vehicle still busy after ``timeout_s`` fails."""
+        results: dict[str, PhaseResult] = {}
+        lock = threading.Lock()
+        t0 = time.monotonic()
+
+        def one(slot: _Slot) -> None:
+            aid = slot.vehicle.agent_id
+            start = time.monotonic()
+            try:
+                fn(slot)
+                res = PhaseResult(aid, phase, True, "ok", time.monotonic() - start)
+            except DriverError as exc:
+                res = PhaseResult(aid, phase, False, str(exc), time.monotonic() - start)
+            except Exception as exc:
+                log.exception("%s: %s raised", aid, phase)
+                res = PhaseResult(aid, phase, False, f"{type(exc).__name__}: {exc}", time.monotonic() - start)
+            with lock:
+                results.setdefault(aid, res)
+
+        chosen = [self._slots[a] for a in (ids if ids is not None else self._slots) if a in self._slots]
+        threads = [threading.Thread(target=one, args=(s,), name=f"{phase}-{s.vehicle.agent_id}", daemon=True)
+                   for s in chosen]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join(max(0.0, t0 + timeout_s + 0.5 - time.monotonic()))
+        with lock:
+            for s in chosen:
+                aid = s.vehicle.agent_id
+                results.setdefault(aid, PhaseResult(aid, phase, False, f"timed out after {timeout_s:.1f} s",
+                                                    time.monotonic() - t0))
+            out = dict(results)
+        for s in chosen:
+            r = out[s.vehicle.agent_id]
+            if not r.ok:
+                self._note_error(s, f"{r.agent_id}: {phase} failed: {r.detail}")
+            if self.on_phase is not None:
+                self.on_phase(r)
+        return out
+
+    def connect_all(self, timeout_s: float, ids: Iterable[str] | None = None) -> dict[str, PhaseResult]:
+        return self._parallel("connect", lambda s: s.vehicle.connect(timeout_s), timeout_s, ids)
+
+    def preflight_all(self, timeout_s: float, ids: Iterable[str] | None = None) -> dict[str, PhaseResult]:
+        def one(s: _Slot) -> None:
+            checks = s.vehicle.preflight(timeout_s)
+            s.preflight = tuple(checks)
+            bad = [c for c in checks if not c.ok]
+            if bad:
+                raise DriverError("; ".join(f"{c.name}: {c.detail or 'failed'}" for c in bad))
+
+        return self._parallel("preflight", one, timeout_s, ids)
+
+    def takeoff_all(self, altitude_m: float, timeout_s: float,
+                    ids: Iterable[str] | None = None) -> dict[str, PhaseResult]:
+        """Arm and take off every vehicle at once; each gate is armed when that vehicle's own take-off ends."""
+
+        def one(s: _Slot) -> None:
+            s.vehicle.arm(timeout_s)
+            s.vehicle.takeoff(altitude_m, timeout_s)
             with self._lock:
-                slot.gate.arm(now)
+                s.gate.arm(self.clock())
+                s.flight_armed = True
+                s.last_action = Action.HOLD
 
-    # ------------------------------------------------------------------ bus callbacks
-    def _on_cmd(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
-        slot = self._slots.get(ids.get("agent", ""))
-        if slot is None:
-            return
-        cmd = Command(
-            mode=msg["mode"], vx_mps=msg["vx"], vy_mps=msg["vy"], vz_mps=msg["vz"], yaw_rad=msg["yaw"],
-            ttl_s=msg["ttl_s"], received_s=self.clock(), tick=msg.get("tick"),
-        )
-        with self._lock:
-            slot.gate.receive(cmd)
-            self.commands_received += 1
-        if self.on_command is not None:
-            self.on_command(slot.driver.agent_id, cmd)
+        return self._parallel("takeoff", one, timeout_s, ids)
 
-    def _on_service_presence(self, key: str, alive: bool) -> None:
-        now = self.clock()
-        with self._lock:
-            for slot in self._slots.values():
-                if alive:
-                    slot.gate.service_back()
-                else:
-                    slot.gate.service_lost(now)
-        if not alive:
-            log.warning("the service's liveliness token is gone: holding, landing in %.1f s unless it returns",
-                        next(iter(self._slots.values())).gate.land_after_s if self._slots else 0.0)
+    def land_all(self, reason: str, timeout_s: float, ids: Iterable[str] | None = None) -> dict[str, PhaseResult]:
+        """Hold, then land every vehicle at once, and wait until each reports it is on the ground."""
 
-    # ------------------------------------------------------------------ driving
-    def _call(self, slot: _Slot, what: str, fn: Callable[[], Any]) -> Any:
-        try:
-            result = fn()
-        except DriverError as exc:
-            slot.errors += 1
-            text = f"{slot.driver.agent_id}: {what} failed: {exc}"
-            if text != slot.last_error:
-                log.error("%s", text)
-            slot.last_error = text
-        except Exception as exc:
-            slot.errors += 1
-            text = f"{slot.driver.agent_id}: {what} raised {type(exc).__name__}: {exc}"
-            if text != slot.last_error:
-                log.exception("%s", text)
-            slot.last_error = text
-        else:
-            if slot.last_error is not None and slot.last_error.startswith(f"{slot.driver.agent_id}: {what} "):
-                log.info("%s: %s works again", slot.driver.agent_id, what)
-                slot.last_error = None
-            return result
-        return None
+        def one(s: _Slot) -> None:
+            with self._lock:
+                s.gate.request_land(reason)
+                s.last_action = Action.LAND
+            st = s.vehicle.status()
+            if st.landed_state is not LandedState.ON_GROUND:
+                try:
+                    s.vehicle.hold()
+                except DriverError as exc:
+                    log.warning("%s: hold before landing failed: %s", s.vehicle.agent_id, exc)
+                log.info("%s: landing (%s)", s.vehicle.agent_id, reason)
+                s.vehicle.land()
+            deadline = time.monotonic() + timeout_s
+            while s.vehicle.status().landed_state is not LandedState.ON_GROUND:
+                if time.monotonic() > deadline:
+                    raise DriverError(f"still {s.vehicle.status().landed_state} after {timeout_s:.1f} s")
+                time.sleep(0.02)
 
+        return self._parallel("land", one, timeout_s, ids)
+
+    # ------------------------------------------------------------------ telemetry sink (any thread)
     def _next_seq(self, slot: _Slot, key: str) -> int:
         n = slot.seq.get(key, 0)
         slot.seq[key] = n + 1
         return n
 
-    def publish_telemetry(self, now_s: float | None = None) -> dict[str, list[str]]:
-        """Publish each driver's odometry, new ranges and (every ``status_period_s``) status.
-
-        Returns, per agent, the targets it published a range to (lockstep announces them).
-        """
-        now = self.clock() if now_s is None else now_s
-        keys = self.bus.keys
-        published: dict[str, list[str]] = {}
-        for aid, slot in self._slots.items():
-            published[aid] = []
-            odom = self._call(slot, "odometry", slot.driver.odometry)
-            if odom is not None:
-                msg: dict[str, Any] = {
-                    "v": 1, "t": odom.t_s, "seq": self._next_seq(slot, "odom"), "frame": "world",
-                    "x": odom.position_m[0], "y": odom.position_m[1], "z": odom.position_m[2], "yaw": odom.yaw_rad,
-                    "vx": odom.velocity_mps[0], "vy": odom.velocity_mps[1], "vz": odom.velocity_mps[2],
-                }
-                if odom.tick is not None:
-                    msg["tick"] = odom.tick
-                self._publish(slot, "odom", keys.odom(aid), msg)
-            for r in self._call(slot, "ranges", slot.driver.ranges) or []:
-                rmsg: dict[str, Any] = {"v": 1, "t": r.t_s, "seq": self._next_seq(slot, "range/" + r.target_id),
-                                        "range_m": r.range_m, "sigma_m": r.sigma_m}
-                if r.tick is not None:
-                    rmsg["tick"] = r.tick
-                if self._publish(slot, "range", keys.range(aid, r.target_id), rmsg):
-                    published[aid].append(r.target_id)
-            if now - slot.last_status_s >= self.status_period_s:
-                slot.last_status_s = now
-                self.publish_status(aid, now)
-        return published
-
-    def publish_status(self, agent_id: str, now_s: float) -> None:
-        slot = self._slots[agent_id]
-        st = self._call(slot, "status", slot.driver.status)
-        if st is None:
+    def odometry(self, agent_id: str, odom: Odometry) -> None:
+        slot = self._slots.get(agent_id)
+        if slot is None:
             return
-        msg = {
-            "v": 1, "t": now_s, "seq": self._next_seq(slot, "status"), "armed": st.armed, "flying": st.flying,
-            "battery_pct": st.battery_pct, "mode": st.mode[:64], "link_ok": st.link_ok and slot.last_error is None,
-            "holding": slot.last_action is not Action.VELOCITY, "detail": (slot.last_error or st.detail)[:256],
-        }
-        self._publish(slot, "status", self.bus.keys.status(agent_id), msg)
+        f = slot.frame
+        p = f.position_to_world(odom.position_m)
+        v = f.velocity_to_world(odom.velocity_mps)
+        with self._pub_lock:
+            msg: dict[str, Any] = {
+                "v": 1, "t": odom.t_s, "seq": self._next_seq(slot, "odom"), "frame": "world",
+                "x": p[0], "y": p[1], "z": p[2], "yaw": f.yaw_to_world(odom.yaw_rad),
+                "vx": v[0], "vy": v[1], "vz": v[2],
+            }
+            if odom.position_sigma_m is not None:
+                msg["pos_sigma_m"] = odom.position_sigma_m
+            if odom.position_source:
+                msg["pos_source"] = odom.position_source[:32]
+            if odom.tick is not None:
+                msg["tick"] = odom.tick
+            self._publish(slot, "odom", self.bus.keys.odom(agent_id), msg)
+
+    def ranges(self, agent_id: str, readings: list[RangeReading]) -> None:
+        slot = self._slots.get(agent_id)
+        if slot is None:
+            return
+        with self._pub_lock:
+            for r in readings:
+                msg: dict[str, Any] = {"v": 1, "t": r.t_s, "seq": self._next_seq(slot, "range/" + r.target_id),
+                                       "range_m": r.range_m, "sigma_m": r.sigma_m}
+                if r.tick is not None:
+                    msg["tick"] = r.tick
+                if self._publish(slot, "range", self.bus.keys.range(agent_id, r.target_id), msg):
+                    self._published_ranges.setdefault(agent_id, []).append(r.target_id)
+
+    def status(self, agent_id: str, status: VehicleStatus) -> None:
+        """A vehicle pushed a status change: publish it now."""
+        slot = self._slots.get(agent_id)
+        if slot is not None:
+            self._publish_status(slot, status, self.clock())
+
+    def take_published_ranges(self) -> dict[str, list[str]]:
+        """Per agent, the targets a range was published to since the last call (the lockstep clock names them)."""
+        with self._pub_lock:
+            out, self._published_ranges = self._published_ranges, {}
+        return {aid: out.get(aid, []) for aid in self._slots}
+
+    def _publish_status(self, slot: _Slot, st: VehicleStatus, now_s: float) -> None:
+        slot.last_status = st
+        slot.last_status_s = now_s
+        failed = [c for c in slot.preflight if not c.ok]
+        with self._pub_lock:
+            msg = {
+                "v": 1, "t": now_s, "seq": self._next_seq(slot, "status"), "armed": st.armed, "flying": st.flying,
+                "battery_pct": st.battery_pct, "mode": (st.mode or "unknown")[:64],
+                "link_ok": st.link_ok and slot.last_error is None,
+                "holding": slot.last_action is not Action.VELOCITY, "detail": (slot.last_error or st.detail)[:256],
+                "landed_state": str(st.landed_state), "authority": str(st.authority),
+                "preflight": ("ok" if not failed else "; ".join(f"{c.name}: {c.detail}" for c in failed))[:256]
+                if slot.preflight else "",
+            }
+            self._publish(slot, "status", self.bus.keys.status(slot.vehicle.agent_id), msg)
 
     def _publish(self, slot: _Slot, kind: str, key: str, msg: dict[str, Any]) -> bool:
         try:
             self.bus.publish(kind, key, msg)
             return True
         except Exception as exc:  # noqa: BLE001 - bad driver data must not stop the others
-            slot.errors += 1
-            text = f"{slot.driver.agent_id}: not publishing {kind}: {exc}"
-            if text != slot.last_error:
-                log.error("%s", text)
-            slot.last_error = text
+            self._note_error(slot, f"{slot.vehicle.agent_id}: not publishing {kind}: {exc}")
             return False
 
-    def apply(self, now_s: float | None = None) -> None:
-        """Ask every gate what to do now and do it."""
-        now = self.clock() if now_s is None else now_s
-        for slot in self._slots.values():
-            with self._lock:
-                decision = slot.gate.decide(now)
-            prev = slot.last_action
-            slot.last_action = decision.action
-            if decision.action is Action.VELOCITY and decision.command is not None:
-                c = decision.command
-                errors_before = slot.errors
-                self._call(slot, "send_velocity",
-                           lambda s=slot, c=c: s.driver.send_velocity(c.vx_mps, c.vy_mps, c.vz_mps, c.yaw_rad))
-                if slot.errors > errors_before:  # refused: never leave the previous velocity standing
-                    self._call(slot, "hold", slot.driver.hold)
-            elif decision.action is Action.HOLD:
-                if prev is not Action.HOLD:
-                    log.info("%s: holding (%s)", slot.driver.agent_id, decision.reason)
-                self._call(slot, "hold", slot.driver.hold)
-            elif decision.action is Action.LAND and prev is not Action.LAND:
-                log.warning("%s: landing (%s)", slot.driver.agent_id, decision.reason)
-                self._call(slot, "land", slot.driver.land)
+    # ------------------------------------------------------------------ commands (Zenoh's thread)
+    def _on_cmd(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+        slot = self._slots.get(ids.get("agent", ""))
+        if slot is None:
+            return
+        with self._lock:
+            cmd = Command(mode=msg["mode"], vx_mps=msg["vx"], vy_mps=msg["vy"], vz_mps=msg["vz"], yaw_rad=msg["yaw"],
+                          ttl_s=msg["ttl_s"], received_s=self.clock(), tick=msg.get("tick"))
+            self.commands_received += 1
+            if not slot.flight_armed:
+                slot.ignored_before_takeoff += 1
+                if slot.ignored_before_takeoff == 1:
+                    log.info("%s: commands before its take-off ended are not flown", slot.vehicle.agent_id)
+            else:
+                slot.gate.receive(cmd)
+                self._act(slot, cmd.received_s)
+            slot.last_cmd_tick = cmd.tick
+        if self.on_command is not None:
+            self.on_command(slot.vehicle.agent_id, cmd)
+
+    def _on_service_presence(self, key: str, alive: bool) -> None:
+        with self._lock:
+            now = self.clock()
+            for slot in self._slots.values():
+                if alive:
+                    slot.gate.service_back()
+                else:
+                    slot.gate.service_lost(now)
+                if slot.flight_armed:
+                    self._act(slot, now)
+        if not alive:
+            log.warning("the service's liveliness token is gone: holding, landing in %.1f s unless it returns",
+                        self.land_after_s)
+        else:
+            log.info("the service is back")
+
+    # ------------------------------------------------------------------ applying decisions
+    def _note_error(self, slot: _Slot, text: str) -> None:
+        slot.errors += 1
+        if text != slot.last_error:
+            log.error("%s", text)
+        slot.last_error = text
+
+    def _call(self, slot: _Slot, what: str, fn: Callable[[], Any]) -> bool:
+        try:
+            fn()
+        except DriverError as exc:
+            self._note_error(slot, f"{slot.vehicle.agent_id}: {what} failed: {exc}")
+            return False
+        except Exception as exc:
+            log.exception("%s: %s raised", slot.vehicle.agent_id, what)
+            self._note_error(slot, f"{slot.vehicle.agent_id}: {what} raised {type(exc).__name__}: {exc}")
+            return False
+        if slot.last_error is not None and slot.last_error.startswith(f"{slot.vehicle.agent_id}: {what} "):
+            log.info("%s: %s works again", slot.vehicle.agent_id, what)
+            slot.last_error = None
+        return True
+
+    def _act(self, slot: _Slot, now: float) -> None:
+        """Do what the gate decides now (the host lock is held)."""
+        decision = slot.gate.decide(now)
+        prev = slot.last_action
+        slot.last_action = decision.action
+        v = slot.vehicle
+        if decision.action is Action.VELOCITY and decision.command is not None:
+            c = decision.command
+            vn = slot.frame.velocity_to_vehicle((c.vx_mps, c.vy_mps, c.vz_mps))
+            yaw = None if c.yaw_rad is None else slot.frame.yaw_to_vehicle(c.yaw_rad)
+            vc = VelocityCommand(vn[0], vn[1], vn[2], yaw, c.expires_s)
+            if not self._call(slot, "command", lambda: v.command(vc)):
+                self._call(slot, "hold", v.hold)  # refused: never leave the previous velocity standing
+                slot.last_action = Action.HOLD
+        elif decision.action is Action.HOLD:
+            if prev is not Action.HOLD:
+                log.info("%s: holding (%s)", v.agent_id, decision.reason)
+                self._call(slot, "hold", v.hold)
+        elif decision.action is Action.LAND and prev is not Action.LAND:
+            log.warning("%s: landing (%s)", v.agent_id, decision.reason)
+            self._call(slot, "land", v.land)
+
+    def tick(self, now_s: float | None = None) -> None:
+        """Apply what every gate decides at ``now_s`` (default: the clock) and publish status when due."""
+        with self._lock:
+            now = self.clock() if now_s is None else now_s
+            for slot in self._slots.values():
+                if slot.flight_armed:
+                    self._act(slot, now)
+            due = [s for s in self._slots.values() if now - s.last_status_s >= self.status_period_s]
+        for slot in due:
+            try:
+                st = slot.vehicle.status()
+            except Exception as exc:  # noqa: BLE001
+                self._note_error(slot, f"{slot.vehicle.agent_id}: status failed: {exc}")
+                continue
+            self._publish_status(slot, st, now)
+
+    def stall(self, seconds: float) -> None:
+        """Test hook: block this host (its loop and its command handling) for ``seconds`` of wall time."""
+        with self._lock:
+            time.sleep(seconds)
 
     def run(self, rate_hz: float, stop: threading.Event) -> None:
-        """Free-running loop on the wall clock: telemetry and commands at ``rate_hz`` until ``stop``."""
+        """Free-running loop on the wall clock: :meth:`tick` at ``rate_hz`` until ``stop``. Does not land:
+        the caller ends with :meth:`shutdown` (so that it can report the landing)."""
         period = 1.0 / rate_hz
         next_t = time.monotonic()
-        try:
-            while not stop.is_set():
-                self.publish_telemetry()
-                self.apply()
-                next_t += period
-                delay = next_t - time.monotonic()
-                if delay > 0:
-                    stop.wait(delay)
-                else:
-                    next_t = time.monotonic()
-        finally:
-            self.shutdown("host loop ended")
+        while not stop.is_set():
+            try:
+                self.tick()
+            except Exception:
+                log.exception("driver host tick failed")
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                stop.wait(delay)
+            else:
+                next_t = time.monotonic()
 
-    def shutdown(self, reason: str) -> None:
-        """Hold, then land every vehicle (idempotent)."""
-        for slot in self._slots.values():
-            with self._lock:
-                already = slot.gate.landed
-                slot.gate.request_land(reason)
-            if not already:
-                self._call(slot, "hold", slot.driver.hold)
-                log.info("%s: landing (%s)", slot.driver.agent_id, reason)
-                self._call(slot, "land", slot.driver.land)
-            slot.last_action = Action.LAND
+    def final_states(self) -> dict[str, str]:
+        """Per agent, ``landed``, ``holding`` or ``flying``, as the vehicle itself reports it."""
+        out: dict[str, str] = {}
+        for aid, slot in self._slots.items():
+            try:
+                st = slot.vehicle.status()
+            except Exception:  # noqa: BLE001
+                out[aid] = "unknown"
+                continue
+            if st.landed_state is LandedState.ON_GROUND:
+                out[aid] = "landed"
+            elif st.landed_state is LandedState.UNKNOWN:
+                out[aid] = "unknown"
+            else:
+                out[aid] = "holding" if slot.last_action is not Action.VELOCITY else "flying"
+        return out
+
+    def shutdown(self, reason: str, timeout_s: float = 30.0, wait: bool = False) -> dict[str, str]:
+        """Hold, then land every vehicle not on the ground, all at once (idempotent). With ``wait``, wait up to
+        ``timeout_s`` for each to report it is on the ground. Returns :meth:`final_states`."""
+        todo = list(self._slots)
+        if wait:
+            self.land_all(reason, timeout_s, ids=todo)
+        else:
+            for aid in todo:
+                s = self._slots[aid]
+                with self._lock:
+                    s.gate.request_land(reason)
+                    s.last_action = Action.LAND
+                self._call(s, "hold", s.vehicle.hold)
+                log.info("%s: landing (%s)", aid, reason)
+                self._call(s, "land", s.vehicle.land)
+        return self.final_states()
 
     def close(self) -> None:
-        for slot in self._slots.values():
-            try:
-                slot.driver.close()
-            except Exception:
-                log.exception("%s: close failed", slot.driver.agent_id)
+        """Nothing to release here: the links own the sockets (close them with their ``close``)."""

@@ -1,101 +1,338 @@
-"""The SITL loopback driver: a :class:`groundstation.drivers.base.Driver` whose vehicle is a
-:class:`groundstation.sitl.world.SimVehicle` in an in-process :class:`groundstation.sitl.world.SimWorld`.
+"""The SITL loopback link (``sitl://``): vehicles of an in-process :class:`groundstation.sitl.world.SimWorld`.
 
-It is just another driver: the host publishes its odometry and ranges and feeds
-it commands exactly as for hardware (expiry, hold, land). Its "link" is the
-world object; its range sensor is the world's.
+It is just another driver: the host publishes what it pushes and feeds it commands
+exactly as for hardware (frames, deadlines, hold, land). Its "socket" is the world
+object, which whoever runs the world hands over as ``LinkContext.resources["sitl_world"]``;
+its range sensor is the world's; its watchdog runs before every physics step.
+
+Options (``[[links]] options``): ``control`` picks how the simulated autopilot is flown:
+``velocity`` (native-frame velocity and heading set-points, like PX4 offboard) or
+``body_rate`` (body-frame forward/left/up and a yaw rate, like a Tello's ``rc``: the driver
+converts with the heading at the instant of sending, on every physics step).
+``takeoff_s``: the climb takes this long (0: instant, which lockstep needs).
+
+Vehicle options (``[[agents]] vehicle``): ``native_frame`` says how the simulated
+autopilot's own frame sits in the world (it reports and takes set-points in it; the
+agent's ``frame`` must describe the same frame for the world odometry to be right).
 """
 
 from __future__ import annotations
 
+import logging
 import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
 
-from groundstation.drivers.base import Driver, DriverError, Odometry, RangeReading, VehicleStatus
+from groundstation.core.frames import FrameParams, VehicleFrame, world_to_body, wrap_angle
+from groundstation.drivers.base import (
+    Authority,
+    Capabilities,
+    DriverError,
+    LandedState,
+    Link,
+    LinkContext,
+    Odometry,
+    PreflightCheck,
+    RangeReading,
+    Vehicle,
+    VehicleLimits,
+    VehicleStatus,
+    VelocityCommand,
+    YawControl,
+)
+from groundstation.drivers.registry import register_link
 from groundstation.sitl.world import SimVehicle, SimWorld
 
+log = logging.getLogger("groundstation.drivers.sitl")
 
-class SitlDriver(Driver):
-    """Drives the simulated vehicle ``agent_id`` of ``world``."""
+YAW_GAIN_PER_S = 4.0
+"""Heading controller of a ``body_rate`` vehicle: yaw rate = gain * heading error [1/s]."""
 
-    def __init__(self, agent_id: str, world: SimWorld, max_axis_speed_mps: float = math.inf) -> None:
+
+@dataclass(frozen=True)
+class SitlLinkOptions:
+    """``sitl://`` options. control: ``velocity`` or ``body_rate``. takeoff_s: climb time [s] (0: instant)."""
+
+    control: str = "velocity"
+    takeoff_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.control not in ("velocity", "body_rate"):
+            raise ValueError(f"control must be 'velocity' or 'body_rate', got {self.control!r}")
+        if not (math.isfinite(self.takeoff_s) and self.takeoff_s >= 0):
+            raise ValueError(f"takeoff_s must be >= 0, got {self.takeoff_s!r}")
+
+
+@dataclass(frozen=True)
+class SitlVehicleOptions:
+    """A SITL vehicle. name: its id in the world (default: the agent id). native_frame: its autopilot's frame."""
+
+    name: str = ""
+    native_frame: FrameParams = field(default_factory=FrameParams)
+
+
+class SitlVehicle(Vehicle):
+    """One simulated vehicle. All state changes happen under the link's lock."""
+
+    def __init__(self, link: SitlLink, agent_id: str, options: SitlVehicleOptions, limits: VehicleLimits) -> None:
         self.agent_id = agent_id
-        self._world = world
-        self._max_axis_speed_mps = max_axis_speed_mps
+        self.limits = limits
+        self._link = link
+        self._name = options.name or agent_id
+        self._native = VehicleFrame(options.native_frame)
+        body = link.options.control == "body_rate"
+        self.capabilities = Capabilities(yaw_control=YawControl.RATE if body else YawControl.ANGLE,
+                                         altitude_hold=True, position_source="simulation",
+                                         velocity_frame="body" if body else "native")
         self._connected = False
-        self._last_sensed_tick: int | None = None
+        self._cmd: VelocityCommand | None = None
+        self._hold_since_s: float | None = None
+        self._watchdog_landed = False
+        self._yaw_sp_native: float | None = None
 
+    # ----------------------------------------------------------- helpers
     @property
-    def _vehicle(self) -> SimVehicle:
+    def _v(self) -> SimVehicle:
         if not self._connected:
             raise DriverError(f"SITL vehicle {self.agent_id!r}: not connected")
-        return self._world.vehicles[self.agent_id]
+        return self._link.world.vehicles[self._name]
 
-    def connect(self) -> None:
-        if self.agent_id not in self._world.vehicles:
-            raise DriverError(f"SITL vehicle {self.agent_id!r} does not exist in the world")
+    def _clock(self) -> float:
+        return self._link.context.clock()
+
+    # ----------------------------------------------------------- lifecycle
+    def connect(self, timeout_s: float) -> None:
+        world = self._link.world_or_none
+        if world is None or self._name not in world.vehicles:
+            raise DriverError(f"SITL vehicle {self.agent_id!r}: no vehicle {self._name!r} in the SITL world")
         self._connected = True
 
-    def close(self) -> None:
-        self._connected = False
+    def preflight(self, timeout_s: float) -> tuple[PreflightCheck, ...]:
+        v = self._v
+        return (PreflightCheck("battery", v.battery_pct >= 20.0, f"{v.battery_pct:.0f} %"),
+                PreflightCheck("position", True, "simulation truth"))
 
-    def arm(self) -> None:
-        self._vehicle.armed = True
+    def arm(self, timeout_s: float) -> None:
+        with self._link.lock:
+            self._v.armed = True
 
-    def takeoff(self, altitude_m: float) -> None:
-        v = self._vehicle
-        if not v.armed:
-            raise DriverError(f"SITL vehicle {self.agent_id!r}: take-off refused, not armed")
-        # Instant climb: the SITL scenario starts at altitude so that lockstep runs are exact.
-        v.position_m[2] = altitude_m
-        v.flying = True
-        v.landing = False
-        v.command((0.0, 0.0, 0.0), None)
+    def takeoff(self, altitude_m: float, timeout_s: float) -> None:
+        with self._link.lock:
+            v = self._v
+            if not v.armed:
+                raise DriverError(f"SITL vehicle {self.agent_id!r}: take-off refused, not armed")
+            if not (math.isfinite(altitude_m) and altitude_m > 0):
+                raise DriverError(f"SITL vehicle {self.agent_id!r}: bad take-off altitude {altitude_m!r}")
+            v.flying, v.landing = True, False
+            v.command((0.0, 0.0, 0.0), None)
+            self._cmd, self._hold_since_s, self._watchdog_landed = None, None, False
+            takeoff_s = self._link.options.takeoff_s
+            if takeoff_s == 0.0:  # instant: lockstep runs stay exact
+                v.position_m[2] = altitude_m
+                return
+            v.climb_to_m, v.climb_mps = altitude_m, max(altitude_m - float(v.position_m[2]), 0.05) / takeoff_s
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._link.lock:
+                if not v.taking_off:
+                    return
+            time.sleep(0.01)
+        raise DriverError(f"SITL vehicle {self.agent_id!r}: take-off did not finish within {timeout_s:.1f} s")
 
     def land(self) -> None:
-        v = self._vehicle
-        if v.flying:
-            v.landing = True
-        v.command((0.0, 0.0, 0.0), None)
+        with self._link.lock:
+            v = self._v
+            self._cmd = None
+            if v.flying:
+                v.landing = True
+                v.climb_to_m = None
+            v.command((0.0, 0.0, 0.0), None)
+
+    def emergency_stop(self) -> None:
+        with self._link.lock:
+            v = self._v
+            v.flying = v.landing = v.armed = False
+            v.climb_to_m = None
+            v.position_m[2] = 0.0
+            self._cmd = None
+
+    # ----------------------------------------------------------- control
+    def command(self, cmd: VelocityCommand) -> None:
+        if not all(math.isfinite(c) for c in (cmd.vx_mps, cmd.vy_mps, cmd.vz_mps, cmd.valid_until_s)):
+            raise DriverError(f"SITL vehicle {self.agent_id!r}: non-finite command {cmd}")
+        if cmd.yaw_rad is not None and not math.isfinite(cmd.yaw_rad):
+            raise DriverError(f"SITL vehicle {self.agent_id!r}: non-finite yaw {cmd.yaw_rad}")
+        vx, vy, vz = self.limits.clamp(cmd.vx_mps, cmd.vy_mps, cmd.vz_mps)
+        with self._link.lock:
+            v = self._v
+            if v.landing or not v.flying:
+                return
+            self._cmd = VelocityCommand(vx, vy, vz, cmd.yaw_rad, cmd.valid_until_s)
+            self._hold_since_s = None
+            if cmd.yaw_rad is not None:
+                self._yaw_sp_native = cmd.yaw_rad
+            self._apply(v)
 
     def hold(self) -> None:
-        self._vehicle.command((0.0, 0.0, 0.0), None)
-
-    def send_velocity(self, vx_mps: float, vy_mps: float, vz_mps: float, yaw_rad: float | None) -> None:
-        v = self._vehicle
-        if not all(math.isfinite(c) for c in (vx_mps, vy_mps, vz_mps)):
-            raise DriverError(f"SITL vehicle {self.agent_id!r}: non-finite velocity {(vx_mps, vy_mps, vz_mps)}")
-        if yaw_rad is not None and not math.isfinite(yaw_rad):
-            raise DriverError(f"SITL vehicle {self.agent_id!r}: non-finite yaw {yaw_rad}")
-        lim = self._max_axis_speed_mps
-        v.command((max(-lim, min(lim, vx_mps)), max(-lim, min(lim, vy_mps)), max(-lim, min(lim, vz_mps))), yaw_rad)
-
-    def odometry(self) -> Odometry | None:
-        v = self._vehicle
-        p, vel = v.position_m, v.velocity_mps
-        return Odometry(
-            t_s=self._world.t_s,
-            position_m=(float(p[0]), float(p[1]), float(p[2])),
-            yaw_rad=float(v.yaw_rad),
-            velocity_mps=(float(vel[0]), float(vel[1]), float(vel[2])),
-            tick=self._world.tick,
-        )
-
-    def ranges(self) -> list[RangeReading]:
-        """One reading per target per tick (none on dropout); the world draws the noise."""
-        self._vehicle  # noqa: B018 - raises when not connected
-        tick = self._world.tick
-        if self._last_sensed_tick == tick:
-            return []
-        self._last_sensed_tick = tick
-        return [
-            RangeReading(t_s=s.t_s, target_id=s.target_id, range_m=s.range_m, sigma_m=s.sigma_m, tick=s.tick)
-            for s in self._world.sense(self.agent_id)
-            if s.range_m is not None
-        ]
+        with self._link.lock:
+            v = self._v
+            self._cmd = None
+            self._hold_since_s = self._clock() if self._hold_since_s is None else self._hold_since_s
+            if not v.landing:
+                v.command((0.0, 0.0, 0.0), None)
 
     def status(self) -> VehicleStatus:
         if not self._connected:
-            return VehicleStatus(False, False, None, "disconnected", False)
-        v = self._world.vehicles[self.agent_id]
-        mode = "landing" if v.landing else ("flying" if v.flying else "landed")
-        return VehicleStatus(v.armed, v.flying, v.battery_pct, mode, True)
+            return VehicleStatus(LandedState.UNKNOWN, False, False, "disconnected", Authority.NONE)
+        with self._link.lock:
+            v = self._link.world.vehicles[self._name]
+            if v.landing:
+                state = LandedState.LANDING
+            elif v.taking_off:
+                state = LandedState.TAKING_OFF
+            elif v.flying:
+                state = LandedState.IN_AIR
+            else:
+                state = LandedState.ON_GROUND
+            holding = self._cmd is None
+            return VehicleStatus(state, v.armed, True, "hold" if holding and v.flying else str(state),
+                                 Authority.OURS if v.armed else Authority.NONE, v.battery_pct)
+
+    # ----------------------------------------------------------- the simulated autopilot side
+    def _apply(self, v: SimVehicle) -> None:
+        """Send the active set-point to the simulated autopilot (the link's lock is held)."""
+        cmd = self._cmd
+        if cmd is None:
+            return
+        # the native frame is the simulated autopilot's; the world integrates world-frame velocities
+        vw = self._native.velocity_to_world((cmd.vx_mps, cmd.vy_mps, cmd.vz_mps))
+        if self._link.options.control == "velocity":
+            yaw_w = None if cmd.yaw_rad is None else self._native.yaw_to_world(cmd.yaw_rad)
+            v.command(vw, yaw_w)
+            return
+        # body_rate: forward/left with the heading of *this* instant, and a yaw rate towards the set-point.
+        # Both in the world frame (z up, yaw counter-clockwise): in a NED native frame (n, e) with a clockwise
+        # yaw, world_to_body would give "right" for "left" and the yaw error would have the wrong sign.
+        forward, left = world_to_body(vw[0], vw[1], v.yaw_rad)
+        rate = 0.0
+        if self._yaw_sp_native is not None:
+            err = wrap_angle(self._native.yaw_to_world(self._yaw_sp_native) - v.yaw_rad)
+            rate = max(-self.limits.max_yaw_rate_rad_s, min(self.limits.max_yaw_rate_rad_s, YAW_GAIN_PER_S * err))
+        v.command_body(forward, left, vw[2], rate)
+
+    def _before_step(self, now_s: float) -> None:
+        """Watchdog and set-point stream, before every physics step (the link's lock is held)."""
+        if not self._connected:
+            return
+        v = self._link.world.vehicles[self._name]
+        cmd = self._cmd
+        if cmd is not None and now_s >= cmd.valid_until_s:
+            log.info("%s: command deadline passed: holding (link watchdog)", self.agent_id)
+            self._cmd = None
+            self._hold_since_s = cmd.valid_until_s
+            v.command((0.0, 0.0, 0.0), None)
+        elif cmd is not None:
+            self._apply(v)
+        elif v.body_mps is not None and not v.landing:
+            v.command((0.0, 0.0, 0.0), None)
+        land_after = self._link.context.land_after_s
+        if (self._hold_since_s is not None and v.flying and not v.landing and not self._watchdog_landed
+                and now_s - self._hold_since_s >= land_after):
+            log.warning("%s: no command for %.1f s after the last deadline: landing (link watchdog)",
+                        self.agent_id, now_s - self._hold_since_s)
+            self._watchdog_landed = True
+            v.landing = True
+
+    def _measure(self) -> tuple[Odometry, list[RangeReading]] | None:
+        """This tick's odometry [native frame] and ranges (the link's lock is held)."""
+        if not self._connected:
+            return None
+        w = self._link.world
+        v = w.vehicles[self._name]
+        t = self._clock()
+        p = self._native.position_to_vehicle((float(v.position_m[0]), float(v.position_m[1]),
+                                              float(v.position_m[2])))
+        vel = self._native.velocity_to_vehicle((float(v.velocity_mps[0]), float(v.velocity_mps[1]),
+                                                float(v.velocity_mps[2])))
+        odom = Odometry(t_s=t, position_m=p, yaw_rad=self._native.yaw_to_vehicle(float(v.yaw_rad)),
+                        velocity_mps=vel, position_sigma_m=0.0, position_source="simulation", tick=w.tick)
+        rngs = [RangeReading(t_s=t, target_id=s.target_id, range_m=s.range_m, sigma_m=s.sigma_m, tick=s.tick)
+                for s in w.sense(self._name) if s.range_m is not None]
+        return odom, rngs
+
+
+class SitlLink(Link):
+    """``sitl://``: vehicles of the SITL world in ``context.resources["sitl_world"]``."""
+
+    scheme = "sitl"
+    Options = SitlLinkOptions
+    VehicleOptions = SitlVehicleOptions
+
+    def __init__(self, uri: str, options: SitlLinkOptions, context: LinkContext) -> None:
+        super().__init__(uri, options, context)
+        self.lock = threading.RLock()
+        self._open = False
+        self._world: SimWorld | None = None
+
+    @property
+    def world_or_none(self) -> SimWorld | None:
+        return self._world
+
+    @property
+    def world(self) -> SimWorld:
+        if self._world is None:
+            raise DriverError(f"{self.uri}: link not open")
+        return self._world
+
+    def add_vehicle(self, agent_id: str, options: Any, limits: VehicleLimits) -> SitlVehicle:
+        opts = options if isinstance(options, SitlVehicleOptions) else SitlVehicleOptions(**(options or {}))
+        veh = SitlVehicle(self, agent_id, opts, limits)
+        self.vehicles[agent_id] = veh
+        return veh
+
+    def open(self, timeout_s: float) -> None:
+        if self._open:
+            return
+        world = self.context.resources.get("sitl_world")
+        if not isinstance(world, SimWorld):
+            raise DriverError(f"{self.uri}: no SITL world to attach to (the sitl:// link runs inside a process "
+                              "that simulates the world: groundstation fly / --sitl / sim)")
+        self._world = world
+        world.before_substep.append(self._before_substep)
+        world.tick_listeners.append(self._on_tick)
+        self._open = True
+
+    def close(self) -> None:
+        if not self._open or self._world is None:
+            return
+        for lst, fn in ((self._world.before_substep, self._before_substep),
+                        (self._world.tick_listeners, self._on_tick)):
+            if fn in lst:
+                lst.remove(fn)
+        for v in self.vehicles.values():
+            v._connected = False
+        self._open = False
+
+    def _before_substep(self) -> None:
+        now = self.context.clock()
+        with self.lock:
+            for v in self.vehicles.values():
+                v._before_step(now)
+
+    def _on_tick(self) -> None:
+        with self.lock:
+            measured = [(aid, v._measure()) for aid, v in self.vehicles.items()]
+        sink = self.context.sink
+        # ranges first: a real-time service steps once every agent's new odometry is in, and by then
+        # this tick's ranges must be there too (one subscriber sees one session's samples in order)
+        for aid, m in measured:
+            if m is not None and m[1]:
+                sink.ranges(aid, m[1])
+        for aid, m in measured:
+            if m is not None:
+                sink.odometry(aid, m[0])
+
+
+register_link("sitl")(SitlLink)

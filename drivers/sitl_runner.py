@@ -1,8 +1,11 @@
-"""The SITL world on the bus: one Zenoh session, the world, a SITL driver per agent.
+"""The SITL world on the bus: one Zenoh session, the world, and the ``sitl://`` links of its vehicles.
+
+The world's clock (its simulated time) is the host clock of the links it serves.
 
 Lockstep (``run_lockstep``), per tick k:
 
-1. every SITL driver publishes odometry and ranges of tick k (through the DriverHost);
+1. the world tells its SITL links the tick is ready; they push odometry and ranges of tick k,
+   which the DriverHost publishes;
 2. the world publishes ground truth ``<prefix>/sim/truth`` and ``<prefix>/clock`` (tick k);
 3. it waits (at most ``lockstep_timeout_s`` of wall time) for the service's
    ``<prefix>/service/tick_done`` of tick k; the commands of tick k arrived before it;
@@ -10,8 +13,9 @@ Lockstep (``run_lockstep``), per tick k:
    the world advances to k + 1, paced to ``speed`` times real time unless unpaced.
 
 Real time (``run_realtime``): physics substeps on the wall clock (scaled by
-``speed``), telemetry once per tick, commands applied at every substep as they
-arrive.
+``speed``), telemetry once per tick; commands act as they arrive (the host applies them
+on arrival, the SITL link's watchdog checks their deadline before every substep), and the
+host's own loop (:meth:`DriverHost.run`, run by whoever runs the stack) does the rest.
 """
 
 from __future__ import annotations
@@ -23,49 +27,61 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from groundstation.drivers.host import DriverHost
-from groundstation.drivers.sitl import SitlDriver
-from groundstation.sitl.build import build_world
-from groundstation.sitl.world import SimWorld
-
 from groundstation.bus import Bus
 from groundstation.config import Config
 from groundstation.core.failsafe import Command
+from groundstation.drivers.fleet import Fleet
+from groundstation.sitl.build import build_world
+from groundstation.sitl.world import SimWorld
 
 log = logging.getLogger("groundstation.sitl")
 
 
 class SimRunner:
-    """Runs a :class:`SimWorld` against the bus. Create, :meth:`start`, then run one of the loops."""
+    """Runs a :class:`SimWorld` against the bus. Create, :meth:`start`, then run one of the loops.
 
-    def __init__(self, cfg: Config, bus: Bus, world: SimWorld | None = None) -> None:
+    ``fleet``: the links and host serving the world's vehicles; by default the config's
+    ``sitl://`` links on ``bus``, with the world's clock.
+    """
+
+    def __init__(self, cfg: Config, bus: Bus, world: SimWorld | None = None, fleet: Fleet | None = None) -> None:
         self.cfg = cfg
         self.bus = bus
         self.world = world or build_world(cfg)
-        # the driver's last-line clamp is the central limit; the airframe has its own (sim.max_axis_speed_mps)
-        self.drivers = [SitlDriver(aid, self.world, max_axis_speed_mps=cfg.limits.max_axis_speed_mps)
-                        for aid in self.world.vehicles]
-        self.host = DriverHost(bus, self.drivers, clock=lambda: self.world.t_s,
-                               land_after_s=cfg.failsafe.land_after_s)
+        self.fleet = fleet or Fleet.from_config(cfg, bus, clock=lambda: self.world.t_s,
+                                                resources={"sitl_world": self.world}, schemes={"sitl"})
+        self.host = self.fleet.host
         self._done_tick = -1
         self._done_agents: list[str] = []
         self._cond = threading.Condition()
         self._seq = 0
         self.stop_event = threading.Event()
         self.timeouts = 0
+        self._ticks_run: int | None = None
+        self.drive_host = True
+        """Whether the world's loop runs the host's :meth:`DriverHost.tick` (off when the host runs its own loop)."""
+        self.land_on_exit = True
+        """Whether the loops end by landing every vehicle (``groundstation fly`` lands them itself, world running)."""
         self.on_tick: Callable[[int], None] | None = None
         # Instrumentation (benchmarks): called as on_published(tick, t) once a tick's telemetry, truth and clock
         # are published, with t = time.perf_counter() taken just before the tick's first odometry was published.
         self.on_published: Callable[[int, float], None] | None = None
 
-    def start(self) -> None:
+    def start(self, takeoff: bool = True) -> None:
+        """Presence, subscriptions; with ``takeoff`` also open the links, connect and take off (instant in SITL)."""
         keys = self.bus.keys
         self.bus.declare_token(keys.alive_sim())
         self.bus.subscribe(keys.tick_done(), self._on_tick_done)
         self.host.on_command = self._on_cmd_seen  # wakes the lockstep wait when a command lands
         self.host.start()
-        self.host.takeoff_all(self.cfg.limits.altitude_m)
-
+        if takeoff:
+            fl = self.cfg.flight
+            self.fleet.open(fl.connect_timeout_s)
+            for phase, res in (("connect", self.host.connect_all(fl.connect_timeout_s)),
+                               ("takeoff", self.host.takeoff_all(self.cfg.limits.altitude_m, fl.takeoff_timeout_s))):
+                bad = [r for r in res.values() if not r.ok]
+                if bad:
+                    raise RuntimeError(f"SITL {phase} failed: " + "; ".join(f"{r.agent_id}: {r.detail}" for r in bad))
     def _on_tick_done(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
         tick = int(msg["tick"])
         with self._cond:
@@ -88,7 +104,8 @@ class SimRunner:
         w = self.world
         keys = self.bus.keys
         t_pub = time.perf_counter()
-        ranges = self.host.publish_telemetry(w.t_s)
+        w.notify_tick()  # the SITL links push this tick's odometry and ranges; the host publishes them
+        ranges = self.host.take_published_ranges()
         truth = w.truth()
         self.bus.publish("truth", keys.truth(), {"v": 1, "t": w.t_s, "seq": self._seq, **truth})
         # The clock names what was published for this tick: Zenoh orders samples per
@@ -128,7 +145,7 @@ class SimRunner:
                         waiting_logged = True
                 else:
                     waiting_logged = False
-                self.host.apply(w.t_s)
+                self.host.tick(w.t_s)
                 w.advance()
                 if self.on_tick is not None:
                     self.on_tick(k)
@@ -140,7 +157,24 @@ class SimRunner:
             if not self.stop_event.is_set():
                 self._publish_tick()  # the final state, so that observers see tick `steps`
         finally:
-            self.host.shutdown("simulation ended")
+            if self.land_on_exit:
+                self.land_silently("simulation ended")
+
+    @property
+    def ticks_run(self) -> int:
+        """The world's tick when its loop ended (the silent landing after it does not count)."""
+        return self._ticks_run if self._ticks_run is not None else self.world.tick
+
+    def land_silently(self, reason: str, max_sim_s: float = 60.0) -> dict[str, str]:
+        """Hold and land every vehicle and advance the world (unpaced, publishing nothing) until all are down."""
+        self._ticks_run = self.world.tick
+        self.host.shutdown(reason)
+        w = self.world
+        for _ in range(int(max_sim_s / w.dt_s)):
+            if not any(v.flying for v in w.vehicles.values()):
+                break
+            w.advance()
+        return self.host.final_states()
 
     def run_realtime(self, steps: int, speed: float = 1.0) -> None:
         """``steps`` ticks against the wall clock scaled by ``speed``; commands act as they arrive."""
@@ -152,18 +186,22 @@ class SimRunner:
         try:
             self._publish_tick()
             while w.tick < start_tick + steps and not self.stop_event.is_set():
-                self.host.apply(w.t_s)
                 completed = w.substep()
                 n += 1
                 if completed:
                     if self.on_tick is not None:
                         self.on_tick(w.tick - 1)
                     self._publish_tick()
+                    if self.drive_host:
+                        self.host.tick(w.t_s)
                 delay = t0 + n * sub_wall_s - time.monotonic()
                 if delay > 0:
                     self.stop_event.wait(delay)
+                elif delay < -1.0:  # fell behind (a stalled machine): do not race to catch up
+                    t0, n = time.monotonic(), 0
         finally:
-            self.host.shutdown("simulation ended")
+            if self.land_on_exit:
+                self.host.shutdown("simulation ended")
 
     def close(self) -> None:
-        self.host.close()
+        self.fleet.close()

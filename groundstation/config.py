@@ -24,6 +24,7 @@ from typing import Any
 
 from groundstation.core.controller import DascParams
 from groundstation.core.estimator import TpeParams
+from groundstation.core.frames import FrameParams
 from groundstation.core.safety import SafetyLimits
 from groundstation.core.target import GAP_DISTRIBUTIONS, TargetParams
 from groundstation.core.window_estimator import WindowParams
@@ -132,18 +133,65 @@ class SimConfig:
 
 
 @dataclass(frozen=True)
-class AgentConfig:
-    """One agent: its id, its driver and where it starts.
+class LinkConfig:
+    """One vehicle link (``[[links]]``): a connection that serves one or more vehicles.
 
-    driver: ``sitl`` (the loopback driver in the SITL world); later issues add others.
-    initial_position_m: start position [m, world xy] (SITL) at ``limits.altitude_m``.
-    options: driver-specific settings, passed through.
+    id: how agents name it (``[[agents]] link = "<id>"``).
+    uri: the link by scheme: ``sitl://`` (the SITL world), later ``tello://<ip>``,
+        ``mavlink+udpin://0.0.0.0:14540``; see docs/drivers.md.
+    options: the link's own typed options (each driver documents them; an unknown key is an error).
     """
 
     id: str
-    driver: str = "sitl"
-    initial_position_m: tuple[float, float] = (0.0, 0.0)
+    uri: str
     options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class AgentLimits:
+    """Per-agent overrides of ``[limits]`` speeds [m/s] (unset: the central value). The tighter one wins."""
+
+    max_axis_speed_mps: float | None = None
+    max_horizontal_speed_mps: float | None = None
+    max_vertical_speed_mps: float | None = None
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """One agent: its id, the link that serves it, its frame and where it starts.
+
+    link: the ``[[links]]`` id serving this vehicle (default ``sitl``, the built-in SITL link).
+    vehicle: the vehicle's options on that link (typed by the driver: a MAVLink system id,
+        a Tello's address, a SITL vehicle's native frame).
+    frame: how the vehicle's own frame sits in the world (origin, yaw, ``enu`` or ``ned``).
+    limits: per-agent speed limits, applied by the service and by the vehicle's driver.
+    initial_position_m: start position [m, world xy] (SITL) on the ground.
+    """
+
+    id: str
+    link: str = "sitl"
+    vehicle: dict[str, Any] = field(default_factory=dict)
+    frame: FrameParams = field(default_factory=FrameParams)
+    limits: AgentLimits = field(default_factory=AgentLimits)
+    initial_position_m: tuple[float, float] = (0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class FlightConfig:
+    """The phases of ``groundstation fly`` (connect -> pre-flight -> take off -> encircle -> land).
+
+    on_failure: ``abort`` (a vehicle failing a phase lands every vehicle) or ``continue``
+        (the run goes on without that vehicle).
+    *_timeout_s: how long each vehicle may take for each phase [s].
+    duration_s: how long to encircle before landing [s] (0: until Ctrl-C); ``--duration`` overrides.
+    """
+
+    on_failure: str = "abort"
+    connect_timeout_s: float = 15.0
+    preflight_timeout_s: float = 10.0
+    takeoff_timeout_s: float = 20.0
+    land_timeout_s: float = 30.0
+    duration_s: float = 30.0
 
 
 @dataclass(frozen=True)
@@ -152,13 +200,22 @@ class TargetConfig:
 
     agents: the team, in formation order (agent i gets offset R(2 pi i / N) zeta).
     initial_estimate_m: ``s_hat(0)`` [m, world xy].
-    motion: the SITL target's motion (ignored with real hardware).
+    motion: the SITL target's motion (ignored with real hardware), or the virtual target's.
+    virtual: the service runs ``motion`` itself (``groundstation/core/virtual_target.py``, seeded
+        from ``sim.seed`` exactly as the SITL world seeds its targets, so both follow the same
+        path) and gives every team member its range from the member's own odometry, with
+        ``sim.range_noise_m`` and ``sim.dropout_probability`` (streams of their own). It publishes
+        them on ``<prefix>/agent/<id>/vrange/<target>`` and the target's true position on
+        ``<prefix>/target/<target>/truth``; sensor ranges to a virtual target are rejected
+        (``virtual_target``) and SITL vehicles do not range to it. For real vehicles with no range
+        sensor and for external agents; see docs/protocol.md.
     """
 
     id: str
     agents: tuple[str, ...] = ()
     initial_estimate_m: tuple[float, float] = (0.0, 0.0)
     motion: TargetParams = field(default_factory=TargetParams)
+    virtual: bool = False
 
 
 @dataclass(frozen=True)
@@ -173,6 +230,8 @@ class Config:
     limits: SafetyLimits = field(default_factory=SafetyLimits)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    flight: FlightConfig = field(default_factory=FlightConfig)
+    links: tuple[LinkConfig, ...] = (LinkConfig(id="sitl", uri="sitl://"),)
     agents: tuple[AgentConfig, ...] = ()
     targets: tuple[TargetConfig, ...] = ()
 
@@ -183,6 +242,22 @@ class Config:
 
     def agent(self, agent_id: str) -> AgentConfig | None:
         return next((a for a in self.agents if a.id == agent_id), None)
+
+    def link(self, link_id: str) -> LinkConfig | None:
+        return next((ln for ln in self.links if ln.id == link_id), None)
+
+    def agents_on(self, scheme: str) -> list[AgentConfig]:
+        """The agents served by links whose URI has this scheme (``sitl``, ...)."""
+        schemes = {ln.id: ln.uri.split("://", 1)[0] for ln in self.links}
+        return [a for a in self.agents if schemes.get(a.link) == scheme]
+
+    def limits_for(self, agent_id: str) -> SafetyLimits:
+        """The central ``[limits]`` tightened by the agent's own ``limits`` (an unknown agent: the central ones)."""
+        a = self.agent(agent_id)
+        if a is None:
+            return self.limits
+        over = {k: min(v, getattr(self.limits, k)) for k, v in dataclasses.asdict(a.limits).items() if v is not None}
+        return dataclasses.replace(self.limits, **over) if over else self.limits
 
     def replace(self, **changes: Any) -> Config:
         return dataclasses.replace(self, **changes)
@@ -290,7 +365,17 @@ def _build(cls: Any, data: dict[str, Any], path: str) -> Any:
     ]
     if missing:
         raise ConfigError(f"{path or 'top level'}: missing required key {missing[0]!r}")
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:  # a section's own checks (FrameParams, ...)
+        raise ConfigError(f"{path or 'top level'}: {exc}") from None
+
+
+def build_section(cls: Any, data: dict[str, Any], path: str) -> Any:
+    """``data`` (a TOML table) as the dataclass ``cls``; raises ConfigError naming the key under ``path``."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: must be a table, got {type(data).__name__}")
+    return _build(cls, data, path)
 
 
 def _require(cond: bool, path: str, what: str, value: Any) -> None:
@@ -359,13 +444,30 @@ def check(cfg: Config) -> Config:
     _require(sim.max_axis_speed_mps > 0, "sim.max_axis_speed_mps", "must be > 0", sim.max_axis_speed_mps)
     _require(sim.substeps >= 1, "sim.substeps", "must be >= 1", sim.substeps)
 
+    link_ids: set[str] = set()
+    for i, ln in enumerate(cfg.links):
+        _require(bool(ID_RE.fullmatch(ln.id)), f"links[{i}].id", "must match [A-Za-z0-9_-]{1,64}", ln.id)
+        _require(ln.id not in link_ids, f"links[{i}].id", "is a duplicate", ln.id)
+        link_ids.add(ln.id)
+        _require("://" in ln.uri, f"links[{i}].uri", "must be a URI like 'sitl://' or 'tello://192.168.10.1'",
+                 ln.uri)
+    f = cfg.flight
+    _require(f.on_failure in ("abort", "continue"), "flight.on_failure", "must be 'abort' or 'continue'",
+             f.on_failure)
+    for name in ("connect_timeout_s", "preflight_timeout_s", "takeoff_timeout_s", "land_timeout_s"):
+        v = getattr(f, name)
+        _require(math.isfinite(v) and v > 0, f"flight.{name}", "must be > 0", v)
+    _require(math.isfinite(f.duration_s) and f.duration_s >= 0, "flight.duration_s", "must be >= 0 (0: until Ctrl-C)",
+             f.duration_s)
     seen: set[str] = set()
     for i, a in enumerate(cfg.agents):
         _require(bool(ID_RE.fullmatch(a.id)), f"agents[{i}].id", "must match [A-Za-z0-9_-]{1,64}", a.id)
         _require(a.id not in seen, f"agents[{i}].id", "is a duplicate", a.id)
         seen.add(a.id)
-        _require(a.driver in KNOWN_DRIVERS, f"agents[{i}].driver", f"must be one of {sorted(KNOWN_DRIVERS)}",
-                 a.driver)
+        _require(a.link in link_ids, f"agents[{i}].link", f"names no [[links]] id (have {sorted(link_ids)})", a.link)
+        for name, v in dataclasses.asdict(a.limits).items():
+            if v is not None:
+                _require(math.isfinite(v) and v > 0, f"agents[{i}].limits.{name}", "must be a positive finite speed", v)
     tseen: set[str] = set()
     member: dict[str, str] = {}
     for i, t in enumerate(cfg.targets):
@@ -387,13 +489,15 @@ def check(cfg: Config) -> Config:
     return cfg
 
 
-KNOWN_DRIVERS = frozenset({"sitl"})
-
-
 def from_dict(data: dict[str, Any]) -> Config:
     """A config from a parsed TOML document; keys absent take the paper defaults (agents and
     targets only if neither is given)."""
     base = paper_scenario()
+    for i, a in enumerate(data.get("agents", []) if isinstance(data.get("agents"), list) else []):
+        for old, new in (("driver", "link"), ("options", "vehicle")):
+            if isinstance(a, dict) and old in a:
+                raise ConfigError(f"agents[{i}].{old}: removed in driver contract v2; use `{new}` (a [[links]] id "
+                                  "for link, that link's vehicle options for vehicle; see docs/config.md)")
     cfg = _build(Config, data, "")
     if "agents" not in data and "targets" not in data:
         cfg = cfg.replace(agents=base.agents, targets=base.targets)

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-from groundstation.sitl.world import SimVehicle, SimWorld
 
 from groundstation.config import Config
+from groundstation.sitl.world import SimVehicle, SimWorld
 
 
 def build_world(cfg: Config) -> SimWorld:
@@ -17,8 +17,7 @@ def build_world(cfg: Config) -> SimWorld:
             response_lag_s=cfg.sim.response_lag_s,
             max_axis_speed_mps=cfg.sim.max_axis_speed_mps,
         )
-        for a in cfg.agents
-        if a.driver == "sitl"
+        for a in cfg.agents_on("sitl")
     }
     targets = {t.id: t.motion for t in cfg.targets}
     world = SimWorld(
@@ -30,9 +29,16 @@ def build_world(cfg: Config) -> SimWorld:
         dropout_probability=cfg.sim.dropout_probability,
         substeps=cfg.sim.substeps,
     )
-    # an agent's range sensor measures its own team's target (an agent in no team: every target)
+    # an agent's range sensor measures its own team's target (an agent in no team: every target);
+    # never a virtual target: the service computes those ranges from odometry (there is nothing
+    # to sense), so a vehicle of a virtual target's team senses nothing
     for t in cfg.targets:
         for aid in t.agents:
             if aid in vehicles:
-                world.range_targets[aid] = (*world.range_targets.get(aid, ()), t.id)
+                own = world.range_targets.get(aid, ())
+                world.range_targets[aid] = own if t.virtual else (*own, t.id)
+    if any(t.virtual for t in cfg.targets):
+        sensed = tuple(t.id for t in cfg.targets if not t.virtual)
+        for aid in vehicles:
+            world.range_targets.setdefault(aid, sensed)
     return world

@@ -14,12 +14,13 @@ jumps.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
-from groundstation.core.target import EscapingTarget, TargetParams
+from groundstation.core.target import EscapingTarget, TargetParams, target_seed
 
 FloatArray = NDArray[np.float64]
 
@@ -47,17 +48,45 @@ class SimVehicle:
     flying: bool = False
     landing: bool = False
     battery_pct: float = 100.0
+    body_mps: FloatArray | None = None
+    """Body-frame set-point (forward, left, up) [m/s], when the vehicle is flown like a Tello (else None)."""
+    yaw_rate_rad_s: float = 0.0
+    climb_to_m: float | None = None
+    """A timed take-off in progress: the altitude [m] being climbed to at ``climb_mps``."""
+    climb_mps: float = 0.0
+
+    @property
+    def taking_off(self) -> bool:
+        return self.climb_to_m is not None
 
     def command(self, v_mps: tuple[float, float, float], yaw_rad: float | None) -> None:
+        """A world-frame velocity set-point [m/s] and heading [rad] (None: keep the heading)."""
         lim = self.max_axis_speed_mps
         self.commanded_mps = np.clip(np.array(v_mps, dtype=float), -lim, lim)
         self.commanded_yaw_rad = yaw_rad
+        self.body_mps = None
+        self.yaw_rate_rad_s = 0.0
+
+    def command_body(self, forward_mps: float, left_mps: float, up_mps: float, yaw_rate_rad_s: float) -> None:
+        """A body-frame set-point, as a Tello's ``rc``: it stays fixed to the body while the vehicle turns."""
+        lim = self.max_axis_speed_mps
+        self.body_mps = np.clip(np.array([forward_mps, left_mps, up_mps], dtype=float), -lim, lim)
+        self.yaw_rate_rad_s = yaw_rate_rad_s
+        self.commanded_yaw_rad = None
 
     def integrate(self, dt_s: float) -> None:
         if not self.flying:
             self.velocity_mps = np.zeros(3)
             return
-        target = self.commanded_mps
+        if self.body_mps is not None:
+            self.yaw_rad = math.remainder(self.yaw_rad + self.yaw_rate_rad_s * dt_s, math.tau)
+            c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+            f, left, up = self.body_mps
+            target = np.array([c * f - s * left, s * f + c * left, up])
+        else:
+            target = self.commanded_mps
+        if self.climb_to_m is not None:
+            target = np.array([0.0, 0.0, self.climb_mps])
         if self.landing:
             target = np.array([0.0, 0.0, -LANDING_SPEED_MPS])
         if self.response_lag_s > 0.0:
@@ -66,6 +95,11 @@ class SimVehicle:
         else:
             self.velocity_mps = target.copy()
         self.position_m = self.position_m + self.velocity_mps * dt_s
+        if self.climb_to_m is not None and self.position_m[2] >= self.climb_to_m:
+            self.position_m[2] = self.climb_to_m
+            self.velocity_mps = np.zeros(3)
+            self.climb_to_m = None
+            self.commanded_mps = np.zeros(3)
         if self.commanded_yaw_rad is not None:
             self.yaw_rad = self.commanded_yaw_rad
         if self.landing and self.position_m[2] <= 0.0:
@@ -104,11 +138,10 @@ class SimWorld:
         self.substeps = max(1, int(substeps))
         self.vehicles = vehicles
         root = np.random.SeedSequence(seed)
-        target_seq, noise_seq, drop_seq = root.spawn(3)
-        tseeds = target_seq.spawn(max(1, len(targets)))
+        _target_seq, noise_seq, drop_seq = root.spawn(3)  # child 0: the targets' branch (target_seed)
         self.targets = {
-            tid: EscapingTarget(p, np.random.default_rng(s))
-            for (tid, p), s in zip(targets.items(), tseeds, strict=False)
+            tid: EscapingTarget(p, np.random.default_rng(target_seed(seed, i)))
+            for i, (tid, p) in enumerate(targets.items())
         }
         self.range_noise_m = range_noise_m
         self.dropout_probability = dropout_probability
@@ -118,6 +151,15 @@ class SimWorld:
         self._substep = 0
         self.range_targets: dict[str, tuple[str, ...]] = {}
         """Per agent, the targets its range sensor measures (absent: every target)."""
+        self.before_substep: list[Callable[[], None]] = []
+        """Called before every physics step (a SITL link's watchdog and set-point stream run here)."""
+        self.tick_listeners: list[Callable[[], None]] = []
+        """Called by :meth:`notify_tick` when a tick's state is ready (a SITL link pushes telemetry)."""
+
+    def notify_tick(self) -> None:
+        """Tell the listeners (the SITL links) that the current tick's state is ready to be measured."""
+        for fn in self.tick_listeners:
+            fn()
 
     @property
     def t_s(self) -> float:
@@ -145,6 +187,8 @@ class SimWorld:
     def substep(self) -> bool:
         """Integrate one physics substep; returns True when that completed a tick."""
         h = self.dt_s / self.substeps
+        for fn in self.before_substep:
+            fn()
         for v in self.vehicles.values():
             v.integrate(h)
         self._substep += 1
@@ -155,8 +199,11 @@ class SimWorld:
 
     def advance(self) -> None:
         """Integrate the rest of the tick (lockstep: commands are constant over it)."""
-        if self._substep == 0 and all(v.response_lag_s == 0.0 for v in self.vehicles.values()):
+        if self._substep == 0 and all(v.response_lag_s == 0.0 and v.body_mps is None and v.climb_to_m is None
+                                      and not v.landing for v in self.vehicles.values()):
             # Constant velocity over the tick: one exact step, x(k+1) = x(k) + v dt.
+            for fn in self.before_substep:
+                fn()
             for v in self.vehicles.values():
                 v.integrate(self.dt_s)
             self._finish_tick()

@@ -38,7 +38,6 @@ import os
 import platform
 import statistics
 import sys
-import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -437,100 +436,56 @@ class LatencyResult:
 
 
 def _latency_run(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str | None]:
-    """One real-time run built by hand (two sessions, two threads); (probe, service steps, failure)."""
-    from groundstation.app.run import peer_settings, service_settings, with_loopback_port
-    from groundstation.bus import Bus
-    from groundstation.drivers.sitl_runner import SimRunner
-    from groundstation.service.service import Service
-    from groundstation.wire.protocol import Keys
+    """One real-time run on the launcher's stack (two sessions, two threads); (probe, service steps, failure)."""
+    from groundstation.app.launcher import Stack
+    from groundstation.app.run import with_loopback_port
 
-    cfg = with_loopback_port(cfg)
-    keys = Keys(cfg.zenoh.prefix)
+    stack = Stack(with_loopback_port(cfg), speed=1.0, record=False)
+    keys = stack.keys
     probe = _LatencyProbe()
     failure: list[str] = []
-    svc_bus = Bus(service_settings(cfg.zenoh), keys, name="service").open()
-    sim_bus: Bus | None = None
-    service: Service | None = None
-    runner: SimRunner | None = None
-    svc_thread: threading.Thread | None = None
-    sim_thread: threading.Thread | None = None
     try:
-        service = Service(cfg, svc_bus)
-        service.start()
-        svc_bus.subscribe(f"{keys.prefix}/agent/*/odom", probe.on_odom_at_service)
-        sim_bus = Bus(peer_settings(cfg.zenoh), keys, name="sim").open()
-        if not sim_bus.wait_for_presence(keys.alive_service(), 10.0):
-            return probe, 0, f"the world could not reach the service on {cfg.zenoh.listen}"
-        sim_bus.subscribe(f"{keys.prefix}/agent/*/cmd", probe.on_cmd)
-        runner = SimRunner(cfg, sim_bus)
-        runner.on_published = probe.on_published
-        runner.start()
-        deadline = time.monotonic() + 10.0
-        while time.monotonic() < deadline and not all(
-                service.agents[a].alive for a in runner.world.vehicles if a in service.agents):
-            time.sleep(0.005)
-
-        def sim_main() -> None:
-            try:
-                runner.run_realtime(steps, 1.0)
-            except Exception as exc:  # noqa: BLE001 - reported as the case's failure
-                failure.append(f"{type(exc).__name__}: {exc}")
-
-        svc_thread = threading.Thread(target=service.run, kwargs={"speed": 1.0}, name="bench-service", daemon=True)
-        sim_thread = threading.Thread(target=sim_main, name="bench-sitl", daemon=True)
-        svc_thread.start()
-        sim_thread.start()
+        stack.open(takeoff=True)
+        assert stack.svc_bus is not None and stack.drv_bus is not None and stack.runner is not None
+        stack.svc_bus.subscribe(f"{keys.prefix}/agent/*/odom", probe.on_odom_at_service)
+        stack.drv_bus.subscribe(f"{keys.prefix}/agent/*/cmd", probe.on_cmd)
+        stack.runner.on_published = probe.on_published
+        svc_thread = stack.start_service()
+        sim_thread = stack.start_world(steps, 1.0)
         sim_thread.join(steps * cfg.dt_s + 30.0)
         if sim_thread.is_alive():
             failure.append("the world did not finish in time")
         elif not svc_thread.is_alive():
             failure.append("the service stopped during the run")
+        failure.extend(f"{type(e).__name__}: {e}" for e in stack.errors)
+    except RuntimeError as exc:
+        failure.append(str(exc))
     finally:
-        if runner is not None:
-            runner.stop_event.set()
-        if sim_thread is not None:
-            sim_thread.join(5.0)
-        if service is not None:
-            service.stop_event.set()
-        if svc_thread is not None:
-            svc_thread.join(5.0)
-        if service is not None:
-            service.shutdown("benchmark ended")
-        if runner is not None:
-            runner.close()
-        if sim_bus is not None:
-            sim_bus.close()
-        svc_bus.close()
-    return probe, service.ticks_done if service is not None else 0, failure[0] if failure else None
+        stack.close("benchmark ended")
+    return probe, stack.service.ticks_done if stack.service is not None else 0, failure[0] if failure else None
 
 
 def _world_process(cfg: Config, steps: int, conn: Any) -> None:
     """Child process of :func:`_latency_run_split`: the SITL world and the driver-side probe."""
-    from groundstation.app.run import peer_settings
-    from groundstation.bus import Bus
-    from groundstation.drivers.sitl_runner import SimRunner
-    from groundstation.wire.protocol import Keys
+    from groundstation.app.launcher import Stack
 
-    keys = Keys(cfg.zenoh.prefix)
     probe = _LatencyProbe()
     failure = None
+    stack = Stack(cfg, speed=1.0, record=False, role="drivers")
     try:
-        with Bus(peer_settings(cfg.zenoh), keys, name="sim") as bus:
-            if not bus.wait_for_presence(keys.alive_service(), 10.0):
-                failure = f"the world could not reach the service on {cfg.zenoh.listen}"
-            else:
-                bus.subscribe(f"{keys.prefix}/agent/*/cmd", probe.on_cmd)
-                runner = SimRunner(cfg, bus)
-                runner.on_published = probe.on_published
-                runner.start()
-                conn.send("started")
-                conn.recv()  # the service has seen the agents
-                try:
-                    runner.run_realtime(steps, 1.0)
-                finally:
-                    runner.close()
+        stack.open(takeoff=True)
+        assert stack.drv_bus is not None and stack.runner is not None
+        stack.drv_bus.subscribe(f"{stack.keys.prefix}/agent/*/cmd", probe.on_cmd)
+        stack.runner.on_published = probe.on_published
+        conn.send("started")
+        conn.recv()  # the service has seen the agents
+        stack.start_world(steps, 1.0).join()
+        if stack.errors:
+            failure = f"{type(stack.errors[0]).__name__}: {stack.errors[0]}"
     except Exception as exc:  # noqa: BLE001 - reported as the case's failure
         failure = f"{type(exc).__name__}: {exc}"
+    finally:
+        stack.close("benchmark ended")
     conn.send((probe.published, probe.publish_span_s, probe.arrived, failure))
     conn.close()
 
@@ -541,24 +496,21 @@ def _latency_run_split(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str
     CLOCK_MONOTONIC on Linux, so the two processes' instants compare."""
     import multiprocessing as mp
 
-    from groundstation.app.run import service_settings, with_loopback_port
-    from groundstation.bus import Bus
-    from groundstation.service.service import Service
-    from groundstation.wire.protocol import Keys
+    from groundstation.app.launcher import Stack
+    from groundstation.app.run import with_loopback_port
 
     cfg = with_loopback_port(cfg)
-    keys = Keys(cfg.zenoh.prefix)
     probe = _LatencyProbe()
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe()
     failure: str | None = None
-    with Bus(service_settings(cfg.zenoh), keys, name="service") as svc_bus:
-        service = Service(cfg, svc_bus)
-        service.start()
+    stack = Stack(cfg, speed=1.0, record=False, role="service").open()
+    service, svc_bus, keys = stack.service, stack.svc_bus, stack.keys
+    assert service is not None and svc_bus is not None
+    try:
         svc_bus.subscribe(f"{keys.prefix}/agent/*/odom", probe.on_odom_at_service)
         proc = ctx.Process(target=_world_process, args=(cfg, steps, child), daemon=True)
         proc.start()
-        svc_thread = threading.Thread(target=service.run, kwargs={"speed": 1.0}, name="bench-service", daemon=True)
         try:
             if not parent.poll(30.0):
                 failure = "the world process did not start"
@@ -568,7 +520,7 @@ def _latency_run_split(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str
                     deadline = time.monotonic() + 10.0
                     while time.monotonic() < deadline and not all(tr.alive for tr in service.agents.values()):
                         time.sleep(0.005)
-                    svc_thread.start()
+                    stack.start_service()
                     parent.send("go")
                     if parent.poll(steps * cfg.dt_s + 60.0):
                         msg = parent.recv()
@@ -577,13 +529,11 @@ def _latency_run_split(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str
                 elif failure is None:
                     failure = "the world process did not report"
         finally:
-            service.stop_event.set()
-            if svc_thread.is_alive():
-                svc_thread.join(5.0)
-            service.shutdown("benchmark ended")
             proc.join(10.0)
             if proc.is_alive():
                 proc.kill()
+    finally:
+        stack.close("benchmark ended")
     return probe, service.ticks_done, failure
 
 

@@ -1,7 +1,8 @@
 """The ``groundstation`` command line.
 
-    groundstation --sitl                 dry run: the paper's scenario in the SITL world, live view
-    groundstation --config FILE          the service and the drivers the config names
+    groundstation --sitl                 dry run: the paper's scenario in the SITL world, lockstep, live view
+    groundstation fly [--config FILE]    fly the config's vehicles: connect, pre-flight, take off, encircle, land
+    groundstation --config FILE          the same as ``fly --config FILE``
     groundstation service --config FILE  the service alone
     groundstation sim --config FILE      the SITL world alone (connects to the service)
     groundstation config                 print the built-in default config (the paper's example) as TOML
@@ -17,12 +18,15 @@ import math
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 
 from groundstation.config import Config, ConfigError, load, paper_scenario
 
 EPILOG = """examples:
   groundstation --sitl                                  30 s of the paper's scenario with a live view
+  groundstation fly                                     the same scenario flown as hardware is (SITL links, real time)
+  groundstation fly --config lab.toml --duration 60     the vehicles of lab.toml (see docs/drivers.md)
   groundstation --sitl --speed max --steps 1000 --headless --out runs/long
   groundstation --sitl --seed 7 --summary-json /tmp/s.json
   groundstation config > my.toml && groundstation --sitl --config my.toml
@@ -93,7 +97,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--headless", action="store_true",
                    help="no live view: a status line every 5 s on stderr and the summary at the end")
     p.add_argument("--no-plots", action="store_true", help="skip errors.png and trajectory.png")
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="with --config (a flight): seconds to encircle before landing (default: flight.duration_s)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    f = sub.add_parser("fly", help="fly the config's vehicles (default: SITL links, real time)",
+                       description="Fly the vehicles the config's [[links]] and [[agents]] name: connect, pre-flight, "
+                                   "take off, encircle, land. Without --config: the paper's scenario on SITL links in "
+                                   "real time, through the same code as hardware. Ctrl-C or SIGTERM lands every "
+                                   "vehicle and writes the run folder.",
+                       epilog="examples:\n  groundstation fly --headless --duration 20\n"
+                              "  groundstation fly --config lab.toml --out runs/lab1\n",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    _add_common(f)
+    f.add_argument("--duration", type=float, metavar="S",
+                   help="seconds to encircle before landing, 0 until Ctrl-C (default: flight.duration_s, 30)")
+    f.add_argument("--out", type=Path, metavar="DIR",
+                   help="run folder for summary.json, plots and per-tick CSV (default: runs/fly-<time>)")
+    f.add_argument("--summary-json", type=Path, metavar="PATH", help="also write summary.json here")
+    f.add_argument("--headless", action="store_true",
+                   help="no live view: a status line every 5 s on stderr and the summary at the end")
+    f.add_argument("--no-plots", action="store_true", help="skip errors.png and trajectory.png")
+    f.add_argument("--seed", type=int, metavar="N", help="random seed of the SITL target and sensors")
     s = sub.add_parser("service", help="run the TPE/DASC service alone", description="Run the service alone.")
     _add_common(s)
     s.add_argument("--mode", choices=["lockstep", "realtime"], help="service mode (default: service.mode)")
@@ -117,7 +141,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _load(args: argparse.Namespace) -> Config:
+    from groundstation.drivers.registry import check_links
+
     cfg = load(args.config) if args.config else paper_scenario()
+    try:
+        check_links(cfg)  # each link's scheme and typed options, each agent's vehicle options
+    except ConfigError as exc:
+        raise ConfigError(f"config error in {str(args.config)!r}: {exc}" if args.config else str(exc)) from None
     sim = cfg.sim
     if getattr(args, "steps", None) is not None:
         sim = dataclasses.replace(sim, steps=args.steps)
@@ -185,6 +215,11 @@ def main(argv: list[str] | None = None) -> int:
             return _run_service(cfg)
         if args.command == "sim":
             return _run_sim(cfg, args)
+        if args.command == "fly" or (not args.sitl and args.config is not None):
+            return _run_fly(cfg, args)
+        if not args.sitl:
+            parser.print_help()
+            return 0
         return _run_dry(cfg, args)
     except ConfigError as exc:
         print(f"groundstation: {exc}", file=sys.stderr)
@@ -197,9 +232,9 @@ def _run_dry(cfg: Config, args: argparse.Namespace) -> int:
     from groundstation.app.liveview import print_summary
     from groundstation.app.run import RunOptions, default_run_dir, resolve_dry_run_endpoint, run_sitl
 
-    if not args.sitl and not any(a.driver == "sitl" for a in cfg.agents):
-        print("groundstation: no driver in this config can run yet except 'sitl'; use --sitl for a dry run",
-              file=sys.stderr)
+    if not cfg.agents_on("sitl"):
+        print("groundstation: --sitl runs the config's sitl:// agents, and this config has none "
+              "(fly real vehicles with `groundstation fly --config FILE`)", file=sys.stderr)
         return 2
     cfg = resolve_dry_run_endpoint(cfg)
     out = args.out or default_run_dir()
@@ -216,6 +251,30 @@ def _run_dry(cfg: Config, args: argparse.Namespace) -> int:
     print_summary(summary, console)
     console.print(f"run folder: {out}")
     return 0
+
+
+def _run_fly(cfg: Config, args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from groundstation.app.fly import FlyOptions, duration_or_default, run_fly
+    from groundstation.app.liveview import print_summary
+    from groundstation.app.run import resolve_dry_run_endpoint
+
+    try:
+        duration = duration_or_default(cfg, getattr(args, "duration", None))
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    if cfg.agents_on("sitl"):
+        cfg = resolve_dry_run_endpoint(cfg)
+    out = args.out or Path("runs") / time.strftime("fly-%Y%m%d-%H%M%S")
+    console = Console(stderr=False)
+    opts = FlyOptions(duration_s=duration, out_dir=out, summary_json=args.summary_json,
+                      headless=args.headless or not sys.stdout.isatty(), plots=not args.no_plots)
+    summary, code = run_fly(cfg, opts, console)
+    if summary:
+        print_summary(summary, console)
+        console.print(f"run folder: {out}")
+    return code
 
 
 def _run_service(cfg: Config) -> int:

@@ -44,21 +44,26 @@ def _table(name: str, obj: Any, array: bool = False) -> list[str]:
         v = getattr(obj, f.name)
         if dataclasses.is_dataclass(v):
             nested.append((f.name, v))
-        elif isinstance(v, dict) and not v:
-            continue
+        elif (isinstance(v, dict) and not v) or v is None:
+            continue  # TOML has no null: an absent key takes its default
         else:
             lines.append(f"{f.name} = {_value(v)}")
     for sub, v in nested:
-        lines.append("")
-        lines.extend(_table(f"{name}.{sub}", v))
+        body = _table(f"{name}.{sub}", v)
+        if len(body) > 1:  # an all-default-None table is left out
+            lines.append("")
+            lines.extend(body)
     return lines
 
 
 def dump(cfg: Config) -> str:
     """The TOML text of ``cfg``."""
     out = [HEADER, f"dt_s = {_value(cfg.dt_s)}", ""]
-    for section in ("zenoh", "service", "estimator", "controller", "limits", "failsafe", "sim"):
+    for section in ("zenoh", "service", "estimator", "controller", "limits", "failsafe", "sim", "flight"):
         out.extend(_table(section, getattr(cfg, section)))
+        out.append("")
+    for ln in cfg.links:
+        out.extend(_table("links", ln, array=True))
         out.append("")
     for a in cfg.agents:
         out.extend(_table("agents", a, array=True))

@@ -17,6 +17,7 @@ import numpy as np
 from groundstation.config import Config
 from groundstation.core.controller import as_error
 from groundstation.core.encircle import BoostState, make_estimator, team_commands
+from groundstation.core.virtual_target import VirtualTarget
 from groundstation.sitl.build import build_world
 
 
@@ -44,6 +45,9 @@ def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
     teams = {t.id: (t, make_estimator(cfg.estimator.kind, cfg.estimator, cfg.estimator.window,
                                           t.initial_estimate_m)) for t in cfg.targets}
     boost = {t.id: BoostState() for t in cfg.targets}
+    # a virtual target's ranges come from the service's model, as in a lockstep run (the world senses nothing)
+    virtual = {t.id: VirtualTarget(t.motion, cfg.dt_s, cfg.sim.seed, i, cfg.sim.range_noise_m,
+                                   cfg.sim.dropout_probability) for i, t in enumerate(cfg.targets) if t.virtual}
     est_err = {t.id: np.full(steps, np.nan) for t in cfg.targets}
     as_err = {t.id: np.full(steps, np.nan) for t in cfg.targets}
     health: dict[str, list[str]] = {t.id: [] for t in cfg.targets}
@@ -58,8 +62,12 @@ def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
             if not members:
                 continue
             pos = np.array([world.vehicles[a].position_m[:2] for a in members])
-            rng = np.array([(sensed[a][tid].range_m if sensed[a][tid].range_m is not None else np.nan)
-                            for a in members])
+            if tid in virtual:
+                vr = [virtual[tid].measure(p, k) for p in pos]
+                rng = np.array([r.range_m if r is not None and r.range_m is not None else np.nan for r in vr])
+            else:
+                rng = np.array([(sensed[a][tid].range_m if sensed[a][tid].range_m is not None else np.nan)
+                                for a in members])
             est = estimator.update(pos, rng, t_s, cfg.sim.range_noise_m)  # as the service in lockstep
             truth = world.targets[tid].position_m
             est_err[tid][k] = float(np.linalg.norm(truth - est.position_m))

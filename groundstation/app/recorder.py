@@ -1,10 +1,17 @@
 """The recorder: an observer on the bus that keeps every tick of a run and writes the run folder.
 
-It subscribes to ground truth (``<prefix>/sim/truth``), estimates, commands and
-ranges, joins them by tick and writes:
+It subscribes to ground truth (``<prefix>/sim/truth``, and a virtual target's
+``<prefix>/target/<id>/truth`` from the service), estimates, commands and ranges (sensor
+ranges and the service's virtual ranges ``<prefix>/agent/<id>/vrange/<target>``), joins
+them by tick and writes:
 
-- ``ticks.csv``: one row per tick per target (truth, estimate, errors, health, jump flag);
-- ``agents.csv``: one row per tick per agent (position, yaw, range, command).
+- ``ticks.csv``: one row per tick per target (truth, estimate, errors, health, jump flag,
+  whether the target is virtual);
+- ``agents.csv``: one row per tick per agent (position, yaw, range and whether it was virtual,
+  command).
+
+A virtual target's truth takes the place of the SITL world's for that target, so its
+errors are computed exactly as a SITL target's.
 
 Both load with one line of pandas (``pd.read_csv(run / "ticks.csv")``). It never
 raises into the bus: bad messages are rejected by the bus layer before it sees them.
@@ -16,6 +23,7 @@ import csv
 import math
 import threading
 from collections import defaultdict, deque
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,9 +35,9 @@ from groundstation.bus import Bus
 from groundstation.core.controller import as_error
 
 TICK_COLUMNS = ["tick", "t_s", "target", "target_x_m", "target_y_m", "est_x_m", "est_y_m", "est_err_m",
-                "as_err_x_m", "as_err_y_m", "as_err_m", "health", "min_info_eig", "n_agents", "jump"]
+                "as_err_x_m", "as_err_y_m", "as_err_m", "health", "min_info_eig", "n_agents", "jump", "virtual"]
 AGENT_COLUMNS = ["tick", "t_s", "agent", "target", "x_m", "y_m", "z_m", "yaw_rad", "range_m", "cmd_vx_mps",
-                 "cmd_vy_mps", "cmd_mode"]
+                 "cmd_vy_mps", "cmd_mode", "range_virtual"]
 
 
 @dataclass
@@ -40,6 +48,14 @@ class _Tick:
     cmds: dict[str, dict[str, Any]] = field(default_factory=dict)
     ranges: dict[tuple[str, str], float] = field(default_factory=dict)
     odom: dict[str, dict[str, Any]] = field(default_factory=dict)
+    vtruth: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Virtual targets' truth of this tick (``target_truth``), by target."""
+    virtual_ranges: set[tuple[str, str]] = field(default_factory=set)
+    """(agent, target) of the ranges in ``ranges`` that are virtual."""
+
+    @property
+    def has_truth(self) -> bool:
+        return self.truth is not None or bool(self.vtruth)
 
 
 class Recorder:
@@ -65,6 +81,8 @@ class Recorder:
         self.bus.subscribe(keys.all_estimates(), self._on_msg)
         self.bus.subscribe(f"{keys.prefix}/agent/*/cmd", self._on_msg)
         self.bus.subscribe(f"{keys.prefix}/agent/*/range/*", self._on_msg)
+        self.bus.subscribe(keys.all_vranges(), self._on_msg)
+        self.bus.subscribe(keys.all_target_truths(), self._on_msg)
         self.bus.subscribe(f"{keys.prefix}/agent/*/odom", self._on_msg)
         self.bus.subscribe(keys.event(), self._on_msg)
 
@@ -84,6 +102,21 @@ class Recorder:
                     if k not in self.jumps[tid]:
                         self.jumps[tid].append(k)
                         self.events.append(f"tick {k}: target {tid!r} jumped")
+            elif kind == "target_truth":
+                k = int(msg["tick"])
+                tid = ids["target"]
+                rec = self._ticks[k]
+                rec.vtruth[tid] = msg
+                if not math.isfinite(rec.t_s):
+                    rec.t_s = float(msg["t"])
+                self.latest_truth_tick = max(self.latest_truth_tick, k)
+                # last_jump_tick names a jump even when its own tick's message never came (a real-time
+                # step skipped that tick)
+                km = k if msg["jumped"] else msg.get("last_jump_tick")
+                if km is not None and km not in self.jumps[tid]:
+                    self.jumps[tid].append(int(km))
+                    self.jumps[tid].sort()
+                    self.events.append(f"tick {km}: target {tid!r} jumped")
             elif kind == "estimate":
                 k = self._tick_of(msg)
                 tid = ids["target"]
@@ -101,31 +134,45 @@ class Recorder:
                 prev = self._ticks[k].cmds.get(ids["agent"])
                 if prev is None or msg["mode"] == "velocity" or prev["mode"] != "velocity":
                     self._ticks[k].cmds[ids["agent"]] = msg
-            elif kind == "range":
-                self._ticks[self._tick_of(msg)].ranges[(ids["agent"], ids["target"])] = float(msg["range_m"])
+            elif kind in ("range", "vrange"):
+                rec = self._ticks[self._tick_of(msg)]
+                pair = (ids["agent"], ids["target"])
+                rec.ranges[pair] = float(msg["range_m"])
+                if kind == "vrange":
+                    rec.virtual_ranges.add(pair)
+                else:
+                    rec.virtual_ranges.discard(pair)
             elif kind == "odom":
                 self._ticks[self._tick_of(msg)].odom[ids["agent"]] = msg
             elif kind == "event":
                 self.events.append(f"{msg.get('source')}: {msg.get('text')}")
 
     # ------------------------------------------------------------------ tables
-    def _target_rows(self, k: int, rec: _Tick) -> list[dict[str, Any]]:
+    def _target_rows(self, k: int, rec: _Tick,
+                     carried: dict[str, tuple[int, dict[str, Any]]] | None = None) -> list[dict[str, Any]]:
+        """carried: per agent, the newest (tick, odometry) up to tick ``k``, for agents without truth."""
         rows = []
         truth = rec.truth or {}
-        tpos = truth.get("targets", {})
+        # a virtual target's truth (from the service) takes the place of the SITL world's
+        tpos = {**truth.get("targets", {}), **{tid: {"x": v["x"], "y": v["y"]} for tid, v in rec.vtruth.items()}}
         apos = truth.get("agents", {})
         for tid in sorted(set(tpos) | set(rec.estimates)):
             est = rec.estimates.get(tid)
             s = tpos.get(tid)
-            # every team member: true position when the SITL world simulates it, else its own odometry
-            pts = {a: apos.get(a) or rec.odom.get(a) for a in self.teams.get(tid, [])}
+            # every member of the team flown at this tick (the estimate's team, else the latest known):
+            # its true position when the SITL world simulates it, else its own odometry (the newest
+            # up to this tick, at most ODOM_CARRY_TICKS old: an outside agent's samples do not fall
+            # one per tick)
+            team = est["team"] if est is not None and "team" in est else self.teams.get(tid, [])
+            pts = {a: apos.get(a) or rec.odom.get(a) or _carried(carried, a, k) for a in team}
             members = [a for a, pt in pts.items() if pt is not None]
             row: dict[str, Any] = {"tick": k, "t_s": rec.t_s, "target": tid,
                                    "target_x_m": s["x"] if s else math.nan, "target_y_m": s["y"] if s else math.nan,
                                    "est_x_m": est["x"] if est else math.nan, "est_y_m": est["y"] if est else math.nan,
                                    "health": est["health"] if est else "", "n_agents": len(members),
                                    "min_info_eig": est["min_info_eig"] if est else math.nan,
-                                   "jump": int(k in self.jumps.get(tid, []))}
+                                   "jump": int(k in self.jumps.get(tid, [])),
+                                   "virtual": int(tid in rec.vtruth)}
             row["est_err_m"] = math.hypot(s["x"] - est["x"], s["y"] - est["y"]) if s and est else math.nan
             if s and members:
                 e = as_error(np.array([[pts[a]["x"], pts[a]["y"]] for a in members]),  # type: ignore[index]
@@ -136,6 +183,16 @@ class Recorder:
             rows.append(row)
         return rows
 
+    def _with_carried(self) -> Iterator[tuple[int, _Tick, dict[str, tuple[int, dict[str, Any]]]]]:
+        """Every tick in order, with each agent's newest (tick, odometry) up to it (one dict, updated
+        as it goes: use it before the next item). Call with the lock."""
+        carried: dict[str, tuple[int, dict[str, Any]]] = {}
+        for k in sorted(self._ticks):
+            rec = self._ticks[k]
+            for a, od in rec.odom.items():
+                carried[a] = (k, od)
+            yield k, rec, carried
+
     def _agent_rows(self, k: int, rec: _Tick) -> list[dict[str, Any]]:
         rows = []
         apos = (rec.truth or {}).get("agents", {})
@@ -144,18 +201,20 @@ class Recorder:
             od = rec.odom.get(aid, {})
             tid = self._agent_target.get(aid, "")
             cmd = rec.cmds.get(aid)
+            has_range = (aid, tid) in rec.ranges
             rows.append({"tick": k, "t_s": rec.t_s, "agent": aid, "target": tid, "x_m": p.get("x", math.nan),
                          "y_m": p.get("y", math.nan), "z_m": p.get("z", math.nan), "yaw_rad": od.get("yaw", math.nan),
                          "range_m": rec.ranges.get((aid, tid), math.nan),
                          "cmd_vx_mps": cmd["vx"] if cmd else math.nan, "cmd_vy_mps": cmd["vy"] if cmd else math.nan,
-                         "cmd_mode": cmd["mode"] if cmd else ""})
+                         "cmd_mode": cmd["mode"] if cmd else "",
+                         "range_virtual": int((aid, tid) in rec.virtual_ranges) if has_range else ""})
         return rows
 
     def target_table(self) -> dict[str, dict[str, np.ndarray]]:
         """Per target: arrays ``tick``, ``est_err_m``, ``as_err_m`` over ticks that have truth."""
         with self._lock:
-            items = sorted((k, r) for k, r in self._ticks.items() if r.truth is not None)
-            rows = [row for k, r in items for row in self._target_rows(k, r)]
+            rows = [row for k, r, carried in self._with_carried() if r.has_truth
+                    for row in self._target_rows(k, r, carried)]
         out: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
         for row in rows:
             d = out[row["target"]]
@@ -167,9 +226,12 @@ class Recorder:
         """Write ``ticks.csv`` and ``agents.csv`` into ``run_dir``."""
         run_dir.mkdir(parents=True, exist_ok=True)
         with self._lock:
-            items = sorted((k, r) for k, r in self._ticks.items() if r.truth is not None or r.estimates)
-            trows = [row for k, r in items for row in self._target_rows(k, r)]
-            arows = [row for k, r in items for row in self._agent_rows(k, r)]
+            trows: list[dict[str, Any]] = []
+            arows: list[dict[str, Any]] = []
+            for k, r, carried in self._with_carried():
+                if r.has_truth or r.estimates:
+                    trows.extend(self._target_rows(k, r, carried))
+                    arows.extend(self._agent_rows(k, r))
         paths = (run_dir / "ticks.csv", run_dir / "agents.csv")
         for path, cols, rows in ((paths[0], TICK_COLUMNS, trows), (paths[1], AGENT_COLUMNS, arows)):
             with path.open("w", newline="") as fh:
@@ -194,7 +256,8 @@ class Recorder:
                                                                      **rec.estimates},
                            cmds={**(est_rec.cmds if est_rec else {}), **rec.cmds},
                            ranges={**(est_rec.ranges if est_rec else {}), **rec.ranges},
-                           odom={**(est_rec.odom if est_rec else {}), **rec.odom})
+                           odom={**(est_rec.odom if est_rec else {}), **rec.odom}, vtruth=dict(rec.vtruth),
+                           virtual_ranges=(est_rec.virtual_ranges if est_rec else set()) | rec.virtual_ranges)
             trows = self._target_rows(k, merged)
             arows = self._agent_rows(k, merged)
             events = tuple(self.events)[-6:]
@@ -209,6 +272,15 @@ class Recorder:
             for r in arows)
         return StatusSnapshot(tick=k, steps=steps, t_s=rec.t_s, mode=mode, wall_s=wall_s, targets=targets,
                               agents=agents, events=events, realtime_factor=realtime_factor)
+
+
+ODOM_CARRY_TICKS = 5
+"""An agent without truth is placed at its newest odometry up to this many ticks old."""
+
+
+def _carried(carried: dict[str, tuple[int, dict[str, Any]]] | None, agent: str, k: int) -> dict[str, Any] | None:
+    got = (carried or {}).get(agent)
+    return got[1] if got is not None and k - got[0] <= ODOM_CARRY_TICKS else None
 
 
 def _opt(x: Any) -> float | None:

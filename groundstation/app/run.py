@@ -23,13 +23,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from groundstation.app.launcher import Stack, peer_settings, service_settings  # noqa: F401 - re-exported
 from groundstation.app.recorder import Recorder
 from groundstation.bus import Bus, BusStats, free_loopback_port
-from groundstation.config import Config, ZenohSettings
+from groundstation.config import Config
 from groundstation.core.metrics import target_summary, worst_of
 from groundstation.drivers.sitl_runner import SimRunner
 from groundstation.service.service import Service
-from groundstation.wire.protocol import Keys
 
 log = logging.getLogger("groundstation.app.run")
 
@@ -56,16 +56,6 @@ def _port_free(host: str, port: int) -> bool:
     return True
 
 
-def service_settings(z: ZenohSettings) -> ZenohSettings:
-    """The service's session: it listens on ``zenoh.listen`` and connects to ``zenoh.connect``."""
-    return z
-
-
-def peer_settings(z: ZenohSettings) -> ZenohSettings:
-    """Other components (world, drivers, observers) connect to ``zenoh.connect``, else to the service."""
-    return dataclasses.replace(z, listen=(), connect=z.connect or z.listen)
-
-
 def resolve_dry_run_endpoint(cfg: Config) -> Config:
     """For the dry run: if the configured loopback port is taken, use a free one (and say so)."""
     z = cfg.zenoh
@@ -83,16 +73,25 @@ def _sum_stats(*stats: BusStats) -> dict[str, int]:
 
 
 def build_summary(cfg: Config, recorder: Recorder, steps: int, wall_s: float, stats: dict[str, int],
-                  extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The ``summary.json`` dict (field names fixed by the spine issue)."""
+                  extra: dict[str, Any] | None = None, window: tuple[int, int] | None = None) -> dict[str, Any]:
+    """The ``summary.json`` dict (field names fixed by the spine issue).
+
+    window: score only ticks ``k0 <= k < k1`` (a flight's encircle phase, without take-off and landing).
+    """
     tables = recorder.target_table()
     per_target = {}
     for t in cfg.targets:
         tab = tables.get(t.id)
         if tab is None:
             continue
-        per_target[t.id] = target_summary(tab["tick"].astype(int), tab["est_err_m"], tab["as_err_m"],
-                                          recorder.jumps.get(t.id, []))
+        ticks = tab["tick"].astype(int)
+        jumps = recorder.jumps.get(t.id, [])
+        if window is not None:
+            keep = (ticks >= window[0]) & (ticks < window[1])
+            tab = {c: v[keep] for c, v in tab.items()}
+            ticks = ticks[keep]
+            jumps = [j for j in jumps if window[0] <= j < window[1]]
+        per_target[t.id] = target_summary(ticks, tab["est_err_m"], tab["as_err_m"], jumps)
     worst = worst_of(per_target) if per_target else {
         "jumps": [], "estimation_error_m": {}, "as_error_m": {}, "recovery_ticks": []}
     sim_s = steps * cfg.dt_s
@@ -131,53 +130,22 @@ def run_sitl(cfg: Config, opts: RunOptions, console: Any = None) -> dict[str, An
     lockstep = cfg.service.mode == "lockstep"
     if not lockstep and not math.isfinite(opts.speed):
         raise ValueError("--speed max needs lockstep (service.mode = 'lockstep'); real time needs a number")
-    keys = Keys(cfg.zenoh.prefix)
-    svc_bus = Bus(service_settings(cfg.zenoh), keys, name="service").open()
-    sim_bus: Bus | None = None
-    threads: list[threading.Thread] = []
-    service: Service | None = None
-    runner: SimRunner | None = None
+    stack = Stack(cfg, speed=opts.speed)
     t_wall0 = time.monotonic()
     wall_s = 0.0
     summary: dict[str, Any] = {}
+    final_state: dict[str, str] = {}
     try:
-        recorder = Recorder(svc_bus, {t.id: list(t.agents) for t in cfg.targets})
-        recorder.start()
-        speed = opts.speed if math.isfinite(opts.speed) else 1.0
-        svc_clock: Callable[[], float] = time.monotonic if speed == 1.0 else (
-            lambda: (time.monotonic() - t_wall0) * speed)
-        service = Service(cfg, svc_bus, clock=svc_clock)
-        service.start()
-        sim_bus = Bus(peer_settings(cfg.zenoh), keys, name="sim").open()
-        if not sim_bus.wait_for_presence(keys.alive_service(), 10.0):
-            raise RuntimeError(f"the SITL world could not reach the service on {cfg.zenoh.listen}")
-        runner = SimRunner(cfg, sim_bus)
+        stack.open(takeoff=True)
+        runner, service, recorder = stack.runner, stack.service, stack.recorder
+        assert runner is not None and service is not None and recorder is not None
         runner.on_tick = opts.on_tick
-        runner.start()
-        # the service must see the SITL agents before tick 0
-        deadline = time.monotonic() + 10.0
-        while time.monotonic() < deadline and not all(
-                service.agents[a].alive for a in runner.world.vehicles if a in service.agents):
-            time.sleep(0.005)
+        runner.land_on_exit = False  # landed below, once the world loop is over
         sim_done = threading.Event()
-
-        def sim_main() -> None:
-            try:
-                if lockstep:
-                    runner.run_lockstep(opts.steps, opts.speed)
-                else:
-                    runner.run_realtime(opts.steps, opts.speed)
-            except Exception:
-                log.exception("the SITL world failed")
-            finally:
-                sim_done.set()
-
-        svc_thread = threading.Thread(target=service.run, kwargs={"speed": speed}, name="service", daemon=True)
-        sim_thread = threading.Thread(target=sim_main, name="sitl", daemon=True)
-        threads = [svc_thread, sim_thread]
         t_wall0 = time.monotonic()
-        svc_thread.start()
-        sim_thread.start()
+        svc_thread = stack.start_service()
+        stack.start_world(opts.steps, opts.speed, on_done=sim_done.set)
+
         def watchdog() -> None:  # a dead service must not leave the world waiting tick after tick
             while not sim_done.wait(0.2):
                 if not svc_thread.is_alive():
@@ -186,7 +154,7 @@ def run_sitl(cfg: Config, opts: RunOptions, console: Any = None) -> dict[str, An
                     return
 
         threading.Thread(target=watchdog, name="watchdog", daemon=True).start()
-        _drive_view(cfg, opts, recorder, service, svc_bus, sim_bus, sim_done, t_wall0, console)
+        _drive_view(cfg, opts, recorder, service, stack.svc_bus, stack.drv_bus, sim_done, t_wall0, console)
         wall_s = time.monotonic() - t_wall0
         # let the last estimates (of the final tick the world published) reach the recorder
         last = runner.world.tick
@@ -198,24 +166,17 @@ def run_sitl(cfg: Config, opts: RunOptions, console: Any = None) -> dict[str, An
         log.warning("interrupted: stopping the world (vehicles hold and land) and the service")
         wall_s = time.monotonic() - t_wall0
     finally:
+        runner = stack.runner
         if runner is not None:
-            runner.stop_event.set()
-        for th in threads[1:]:
-            th.join(timeout=5.0)
-        if service is not None:
-            service.stop_event.set()
-        if threads:
-            threads[0].join(timeout=5.0)
-        if service is not None:
-            service.shutdown("dry run ended")
-        steps_done = runner.world.tick if runner is not None else 0
-        if runner is not None:
-            summary = _finish(cfg, opts, recorder, steps_done, wall_s, svc_bus, sim_bus, runner, console)
-        if runner is not None:
-            runner.close()
-        if sim_bus is not None:
-            sim_bus.close()
-        svc_bus.close()
+            stack.stop_world()
+            final_state = runner.land_silently("dry run ended")
+        stack.stop_service()
+        if stack.service is not None:
+            stack.service.shutdown("dry run ended")
+        if runner is not None and stack.recorder is not None and stack.svc_bus is not None:
+            summary = _finish(cfg, opts, stack.recorder, runner.ticks_run, wall_s, stack.svc_bus, stack.drv_bus,
+                              runner, console, {"final_state": final_state})
+        stack.close("dry run ended")
     return summary
 
 
@@ -247,11 +208,13 @@ def _drive_view(cfg: Config, opts: RunOptions, recorder: Recorder, service: Serv
 
 
 def _finish(cfg: Config, opts: RunOptions, recorder: Recorder, steps: int, wall_s: float, svc_bus: Bus,
-            sim_bus: Bus | None, runner: SimRunner, console: Any) -> dict[str, Any]:
+            sim_bus: Bus | None, runner: SimRunner | None, console: Any,
+            more: dict[str, Any] | None = None, window: tuple[int, int] | None = None) -> dict[str, Any]:
     stats = _sum_stats(svc_bus.stats, *([sim_bus.stats] if sim_bus else []))
     reasons = svc_bus.stats.rejected_by_reason + (sim_bus.stats.rejected_by_reason if sim_bus else Counter())
-    extra = {"lockstep_timeouts": runner.timeouts, "rejected_by_reason": dict(reasons)}
-    summary = build_summary(cfg, recorder, steps, wall_s, stats, extra)
+    extra = {"lockstep_timeouts": runner.timeouts if runner is not None else 0,
+             "rejected_by_reason": dict(reasons), **(more or {})}
+    summary = build_summary(cfg, recorder, steps, wall_s, stats, extra, window)
     outputs: dict[str, str] = {}
     if opts.out_dir is not None:
         try:

@@ -28,6 +28,18 @@ FloatArray = NDArray[np.float64]
 GAP_DISTRIBUTIONS = ("geometric", "fixed", "uniform")
 
 
+def target_seed(seed: int, index: int) -> np.random.SeedSequence:
+    """The seed of the run's ``index``-th target (config order) for a run seeded ``seed``.
+
+    The one derivation of a target's path: the SITL world (``sitl/world.py``) and the service's
+    virtual targets (:mod:`groundstation.core.virtual_target`) both use it, so a target of the
+    same config follows the same path in either. ``SeedSequence(seed)``'s first child is the
+    targets' branch, its ``index``-th child this target (``spawn`` numbers children by position,
+    so the count of targets does not change the seed of the first ones).
+    """
+    return np.random.SeedSequence(seed).spawn(1)[0].spawn(index + 1)[index]
+
+
 @dataclass(frozen=True)
 class TargetParams:
     """Parameters of the escaping target (defaults: the paper's example)."""

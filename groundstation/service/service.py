@@ -9,6 +9,17 @@ time, the team of the target it ranges to (or names in its status ``target``);
 an agent whose liveliness token disappears, or that stays silent for
 ``service.drop_after_s``, leaves its formation, which re-spaces itself.
 
+Virtual targets (``[[targets]] virtual = true``): the service runs the target's motion
+itself (:class:`groundstation.core.virtual_target.VirtualTarget`), and at every step gives
+each active member with new odometry its range from that odometry (position and time of
+the sample), uses it in the estimator exactly as a sensor range, and publishes it on
+``<prefix>/agent/<id>/vrange/<target>``; it publishes the target's true position on
+``<prefix>/target/<target>/truth``. Sensor ranges to a virtual target are rejected
+(``virtual_target``). The model's tick is the clock's in lockstep and, in real time,
+``floor((t - t0) / dt_s)`` of the service's clock from the start of the loop; an odometry
+sample's time (the agent's clock) is put on the service's clock with the smallest
+``receipt - t`` seen from that agent (its clock offset plus the least latency).
+
 Modes: ``lockstep`` answers each ``clock`` tick k with the commands of tick k
 and then ``tick_done``; ``realtime`` runs a fixed-rate loop on the freshest data
 (odometry and ranges older than ``service.stale_after_s`` are not used, and an
@@ -37,6 +48,7 @@ from groundstation.core.encircle import BoostState, team_commands
 from groundstation.core.encircle import make_estimator as core_make_estimator
 from groundstation.core.estimator import Estimate, PaperTpe
 from groundstation.core.timealign import PoseHistory
+from groundstation.core.virtual_target import VirtualTarget
 from groundstation.core.window_estimator import WindowEstimator
 
 log = logging.getLogger("groundstation.service.service")
@@ -59,6 +71,10 @@ class AgentTrack:
     alive: bool = False
     last_seen_s: float = -math.inf
     ever_seen: bool = False
+    clock_offset_s: float | None = None
+    """Smallest (receipt time - odometry ``t``) seen: puts the agent's clock on the service's [s]."""
+    vrange_odom: dict[str, tuple[int, float]] = field(default_factory=dict)
+    """Per virtual target, the (seq, t) of the odometry its last virtual range was computed from."""
 
 
 @dataclass
@@ -72,6 +88,8 @@ class Team:
     k: int = 0
     boost: BoostState = field(default_factory=BoostState)
     estimate_agents: list[str] = field(default_factory=list)
+    virtual: VirtualTarget | None = None
+    """The service's own model of the target when it is virtual (``[[targets]] virtual``)."""
 
 
 def make_estimator(cfg: Config, target: TargetConfig) -> PaperTpe | WindowEstimator:
@@ -92,8 +110,10 @@ class Service:
             a.id: AgentTrack(a.id, configured=True) for a in cfg.agents
         }
         self.teams: dict[str, Team] = {}
-        for t in cfg.targets:
-            self.teams[t.id] = Team(t, list(t.agents), make_estimator(cfg, t))
+        for i, t in enumerate(cfg.targets):
+            self.teams[t.id] = Team(t, list(t.agents), make_estimator(cfg, t), virtual=VirtualTarget(
+                t.motion, cfg.dt_s, cfg.sim.seed, i, cfg.sim.range_noise_m, cfg.sim.dropout_probability)
+                if t.virtual else None)
             for aid in t.agents:
                 self.agents[aid].team = t.id
         self._clock_q: queue.Queue[dict[str, Any]] = queue.Queue()
@@ -104,6 +124,7 @@ class Service:
         self.ticks_done = 0
         self.events: list[str] = []
         self._shut = False
+        self._t0: float | None = None  # real time: the service-clock instant of virtual tick 0
 
     # ------------------------------------------------------------------ setup
     def start(self) -> None:
@@ -146,6 +167,9 @@ class Service:
             tr.ever_seen = True
             if kind == "odom":
                 tr.odom, tr.odom_rx_s = msg, now
+                lag = now - msg["t"]  # the agent's clock onto ours: offset + latency, least latency wins
+                if tr.clock_offset_s is None or lag < tr.clock_offset_s or lag - tr.clock_offset_s > 1.0:
+                    tr.clock_offset_s = lag  # (> 1 s later than ever: the agent's clock was reset)
                 tr.history.add(msg["t"], msg["x"], msg["y"], msg["vx"], msg["vy"])
                 self._odom_since_step.add(aid)
                 self._odom_cond.notify_all()
@@ -154,6 +178,11 @@ class Service:
                 if tid not in self.teams:
                     self.bus.reject(self.bus.keys.range(aid, tid), "unknown_target",
                                     f"range from agent {aid!r} to target {tid!r}, which is not in the config")
+                    return
+                if self.teams[tid].virtual is not None:
+                    self.bus.reject(self.bus.keys.range(aid, tid), "virtual_target",
+                                    f"range from agent {aid!r} to target {tid!r}, which is virtual: the service "
+                                    "computes its ranges from odometry (join its team with status.target)")
                     return
                 tr.ranges[tid] = (msg, now)
                 self._odom_cond.notify_all()
@@ -198,6 +227,8 @@ class Service:
             tr.team = None
         tr.odom = None
         tr.ranges.clear()
+        tr.clock_offset_s = None
+        tr.vrange_odom.clear()
 
     def _on_clock(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
         self._clock_q.put(msg)
@@ -215,6 +246,28 @@ class Service:
             return tr.odom.get("tick") == tick
         return now - tr.odom_rx_s <= self.cfg.service.stale_after_s
 
+    def _virtual_range(self, team: Team, tr: AgentTrack, tick: int | None) -> list[tuple[str, str, dict[str, Any]]]:
+        """The virtual range of an active member from its latest odometry, if that is new; stored as its range."""
+        vt, tid, odom = team.virtual, team.target.id, tr.odom
+        assert vt is not None and odom is not None
+        tag = (int(odom["seq"]), float(odom["t"]))
+        if tr.vrange_odom.get(tid) == tag:
+            return []  # this odometry has had its range
+        tr.vrange_odom[tid] = tag
+        if tick is not None:
+            k = int(odom.get("tick", tick))  # lockstep: the odometry's tick (active: the clock's)
+        else:
+            t_ours = odom["t"] + tr.clock_offset_s if tr.clock_offset_s is not None else tr.odom_rx_s
+            k = vt.tick_at(t_ours, self._t0 if self._t0 is not None else t_ours)
+        r = vt.measure((odom["x"], odom["y"]), k)
+        if r is None or r.range_m is None:
+            return []  # outside the model's history, or a dropout: no reading, as a sensor's
+        key = self.bus.keys.vrange(tr.id, tid)
+        msg = {"v": 1, "t": odom["t"], "seq": self._seq_for(key), "range_m": r.range_m, "sigma_m": r.sigma_m,
+               "virtual": True, "tick": r.tick}
+        tr.ranges[tid] = (msg, tr.odom_rx_s)  # as fresh as the odometry it comes from
+        return [("vrange", key, msg)]
+
     def step(self, k: int, now: float, tick: int | None = None, step_s: float | None = None) -> list[str]:
         """Compute and publish one tick: estimates per target, commands per agent.
 
@@ -228,6 +281,8 @@ class Service:
         step_s = step_s or cfg.dt_s
         out: list[tuple[str, str, dict[str, Any]]] = []
         with self._lock:
+            if self._t0 is None and tick is None:
+                self._t0 = now
             for team in self.teams.values():
                 tid = team.target.id
                 members = [self.agents[a] for a in team.members if a in self.agents]
@@ -235,12 +290,28 @@ class Service:
                 for tr in members:
                     if tr.odom is not None and tr not in active and tr.alive:
                         out.append(("cmd", keys.cmd(tr.id), self._hold_cmd(tr.id, now, tick)))
+                vtick: int | None = None
+                if team.virtual is not None:
+                    vt = team.virtual
+                    vtick = tick if tick is not None else vt.tick_at(now, self._t0 if self._t0 is not None else now)
+                    s_true = vt.position(vtick)
+                    if s_true is not None:
+                        jumped = vt.jumped(vtick)
+                        last_jump = vtick if jumped else max(vt.jump_ticks, default=None)
+                        out.append(("target_truth", keys.target_truth(tid), {
+                            "v": 1, "t": now, "seq": self._seq_for(keys.target_truth(tid)), "tick": vtick,
+                            "x": float(s_true[0]), "y": float(s_true[1]), "jumped": jumped, "virtual": True,
+                            **({"last_jump_tick": last_jump} if last_jump is not None else {})}))
+                    for tr in active:
+                        out.extend(self._virtual_range(team, tr, tick))
                 if not active:
                     continue
                 pos = np.array([[tr.odom["x"], tr.odom["y"]] for tr in active])  # type: ignore[index]
                 # the tick the outputs answer: lockstep's, or in real time the newest SITL tick seen (if any)
                 label = tick if tick is not None else max(
                     (tr.odom.get("tick", -1) for tr in active), default=-1)  # type: ignore[union-attr]
+                if label < 0 and vtick is not None:
+                    label = vtick  # no SITL tick: a virtual target's team is labelled with its tick
                 tick_field = {"tick": label} if label is not None and label >= 0 else {}
                 rng = np.full(len(active), np.nan)
                 pos_at_range = pos.copy()  # each agent where it was when its range was taken
@@ -324,8 +395,9 @@ class Service:
                 return False
             for tid in ranges.get(a, []):
                 got = tr.ranges.get(tid)
-                if tid in self.teams and (got is None or got[0].get("tick") != tick):
-                    return False
+                if tid in self.teams and self.teams[tid].virtual is None and (
+                        got is None or got[0].get("tick") != tick):
+                    return False  # (a virtual target's range is computed in the step, not received)
         return True
 
     def run_lockstep(self) -> None:
@@ -367,23 +439,36 @@ class Service:
     def run_realtime(self, speed: float = 1.0) -> None:
         """Real-time loop until :attr:`stop_event`; ends in :meth:`shutdown`.
 
-        A step runs as soon as every agent of the teams has sent new odometry since the
-        previous step (lowest latency), and at the latest one period (``1 / rate_hz``,
-        scaled by ``speed``) after the previous step, so a silent agent delays nobody.
+        The loop steps at most at ``rate_hz`` (scaled by ``speed``): as soon as every agent of
+        the teams has sent new odometry since the previous step (lowest latency) once half a
+        period has passed, and at the latest 1.5 periods after the previous step, so a silent
+        agent delays nobody. (Half a period, not zero: agents whose odometry comes faster than
+        ``rate_hz`` would otherwise step the controller faster than its tick; 1.5, not 1: with
+        odometry at exactly ``rate_hz`` a one-period timer races each arrival and steps twice.)
+        The controller's tick index is the time since the start in periods, so the formation
+        turns at its rate in time whatever the step cadence.
         """
         period = 1.0 / (self.cfg.rate_hz * speed)
         last = time.monotonic()
+        start = last
         k = 0
+        with self._lock:
+            if self._t0 is None:
+                self._t0 = self.clock()  # virtual targets start moving now
         try:
             while not self.stop_event.is_set():
                 with self._odom_cond:
-                    self._odom_cond.wait_for(
-                        lambda: self._round_complete() or self.stop_event.is_set(),
-                        timeout=max(0.0, last + period - time.monotonic()))
+                    while not self.stop_event.is_set():
+                        t = time.monotonic()
+                        complete = self._round_complete()
+                        if (complete and t >= last + 0.5 * period) or t >= last + 1.5 * period:
+                            break
+                        self._odom_cond.wait((last + (0.5 if complete else 1.5) * period) - t)
                     self._odom_since_step.clear()
                 if self.stop_event.is_set():
                     break
                 last = time.monotonic()
+                k = max(k, round((last - start) / period))
                 now = self.clock()
                 try:
                     self._drop_silent(now)

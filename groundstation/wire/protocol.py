@@ -27,6 +27,10 @@ ID_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")  # always used with fullmatch
 MAX_ABS_POSITION_M = 1.0e6
 MAX_ABS_SPEED_MPS = 1.0e3
 MAX_RANGE_M = 1.0e5
+LANDED_STATES = ("on_ground", "taking_off", "in_air", "landing", "unknown")
+"""A vehicle's landed state as it reports it (status ``landed_state``)."""
+AUTHORITIES = ("ours", "pilot", "none")
+"""Who controls the vehicle (status ``authority``): this ground station, a pilot (RC), or nobody."""
 
 
 class ProtocolError(ValueError):
@@ -62,6 +66,14 @@ class Keys:
     def estimate(self, target: str) -> str:
         return f"{self.prefix}/target/{target}/estimate"
 
+    def vrange(self, agent: str, target: str) -> str:
+        """An agent's range to a virtual target, computed and published by the service."""
+        return f"{self.prefix}/agent/{agent}/vrange/{target}"
+
+    def target_truth(self, target: str) -> str:
+        """A virtual target's true position, published by the service."""
+        return f"{self.prefix}/target/{target}/truth"
+
     def clock(self) -> str:
         return f"{self.prefix}/clock"
 
@@ -90,14 +102,20 @@ class Keys:
     def all_estimates(self) -> str:
         return f"{self.prefix}/target/*/estimate"
 
+    def all_target_truths(self) -> str:
+        return f"{self.prefix}/target/*/truth"
+
+    def all_vranges(self) -> str:
+        return f"{self.prefix}/agent/*/vrange/*"
+
     def all_alive_agents(self) -> str:
         return f"{self.prefix}/alive/agent/*"
 
     def classify(self, key: str) -> tuple[str, dict[str, str]]:
         """Split a concrete key into (kind, ids). Raises ProtocolError for keys outside the contract.
 
-        kinds: odom, range, status, cmd, estimate, clock, tick_done, truth, event,
-        alive_agent, alive_service, alive_sim.
+        kinds: odom, range, vrange, status, cmd, estimate, target_truth, clock, tick_done, truth,
+        event, alive_agent, alive_service, alive_sim.
         """
         pre = self.prefix + "/"
         if not key.startswith(pre):
@@ -118,12 +136,12 @@ class Keys:
             check_id(agent, "agent id in key " + repr(key))
             if len(parts) == 3 and parts[2] in ("odom", "status", "cmd"):
                 return parts[2], {"agent": agent}
-            if len(parts) == 4 and parts[2] == "range":
+            if len(parts) == 4 and parts[2] in ("range", "vrange"):
                 check_id(parts[3], "target id in key " + repr(key))
-                return "range", {"agent": agent, "target": parts[3]}
-        if len(parts) == 3 and parts[0] == "target" and parts[2] == "estimate":
+                return parts[2], {"agent": agent, "target": parts[3]}
+        if len(parts) == 3 and parts[0] == "target" and parts[2] in ("estimate", "truth"):
             check_id(parts[1], "target id in key " + repr(key))
-            return "estimate", {"target": parts[1]}
+            return ("estimate" if parts[2] == "estimate" else "target_truth"), {"target": parts[1]}
         if len(parts) == 3 and parts[:2] == ["alive", "agent"]:
             check_id(parts[2], "agent id in key " + repr(key))
             return "alive_agent", {"agent": parts[2]}
@@ -279,11 +297,24 @@ SCHEMAS: dict[str, Schema] = {
         "vz": (_SPEED, True),
         "frame": (_choice("world"), False),
         "tick": (_TICK, False),
+        # position quality (optional, v1-compatible additions of contract v2)
+        "pos_sigma_m": (_optional(_number(0.0, MAX_RANGE_M)), False),
+        "pos_source": (_string(32), False),
     },
     "range": {
         **_COMMON,
         "range_m": (_number(0.0, MAX_RANGE_M), True),
         "sigma_m": (_number(0.0, MAX_RANGE_M), True),
+        "tick": (_TICK, False),
+    },
+    # a range to a virtual target, computed by the service from the agent's odometry: t is the
+    # odometry sample's (the agent's clock), tick the virtual target's tick whose position was used
+    # (in lockstep: the odometry's tick); virtual is always true
+    "vrange": {
+        **_COMMON,
+        "range_m": (_number(0.0, MAX_RANGE_M), True),
+        "sigma_m": (_number(0.0, MAX_RANGE_M), True),
+        "virtual": (_boolean, True),
         "tick": (_TICK, False),
     },
     "status": {
@@ -296,6 +327,10 @@ SCHEMAS: dict[str, Schema] = {
         "holding": (_boolean, False),
         "target": (_optional(_id), False),
         "detail": (_string(256), False),
+        # driver contract v2 (optional, v1-compatible additions)
+        "landed_state": (_choice(*LANDED_STATES), False),
+        "authority": (_choice(*AUTHORITIES), False),
+        "preflight": (_string(256), False),
     },
     "cmd": {
         **_COMMON,
@@ -333,6 +368,18 @@ SCHEMAS: dict[str, Schema] = {
         "targets": (_point_map(), True),
         "agents": (_point_map(with_z=True), True),
         "jumped": (_id_list(), True),
+    },
+    # a virtual target's true position s(tick), published by the service every step; jumped: the
+    # displacement of this tick includes a jump (the paper's k_m); last_jump_tick: the latest k_m <= tick
+    # (real-time steps can skip a tick, this still names its jump)
+    "target_truth": {
+        **_COMMON,
+        "tick": (_TICK, True),
+        "x": (_POS, True),
+        "y": (_POS, True),
+        "jumped": (_boolean, True),
+        "virtual": (_boolean, True),
+        "last_jump_tick": (_TICK, False),
     },
     "event": {
         **_COMMON,

@@ -13,16 +13,11 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 
-from groundstation.drivers.sitl_runner import SimRunner
-
-from groundstation.app.run import peer_settings, service_settings
+from groundstation.app import launcher
 from groundstation.bus import Bus
 from groundstation.config import Config
-from groundstation.service.service import Service
-from groundstation.wire.protocol import Keys
 
 
 def wait_until(pred: Callable[[], bool], timeout_s: float = 10.0, period_s: float = 0.005) -> bool:
@@ -35,90 +30,39 @@ def wait_until(pred: Callable[[], bool], timeout_s: float = 10.0, period_s: floa
     return bool(pred())
 
 
-@dataclass
-class Stack:
-    """A running service and SITL world. Start their loops with :meth:`start_service` / :meth:`start_world`."""
+class Stack(launcher.Stack):
+    """The launcher's stack, with the tests' defaults: the world runs unpaced in lockstep."""
 
-    cfg: Config
-    svc_bus: Bus
-    sim_bus: Bus
-    service: Service
-    runner: SimRunner
-    threads: dict[str, threading.Thread] = field(default_factory=dict)
-    errors: list[BaseException] = field(default_factory=list)
-    speed: float = 1.0
-
-    def _spawn(self, name: str, fn: Callable[[], None]) -> None:
-        def main() -> None:
-            try:
-                fn()
-            except BaseException as exc:  # noqa: BLE001 - surfaced by the fixture's teardown
-                self.errors.append(exc)
-
-        th = threading.Thread(target=main, name=name, daemon=True)
-        self.threads[name] = th
-        th.start()
-
-    def start_service(self) -> None:
-        self._spawn("service", lambda: self.service.run(speed=self.speed))
-
-    def start_world(self, steps: int = 100_000, speed: float | None = None) -> None:
+    def start_world(self, steps: int = 100_000, speed: float | None = None,  # type: ignore[override]
+                    on_done: Callable[[], None] | None = None) -> threading.Thread:
         lockstep = self.cfg.service.mode == "lockstep"
         sp = (math.inf if lockstep else self.speed) if speed is None else speed
-        if lockstep:
-            self._spawn("world", lambda: self.runner.run_lockstep(steps, sp))
-        else:
-            self._spawn("world", lambda: self.runner.run_realtime(steps, sp))
+        return super().start_world(steps, sp, on_done)
 
-    def stop_world(self) -> None:
-        self.runner.stop_event.set()
+    def stop_world(self, timeout_s: float = 10.0) -> None:
+        super().stop_world(timeout_s)
         th = self.threads.get("world")
-        if th is not None:
-            th.join(timeout=10.0)
-            assert not th.is_alive(), "the SITL world did not stop"
+        assert th is None or not th.is_alive(), "the SITL world did not stop"
 
-    def stop_service(self) -> None:
-        self.service.stop_event.set()
+    def stop_service(self, timeout_s: float = 10.0) -> None:
+        super().stop_service(timeout_s)
         th = self.threads.get("service")
-        if th is not None:
-            th.join(timeout=10.0)
-            assert not th.is_alive(), "the service did not stop"
-
-    def close(self) -> None:
-        self.runner.stop_event.set()
-        self.service.stop_event.set()
-        for th in self.threads.values():
-            th.join(timeout=10.0)
-        try:
-            self.runner.close()
-        finally:
-            self.sim_bus.close()
-            self.svc_bus.close()
+        assert th is None or not th.is_alive(), "the service did not stop"
 
 
 def build_stack(cfg: Config, speed: float = 1.0, opened: list[Bus] | None = None) -> Stack:
     """Service and world sessions open, the service started, the world taken off; loops not started.
 
-    Every Bus opened is appended to ``opened`` first, so the caller can close it even if this fails.
+    (``opened`` is kept for the fixture's signature; the stack closes its own sessions.)
     """
-    opened = [] if opened is None else opened
-    keys = Keys(cfg.zenoh.prefix)
-    svc_bus = Bus(service_settings(cfg.zenoh), keys, name="service")
-    opened.append(svc_bus)
-    svc_bus.open()
-    t0 = time.monotonic()
-    clock: Callable[[], float] = time.monotonic if speed == 1.0 else (lambda: (time.monotonic() - t0) * speed)
-    service = Service(cfg, svc_bus, clock=clock)
-    service.start()
-    sim_bus = Bus(peer_settings(cfg.zenoh), keys, name="sim")
-    opened.append(sim_bus)
-    sim_bus.open()
-    assert sim_bus.wait_for_presence(keys.alive_service(), 10.0), "the world cannot reach the service"
-    runner = SimRunner(cfg, sim_bus)
-    runner.start()
-    assert wait_until(lambda: all(service.agents[a].alive for a in runner.world.vehicles)), \
-        "the service did not see the SITL agents"
-    return Stack(cfg, svc_bus, sim_bus, service, runner, speed=speed)
+    st = Stack(cfg, speed=speed, record=False)
+    try:
+        st.open(takeoff=True)
+    except BaseException:
+        st.close()
+        raise
+    assert st.wait_agents_seen(), "the service did not see the SITL agents"
+    return st
 
 
 # Columns of the run folder's CSV files that come from the service's answer to a tick. The world

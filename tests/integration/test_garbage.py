@@ -20,14 +20,13 @@ from typing import Any
 
 import numpy as np
 import pytest
-from groundstation.drivers.host import DriverHost
-from groundstation.drivers.sitl import SitlDriver
-from groundstation.sitl.world import SimVehicle, SimWorld
 
 from groundstation.app.run import RunOptions, peer_settings, run_sitl, with_loopback_port
 from groundstation.bus import Bus, free_loopback_port
 from groundstation.config import Config, ZenohSettings, paper_scenario
 from groundstation.core.target import TargetParams
+from groundstation.drivers.fleet import fly_now, sitl_fleet
+from groundstation.sitl.world import SimVehicle, SimWorld
 from groundstation.wire.protocol import MAX_PAYLOAD_BYTES, Keys, ProtocolError, decode
 from integration.stack_helpers import assert_same_run_file, wait_until
 
@@ -248,9 +247,9 @@ def test_driver_host_ignores_garbage_commands() -> None:
     ep = f"tcp/127.0.0.1:{free_loopback_port()}"
     with Bus(ZenohSettings(listen=(ep,)), name="host") as hbus, \
             Bus(ZenohSettings(listen=(), connect=(ep,)), name="garbage") as gbus:
-        host = DriverHost(hbus, [SitlDriver("v1", world)], clock=lambda: world.t_s, land_after_s=1.0)
-        host.start()
-        host.takeoff_all(1.0)
+        fleet = sitl_fleet(hbus, world, land_after_s=1.0)
+        fly_now(fleet, 1.0)
+        host = fleet.host
         keys = hbus.keys
         assert gbus.wait_for_presence(keys.alive_agent("v1"), 10.0)
 
@@ -268,7 +267,7 @@ def test_driver_host_ignores_garbage_commands() -> None:
         assert set(hbus.stats.rejected_by_reason) >= {"not_json", "not_finite", "bad_version", "too_large",
                                                       "not_utf8", "not_object", "missing_field", "bad_type"}
         assert host.commands_received == 0 and host.gate("v1").command is None
-        host.apply(world.t_s)
+        host.tick(world.t_s)
         world.advance()
         assert host.last_action("v1").value == "hold"
         assert np.allclose(world.vehicles["v1"].position_m, [0.0, 0.0, 1.0])
@@ -281,9 +280,9 @@ def test_driver_host_ignores_garbage_commands() -> None:
             return wait_until(lambda: host.commands_received >= 1, 0.5)
 
         assert wait_until(obeyed, 15.0, period_s=0.0)
-        host.apply(world.t_s)
+        host.tick(world.t_s)
         world.advance()
         assert host.last_action("v1").value == "velocity"
         assert world.vehicles["v1"].position_m[0] == pytest.approx(0.1)
         host.shutdown("test over")
-        host.close()
+        fleet.close()

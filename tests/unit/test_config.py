@@ -134,18 +134,37 @@ response_lag_s = 0.2
 max_axis_speed_mps = 4.0
 substeps = 5
 
+[flight]
+on_failure = "continue"
+takeoff_timeout_s = 12.0
+
+[[links]]
+id = "sim"
+uri = "sitl://"
+options = { control = "body_rate", takeoff_s = 2.0 }
+
 [[agents]]
 id = "alpha-1"
-driver = "sitl"
+link = "sim"
 initial_position_m = [1.0, 2.0]
-options = { color = "red", mass_kg = 0.08 }
+vehicle = { name = "alpha-1" }
+
+[agents.frame]
+origin_m = [1.0, 0.0, 0.0]
+yaw_rad = 0.5
+convention = "ned"
+
+[agents.limits]
+max_axis_speed_mps = 2.0
 
 [[agents]]
 id = "alpha_2"
+link = "sim"
 initial_position_m = [-1.0, 2.0]
 
 [[agents]]
 id = "B3"
+link = "sim"
 
 [[targets]]
 id = "t1"
@@ -191,7 +210,12 @@ def test_full_toml_file_loads(tmp_path: Path) -> None:
     assert cfg.failsafe.land_after_s == 4.0
     assert cfg.sim.steps == 500 and cfg.sim.seed == 7 and cfg.sim.substeps == 5
     assert [a.id for a in cfg.agents] == ["alpha-1", "alpha_2", "B3"]
-    assert cfg.agents[0].options == {"color": "red", "mass_kg": 0.08}
+    assert cfg.agents[0].vehicle == {"name": "alpha-1"}
+    assert cfg.agents[0].frame.convention == "ned" and cfg.agents[0].frame.origin_m == (1.0, 0.0, 0.0)
+    assert cfg.limits_for("alpha-1").max_axis_speed_mps == 2.0
+    assert cfg.limits_for("alpha_2").max_axis_speed_mps == cfg.limits.max_axis_speed_mps
+    assert cfg.links[0].options == {"control": "body_rate", "takeoff_s": 2.0}
+    assert cfg.flight.on_failure == "continue" and cfg.flight.takeoff_timeout_s == 12.0
     assert cfg.agents[1].initial_position_m == (-1.0, 2.0)
     assert cfg.agents[2].initial_position_m == (0.0, 0.0)
     assert cfg.agent("B3") is cfg.agents[2]
@@ -361,7 +385,14 @@ def test_non_positive_dt(value: float) -> None:
         ),
         ({"agents": [{"id": "a1", "driver": "warp"}], "targets": [team("a1")]}, "agents[0].driver"),
         ({"agents": agents("a1")}, "targets"),
-        ({"agents": [{"driver": "sitl"}], "targets": [team("a1")]}, "agents[0]"),
+        ({"agents": [{"link": "sitl"}], "targets": [team("a1")]}, "agents[0]"),
+        ({"agents": [{"id": "a1", "options": {}}], "targets": [team("a1")]}, "agents[0].options"),
+        ({"agents": [{"id": "a1", "link": "nowhere"}], "targets": [team("a1")]}, "agents[0].link"),
+        ({"agents": [{"id": "a1", "frame": {"convention": "xyz"}}], "targets": [team("a1")]}, "agents[0].frame"),
+        ({"agents": [{"id": "a1", "limits": {"max_axis_speed_mps": -1.0}}], "targets": [team("a1")]},
+         "agents[0].limits.max_axis_speed_mps"),
+        ({"links": [{"id": "x", "uri": "no-scheme"}]}, "links[0].uri"),
+        ({"flight": {"on_failure": "panic"}}, "flight.on_failure"),
     ],
 )
 def test_other_cross_checks_name_the_key(data, key: str) -> None:
