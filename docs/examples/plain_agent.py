@@ -5,7 +5,12 @@ It imports nothing of the groundstation project. It simulates its own
 point-mass vehicle (velocity control, instant response), measures its range to
 a simulated *static* target whose position it is told (a demo), publishes
 ``odom``, ``range`` and ``status``, holds the liveliness token
-``<prefix>/alive/agent/<id>`` and obeys ``cmd``:
+``<prefix>/alive/agent/<id>`` and obeys ``cmd``. With ``--virtual`` it measures
+nothing: the target is a virtual one the service runs (``[[targets]] virtual = true``),
+it joins that target's team through ``status.target``, and the service computes
+its ranges from its odometry (it listens to them on ``<prefix>/agent/<id>/vrange/<target>``
+and to the target's true position on ``<prefix>/target/<target>/truth``, for its report).
+The commands it obeys:
 
 - ``velocity``: fly it while it is fresh, i.e. for ``ttl_s`` seconds after *this
   process received it* (its own clock, no clock sync needed);
@@ -17,6 +22,12 @@ Run it next to a real-time service, for example::
 
     groundstation --sitl --mode realtime --steps 600
     python docs/examples/plain_agent.py --connect tcp/127.0.0.1:7447 --id ext1 --seconds 20
+
+or, two of them around the service's virtual escaping target::
+
+    groundstation service --config docs/examples/virtual-target.toml
+    python docs/examples/plain_agent.py --virtual --id ext1 --start 0 1.2 --rate 10 --seconds 30
+    python docs/examples/plain_agent.py --virtual --id ext2 --start 0 2.4 --rate 10 --seconds 30
 
 It prints one JSON line with what it did when it ends (after ``--seconds``, or Ctrl-C).
 """
@@ -54,6 +65,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--land-after", type=float, default=3.0,
                    help="land after this long without a fresh command [s] (default 3)")
     p.add_argument("--seconds", type=float, default=10.0, help="how long to run [s] (default 10)")
+    p.add_argument("--virtual", action="store_true",
+                   help="the target is the service's virtual target: publish no range (the service computes "
+                        "it from our odometry); --target-pos is then unused")
     return p.parse_args(argv)
 
 
@@ -107,6 +121,9 @@ class Agent:
         self.received = {m: 0 for m in MODES}
         self.rejected = 0
         self.seq: dict[str, int] = {}
+        self.vranges = 0  # --virtual: ranges the service computed for us, and the last one
+        self.vrange: dict | None = None
+        self.truth: dict | None = None  # --virtual: the virtual target's last true position
 
     # ---------------------------------------------------------------- bus callbacks (Zenoh's threads)
     def on_cmd(self, sample: zenoh.Sample) -> None:
@@ -123,6 +140,29 @@ class Agent:
             self.fresh_until_s = max(self.fresh_until_s, now + msg["ttl_s"])
             if msg["mode"] == "land":
                 self.landed = True
+
+    def on_vrange(self, sample: zenoh.Sample) -> None:
+        """Our range to the virtual target, as the service computed it (``virtual`` is true)."""
+        try:
+            msg = json.loads(sample.payload.to_bytes().decode("utf-8"), parse_constant=_reject_constant)
+            if not (isinstance(msg, dict) and msg.get("v") == 1 and msg.get("virtual") is True):
+                raise ValueError("not a v1 virtual range")
+        except (ValueError, UnicodeDecodeError):
+            return
+        with self.lock:
+            self.vranges += 1
+            self.vrange = msg
+
+    def on_truth(self, sample: zenoh.Sample) -> None:
+        """The virtual target's true position (to report how close we flew; not used to fly)."""
+        try:
+            msg = json.loads(sample.payload.to_bytes().decode("utf-8"), parse_constant=_reject_constant)
+            if not (isinstance(msg, dict) and msg.get("v") == 1):
+                raise ValueError("not v1")
+        except (ValueError, UnicodeDecodeError):
+            return
+        with self.lock:
+            self.truth = msg
 
     def on_service_presence(self, sample: zenoh.Sample) -> None:
         alive = sample.kind == zenoh.SampleKind.PUT
@@ -180,10 +220,13 @@ def main(argv: list[str] | None = None) -> int:
         entities.append(session.declare_subscriber(f"{pre}/agent/{aid}/cmd", agent.on_cmd))
         entities.append(session.liveliness().declare_subscriber(f"{pre}/alive/service", agent.on_service_presence,
                                                                 history=True))
-        pubs = {kind: session.declare_publisher(key) for kind, key in (
-            ("odom", f"{pre}/agent/{aid}/odom"),
-            ("range", f"{pre}/agent/{aid}/range/{args.target}"),
-            ("status", f"{pre}/agent/{aid}/status"))}
+        kinds = [("odom", f"{pre}/agent/{aid}/odom"), ("status", f"{pre}/agent/{aid}/status")]
+        if args.virtual:  # no range sensor: the service computes our range to its virtual target
+            entities.append(session.declare_subscriber(f"{pre}/agent/{aid}/vrange/{args.target}", agent.on_vrange))
+            entities.append(session.declare_subscriber(f"{pre}/target/{args.target}/truth", agent.on_truth))
+        else:
+            kinds.append(("range", f"{pre}/agent/{aid}/range/{args.target}"))
+        pubs = {kind: session.declare_publisher(key) for kind, key in kinds}
         entities.extend(pubs.values())
 
         def put(kind: str, msg: dict) -> None:
@@ -202,8 +245,9 @@ def main(argv: list[str] | None = None) -> int:
                 t = now - t0  # timestamps: seconds on this process's clock
                 put("odom", {"t": t, "x": agent.x, "y": agent.y, "z": agent.z, "yaw": agent.yaw,
                              "vx": agent.vx, "vy": agent.vy, "vz": agent.vz, "frame": "world"})
-                d = math.hypot(agent.x - args.target_pos[0], agent.y - args.target_pos[1])
-                put("range", {"t": t, "range_m": d, "sigma_m": 0.0})
+                if not args.virtual:
+                    d = math.hypot(agent.x - args.target_pos[0], agent.y - args.target_pos[1])
+                    put("range", {"t": t, "range_m": d, "sigma_m": 0.0})
                 if now - last_status >= 0.5:
                     last_status = now
                     put("status", {"t": t, "armed": agent.flying, "flying": agent.flying, "battery_pct": None,
@@ -221,9 +265,15 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{aid}: undeclare: {exc}", file=sys.stderr)
         session.close()
     with agent.lock:
+        tx, ty = args.target_pos
+        if args.virtual and agent.truth is not None:
+            tx, ty = agent.truth["x"], agent.truth["y"]
         report = {"agent": aid, "commands": agent.received, "rejected": agent.rejected, "landed": agent.landed,
                   "final_m": [round(agent.x, 3), round(agent.y, 3), round(agent.z, 3)],
-                  "range_m": round(math.hypot(agent.x - args.target_pos[0], agent.y - args.target_pos[1]), 3)}
+                  "range_m": round(math.hypot(agent.x - tx, agent.y - ty), 3)}
+        if args.virtual:
+            report.update(vranges=agent.vranges, last_vrange=agent.vrange,
+                          target_m=None if agent.truth is None else [round(tx, 3), round(ty, 3)])
     print(json.dumps(report), flush=True)
     return 0
 

@@ -249,15 +249,21 @@ class Recorder:
             est_rec = rec
             if rec is not None and not rec.estimates and (k - 1) in self._ticks:
                 est_rec = self._ticks[k - 1]
+            prev = self._ticks.get(k - 1)
             if rec is None:
                 return StatusSnapshot(tick=max(k, 0), steps=steps, t_s=0.0, mode=mode, wall_s=wall_s,
                                       events=tuple(self.events)[-6:], realtime_factor=realtime_factor)
             merged = _Tick(t_s=rec.t_s, truth=rec.truth, estimates={**(est_rec.estimates if est_rec else {}),
                                                                      **rec.estimates},
                            cmds={**(est_rec.cmds if est_rec else {}), **rec.cmds},
-                           ranges={**(est_rec.ranges if est_rec else {}), **rec.ranges},
+                           # ranges: also the previous tick's virtual ones (a virtual range is filed under
+                           # the tick of its odometry sample, which can be one behind the newest truth; a
+                           # sensor's missing range stays a dropout)
+                           ranges={**{p: prev.ranges[p] for p in (prev.virtual_ranges if prev else ())},
+                                   **(est_rec.ranges if est_rec else {}), **rec.ranges},
                            odom={**(est_rec.odom if est_rec else {}), **rec.odom}, vtruth=dict(rec.vtruth),
-                           virtual_ranges=(est_rec.virtual_ranges if est_rec else set()) | rec.virtual_ranges)
+                           virtual_ranges=(prev.virtual_ranges if prev else set())
+                           | (est_rec.virtual_ranges if est_rec else set()) | rec.virtual_ranges)
             trows = self._target_rows(k, merged)
             arows = self._agent_rows(k, merged)
             events = tuple(self.events)[-6:]

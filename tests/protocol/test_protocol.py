@@ -54,6 +54,9 @@ SAMPLES: dict[str, dict[str, Any]] = {
         "jumped": ["target"],
     },
     "event": {**COMMON, "level": "warning", "source": "service", "text": "agent a3 left", "tick": 7},
+    "vrange": {**COMMON, "range_m": 2.5, "sigma_m": 0.05, "virtual": True, "tick": 7},
+    "target_truth": {**COMMON, "tick": 7, "x": 0.5, "y": 0.25, "jumped": False, "virtual": True,
+                     "last_jump_tick": 3},
 }
 
 KINDS = sorted(SCHEMAS)
@@ -442,6 +445,8 @@ def key_cases(k: Keys) -> list[tuple[str, str, dict[str, str]]]:
     return [
         (k.odom("a1"), "odom", {"agent": "a1"}),
         (k.range("a1", "t-9"), "range", {"agent": "a1", "target": "t-9"}),
+        (k.vrange("a1", "t-9"), "vrange", {"agent": "a1", "target": "t-9"}),
+        (k.target_truth("target"), "target_truth", {"target": "target"}),
         (k.status("a_2"), "status", {"agent": "a_2"}),
         (k.cmd("A3"), "cmd", {"agent": "A3"}),
         (k.estimate("target"), "estimate", {"target": "target"}),
@@ -459,7 +464,7 @@ def key_cases(k: Keys) -> list[tuple[str, str, dict[str, str]]]:
 def test_classify_maps_every_key_kind(prefix: str) -> None:
     k = Keys(prefix)
     cases = key_cases(k)
-    assert len({kind for _, kind, _ in cases}) == 12
+    assert len({kind for _, kind, _ in cases}) == 14
     for key, kind, ids in cases:
         assert key.startswith(prefix + "/")
         assert k.classify(key) == (kind, ids)
@@ -473,6 +478,8 @@ def test_key_layout_is_the_documented_one() -> None:
     assert k.range("a1", "t") == "gs/agent/a1/range/t"
     assert k.cmd("a1") == "gs/agent/a1/cmd"
     assert k.estimate("t") == "gs/target/t/estimate"
+    assert k.vrange("a1", "t") == "gs/agent/a1/vrange/t"
+    assert k.target_truth("t") == "gs/target/t/truth"
     assert k.clock() == "gs/clock"
     assert k.alive_agent("a1") == "gs/alive/agent/a1"
     assert k.alive_service() == "gs/alive/service"
@@ -493,7 +500,9 @@ def test_key_layout_is_the_documented_one() -> None:
         "gs/agent/a1/range/t1/x",
         "gs/target/t1",
         "gs/target/t1/estimate/x",
-        "gs/target/t1/truth",
+        "gs/target/t1/frobnicate",
+        "gs/target/t1/truth/x",
+        "gs/agent/a1/vrange",
         "gs/alive/agent",
         "gs/alive/other",
         "gs/service",
