@@ -219,6 +219,18 @@ class DriverHost:
 
         return self._parallel("land", one, timeout_s, ids)
 
+    def emergency_stop_all(self, reason: str, ids: Iterable[str] | None = None) -> dict[str, PhaseResult]:
+        """Cut the motors of every vehicle at once (an operator's kill switch: the vehicles fall)."""
+        log.critical("emergency stop (%s)", reason)
+
+        def one(s: _Slot) -> None:
+            with self._lock:
+                s.gate.request_land(f"emergency stop: {reason}")
+                s.last_action = Action.LAND
+            s.vehicle.emergency_stop()
+
+        return self._parallel("emergency_stop", one, 5.0, ids)
+
     # ------------------------------------------------------------------ telemetry sink (any thread)
     def _next_seq(self, slot: _Slot, key: str) -> int:
         n = slot.seq.get(key, 0)
@@ -371,6 +383,9 @@ class DriverHost:
             if prev is not Action.HOLD:
                 log.info("%s: holding (%s)", v.agent_id, decision.reason)
                 self._call(slot, "hold", v.hold)
+            if decision.command is not None:  # a fresh "hold" command: zero velocity with its deadline, so that
+                stay = VelocityCommand(0.0, 0.0, 0.0, None, decision.command.expires_s)  # the link's watchdog
+                self._call(slot, "command", lambda: v.command(stay))  # does not land a vehicle held on purpose
         elif decision.action is Action.LAND and prev is not Action.LAND:
             log.warning("%s: landing (%s)", v.agent_id, decision.reason)
             self._call(slot, "land", v.land)

@@ -278,51 +278,37 @@ def _run_fly(cfg: Config, args: argparse.Namespace) -> int:
 
 
 def _run_service(cfg: Config) -> int:
-    from groundstation.bus import Bus
-    from groundstation.service.service import Service
-    from groundstation.wire.protocol import Keys
+    from groundstation.app.launcher import Stack
 
-    with Bus(cfg.zenoh, Keys(cfg.zenoh.prefix), name="service") as bus:
-        svc = Service(cfg, bus)
-        svc.start()
+    stack = Stack(cfg, record=False, role="service")
+    try:
+        stack.open()
         print(f"service: {cfg.service.mode} on {', '.join(cfg.zenoh.listen)} (Ctrl-C to stop: agents hold, then land)",
               file=sys.stderr)
-        th = threading.Thread(target=svc.run, daemon=True)
-        th.start()
-        try:
-            while th.is_alive():
-                th.join(0.2)
-        except KeyboardInterrupt:
-            pass
-        finally:
-            svc.stop_event.set()
-            th.join(5.0)
-            svc.shutdown("service stopped by the user")
+        th = stack.start_service()
+        while th.is_alive():
+            th.join(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stack.close("service stopped by the user")
     return 0
 
 
 def _run_sim(cfg: Config, args: argparse.Namespace) -> int:
-    from groundstation.app.run import peer_settings
-    from groundstation.bus import Bus
-    from groundstation.drivers.sitl_runner import SimRunner
-    from groundstation.wire.protocol import Keys
+    from groundstation.app.launcher import Stack, peer_settings
 
     speed = args.speed or 1.0
-    keys = Keys(cfg.zenoh.prefix)
-    with Bus(peer_settings(cfg.zenoh), keys, name="sim") as bus:
-        print(f"sim: waiting for the service on {', '.join(peer_settings(cfg.zenoh).connect)}", file=sys.stderr)
-        if not bus.wait_for_presence(keys.alive_service(), 30.0):
-            print("sim: no service answered within 30 s", file=sys.stderr)
-            return 1
-        runner = SimRunner(cfg, bus)
-        runner.start()
-        try:
-            if cfg.service.mode == "lockstep":
-                runner.run_lockstep(cfg.sim.steps, speed)
-            else:
-                runner.run_realtime(cfg.sim.steps, speed)
-        except KeyboardInterrupt:
-            runner.stop_event.set()
-        finally:
-            runner.close()
+    print(f"sim: waiting for the service on {', '.join(peer_settings(cfg.zenoh).connect)}", file=sys.stderr)
+    stack = Stack(cfg, speed=speed, record=False, role="drivers")
+    try:
+        stack.open(takeoff=True, wait_service_s=30.0)
+        stack.start_world(cfg.sim.steps, speed).join()
+    except RuntimeError as exc:
+        print(f"sim: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stack.close("simulation stopped")
     return 0
