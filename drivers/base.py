@@ -24,7 +24,8 @@ Rules (after Skybrush's driver hooks):
   the ``timeout_s`` they are given, and the host runs them for all vehicles at once;
 - a velocity command carries its deadline (``valid_until_s``, host clock) down to the link,
   whose own watchdog holds the vehicle when the deadline passes and lands it
-  ``LinkContext.land_after_s`` later, whatever the host's loop does;
+  ``LinkContext.land_after_s`` later (or that long after take-off if no command ever came),
+  whatever the host's loop does;
 - a vehicle clamps every command to its own ``VehicleLimits`` (the last line behind the
   service's safety filter) and refuses non-finite input.
 """
@@ -230,7 +231,9 @@ class Vehicle(ABC):
 
     @abstractmethod
     def takeoff(self, altitude_m: float, timeout_s: float) -> None:
-        """Take off and climb to ``altitude_m`` [m, native z up]; returns once in the air there."""
+        """Take off and climb to ``altitude_m`` [m above the native frame's origin, up]; returns once in the
+        air there. From then on, the watchdog lands the vehicle ``land_after_s`` after take-off if no command
+        comes, as it does after a command's deadline."""
 
     @abstractmethod
     def land(self) -> None:

@@ -184,11 +184,13 @@ class DriverHost:
 
     def takeoff_all(self, altitude_m: float, timeout_s: float,
                     ids: Iterable[str] | None = None) -> dict[str, PhaseResult]:
-        """Arm and take off every vehicle at once; each gate is armed when that vehicle's own take-off ends."""
+        """Arm and take off every vehicle at once to ``altitude_m`` [m, world z]; each gate is armed when that
+        vehicle's own take-off ends."""
 
         def one(s: _Slot) -> None:
             s.vehicle.arm(timeout_s)
-            s.vehicle.takeoff(altitude_m, timeout_s)
+            # world altitude -> height above the vehicle frame's origin (frames rotate about z only)
+            s.vehicle.takeoff(altitude_m - s.frame.params.origin_m[2], timeout_s)
             with self._lock:
                 s.gate.arm(self.clock())
                 s.flight_armed = True

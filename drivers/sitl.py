@@ -129,14 +129,17 @@ class SitlVehicle(Vehicle):
             v.command((0.0, 0.0, 0.0), None)
             self._cmd, self._hold_since_s, self._watchdog_landed = None, None, False
             takeoff_s = self._link.options.takeoff_s
+            z_world = self._native.params.origin_m[2] + altitude_m  # the height is above the native origin
             if takeoff_s == 0.0:  # instant: lockstep runs stay exact
-                v.position_m[2] = altitude_m
+                v.position_m[2] = z_world
+                self._hold_since_s = self._clock()  # the watchdog lands it if no command ever comes
                 return
-            v.climb_to_m, v.climb_mps = altitude_m, max(altitude_m - float(v.position_m[2]), 0.05) / takeoff_s
+            v.climb_to_m, v.climb_mps = z_world, max(z_world - float(v.position_m[2]), 0.05) / takeoff_s
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             with self._link.lock:
                 if not v.taking_off:
+                    self._hold_since_s = self._clock()
                     return
             time.sleep(0.01)
         raise DriverError(f"SITL vehicle {self.agent_id!r}: take-off did not finish within {timeout_s:.1f} s")

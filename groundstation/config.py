@@ -494,10 +494,10 @@ def from_dict(data: dict[str, Any]) -> Config:
     targets only if neither is given)."""
     base = paper_scenario()
     for i, a in enumerate(data.get("agents", []) if isinstance(data.get("agents"), list) else []):
-        for old, new in (("driver", "link"), ("options", "vehicle")):
+        for old, use in (("driver", "`link`, the id of a [[links]] entry (the SITL world is link 'sitl')"),
+                         ("options", "`vehicle`, the options of the vehicle on its link")):
             if isinstance(a, dict) and old in a:
-                raise ConfigError(f"agents[{i}].{old}: removed in driver contract v2; use `{new}` (a [[links]] id "
-                                  "for link, that link's vehicle options for vehicle; see docs/config.md)")
+                raise ConfigError(f"agents[{i}].{old}: removed in driver contract v2; use {use} (see docs/config.md)")
     cfg = _build(Config, data, "")
     if "agents" not in data and "targets" not in data:
         cfg = cfg.replace(agents=base.agents, targets=base.targets)

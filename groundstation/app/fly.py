@@ -147,6 +147,11 @@ def run_fly(cfg: Config, opts: FlyOptions, console: Any = None) -> tuple[dict[st
         reason = f"could not start: {exc}"
         code = 1
         _say(console, f"[red]{reason}[/]")
+    except Exception as exc:
+        log.exception("the flight failed")
+        reason = f"error: {type(exc).__name__}: {exc}"
+        code = 1
+        _say(console, f"[red]{reason}: landing every vehicle[/]")
     try:
         if stack.fleet is not None:
             _say(console, "[bold]land[/]")

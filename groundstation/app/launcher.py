@@ -57,12 +57,14 @@ class Stack:
     record: put a :class:`Recorder` on the service session.
     role: ``all`` (both sides), ``service`` (the service alone: ``groundstation service``) or ``drivers``
         (the world and the links alone, connecting to a service elsewhere: ``groundstation sim``).
+    sitl_only: build only the ``sitl://`` links (a dry run never contacts a vehicle).
     """
 
     cfg: Config
     speed: float = 1.0
     record: bool = True
     role: str = "all"
+    sitl_only: bool = False
     keys: Keys = field(init=False)
     svc_bus: Bus | None = None
     drv_bus: Bus | None = None
@@ -108,12 +110,14 @@ class Stack:
             raise RuntimeError(f"the drivers could not reach the service on {ep} within {wait_service_s:.0f} s")
         if cfg.agents_on("sitl"):
             world = build_world(cfg)
-            fleet = Fleet.from_config(cfg, self.drv_bus, clock=lambda: world.t_s, resources={"sitl_world": world})
+            fleet = Fleet.from_config(cfg, self.drv_bus, clock=lambda: world.t_s, resources={"sitl_world": world},
+                                      schemes={"sitl"} if self.sitl_only else None)
             self.runner = SimRunner(cfg, self.drv_bus, world=world, fleet=fleet)
             self.runner.start(takeoff=takeoff)
             self.fleet = fleet
         else:
-            self.fleet = Fleet.from_config(cfg, self.drv_bus, clock=time.monotonic)
+            self.fleet = Fleet.from_config(cfg, self.drv_bus, clock=time.monotonic,
+                                           schemes={"sitl"} if self.sitl_only else None)
             self.fleet.host.start()
         if takeoff and wait_agents_s > 0 and self.service is not None:
             self.wait_agents_seen(wait_agents_s)

@@ -130,7 +130,7 @@ def run_sitl(cfg: Config, opts: RunOptions, console: Any = None) -> dict[str, An
     lockstep = cfg.service.mode == "lockstep"
     if not lockstep and not math.isfinite(opts.speed):
         raise ValueError("--speed max needs lockstep (service.mode = 'lockstep'); real time needs a number")
-    stack = Stack(cfg, speed=opts.speed)
+    stack = Stack(cfg, speed=opts.speed, sitl_only=True)  # a dry run contacts no vehicle
     t_wall0 = time.monotonic()
     wall_s = 0.0
     summary: dict[str, Any] = {}

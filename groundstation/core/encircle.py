@@ -62,10 +62,11 @@ class TeamCommands:
 
 
 def team_commands(k: int, positions_m: NDArray[np.float64], altitudes_m: list[float], s_hat_m: NDArray[np.float64],
-                  health: EstimateHealth, boost: BoostState, controller: DascParams, limits: SafetyLimits,
-                  step_s: float) -> TeamCommands:
+                  health: EstimateHealth, boost: BoostState, controller: DascParams,
+                  limits: SafetyLimits | list[SafetyLimits], step_s: float) -> TeamCommands:
     """Commands of tick ``k`` for a team at ``positions_m`` (N, 2) [m] and ``altitudes_m`` (N) [m, world z].
 
+    limits: the central limits, or one per agent (per-agent ``limits`` tighten the central ones).
     Updates ``boost`` in place.
     """
     poor = health in POORLY_OBSERVED
@@ -80,8 +81,9 @@ def team_commands(k: int, positions_m: NDArray[np.float64], altitudes_m: list[fl
     u, yaw = dasc_step(k, positions_m, s_hat_m, params)
     v = displacement_to_velocity(u, step_s)
     out = []
-    for i, z in enumerate(altitudes_m):
-        vz = ALTITUDE_GAIN_PER_S * (limits.altitude_m - z)
+    per_agent = limits if isinstance(limits, list) else [limits] * len(altitudes_m)
+    for i, (z, lim) in enumerate(zip(altitudes_m, per_agent, strict=True)):
+        vz = ALTITUDE_GAIN_PER_S * (lim.altitude_m - z)
         out.append(filter_velocity((float(v[i, 0]), float(v[i, 1]), vz),
-                                   (float(positions_m[i, 0]), float(positions_m[i, 1]), z), step_s, limits))
+                                   (float(positions_m[i, 0]), float(positions_m[i, 1]), z), step_s, lim))
     return TeamCommands(out, yaw, changed)

@@ -110,6 +110,8 @@ class Service:
             a.id: AgentTrack(a.id, configured=True) for a in cfg.agents
         }
         self.teams: dict[str, Team] = {}
+        self._limits = {a.id: cfg.limits_for(a.id) for a in cfg.agents}
+        """Per configured agent, the central limits tightened by its own (others: the central ones)."""
         for i, t in enumerate(cfg.targets):
             self.teams[t.id] = Team(t, list(t.agents), make_estimator(cfg, t), virtual=VirtualTarget(
                 t.motion, cfg.dt_s, cfg.sim.seed, i, cfg.sim.range_noise_m, cfg.sim.dropout_probability)
@@ -352,7 +354,8 @@ class Service:
                     **tick_field,
                 }))
                 tc = team_commands(k, pos, [float(tr.odom["z"]) for tr in active],  # type: ignore[index]
-                                   s_hat, est.health, team.boost, cfg.controller, cfg.limits, step_s)
+                                   s_hat, est.health, team.boost, cfg.controller,
+                                   [self._limits.get(tr.id, cfg.limits) for tr in active], step_s)
                 if tc.boost_changed is not None:
                     self._event(f"target {tid!r} {est.health.value}: turning the formation faster"
                                 if tc.boost_changed else f"target {tid!r} observed again")
@@ -439,14 +442,14 @@ class Service:
     def run_realtime(self, speed: float = 1.0) -> None:
         """Real-time loop until :attr:`stop_event`; ends in :meth:`shutdown`.
 
-        The loop steps at most at ``rate_hz`` (scaled by ``speed``): as soon as every agent of
-        the teams has sent new odometry since the previous step (lowest latency) once half a
-        period has passed, and at the latest 1.5 periods after the previous step, so a silent
-        agent delays nobody. (Half a period, not zero: agents whose odometry comes faster than
-        ``rate_hz`` would otherwise step the controller faster than its tick; 1.5, not 1: with
-        odometry at exactly ``rate_hz`` a one-period timer races each arrival and steps twice.)
-        The controller's tick index is the time since the start in periods, so the formation
-        turns at its rate in time whatever the step cadence.
+        The loop steps at about ``rate_hz`` (scaled by ``speed``): as soon as every agent of the
+        teams has sent new odometry since the previous step (lowest latency) once 0.9 of a period
+        has passed, and at the latest 1.5 periods after the previous step, so a silent agent delays
+        nobody. (0.9, not 0: agents whose odometry comes faster than ``rate_hz`` would otherwise
+        step the controller faster than its tick; 1.5, not 1: with odometry at exactly ``rate_hz``
+        a one-period timer races each arrival and steps twice.) The controller's tick index is
+        the time since the start in periods, so the formation turns at its rate in time whatever
+        the step cadence.
         """
         period = 1.0 / (self.cfg.rate_hz * speed)
         last = time.monotonic()
@@ -461,21 +464,20 @@ class Service:
                     while not self.stop_event.is_set():
                         t = time.monotonic()
                         complete = self._round_complete()
-                        if (complete and t >= last + 0.5 * period) or t >= last + 1.5 * period:
+                        if (complete and t >= last + 0.9 * period) or t >= last + 1.5 * period:
                             break
-                        self._odom_cond.wait((last + (0.5 if complete else 1.5) * period) - t)
+                        self._odom_cond.wait((last + (0.9 if complete else 1.5) * period) - t)
                     self._odom_since_step.clear()
                 if self.stop_event.is_set():
                     break
                 last = time.monotonic()
-                k = max(k, round((last - start) / period))
+                k = round((last - start) / period)
                 now = self.clock()
                 try:
                     self._drop_silent(now)
                     self.step(k, now, None, step_s=1.0 / self.cfg.rate_hz)
                 except Exception:
                     log.exception("real-time step %d failed", k)
-                k += 1
         finally:
             self.shutdown("service stopped")
 

@@ -37,7 +37,8 @@ def test_options_are_typed() -> None:
     (cfg_with({"takeoff_s": "slow"}), "links[0].options.takeoff_s: must be a number"),
     (cfg_with({"control": "joystick"}), "links[0].options: control must be 'velocity' or 'body_rate'"),
     (cfg_with(vehicle={"nmae": "x"}), "agents[0].vehicle.nmae: unknown key; did you mean 'name'?"),
-    (cfg_with(vehicle={"native_frame": {"convention": "nwu"}}), "agents[0].vehicle.native_frame: FrameParams.convention must be one of"),
+    (cfg_with(vehicle={"native_frame": {"convention": "nwu"}}),
+     "agents[0].vehicle.native_frame: FrameParams.convention must be one of"),
     (cfg_with(uri="warp://drive"), "links[0].uri: link 'warp://drive': unknown scheme 'warp' (known: "),
 ])
 def test_bad_link_config_names_the_key(cfg, expected: str) -> None:
