@@ -433,11 +433,13 @@ class Service:
         finally:
             self.shutdown("service stopped")
 
-    def _round_complete(self) -> bool:
-        """Every agent flying in a team has sent odometry since the last step."""
+    def _round_state(self) -> tuple[bool, bool]:
+        """(anyone to wait for, round complete): the agents of the teams that are present (liveliness
+        token) and have sent odometry, and whether every one of them has sent new odometry since the
+        last step."""
         waiting = [tr.id for team in self.teams.values() for a in team.members
                    if (tr := self.agents.get(a)) is not None and tr.alive and tr.odom is not None]
-        return bool(waiting) and all(a in self._odom_since_step for a in waiting)
+        return bool(waiting), bool(waiting) and all(a in self._odom_since_step for a in waiting)
 
     def run_realtime(self, speed: float = 1.0) -> None:
         """Real-time loop until :attr:`stop_event`; ends in :meth:`shutdown`.
@@ -463,10 +465,12 @@ class Service:
                 with self._odom_cond:
                     while not self.stop_event.is_set():
                         t = time.monotonic()
-                        complete = self._round_complete()
-                        if (complete and t >= last + 0.9 * period) or t >= last + 1.5 * period:
+                        waitable, complete = self._round_state()
+                        # nobody to wait for (agents without liveliness tokens): a fixed period
+                        latest = last + (1.5 if waitable else 1.0) * period
+                        if (complete and t >= last + 0.9 * period) or t >= latest:
                             break
-                        self._odom_cond.wait((last + (0.9 if complete else 1.5) * period) - t)
+                        self._odom_cond.wait((last + 0.9 * period if complete else latest) - t)
                     self._odom_since_step.clear()
                 if self.stop_event.is_set():
                     break
