@@ -1,40 +1,62 @@
-"""Fixtures of the driver contract suite; the factories (and how to add one) are in ``factories.py``."""
+"""Fixtures of the driver contract suite; the factories (and how to add one) are in ``factories.py``.
+
+Which factories the suite runs against: ``GS_CONTRACT_FACTORIES`` (unset or ``shipped``: the drivers
+the project ships, :data:`contract.factories.SHIPPED`; ``mutants``: the deliberately wrong drivers of
+``mutants.py``; ``all``; or a comma-separated list of names). ``test_mutants_are_caught.py`` runs the
+suite against the mutants in a subprocess and checks that every one of them fails.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+import os
+from collections.abc import Iterator
 
 import pytest
-from groundstation.drivers.base import Driver
 
-from contract.factories import DRIVER_FACTORIES, Harness
+from contract.factories import FACTORIES_ENV, LAND_AFTER_S, SHIPPED, Env, Factory, make_env
+from contract.mutants import MUTANTS
+
+ALL_FACTORIES: dict[str, Factory] = {**SHIPPED, **{name: m.factory for name, m in MUTANTS.items()}}
 
 
-def _fleet(factory: Callable[[int], tuple[list[Driver], Harness]], n: int) -> Iterator[tuple[list[Driver], Harness]]:
-    drivers, harness = factory(n)
+def selected_factories() -> list[str]:
+    """The factory names ``GS_CONTRACT_FACTORIES`` selects (see the module docstring)."""
+    sel = os.environ.get(FACTORIES_ENV, "shipped").strip() or "shipped"
+    if sel == "shipped":
+        return sorted(SHIPPED)
+    if sel == "mutants":
+        return sorted(MUTANTS)
+    if sel == "all":
+        return sorted(ALL_FACTORIES)
+    names = [s.strip() for s in sel.split(",") if s.strip()]
+    unknown = [s for s in names if s not in ALL_FACTORIES]
+    if unknown:
+        raise pytest.UsageError(f"{FACTORIES_ENV}: unknown factories {unknown} (known: {sorted(ALL_FACTORIES)})")
+    return names
+
+
+
+@pytest.fixture(params=selected_factories())
+def factory(request: pytest.FixtureRequest, record_property: pytest.RecordProperty) -> Factory:
+    record_property("factory", request.param)  # the meta-test attributes each result to its factory
+    return ALL_FACTORIES[request.param]
+
+
+def _env(factory: Factory, n: int) -> Iterator[Env]:
+    env = make_env(factory, n, LAND_AFTER_S)
     try:
-        yield drivers, harness
+        yield env
     finally:
-        for d in drivers:
-            d.close()
-        harness.close()
-
-
-@pytest.fixture(params=sorted(DRIVER_FACTORIES))
-def driver_factory(request: pytest.FixtureRequest) -> Callable[[int], tuple[list[Driver], Harness]]:
-    return DRIVER_FACTORIES[request.param]
+        env.rig.close()
 
 
 @pytest.fixture
-def driver_env(driver_factory: Callable[[int], tuple[list[Driver], Harness]]) -> Iterator[tuple[Driver, Harness]]:
-    """One unconnected driver and its harness."""
-    for drivers, harness in _fleet(driver_factory, 1):
-        yield drivers[0], harness
+def solo(factory: Factory) -> Iterator[Env]:
+    """One vehicle on its link (link not opened, vehicle not connected)."""
+    yield from _env(factory, 1)
 
 
 @pytest.fixture
-def fleet_env(driver_factory: Callable[[int], tuple[list[Driver], Harness]]) -> Iterator[
-        tuple[list[Driver], Harness]]:
-    """Two unconnected drivers of one kind and their harness."""
-    yield from _fleet(driver_factory, 2)
-
+def pair(factory: Factory) -> Iterator[Env]:
+    """Two vehicles on one link (link not opened, vehicles not connected)."""
+    yield from _env(factory, 2)
