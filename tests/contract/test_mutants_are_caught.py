@@ -33,8 +33,9 @@ SUITE = HERE / "test_driver_contract.py"
 PROCESSES = 6
 TIMEOUT_S = 240.0
 
-pytestmark = pytest.mark.skipif(bool(os.environ.get(FACTORIES_ENV)),
-                                reason="runs the suite itself; not inside a run on chosen factories")
+pytestmark = [pytest.mark.skipif(bool(os.environ.get(FACTORIES_ENV)),
+                                 reason="runs the suite itself; not inside a run on chosen factories"),
+              pytest.mark.slow]
 
 
 @dataclass

@@ -21,6 +21,8 @@ from groundstation.config import AgentConfig, LinkConfig, TargetConfig, paper_sc
 
 EXE = [sys.executable, "-m", "groundstation"]
 
+pytestmark = pytest.mark.slow  # real-time flights: about 50 s in all
+
 
 def test_fly_on_sitl_links_encircles_and_lands(tmp_path: Path) -> None:
     """The built-in default flown as hardware is: settled errors within twice the lockstep figures

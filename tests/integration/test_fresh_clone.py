@@ -62,6 +62,10 @@ def _env(tmp: Path) -> dict[str, str]:
     tmp.mkdir(parents=True, exist_ok=True)
     env["TMPDIR"] = str(tmp)  # the inner runs' temporary files (pytest's too) stay under tmp_path
     env[GUARD] = "1"
+    # The inner `make test` runs as written, minus the tests marked slow (the mutant meta-test, the
+    # real-time flights): the outer suite runs them; here the point is that the two commands install
+    # and run everything on a clean clone, and twice more the whole suite would double CI's time.
+    env["PYTEST_ADDOPTS"] = "-m 'not slow'"
     return env
 
 

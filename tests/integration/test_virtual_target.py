@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from groundstation.app.recorder import Recorder
 from groundstation.app.run import (
@@ -56,6 +57,7 @@ MAX_SETTLED_EST_M = 0.3
 MAX_SETTLED_AS_M = 0.8
 
 
+@pytest.mark.slow
 def test_outside_agents_encircle_the_virtual_escaping_target(tmp_path: Path) -> None:
     cfg = with_loopback_port(load(CONFIG))
     (target,) = cfg.targets
