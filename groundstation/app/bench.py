@@ -264,7 +264,7 @@ def bench_accuracy(seeds: int, console: Console, err: Console, steps: int = ACCU
             jumps = summary.get("jumps", [])
             rec = summary.get("recovery_ticks", [])
             for km, r in zip(jumps, rec, strict=False):
-                if r is not None:
+                if r is not None and not isinstance(r, str):  # str: too close to the end to judge
                     res.recovery.append(int(r))
                 if km + SETTLE_AFTER_JUMP_TICKS <= steps:  # a jump near the end cannot be judged
                     res.judged_jumps += 1

@@ -209,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "config":
             from groundstation.app.config_toml import dump
 
-            sys.stdout.write(dump(cfg))
+            sys.stdout.write(dump(cfg, str(args.config) if args.config else None))
             return 0
         if args.command == "service":
             return _run_service(cfg)
@@ -277,14 +277,30 @@ def _run_fly(cfg: Config, args: argparse.Namespace) -> int:
     return code
 
 
+def format_event(msg: dict) -> str:
+    """One terminal line for an ``event`` message: wall-clock time, source, level (unless info), text."""
+    level = "" if msg.get("level") == "info" else f"{str(msg.get('level', '')).upper()} "
+    return f"{time.strftime('%H:%M:%S')} {msg.get('source', '?')}: {level}{msg.get('text', '')}"
+
+
 def _run_service(cfg: Config) -> int:
+    """``groundstation service``: the service alone, every event on ``<prefix>/event`` printed on stderr."""
     from groundstation.app.launcher import Stack
 
     stack = Stack(cfg, record=False, role="service")
     try:
         stack.open()
-        print(f"service: {cfg.service.mode} on {', '.join(cfg.zenoh.listen)} (Ctrl-C to stop: agents hold, then land)",
-              file=sys.stderr)
+        assert stack.svc_bus is not None
+        # every event on the bus (the service's own, published on this session, and anyone else's)
+        stack.svc_bus.subscribe(stack.svc_bus.keys.event(),
+                                lambda kind, ids, msg: print(format_event(msg), file=sys.stderr, flush=True))
+        hint = "" if cfg.service.mode == "realtime" else (
+            "; lockstep: agents are answered on the SITL clock (`groundstation sim`), outside agents need"
+            " --mode realtime")
+        print(f"service: {cfg.service.mode} on {', '.join(cfg.zenoh.listen)}, "
+              f"{sum(len(t.agents) for t in cfg.targets)} configured agent(s), targets "
+              f"{', '.join(t.id + (' (virtual)' if t.virtual else '') for t in cfg.targets)}{hint} "
+              "(Ctrl-C to stop: agents hold, then land)", file=sys.stderr, flush=True)
         th = stack.start_service()
         while th.is_alive():
             th.join(0.2)
@@ -292,6 +308,11 @@ def _run_service(cfg: Config) -> int:
         pass
     finally:
         stack.close("service stopped by the user")
+        if stack.service is not None:
+            svc = stack.service
+            joined = sorted(a for a, tr in svc.agents.items() if tr.ever_seen)
+            print(f"service: stopped after {svc.ticks_done} steps; agents heard from: "
+                  f"{', '.join(joined) if joined else 'none'}", file=sys.stderr, flush=True)
     return 0
 
 
@@ -301,14 +322,38 @@ def _run_sim(cfg: Config, args: argparse.Namespace) -> int:
     speed = args.speed or 1.0
     print(f"sim: waiting for the service on {', '.join(peer_settings(cfg.zenoh).connect)}", file=sys.stderr)
     stack = Stack(cfg, speed=speed, record=False, role="drivers")
+    t0 = time.monotonic()
+    interrupted = False
+    states: dict[str, str] = {}
     try:
         stack.open(takeoff=True, wait_service_s=30.0)
-        stack.start_world(cfg.sim.steps, speed).join()
+        print(f"sim: {len(cfg.agents)} agent(s), {len(cfg.targets)} target(s), {cfg.sim.steps} ticks of "
+              f"{cfg.dt_s} s, seed {cfg.sim.seed}, {cfg.service.mode}", file=sys.stderr, flush=True)
+        t0 = time.monotonic()
+        stack.start_world(cfg.sim.steps, speed).join()  # (the world lands its vehicles when its loop ends)
     except RuntimeError as exc:
         print(f"sim: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        pass
+        interrupted = True
     finally:
+        wall = time.monotonic() - t0
+        if stack.runner is not None:
+            stack.stop_world()
+            states = stack.runner.host.final_states()  # before close() closes the links
         stack.close("simulation stopped")
+    print(sim_summary_line(stack, wall, states, interrupted), file=sys.stderr, flush=True)
     return 0
+
+
+def sim_summary_line(stack: object, wall_s: float, states: dict[str, str], interrupted: bool = False) -> str:
+    """The line ``groundstation sim`` ends with: ticks run, wall time, lockstep timeouts, vehicles' final states."""
+    runner = getattr(stack, "runner", None)
+    if runner is None:
+        return "sim: no world ran"
+    ticks = runner.ticks_run
+    dt = runner.cfg.dt_s
+    vehicles = ", ".join(f"{a} {st}" for a, st in sorted(states.items())) or "unknown"
+    rtf = f", {ticks * dt / wall_s:.2f}x real time" if wall_s > 0 else ""
+    return (f"sim: {'interrupted after' if interrupted else 'done:'} {ticks} ticks ({ticks * dt:.1f} s simulated) "
+            f"in {wall_s:.1f} s{rtf}; lockstep timeouts {runner.timeouts}; vehicles: {vehicles}")

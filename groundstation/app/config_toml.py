@@ -56,9 +56,18 @@ def _table(name: str, obj: Any, array: bool = False) -> list[str]:
     return lines
 
 
-def dump(cfg: Config) -> str:
-    """The TOML text of ``cfg``."""
-    out = [HEADER, f"dt_s = {_value(cfg.dt_s)}", ""]
+def header(source: str | None = None) -> str:
+    """The comment block at the top: the built-in default's, or that of the config loaded from ``source``."""
+    if source is None:
+        return HEADER
+    return ("# groundstation configuration (TOML). Units are SI and in every key's name.\n"
+            f"# The config of {source}, every key written out (keys it leaves out have their defaults).\n"
+            "# Load it with: groundstation --sitl --config this.toml\n")
+
+
+def dump(cfg: Config, source: str | None = None) -> str:
+    """The TOML text of ``cfg``; ``source``: the file it was loaded from (None: the built-in default)."""
+    out = [header(source), f"dt_s = {_value(cfg.dt_s)}", ""]
     for section in ("zenoh", "service", "estimator", "controller", "limits", "failsafe", "sim", "flight"):
         out.extend(_table(section, getattr(cfg, section)))
         out.append("")

@@ -394,12 +394,15 @@ def _recovery_str(recovery: Any) -> str:
         return _NA if recovery is None else str(recovery)
     if not recovery:
         return "no jumps"
-    done = [float(r) for r in recovery if _finite(r) is not None]
-    never = len(recovery) - len(done)
+    done = [float(r) for r in recovery if not isinstance(r, str) and _finite(r) is not None]
+    late = sum(1 for r in recovery if isinstance(r, str))  # "too_close_to_end": not judged
+    judged = len(recovery) - late
+    never = judged - len(done)
     med = f"{statistics.median(done):g}" if done else _NA
     mx = f"{max(done):g}" if done else _NA
     never_txt = f"{never} never recovered" if never else "all recovered"
-    return f"median {med} / max {mx} ticks ({len(done)}/{len(recovery)} recovered; {never_txt})"
+    late_txt = f"; {late} too close to the end to judge" if late else ""
+    return f"median {med} / max {mx} ticks ({len(done)}/{judged} recovered; {never_txt}{late_txt})"
 
 
 def _stat_cell(value: Any, bound: float | None = None) -> Text:

@@ -265,7 +265,9 @@ def plot_errors(run_dir: Path, out_path: Path | None = None) -> Path:
     if affine is not None:
         t0, dt = affine
         top = ax_e.secondary_xaxis("top", functions=(lambda k: t0 + dt * k, lambda t: (t - t0) / dt))
-        top.set_xlabel("t [s]")
+        # the time label at the right, the panel title at the left above the top tick labels: apart
+        top.set_xlabel("t [s]", loc="right", labelpad=1)
+        ax_e.set_title(panels[0][4], fontsize=10, loc="left", pad=16)
     fig.suptitle("Estimation and anti-synchronization errors", fontsize=12)
     return _save(fig, out_path)
 

@@ -13,6 +13,13 @@ them by tick and writes:
 A virtual target's truth takes the place of the SITL world's for that target, so its
 errors are computed exactly as a SITL target's.
 
+Odometry without a ``tick`` (an outside agent's, on its own clock and at its own rate) is
+filed, for the tables, under the tick whose truth arrived nearest in time to it: each tick
+takes, of the samples nearest to it, the one received nearest to its truth (receipt times
+on this recorder's clock, so the agents' clocks need not agree); ``agents.csv``
+``odom_offset_s`` says how far from the truth's receipt that sample came. A tick without
+such a sample carries the agent's previous one (at most :data:`ODOM_CARRY_TICKS` ticks).
+
 Both load with one line of pandas (``pd.read_csv(run / "ticks.csv")``). It never
 raises into the bus: bad messages are rejected by the bus layer before it sees them.
 """
@@ -20,10 +27,13 @@ raises into the bus: bad messages are rejected by the bus layer before it sees t
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import threading
+import time
+from bisect import bisect_left
 from collections import defaultdict, deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,7 +47,7 @@ from groundstation.core.controller import as_error
 TICK_COLUMNS = ["tick", "t_s", "target", "target_x_m", "target_y_m", "est_x_m", "est_y_m", "est_err_m",
                 "as_err_x_m", "as_err_y_m", "as_err_m", "health", "min_info_eig", "n_agents", "jump", "virtual"]
 AGENT_COLUMNS = ["tick", "t_s", "agent", "target", "x_m", "y_m", "z_m", "yaw_rad", "range_m", "cmd_vx_mps",
-                 "cmd_vy_mps", "cmd_mode", "range_virtual"]
+                 "cmd_vy_mps", "cmd_mode", "range_virtual", "odom_offset_s"]
 
 
 @dataclass
@@ -52,6 +62,8 @@ class _Tick:
     """Virtual targets' truth of this tick (``target_truth``), by target."""
     virtual_ranges: set[tuple[str, str]] = field(default_factory=set)
     """(agent, target) of the ranges in ``ranges`` that are virtual."""
+    rx_s: float = math.nan
+    """When this tick's first truth arrived, on the recorder's clock [s]."""
 
     @property
     def has_truth(self) -> bool:
@@ -61,8 +73,12 @@ class _Tick:
 class Recorder:
     """Collects a run from the bus. Thread-safe; :meth:`write` produces the CSV files."""
 
-    def __init__(self, bus: Bus, teams: dict[str, list[str]] | None = None, max_events: int = 200) -> None:
+    def __init__(self, bus: Bus, teams: dict[str, list[str]] | None = None, max_events: int = 200,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.bus = bus
+        self.clock = clock
+        self._free_odom: dict[str, list[tuple[float, dict[str, Any]]]] = defaultdict(list)
+        """Per agent, its odometry without a tick: (receipt time, message), in order of receipt."""
         self.teams: dict[str, list[str]] = {k: list(v) for k, v in (teams or {}).items()}
         self._ticks: dict[int, _Tick] = defaultdict(_Tick)
         self._lock = threading.Lock()
@@ -97,6 +113,8 @@ class Recorder:
                 rec = self._ticks[k]
                 rec.truth = msg
                 rec.t_s = float(msg["t"])
+                if not math.isfinite(rec.rx_s):
+                    rec.rx_s = self.clock()
                 self.latest_truth_tick = max(self.latest_truth_tick, k)
                 for tid in msg["jumped"]:
                     if k not in self.jumps[tid]:
@@ -109,6 +127,8 @@ class Recorder:
                 rec.vtruth[tid] = msg
                 if not math.isfinite(rec.t_s):
                     rec.t_s = float(msg["t"])
+                if not math.isfinite(rec.rx_s):
+                    rec.rx_s = self.clock()
                 self.latest_truth_tick = max(self.latest_truth_tick, k)
                 # last_jump_tick names a jump even when its own tick's message never came (a real-time
                 # step skipped that tick)
@@ -143,9 +163,12 @@ class Recorder:
                 else:
                     rec.virtual_ranges.discard(pair)
             elif kind == "odom":
-                self._ticks[self._tick_of(msg)].odom[ids["agent"]] = msg
-            elif kind == "event":
-                self.events.append(f"{msg.get('source')}: {msg.get('text')}")
+                self._ticks[self._tick_of(msg)].odom[ids["agent"]] = msg  # the live view: the newest
+                if msg.get("tick") is None:
+                    self._free_odom[ids["agent"]].append((self.clock(), msg))
+            elif kind == "event":  # the service's own (as the live view showed them before) without its name
+                src = msg.get("source")
+                self.events.append(msg["text"] if src == "service" else f"{src}: {msg.get('text')}")
 
     # ------------------------------------------------------------------ tables
     def _target_rows(self, k: int, rec: _Tick,
@@ -183,12 +206,37 @@ class Recorder:
             rows.append(row)
         return rows
 
+    def _nearest_odom(self) -> dict[int, dict[str, dict[str, Any]]]:
+        """Per tick, per agent without tick-stamped odometry, the sample filed there: each sample goes
+        to the tick whose truth was received nearest to it, and a tick keeps, of its samples, the one
+        nearest to its truth (``_offset_s``: sample receipt minus truth receipt [s]). Call with the lock."""
+        timed = sorted((r.rx_s, k) for k, r in self._ticks.items() if math.isfinite(r.rx_s))
+        rxs = [t for t, _ in timed]
+        out: dict[int, dict[str, dict[str, Any]]] = defaultdict(dict)
+        if not rxs:
+            return out
+        for agent, samples in self._free_odom.items():
+            for rx, msg in samples:
+                i = bisect_left(rxs, rx)
+                j = min((c for c in (i - 1, i) if 0 <= c < len(rxs)), key=lambda c: abs(rxs[c] - rx))
+                k, off = timed[j][1], rx - rxs[j]
+                have = out[k].get(agent)
+                if have is None or abs(off) < abs(have["_offset_s"]):
+                    out[k][agent] = {**msg, "_offset_s": off}
+        return out
+
     def _with_carried(self) -> Iterator[tuple[int, _Tick, dict[str, tuple[int, dict[str, Any]]]]]:
-        """Every tick in order, with each agent's newest (tick, odometry) up to it (one dict, updated
-        as it goes: use it before the next item). Call with the lock."""
+        """Every tick in order (odometry without a tick re-filed by :meth:`_nearest_odom`), with each
+        agent's newest (tick, odometry) up to it (one dict, updated as it goes: use it before the next
+        item). Call with the lock."""
         carried: dict[str, tuple[int, dict[str, Any]]] = {}
+        nearest = self._nearest_odom()
         for k in sorted(self._ticks):
             rec = self._ticks[k]
+            if self._free_odom:
+                odom = {a: od for a, od in rec.odom.items() if a not in self._free_odom}
+                odom.update(nearest.get(k, {}))
+                rec = dataclasses.replace(rec, odom=odom)
             for a, od in rec.odom.items():
                 carried[a] = (k, od)
             yield k, rec, carried
@@ -207,7 +255,8 @@ class Recorder:
                          "range_m": rec.ranges.get((aid, tid), math.nan),
                          "cmd_vx_mps": cmd["vx"] if cmd else math.nan, "cmd_vy_mps": cmd["vy"] if cmd else math.nan,
                          "cmd_mode": cmd["mode"] if cmd else "",
-                         "range_virtual": int((aid, tid) in rec.virtual_ranges) if has_range else ""})
+                         "range_virtual": int((aid, tid) in rec.virtual_ranges) if has_range else "",
+                         "odom_offset_s": od.get("_offset_s", math.nan)})
         return rows
 
     def target_table(self) -> dict[str, dict[str, np.ndarray]]:

@@ -190,7 +190,7 @@ def _drive_view(cfg: Config, opts: RunOptions, recorder: Recorder, service: Serv
         s = recorder.snapshot(opts.steps, cfg.service.mode, wall, None)
         rtf = s.t_s / wall if wall > 0 else None
         st = _sum_stats(svc_bus.stats, sim_bus.stats)
-        events = tuple(list(s.events) + service.events[-3:])[-6:]
+        events = s.events  # the recorder's: truth jumps and every event on <prefix>/event (the service's too)
         return dataclasses.replace(s, realtime_factor=rtf, published=st["published"], received=st["received"],
                                    rejected=st["rejected"], events=events)
 

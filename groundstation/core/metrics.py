@@ -10,7 +10,9 @@ Definitions (also in ``docs/metrics.md``):
   the latest jump ``k_m < k``;
 - ``recovery_ticks``: for each jump ``k_m``, the first ``k > k_m`` with
   ``|e_s| <= 0.4`` m and ``|e_hat| <= 0.15`` m, minus ``k_m``; None if that does not
-  happen before the next jump (or the end of the run).
+  happen before the next jump (or the end of the run). In ``summary.json`` (:func:`target_summary`)
+  the last jump's None becomes ``"too_close_to_end"`` (:data:`TOO_CLOSE_TO_END`) when fewer than
+  ``20`` ticks of the run follow it: too little time to judge, which is not a failure to recover.
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ SETTLE_AFTER_JUMP_TICKS = 20
 RECOVERY_AS_M = 0.4
 RECOVERY_EST_M = 0.15
 LOST_TARGET_M = 5.0
+TOO_CLOSE_TO_END = "too_close_to_end"
+"""A jump's recovery in ``summary.json`` when the run ended too soon after it to judge (not null: never)."""
 
 
 def settled_mask(ticks: Sequence[int], jumps: Sequence[int], min_tick: int = SETTLE_MIN_TICK,
@@ -73,6 +77,18 @@ def recovery_ticks(ticks: Sequence[int], est_err_m: np.ndarray, as_err_m: np.nda
     return out
 
 
+def judge_recovery(ticks: Sequence[int], recovery: list[int | None], jumps: Sequence[int],
+                   min_ticks: int = SETTLE_AFTER_JUMP_TICKS) -> list[int | str | None]:
+    """``recovery`` with the last jump's None replaced by :data:`TOO_CLOSE_TO_END` when fewer than
+    ``min_ticks`` ticks of data follow it (the run ended before it could recover or be judged)."""
+    out: list[int | str | None] = list(recovery)
+    t = np.asarray(ticks, dtype=int)
+    js = sorted(int(j) for j in jumps)
+    if js and out and out[-1] is None and (not t.size or int(t.max()) - js[-1] < min_ticks):
+        out[-1] = TOO_CLOSE_TO_END
+    return out
+
+
 def target_summary(ticks: Sequence[int], est_err_m: np.ndarray, as_err_m: np.ndarray,
                    jumps: Sequence[int]) -> dict[str, Any]:
     """The per-target block of ``summary.json``."""
@@ -81,7 +97,7 @@ def target_summary(ticks: Sequence[int], est_err_m: np.ndarray, as_err_m: np.nda
         "jumps": [int(j) for j in jumps],
         "estimation_error_m": error_stats(est_err_m, settled),
         "as_error_m": error_stats(as_err_m, settled),
-        "recovery_ticks": recovery_ticks(ticks, est_err_m, as_err_m, jumps),
+        "recovery_ticks": judge_recovery(ticks, recovery_ticks(ticks, est_err_m, as_err_m, jumps), jumps),
         "settled_ticks": int(settled.sum()),
         "lost_ticks": int(np.sum(np.asarray(est_err_m) > LOST_TARGET_M)),
     }
@@ -99,7 +115,7 @@ def worst_of(per_target: dict[str, dict[str, Any]]) -> dict[str, Any]:
             agg[stat] = max(vals) if vals else None
         out[block] = agg
     out["jumps"] = {tid: b["jumps"] for tid, b in per_target.items()}
-    rec: list[int | None] = []
+    rec: list[int | str | None] = []
     for b in per_target.values():
         rec.extend(b["recovery_ticks"])
     out["recovery_ticks"] = rec

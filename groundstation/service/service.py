@@ -27,6 +27,14 @@ agent whose odometry is stale is told to hold).
 
 Every exit path of :meth:`Service.run` ends in :meth:`Service.shutdown`, which
 commands every known agent to hold and then to land.
+
+Events (an agent appeared, joined or left; a virtual target jumped; the estimator detected a
+jump; the estimate became ambiguous or poorly observed, or the target was re-acquired; the
+failsafe actions the service takes: hold on stale odometry, resume, hold and land at the end;
+a lockstep timeout) are logged at INFO, kept in :attr:`Service.events`, passed to
+:attr:`Service.on_event` and published on ``<prefix>/event`` (kind ``event``, ``source =
+"service"``, with a ``code`` of :data:`groundstation.wire.protocol.EVENT_CODES`) at the end of
+the step, or within 50 ms while the service waits for a clock.
 """
 
 from __future__ import annotations
@@ -90,6 +98,12 @@ class Team:
     estimate_agents: list[str] = field(default_factory=list)
     virtual: VirtualTarget | None = None
     """The service's own model of the target when it is virtual (``[[targets]] virtual``)."""
+    announced_jump: int | None = None
+    """The latest virtual-target jump tick published as an event."""
+    jumps_detected: int = 0
+    """The estimator's count of detected jumps at the last step."""
+    jump_event_k: int | None = None
+    """The controller tick of the latest ``jump_detected`` event."""
 
 
 def make_estimator(cfg: Config, target: TargetConfig) -> PaperTpe | WindowEstimator:
@@ -125,6 +139,12 @@ class Service:
         self.stop_event = threading.Event()
         self.ticks_done = 0
         self.events: list[str] = []
+        self.on_event: Callable[[dict[str, Any]], None] | None = None
+        """Called with every event message (before it is published), from whichever thread raised it."""
+        self._outbox: list[dict[str, Any]] = []
+        self._ev_lock = threading.Lock()
+        self._holding: set[str] = set()
+        """Agents the service holds for stale odometry (a failsafe_hold event raised)."""
         self._shut = False
         self._t0: float | None = None  # real time: the service-clock instant of virtual tick 0
 
@@ -137,10 +157,35 @@ class Service:
         if self.cfg.service.mode == "lockstep":
             self.bus.subscribe(keys.clock(), self._on_clock)
 
-    def _event(self, text: str) -> None:
+    def _event(self, text: str, code: str, level: str = "info", agent: str | None = None,
+               target: str | None = None, tick: int | None = None) -> None:
+        """Log an event, keep it, hand it to :attr:`on_event` and queue it for ``<prefix>/event``."""
         log.info("%s", text)
-        self.events.append(text)
-        del self.events[:-100]
+        msg: dict[str, Any] = {"v": 1, "t": self.clock(), "level": level, "source": "service", "text": text[:512],
+                               "code": code}
+        for name, value in (("agent", agent), ("target", target), ("tick", tick)):
+            if value is not None:
+                msg[name] = value
+        with self._ev_lock:
+            self.events.append(text)
+            del self.events[:-100]
+            self._outbox.append(msg)
+        if self.on_event is not None:
+            try:
+                self.on_event(msg)
+            except Exception:
+                log.exception("the on_event callback failed")
+
+    def flush_events(self) -> None:
+        """Publish the queued events on ``<prefix>/event``. Never call it holding the service's lock."""
+        with self._ev_lock:
+            out, self._outbox = self._outbox, []
+        for msg in out:
+            key = self.bus.keys.event()
+            try:
+                self.bus.publish("event", key, {**msg, "seq": self._seq_for(key)})
+            except Exception:
+                log.exception("could not publish an event")
 
     # ------------------------------------------------------------------ bus callbacks
     def _track(self, agent_id: str, key: str, kind: str) -> AgentTrack | None:
@@ -153,7 +198,7 @@ class Service:
                 return None
             tr = AgentTrack(agent_id, configured=False)
             self.agents[agent_id] = tr
-            self._event(f"agent {agent_id!r} appeared on the bus")
+            self._event(f"agent {agent_id!r} appeared on the bus", "agent_appeared", agent=agent_id)
         return tr
 
     def _on_agent_msg(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
@@ -201,7 +246,8 @@ class Service:
         tr.team = target_id
         if tr.id not in team.members:
             team.members.append(tr.id)
-        self._event(f"agent {tr.id!r} joined the team of target {target_id!r}")
+        self._event(f"agent {tr.id!r} joined the team of target {target_id!r}", "agent_joined", agent=tr.id,
+                    target=target_id)
 
     def _on_presence(self, key: str, alive: bool) -> None:
         aid = key.rsplit("/", 1)[-1]
@@ -217,13 +263,18 @@ class Service:
             tr.alive = alive
             if alive and not was:
                 tr.last_seen_s = self.clock()
+                if tr.configured and tr.team is not None:
+                    self._event(f"agent {aid!r} is present (configured, in the team of target {tr.team!r})",
+                                "agent_joined", agent=aid, target=tr.team)
             if not alive and was:
                 self._leave(tr, "its liveliness token is gone")
 
-    def _leave(self, tr: AgentTrack, why: str) -> None:
+    def _leave(self, tr: AgentTrack, why: str, level: str = "info") -> None:
         team = self.teams.get(tr.team) if tr.team else None
         self._event(f"agent {tr.id!r} left" + (f" the team of target {team.target.id!r}" if team else "")
-                    + f" ({why})")
+                    + f" ({why})", "agent_left", level=level, agent=tr.id,
+                    target=team.target.id if team else None)
+        self._holding.discard(tr.id)
         if team is not None and not tr.configured and tr.id in team.members:
             team.members.remove(tr.id)
             tr.team = None
@@ -292,6 +343,14 @@ class Service:
                 for tr in members:
                     if tr.odom is not None and tr not in active and tr.alive:
                         out.append(("cmd", keys.cmd(tr.id), self._hold_cmd(tr.id, now, tick)))
+                        if tr.id not in self._holding:
+                            self._holding.add(tr.id)
+                            self._event(f"agent {tr.id!r}: no fresh odometry, commanding hold", "failsafe_hold",
+                                        level="warning", agent=tr.id, target=tid, tick=tick)
+                    elif tr in active and tr.id in self._holding:
+                        self._holding.discard(tr.id)
+                        self._event(f"agent {tr.id!r}: fresh odometry again, flying it again", "failsafe_resume",
+                                    agent=tr.id, target=tid, tick=tick)
                 vtick: int | None = None
                 if team.virtual is not None:
                     vt = team.virtual
@@ -300,6 +359,10 @@ class Service:
                     if s_true is not None:
                         jumped = vt.jumped(vtick)
                         last_jump = vtick if jumped else max(vt.jump_ticks, default=None)
+                        if last_jump is not None and last_jump != team.announced_jump:
+                            team.announced_jump = last_jump
+                            self._event(f"tick {last_jump}: virtual target {tid!r} jumped", "target_jumped",
+                                        target=tid, tick=last_jump)
                         out.append(("target_truth", keys.target_truth(tid), {
                             "v": 1, "t": now, "seq": self._seq_for(keys.target_truth(tid)), "tick": vtick,
                             "x": float(s_true[0]), "y": float(s_true[1]), "jumped": jumped, "virtual": True,
@@ -342,6 +405,12 @@ class Service:
                     # ids now: the indices refer to this step's list of active agents
                     team.estimate_agents = [active[i].id for i in team.estimate.agents_used]
                 est = team.estimate
+                detected = int(getattr(team.estimator, "jumps_detected", 0))
+                if detected > team.jumps_detected and (team.jump_event_k is None or k - team.jump_event_k >= 20):
+                    team.jump_event_k = k  # at most one per 20 ticks (the paper's least jump interval)
+                    self._event(f"target {tid!r}: the estimator detected a jump", "jump_detected", level="warning",
+                                target=tid, tick=label if label >= 0 else None)
+                team.jumps_detected = detected
                 s_hat = est.position_m
                 out.append(("estimate", keys.estimate(tid), {
                     "v": 1, "t": now, "seq": self._seq_for(keys.estimate(tid)),
@@ -357,8 +426,12 @@ class Service:
                                    s_hat, est.health, team.boost, cfg.controller,
                                    [self._limits.get(tr.id, cfg.limits) for tr in active], step_s)
                 if tc.boost_changed is not None:
-                    self._event(f"target {tid!r} {est.health.value}: turning the formation faster"
-                                if tc.boost_changed else f"target {tid!r} observed again")
+                    at = label if label >= 0 else None
+                    if tc.boost_changed:
+                        self._event(f"target {tid!r} {est.health.value}: turning the formation faster",
+                                    f"estimate_{est.health.value}", level="warning", target=tid, tick=at)
+                    else:
+                        self._event(f"target {tid!r} observed again", "target_reacquired", target=tid, tick=at)
                 for tr, f, yaw in zip(active, tc.commands, tc.yaw_rad, strict=True):
                     out.append(("cmd", keys.cmd(tr.id), {
                         "v": 1, "t": now, "seq": self._seq_for(keys.cmd(tr.id)), "mode": "velocity",
@@ -374,6 +447,7 @@ class Service:
                     commanded.append(key.split("/")[-2])
             except Exception:
                 log.exception("could not publish %s on %s", kind, key)
+        self.flush_events()
         self.ticks_done += 1
         return commanded
 
@@ -387,7 +461,7 @@ class Service:
             for tr in self.agents.values():
                 if tr.ever_seen and tr.team and now - tr.last_seen_s > self.cfg.service.drop_after_s and (
                         tr.odom is not None):
-                    self._leave(tr, f"silent for {now - tr.last_seen_s:.1f} s")
+                    self._leave(tr, f"silent for {now - tr.last_seen_s:.1f} s", level="warning")
 
     # ------------------------------------------------------------------ loops
     def _have_tick(self, tick: int, agent_ids: list[str], ranges: dict[str, list[str]]) -> bool:
@@ -410,6 +484,7 @@ class Service:
                 try:
                     msg = self._clock_q.get(timeout=0.05)
                 except queue.Empty:
+                    self.flush_events()  # joins and leaves while no clock comes
                     continue
                 tick = int(msg["tick"])
                 expected = [a for a in msg["agents"] if a in self.agents and self.agents[a].team]
@@ -420,6 +495,8 @@ class Service:
                             timeout=self.cfg.service.lockstep_timeout_s):
                         log.warning("tick %d: some observations the clock announced did not arrive within %.1f s",
                                     tick, self.cfg.service.lockstep_timeout_s)
+                        self._event(f"tick {tick}: observations missing after {self.cfg.service.lockstep_timeout_s} s"
+                                    ", stepping without them", "lockstep_timeout", level="warning", tick=tick)
                 now = float(msg["t"])
                 try:
                     commanded = self.step(tick, now, tick)
@@ -498,7 +575,9 @@ class Service:
         self._shut = True
         now = self.clock()
         ids = [a for a, tr in self.agents.items() if tr.ever_seen]
-        log.info("%s: commanding %d agents to hold and land", reason, len(ids))
+        self._event(f"{reason}: commanding {len(ids)} agent(s) to hold, then land", "failsafe_land",
+                    level="warning" if ids else "info")
+        self.flush_events()
         for mode in ("hold", "land"):
             for aid in ids:
                 try:

@@ -381,14 +381,38 @@ SCHEMAS: dict[str, Schema] = {
         "virtual": (_boolean, True),
         "last_jump_tick": (_TICK, False),
     },
+    # a human-readable event; code, agent, target: optional (added within v1) so that a program can act on it
+    # (the service's codes: EVENT_CODES)
     "event": {
         **_COMMON,
         "level": (_choice("info", "warning", "error"), True),
         "source": (_string(), True),
         "text": (_string(512), True),
         "tick": (_TICK, False),
+        "code": (_string(), False),
+        "agent": (_id, False),
+        "target": (_id, False),
     },
 }
+
+
+EVENT_CODES: dict[str, str] = {
+    "agent_appeared": "an agent not in the config sent its first message (or liveliness token)",
+    "agent_joined": "an agent joined the team of a target (``target``)",
+    "agent_left": "an agent left its team (liveliness token gone, or silent for service.drop_after_s)",
+    "target_jumped": "a virtual target's true displacement at ``tick`` includes a jump (the paper's k_m)",
+    "jump_detected": "the estimator of a target detected a jump in its ranges",
+    "estimate_ambiguous": "two mirror-image positions fit the ranges: the formation turns faster",
+    "estimate_unexcited": "one axis of the target is unobserved: the formation turns faster",
+    "estimate_no_baseline": "no two agents with ranges apart: the formation turns faster",
+    "target_reacquired": "the target is observed again after one of the three above",
+    "failsafe_hold": "an agent's odometry is stale: the service commands it to hold",
+    "failsafe_resume": "an agent on hold sends fresh odometry again and is flown again",
+    "failsafe_land": "the service stops: it commands every agent it has heard from to hold, then land",
+    "lockstep_timeout": "a lockstep tick's observations did not all arrive in service.lockstep_timeout_s",
+}
+"""The ``code`` values the service publishes in ``event`` messages, with their meaning (docs/protocol.md).
+Receivers must accept codes they do not know (new ones may be added within v1)."""
 
 
 def validate(kind: str, msg: object) -> dict[str, Any]:

@@ -101,7 +101,9 @@ def test_summary_has_required_keys_and_types(runs: dict[int, tuple[dict[str, Any
 
     rec = s["recovery_ticks"]
     assert isinstance(rec, list) and len(rec) == len(jumps)
-    assert all(r is None or (isinstance(r, int) and not isinstance(r, bool) and r > 0) for r in rec), rec
+    assert all(r is None or r == "too_close_to_end" or (isinstance(r, int) and not isinstance(r, bool) and r > 0)
+               for r in rec), rec
+    assert all(r != "too_close_to_end" for r in rec[:-1]), rec  # only the last jump can be too late to judge
 
     assert _is_number(s["wall_s"]) and s["wall_s"] > 0
     assert _is_number(s["realtime_factor"]) and s["realtime_factor"] > 0

@@ -146,8 +146,10 @@ def _feed(rec: Recorder, kind: str, ids: dict[str, str], msg: dict[str, Any]) ->
 def test_recorder_scores_a_virtual_target_and_marks_virtual_ranges(tmp_path: Path) -> None:
     import csv
 
-    rec = Recorder(_NoBus(), {"target": []})  # type: ignore[arg-type]
+    now = [0.0]
+    rec = Recorder(_NoBus(), {"target": []}, clock=lambda: now[0])  # type: ignore[arg-type]
     for k in range(3):
+        now[0] = 100.0 + 0.1 * k  # everything of tick k arrives at once
         t = 100.0 + 0.1 * k
         _feed(rec, "target_truth", {"target": "target"},
               {"t": t, "tick": k, "x": 0.1 * k, "y": 0.0, "jumped": k == 0, "virtual": True, "last_jump_tick": 0})
