@@ -18,10 +18,15 @@ The commands it obeys:
   gone: zero velocity;
 - ``land``, or no fresh command for ``--land-after`` seconds: descend and stay landed.
 
-Run it next to a real-time service, for example::
+Run it next to a real-time service whose target agrees with its own static one (at the
+origin), for example::
 
-    groundstation --sitl --mode realtime --steps 600
+    groundstation --sitl --config docs/examples/realtime-static.toml
     python docs/examples/plain_agent.py --connect tcp/127.0.0.1:7447 --id ext1 --seconds 20
+
+(not next to ``groundstation --sitl --mode realtime``: there the world's target escapes while
+this demo's stays put, so its ranges disagree with the other agents'; and not next to a lockstep
+service, which flies only agents that carry the SITL tick: this one would get only ``hold``)
 
 or, two of them around the service's virtual escaping target::
 

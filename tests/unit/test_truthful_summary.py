@@ -122,3 +122,32 @@ def test_config_of_a_file_is_not_called_the_built_in_default(tmp_path: Path) -> 
     with redirect_stdout(out):
         assert main(["config"]) == 0
     assert "built-in default" in out.getvalue().splitlines()[1]
+
+
+def test_errors_png_title_and_time_axis_label_do_not_overlap(tmp_path: Path, monkeypatch: Any) -> None:
+    from groundstation.app import plots
+    from tests.unit.test_plots import write_synthetic_run
+
+    figs: list[Any] = []
+    real_save = plots._save
+
+    def keep(fig: Any, out_path: Path) -> Path:
+        figs.append(fig)
+        return real_save(fig, out_path)
+
+    monkeypatch.setattr(plots, "_save", keep)
+    plots.plot_errors(write_synthetic_run(tmp_path / "run"))
+    fig = figs[0]
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    renderer = FigureCanvasAgg(fig).get_renderer()
+    fig.tight_layout()
+    ax_e = fig.axes[0]
+    top = [a for a in ax_e.child_axes if a.xaxis.get_label_text() == "t [s]"]
+    assert top, "no top time axis"
+    label = top[0].xaxis.label.get_window_extent(renderer)
+    title = ax_e.title if ax_e.get_title() else ax_e._left_title
+    box = title.get_window_extent(renderer)
+    assert not box.overlaps(label), (box, label)
+    ticks = [t.get_window_extent(renderer) for t in top[0].get_xticklabels() if t.get_text()]
+    assert not any(box.overlaps(t) for t in ticks), "the title sits on the top tick labels"
