@@ -25,6 +25,7 @@ _LINKS: dict[str, type[Link]] = {}
 
 BUILTIN: dict[str, str] = {
     "sitl": "groundstation.drivers.sitl",
+    "tello": "groundstation.drivers.tello",
     "mavlink+udpin": "groundstation.drivers.mavlink",
 }
 """Scheme -> the module of this project that registers it (imported when the scheme is first asked for)."""

@@ -101,6 +101,9 @@ class TelloEmulatorOptions:
     battery_pct: float = 87.0
     battery_drain_pct_s: float = 0.12
     sdk: str = "20"
+    range_targets: tuple[tuple[str, float, float], ...] = ()
+    """Not a Tello's: (target id, world x, world y [m]) of fixed targets whose horizontal distance each drone
+    reports in its state string as ``rng_<id>:<cm>`` (standing for a range sensor riding on the drone)."""
 
 
 @dataclass
@@ -322,7 +325,12 @@ class EmulatedTello:
         return format_state(yaw_rad=self.yaw_tello_rad(), velocity_mps=(vf, vl, float(vw[2])),
                             height_m=h if v.flying else 0.0, tof_m=h + 0.1, baro_m=float(v.position_m[2]),
                             battery_pct=self.battery_pct, temp_low_c=85.0, temp_high_c=88.0,
-                            motor_time_s=self.motor_time_s)
+                            motor_time_s=self.motor_time_s, extra=self._range_fields())
+
+    def _range_fields(self) -> dict[str, str]:
+        p = self.vehicle.position_m
+        return {f"rng_{tid}": f"{math.hypot(float(p[0]) - x, float(p[1]) - y) * 100.0:.1f}"
+                for tid, x, y in self.emu.options.range_targets}
 
     def step(self, now_s: float, dt_s: float) -> None:
         """Firmware timers and physics for ``dt_s`` [s] (the emulator's lock is held)."""

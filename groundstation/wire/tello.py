@@ -58,6 +58,25 @@ MISSION_PAD_FIELDS: Final[tuple[str, ...]] = ("mid", "x", "y", "z", "mpry")
 
 MAX_STATE_BYTES: Final[int] = 1024
 
+RANGE_FIELD_PREFIX: Final[str] = "rng_"
+"""Not a Tello field: ``rng_<target id>:<cm>;`` carries a range to a target measured by a sensor riding on the
+drone (an extension the emulator sends on request, standing for an external range sensor)."""
+
+
+def ranges_m(state: TelloState) -> dict[str, float]:
+    """The ``rng_<target>`` fields of a state [m] by target id (empty for a plain Tello). Raises on a bad value."""
+    out: dict[str, float] = {}
+    for k, v in state.extra.items():
+        if k.startswith(RANGE_FIELD_PREFIX) and len(k) > len(RANGE_FIELD_PREFIX):
+            try:
+                r = float(v) / 100.0
+            except ValueError:
+                raise TelloProtocolError(f"state string: {k}:{v!r} is not a number") from None
+            if not (math.isfinite(r) and r >= 0):
+                raise TelloProtocolError(f"state string: {k}:{v!r} is not a distance")
+            out[k[len(RANGE_FIELD_PREFIX):]] = r
+    return out
+
 
 class TelloProtocolError(ValueError):
     """Bytes that are not what the Tello protocol says at that place. The message says what and why."""
@@ -233,11 +252,13 @@ def format_state(*, pitch_rad: float = 0.0, roll_rad: float = 0.0, yaw_rad: floa
                  tof_m: float = 0.1, baro_m: float = 0.0, battery_pct: float = 100.0, temp_low_c: float = 60.0,
                  temp_high_c: float = 62.0, motor_time_s: float = 0.0,
                  accel_mps2: tuple[float, float, float] = (0.0, 0.0, -STANDARD_GRAVITY_MPS2),
-                 mission_pad: MissionPad | None = None, sdk: str = "2.0") -> bytes:
+                 mission_pad: MissionPad | None = None, sdk: str = "2.0",
+                 extra: dict[str, str] | None = None) -> bytes:
     """A state datagram as the firmware formats it (integers where it sends integers), from SI values in
     the z-up take-off frame: the inverse of :func:`parse_state` up to the firmware's rounding
     (1 deg, 1 dm/s, 1 cm). ``sdk="2.0"`` prepends the mission-pad fields (``mid:-1`` placeholders
-    without a pad); ``"1.3"`` leaves them out."""
+    without a pad); ``"1.3"`` leaves them out. ``extra``: fields appended as they are (not a Tello's;
+    the emulator's optional range fields, see :data:`RANGE_FIELD_PREFIX`)."""
     g = STANDARD_GRAVITY_MPS2 / 1000.0
     parts: list[str] = []
     if sdk != "1.3":
@@ -254,7 +275,9 @@ def format_state(*, pitch_rad: float = 0.0, roll_rad: float = 0.0, yaw_rad: floa
         f"vgz:{round(-vu * 10.0)};templ:{round(temp_low_c)};temph:{round(temp_high_c)};"
         f"tof:{round(tof_m * 100.0)};h:{round(height_m * 100.0)};bat:{round(battery_pct)};"
         f"baro:{baro_m * 100.0:.2f};time:{round(motor_time_s)};agx:{accel_mps2[0] / g:.2f};"
-        f"agy:{accel_mps2[1] / g:.2f};agz:{accel_mps2[2] / g:.2f};\r\n")
+        f"agy:{accel_mps2[1] / g:.2f};agz:{accel_mps2[2] / g:.2f};")
+    parts.extend(f"{k}:{v};" for k, v in (extra or {}).items())
+    parts.append("\r\n")
     return "".join(parts).encode("ascii")
 
 

@@ -25,6 +25,7 @@ from groundstation.wire.tello import (
     parse_reply,
     parse_state,
     parse_temperature_c,
+    ranges_m,
     rc_from_body,
     rc_from_world,
     world_from_rc,
@@ -219,3 +220,11 @@ def test_state_yaw_and_velocity_feed_the_rc_conversion_consistently() -> None:
     s = parse_state(format_state(yaw_rad=math.pi / 2))
     rc = rc_from_world(0.0, 0.5, 0.0, 0.0, s.yaw_rad)
     assert rc == RcCommand(right=0, forward=50, up=0, yaw_cw=0)
+
+
+def test_the_emulators_range_fields() -> None:
+    s = parse_state(format_state(extra={"rng_t1": "123", "rng_t2": "4.5"}))
+    assert ranges_m(s) == {"t1": pytest.approx(1.23), "t2": pytest.approx(0.045)}
+    assert ranges_m(parse_state(SDK20)) == {}
+    with pytest.raises(TelloProtocolError, match="rng_t1"):
+        ranges_m(parse_state(format_state(extra={"rng_t1": "-5"})))

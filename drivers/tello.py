@@ -1,0 +1,690 @@
+"""The DJI Tello link (``tello://<ip>``): Tello / Tello EDU drones over the SDK, through djitellopy.
+
+Nothing above this module sees djitellopy. What it does and how this driver wraps it:
+
+* djitellopy binds one command socket (``0.0.0.0:Tello.CONTROL_UDP_PORT``) and one state socket
+  (``0.0.0.0:Tello.STATE_UDP_PORT``) for the whole process, in module globals, on the first
+  ``Tello()``, and tells drones apart by source IP. This driver sets those two class attributes from
+  the link's options (``local_command_port``, ``state_port``) before the first ``Tello()`` of the
+  process and sets each instance's destination to ``(ip, command_port)``; a later link asking for
+  other local ports gets a ``DriverError`` (they cannot change within a process). Several links and
+  several vehicles per link share the sockets.
+* djitellopy polls replies with 100 ms sleeps, retries a silent drone 3 x 7 s and returns an
+  ``Aborting command`` string instead of raising. This driver sends lifecycle commands itself through
+  djitellopy's socket with ``send_command_with_return`` in a worker thread bounded by the call's
+  ``timeout_s``, clears the drone's reply queue first (a late reply would otherwise answer the next
+  command), parses replies with :mod:`groundstation.wire.tello` and raises ``DriverError`` naming
+  the drone.
+* the state string: djitellopy's receiver replaces ``drones[ip]['state']`` with a new dict on every
+  packet; the link's state thread polls it every 5 ms, so a packet is stamped on the host clock
+  (``LinkContext.clock``) within about 5 ms of its arrival, re-parsed with the wire module (SI units).
+  A datagram that is not ASCII (a binary ``0xCC`` packet) stops djitellopy's state thread for the
+  process: this driver then reports ``link_ok = False`` ("no state for ... s").
+
+Control: the link's rc thread sends ``rc a b c d`` to every flying vehicle with a valid command at
+``rc_rate_hz`` (default 20 Hz), each converted from the current native (take-off frame) velocity with
+the vehicle's heading **at sending time** (the last state's yaw) and a yaw rate towards the yaw
+set-point (``yaw_gain_per_s`` x error, at most ``max_yaw_rate_rad_s``), scaled by ``mps_per_rc_unit``
+and clamped to -100..100. The same thread is the watchdog: it wakes at the earliest deadline, sends
+``rc 0 0 0 0`` at once (and twice more over the next 0.1 s against loss), and sends ``land``
+``land_after_s`` later if no newer command came. It sends nothing while no command is valid, so a
+dead ground station still ends in the Tello's own 15 s auto-land.
+
+Odometry: dead reckoning in the **take-off frame** (x forward, y left, z up at ``connect``; the
+agent's ``frame`` maps it to the world): the state's velocity rotated from the Tello's start-up
+heading, integrated between packets (trapezoid); z is the state's height ``h``; yaw is the state's
+yaw less the yaw at ``connect``. ``position_source = "dead_reckoning"``, ``position_sigma_m`` grows
+by ``drift_mps`` per second of flight. Mission pads and an external pose are not built yet.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+from groundstation.core.frames import wrap_angle
+from groundstation.drivers.base import (
+    Authority,
+    Capabilities,
+    DriverError,
+    LandedState,
+    Link,
+    LinkContext,
+    Odometry,
+    PreflightCheck,
+    RangeReading,
+    Vehicle,
+    VehicleLimits,
+    VehicleStatus,
+    VelocityCommand,
+    YawControl,
+)
+from groundstation.drivers.registry import register_link
+from groundstation.wire.tello import (
+    RC_ZERO,
+    RcCommand,
+    RcScale,
+    TelloProtocolError,
+    TelloState,
+    parse_read_reply,
+    parse_reply,
+    parse_state,
+    ranges_m,
+    rc_from_body,
+    rc_from_world,
+)
+
+log = logging.getLogger("groundstation.drivers.tello")
+T = TypeVar("T")
+
+_PORTS_LOCK = threading.Lock()
+_PORTS: tuple[int, int] | None = None
+"""The (local command, state) ports djitellopy's process-wide sockets were bound to, once bound."""
+
+def bound_ports() -> tuple[int, int] | None:
+    """The (local command, state) UDP ports djitellopy's sockets use in this process, once a link opened."""
+    return _PORTS
+
+
+STATE_POLL_S = 0.005
+"""How often the state thread looks for a new state packet [s] (the stamping error bound)."""
+STOP_REPEATS = 3
+"""``rc 0 0 0 0`` is sent this many times, 50 ms apart, at a deadline or a hold (against packet loss)."""
+LANDED_HEIGHT_M = 0.05
+"""At or below this height [m] a landing vehicle is on the ground."""
+
+
+@dataclass(frozen=True)
+class TelloLinkOptions:
+    """``tello://<ip>`` options.
+
+    command_port: the drones' SDK port [UDP] (8889). local_command_port: djitellopy's command socket
+    port on this host (8889; process-wide). state_port: where the drones send state (8890; process-wide).
+    rc_rate_hz: the rc stream's rate [Hz] (>= 10). mps_per_rc_unit: speed per rc unit [m/s], calibrated per
+    drone (0.01: rc 100 = 1 m/s). rad_s_per_rc_unit: yaw rate per rc unit [rad/s]. yaw_gain_per_s: heading
+    controller gain [1/s]. climb_gain_per_s: the post-take-off climb's gain [1/s]. state_timeout_s: no state
+    for longer -> link_ok false [s]. min_battery_pct, max_temp_c: pre-flight limits. drift_mps: dead
+    reckoning's sigma growth [m per s of flight]. position_source: ``dead_reckoning`` (only one built).
+    range_sigma_m: the 1-sigma of ranges read from ``rng_<target>`` state fields [m] (not a Tello's: the
+    emulator's stand-in for a range sensor on the drone; a plain Tello sends none, and pushes no ranges).
+    """
+
+    command_port: int = 8889
+    local_command_port: int = 8889
+    state_port: int = 8890
+    rc_rate_hz: float = 20.0
+    mps_per_rc_unit: float = 0.01
+    rad_s_per_rc_unit: float = math.radians(1.0)
+    yaw_gain_per_s: float = 2.0
+    climb_gain_per_s: float = 1.5
+    state_timeout_s: float = 0.5
+    min_battery_pct: float = 20.0
+    max_temp_c: float = 90.0
+    drift_mps: float = 0.02
+    position_source: str = "dead_reckoning"
+    range_sigma_m: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in ("command_port", "local_command_port", "state_port"):
+            p = getattr(self, name)
+            if not (isinstance(p, int) and 0 < p < 65536):
+                raise ValueError(f"{name} must be a UDP port 1..65535, got {p!r}")
+        if not (math.isfinite(self.rc_rate_hz) and 10.0 <= self.rc_rate_hz <= 100.0):
+            raise ValueError(f"rc_rate_hz must be in 10..100, got {self.rc_rate_hz!r}")
+        for name in ("mps_per_rc_unit", "rad_s_per_rc_unit", "yaw_gain_per_s", "climb_gain_per_s",
+                     "state_timeout_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be > 0, got {v!r}")
+        if self.position_source != "dead_reckoning":
+            raise ValueError(f"position_source {self.position_source!r} is not built yet (only 'dead_reckoning')")
+
+    @property
+    def rc_scale(self) -> RcScale:
+        return RcScale(self.mps_per_rc_unit, self.rad_s_per_rc_unit)
+
+
+@dataclass(frozen=True)
+class TelloVehicleOptions:
+    """A Tello. ip: its address (default: the link URI's host)."""
+
+    ip: str = ""
+
+
+class TelloVehicle(Vehicle):
+    """One Tello on the link. State changes under the link's lock."""
+
+    def __init__(self, link: TelloLink, agent_id: str, options: TelloVehicleOptions, limits: VehicleLimits) -> None:
+        self.agent_id = agent_id
+        self.limits = limits
+        self.capabilities = Capabilities(yaw_control=YawControl.RATE, altitude_hold=True,
+                                         position_source="dead_reckoning", velocity_frame="body")
+        self._link = link
+        self.ip = options.ip or link.host
+        if not self.ip:
+            raise DriverError(f"Tello {agent_id!r}: no address (tello://<ip> or vehicle.ip)")
+        self._tello: Any = None
+        self._connected = False
+        self._state: TelloState | None = None
+        self._state_obj: object = None
+        self._state_t: float | None = None
+        self._yaw0: float = 0.0
+        self._pos = [0.0, 0.0]
+        self._vel = (0.0, 0.0, 0.0)
+        self._flight_s = 0.0
+        self._landed = LandedState.UNKNOWN
+        self._cmd: VelocityCommand | None = None
+        self._yaw_sp: float | None = None
+        self._climb_to_m: float | None = None
+        self._hold_since_s: float | None = None
+        self._watchdog_landed = False
+        self._stop_sends = 0
+        self._land_resend_s: float | None = None
+        self._ground_since_s: float | None = None
+        self.rc_sent = 0
+        """rc datagrams sent (benchmarks and tests)."""
+        self.last_rc: RcCommand = RC_ZERO
+
+    def _name(self) -> str:
+        return f"Tello {self.agent_id!r} ({self.ip})"
+
+    def _clock(self) -> float:
+        return self._link.context.clock()
+
+    # ----------------------------------------------------------- djitellopy, bounded
+    def _require(self) -> Any:
+        if not self._connected or self._tello is None:
+            raise DriverError(f"{self._name()}: not connected")
+        return self._tello
+
+    def _ask(self, command: str, timeout_s: float) -> str:
+        """Send a command, wait for its reply at most ``timeout_s``; the reply text. Raises DriverError."""
+        tello = self._tello
+        if tello is None:
+            raise DriverError(f"{self._name()}: link not open")
+        try:
+            tello.get_own_udp_object()["responses"].clear()
+        except (KeyError, AttributeError):
+            pass
+        t = max(1, math.ceil(timeout_s))
+        res = _bounded(lambda: tello.send_command_with_return(command, timeout=t), timeout_s,
+                       f"{self._name()}: {command!r}")
+        if not isinstance(res, str) or res.startswith("Aborting command") or res == "response decode error":
+            raise DriverError(f"{self._name()}: no reply to {command!r} within {timeout_s:.1f} s")
+        return res
+
+    def _ask_ok(self, command: str, timeout_s: float) -> None:
+        reply = self._ask(command, timeout_s)
+        try:
+            r = parse_reply(reply)
+        except TelloProtocolError as exc:
+            raise DriverError(f"{self._name()}: {exc}") from None
+        if r.kind != "ok":
+            raise DriverError(f"{self._name()}: {command!r} refused: {r.text!r}")
+
+    def _send(self, text: str) -> None:
+        """A datagram without a reply (rc, land, emergency): never blocks."""
+        tello = self._tello
+        if tello is None:
+            return
+        try:
+            tello.send_command_without_return(text)
+        except OSError as exc:
+            log.warning("%s: send %r failed: %s", self._name(), text, exc)
+
+    def _send_rc(self, rc: RcCommand) -> None:
+        self.last_rc = rc
+        self.rc_sent += 1
+        self._send(rc.encode().decode())
+
+    # ----------------------------------------------------------- lifecycle
+    def connect(self, timeout_s: float) -> None:
+        if self._tello is None:
+            raise DriverError(f"{self._name()}: link not open")
+        t0 = time.monotonic()
+        self._ask_ok("command", timeout_s)
+        with self._link.lock:
+            self._state_obj = None
+            self._state = None
+        while time.monotonic() - t0 < timeout_s:
+            with self._link.lock:
+                if self._state is not None:
+                    st = self._state
+                    self._yaw0 = st.yaw_rad
+                    self._pos = [0.0, 0.0]
+                    self._flight_s = 0.0
+                    self._landed = LandedState.IN_AIR if st.height_m > LANDED_HEIGHT_M else LandedState.ON_GROUND
+                    self._connected = True
+                    return
+            time.sleep(0.01)
+        raise DriverError(f"{self._name()}: 'command' answered but no state packet within {timeout_s:.1f} s "
+                          f"(is state port {self._link.options.state_port} free and reachable?)")
+
+    def preflight(self, timeout_s: float) -> tuple[PreflightCheck, ...]:
+        self._require()
+        o = self._link.options
+        t0 = time.monotonic()
+        try:
+            sdk = str(parse_read_reply("sdk?", self._ask("sdk?", timeout_s)))
+        except (DriverError, TelloProtocolError) as exc:
+            sdk_check = PreflightCheck("sdk", False, str(exc))
+        else:
+            sdk_check = PreflightCheck("sdk", sdk.strip().isdigit(), f"SDK {sdk}")
+        with self._link.lock:
+            st, age = self._state, self._state_age()
+        checks = [sdk_check,
+                  PreflightCheck("state", st is not None and age <= o.state_timeout_s,
+                                 f"last state {age:.2f} s ago" if math.isfinite(age) else "no state")]
+        if st is not None:
+            checks.append(PreflightCheck("battery", st.battery_pct >= o.min_battery_pct,
+                                         f"{st.battery_pct:.0f} % (min {o.min_battery_pct:.0f} %)"))
+            checks.append(PreflightCheck("temperature", st.temp_high_c <= o.max_temp_c,
+                                         f"{st.temp_low_c:.0f}~{st.temp_high_c:.0f} C (max {o.max_temp_c:.0f} C)"))
+        left = max(0.5, timeout_s - (time.monotonic() - t0))
+        try:
+            snr = parse_read_reply("wifi?", self._ask("wifi?", left))
+            checks.append(PreflightCheck("wifi", True, f"SNR {snr}"))
+        except (DriverError, TelloProtocolError) as exc:
+            checks.append(PreflightCheck("wifi", True, f"not read: {exc}"))
+        return tuple(checks)
+
+    def arm(self, timeout_s: float) -> None:
+        self._require()  # a Tello arms on take-off
+
+    def takeoff(self, altitude_m: float, timeout_s: float) -> None:
+        self._require()
+        if not (math.isfinite(altitude_m) and altitude_m > 0):
+            raise DriverError(f"{self._name()}: bad take-off altitude {altitude_m!r}")
+        t0 = time.monotonic()
+        with self._link.lock:
+            self._landed = LandedState.TAKING_OFF
+            self._cmd, self._hold_since_s, self._watchdog_landed = None, None, False
+            self._yaw_sp = None
+        try:
+            self._ask_ok("takeoff", timeout_s)
+        except DriverError:
+            with self._link.lock:
+                self._landed = LandedState.UNKNOWN
+            raise
+        with self._link.lock:
+            self._climb_to_m = altitude_m
+            self._yaw_sp = self._yaw_now()
+        self._link.wake()
+        while time.monotonic() - t0 < timeout_s:
+            with self._link.lock:
+                st = self._state
+                if st is not None and abs(st.height_m - altitude_m) <= 0.04:
+                    self._climb_to_m = None
+                    self._landed = LandedState.IN_AIR
+                    self._hold_since_s = self._clock()
+                    self._stop_sends = STOP_REPEATS
+                    self._link.wake()
+                    return
+            time.sleep(0.01)
+        with self._link.lock:
+            self._climb_to_m = None
+            self._landed = LandedState.IN_AIR
+            self._hold_since_s = self._clock()
+            self._stop_sends = STOP_REPEATS
+        raise DriverError(f"{self._name()}: took off but did not reach {altitude_m:.2f} m within {timeout_s:.1f} s")
+
+    def land(self) -> None:
+        self._require()
+        with self._link.lock:
+            self._cmd, self._climb_to_m = None, None
+            if self._landed in (LandedState.ON_GROUND, LandedState.LANDING):
+                return
+            self._landed = LandedState.LANDING
+            self._land_resend_s = time.monotonic() + 1.0
+        self._send("land")
+
+    def emergency_stop(self) -> None:
+        self._require()
+        self._send("emergency")
+        with self._link.lock:
+            self._cmd, self._climb_to_m = None, None
+            self._landed = LandedState.ON_GROUND
+
+    # ----------------------------------------------------------- control
+    def command(self, cmd: VelocityCommand) -> None:
+        if not all(math.isfinite(c) for c in (cmd.vx_mps, cmd.vy_mps, cmd.vz_mps, cmd.valid_until_s)):
+            raise DriverError(f"{self._name()}: non-finite command {cmd}")
+        if cmd.yaw_rad is not None and not math.isfinite(cmd.yaw_rad):
+            raise DriverError(f"{self._name()}: non-finite yaw {cmd.yaw_rad}")
+        vx, vy, vz = self.limits.clamp(cmd.vx_mps, cmd.vy_mps, cmd.vz_mps)
+        self._require()
+        with self._link.lock:
+            if self._landed is not LandedState.IN_AIR or self._climb_to_m is not None:
+                return
+            self._cmd = VelocityCommand(vx, vy, vz, cmd.yaw_rad, cmd.valid_until_s)
+            self._hold_since_s = None
+            self._watchdog_landed = False
+            if cmd.yaw_rad is not None:
+                self._yaw_sp = cmd.yaw_rad
+            rc = self._rc_now()
+        self._send_rc(rc)  # at once: the stream carries on from here
+        self._link.wake()
+
+    def hold(self) -> None:
+        self._require()
+        with self._link.lock:
+            self._cmd = None
+            if self._hold_since_s is None:
+                self._hold_since_s = self._clock()
+            flying = self._landed is LandedState.IN_AIR
+            if flying:
+                self._stop_sends = STOP_REPEATS - 1
+        if flying:
+            self._send_rc(RC_ZERO)
+            self._link.wake()
+
+    def status(self) -> VehicleStatus:
+        if not self._connected:
+            return VehicleStatus(LandedState.UNKNOWN, False, False, "disconnected", Authority.NONE)
+        with self._link.lock:
+            st, age, landed = self._state, self._state_age(), self._landed
+            holding = self._cmd is None
+        ok = age <= self._link.options.state_timeout_s
+        flying = landed in (LandedState.TAKING_OFF, LandedState.IN_AIR, LandedState.LANDING)
+        detail = f"state {age:.2f} s old" if math.isfinite(age) else "no state"
+        if st is not None:
+            detail += f"; {st.temp_low_c:.0f}~{st.temp_high_c:.0f} C; h {st.height_m:.2f} m"
+        if not ok:
+            detail = f"no state for {age:.1f} s; " + detail if math.isfinite(age) else detail
+        return VehicleStatus(landed, flying, ok, "hold" if holding and landed is LandedState.IN_AIR else str(landed),
+                             Authority.OURS if ok else Authority.NONE,
+                             None if st is None else st.battery_pct, (), detail)
+
+    # ----------------------------------------------------------- the link's threads (lock held)
+    def _state_age(self) -> float:
+        return math.inf if self._state_t is None else max(0.0, self._clock() - self._state_t)
+
+    def _yaw_now(self) -> float:
+        """Heading in the take-off frame [rad, ccw] now: the last state's, carried on by the yaw rate last sent
+        for the state's age (at most 0.2 s; a state is up to 0.1 s old, 9 deg at 90 deg/s)."""
+        if self._state is None:
+            return 0.0
+        age = 0.0 if self._state_t is None else min(max(0.0, self._clock() - self._state_t), 0.2)
+        rate = -self.last_rc.yaw_cw * self._link.options.rad_s_per_rc_unit
+        return wrap_angle(self._state.yaw_rad - self._yaw0 + rate * age)
+
+    def _yaw_measured(self) -> float:
+        """Heading in the take-off frame [rad, ccw] of the last state (odometry)."""
+        return 0.0 if self._state is None else wrap_angle(self._state.yaw_rad - self._yaw0)
+
+    def _rc_now(self) -> RcCommand:
+        """The rc of this instant: the active command with the heading now, or the climb, or zero."""
+        o = self._link.options
+        heading = self._yaw_now()
+        rate = 0.0
+        if self._yaw_sp is not None:
+            rate = o.yaw_gain_per_s * wrap_angle(self._yaw_sp - heading)
+            rate = max(-self.limits.max_yaw_rate_rad_s, min(self.limits.max_yaw_rate_rad_s, rate))
+        if self._climb_to_m is not None:
+            h = self._state.height_m if self._state is not None else 0.0
+            w = self.limits.max_vertical_speed_mps
+            vz = max(-w, min(w, o.climb_gain_per_s * (self._climb_to_m - h)))
+            return rc_from_body(0.0, 0.0, vz, rate, o.rc_scale)
+        cmd = self._cmd
+        if cmd is None:
+            return RC_ZERO
+        return rc_from_world(cmd.vx_mps, cmd.vy_mps, cmd.vz_mps, rate, heading, o.rc_scale)
+
+    def _on_state(self, raw: dict[str, Any], t_s: float) -> tuple[Odometry, list[RangeReading]] | None:
+        """A new state dict from djitellopy, measured at ``t_s`` [host clock]: odometry and ranges to push."""
+        try:
+            st = parse_state(";".join(f"{k}:{v}" for k, v in raw.items()) + ";")
+            rngs = ranges_m(st)
+        except TelloProtocolError as exc:
+            log.warning("%s: bad state: %s", self._name(), exc)
+            return None
+        prev_t = self._state_t
+        self._state, self._state_t = st, t_s
+        c, s = math.cos(-self._yaw0), math.sin(-self._yaw0)
+        vf, vl, vu = st.velocity_mps
+        v = (c * vf - s * vl, s * vf + c * vl, vu)
+        if prev_t is not None and self._landed is not LandedState.ON_GROUND:
+            dt = min(max(0.0, t_s - prev_t), 0.5)
+            self._pos[0] += 0.5 * (v[0] + self._vel[0]) * dt
+            self._pos[1] += 0.5 * (v[1] + self._vel[1]) * dt
+            self._flight_s += dt
+        self._vel = v
+        self._track_landing(st, t_s)
+        if not self._connected:
+            return None
+        od = Odometry(t_s=t_s, position_m=(self._pos[0], self._pos[1], st.height_m), yaw_rad=self._yaw_measured(),
+                      velocity_mps=v, position_sigma_m=self._link.options.drift_mps * self._flight_s,
+                      position_source="dead_reckoning")
+        sigma = self._link.options.range_sigma_m
+        return od, [RangeReading(t_s, tid, r, sigma) for tid, r in rngs.items()]
+
+    def _track_landing(self, st: TelloState, t_s: float) -> None:
+        low = st.height_m <= LANDED_HEIGHT_M
+        if self._landed is LandedState.LANDING and low:
+            self._landed = LandedState.ON_GROUND
+            self._cmd = None
+        elif self._landed is LandedState.IN_AIR and low and abs(st.velocity_mps[2]) < 0.05:
+            # landed by itself (auto-land, emergency, a pilot): on the ground after 1 s down there
+            if self._ground_since_s is None:
+                self._ground_since_s = t_s
+            elif t_s - self._ground_since_s >= 1.0:
+                self._landed, self._cmd = LandedState.ON_GROUND, None
+        else:
+            self._ground_since_s = None
+
+    def _service(self, now_s: float, rc_due: bool) -> tuple[RcCommand | None, str | None, float]:
+        """Watchdog and rc stream: (rc to send or None, other datagram or None, next wake-up [host clock])."""
+        land_after = self._link.context.land_after_s
+        nxt = math.inf
+        rc: RcCommand | None = None
+        extra: str | None = None
+        cmd = self._cmd
+        if cmd is not None and now_s >= cmd.valid_until_s:
+            log.info("%s: command deadline passed: rc 0 0 0 0 (link watchdog)", self.agent_id)
+            self._cmd, self._hold_since_s = None, cmd.valid_until_s
+            self._stop_sends = STOP_REPEATS - 1
+            return RC_ZERO, None, now_s + 0.05
+        if cmd is not None:
+            nxt = cmd.valid_until_s
+        if self._landed is LandedState.IN_AIR or self._landed is LandedState.TAKING_OFF:
+            if cmd is not None or self._climb_to_m is not None:
+                if rc_due:
+                    rc = self._rc_now()
+            elif self._stop_sends > 0 and rc_due:
+                self._stop_sends -= 1
+                rc = RC_ZERO
+        if (self._hold_since_s is not None and self._landed is LandedState.IN_AIR and not self._watchdog_landed):
+            land_at = self._hold_since_s + land_after
+            if now_s >= land_at:
+                log.warning("%s: no command for %.1f s after the last deadline: landing (link watchdog)",
+                            self.agent_id, now_s - self._hold_since_s)
+                self._watchdog_landed = True
+                self._landed = LandedState.LANDING
+                self._land_resend_s = time.monotonic() + 1.0
+                extra = "land"
+            else:
+                nxt = min(nxt, land_at)
+        if (self._landed is LandedState.LANDING and self._land_resend_s is not None
+                and time.monotonic() >= self._land_resend_s and self._state is not None
+                and self._state.height_m > LANDED_HEIGHT_M and abs(self._state.velocity_mps[2]) < 0.05):
+            self._land_resend_s = time.monotonic() + 1.0  # not descending: the land was lost, send it again
+            extra = "land"
+        return rc, extra, nxt
+
+
+def _bounded(fn: Callable[[], T], timeout_s: float, what: str) -> T:
+    """``fn()`` in a worker thread; its result, or DriverError if it does not return within ``timeout_s``."""
+    out: list[Any] = []
+    err: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            out.append(fn())
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
+            err.append(exc)
+
+    th = threading.Thread(target=run, name="tello-call", daemon=True)
+    th.start()
+    th.join(timeout_s)
+    if th.is_alive():
+        raise DriverError(f"{what}: no reply within {timeout_s:.1f} s")
+    if err:
+        raise DriverError(f"{what}: {err[0]}") from None
+    return out[0]
+
+
+class TelloLink(Link):
+    """``tello://<ip>``: Tellos over the SDK through djitellopy's process-wide sockets."""
+
+    scheme = "tello"
+    Options = TelloLinkOptions
+    VehicleOptions = TelloVehicleOptions
+
+    def __init__(self, uri: str, options: TelloLinkOptions, context: LinkContext) -> None:
+        super().__init__(uri, options, context)
+        self.host = uri.split("://", 1)[1].strip("/").split(":")[0] if "://" in uri else ""
+        self.lock = threading.RLock()
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._open = False
+
+    def add_vehicle(self, agent_id: str, options: Any, limits: VehicleLimits) -> TelloVehicle:
+        opts = options if isinstance(options, TelloVehicleOptions) else TelloVehicleOptions(**(options or {}))
+        veh = TelloVehicle(self, agent_id, opts, limits)
+        if any(v.ip == veh.ip for v in self.vehicles.values() if isinstance(v, TelloVehicle)):
+            raise DriverError(f"{self.uri}: two vehicles at {veh.ip} (a Tello is told apart by its IP)")
+        self.vehicles[agent_id] = veh
+        return veh
+
+    def wake(self) -> None:
+        self._wake.set()
+
+    def open(self, timeout_s: float) -> None:
+        if self._open:
+            return
+        global _PORTS
+        try:
+            from djitellopy import tello as dj
+        except ImportError as exc:
+            raise DriverError(f"{self.uri}: djitellopy is not installed ({exc}); pip install -e '.[tello]'") from None
+        o = self.options
+        want = (o.local_command_port, o.state_port)
+        with _PORTS_LOCK:
+            if _PORTS is None and dj.threads_initialized:
+                _PORTS = (dj.Tello.CONTROL_UDP_PORT, dj.Tello.STATE_UDP_PORT)
+            if _PORTS is not None and _PORTS != want:
+                raise DriverError(f"{self.uri}: djitellopy's sockets are bound to ports {_PORTS} in this process; "
+                                  f"this link asks for {want} (local_command_port, state_port must match)")
+            dj.Tello.LOGGER.setLevel(logging.WARNING)  # it logs every rc at INFO
+            dj.Tello.CONTROL_UDP_PORT, dj.Tello.STATE_UDP_PORT = want
+            try:
+                for v in self.vehicles.values():
+                    assert isinstance(v, TelloVehicle)
+                    t = dj.Tello(v.ip)
+                    t.address = (v.ip, o.command_port)
+                    t.retry_count = 1
+                    v._tello = t
+            except OSError as exc:
+                raise DriverError(f"{self.uri}: cannot bind djitellopy's command socket on port "
+                                  f"{o.local_command_port}: {exc}") from None
+            _PORTS = want
+        self._stop.clear()
+        for target, name in ((self._state_loop, "tello-state"), (self._rc_loop, "tello-rc")):
+            th = threading.Thread(target=target, name=f"{name}-{self.host or 'link'}", daemon=True)
+            th.start()
+            self._threads.append(th)
+        self._open = True
+
+    def close(self) -> None:
+        if not self._open:
+            return
+        self._stop.set()
+        self._wake.set()
+        for th in self._threads:
+            th.join(2.0)
+        self._threads.clear()
+        try:
+            from djitellopy import tello as dj
+            for v in self.vehicles.values():
+                assert isinstance(v, TelloVehicle)
+                v._connected = False
+                dj.drones.pop(v.ip, None)
+                if v._tello is not None:
+                    # djitellopy's Tello.__del__ deletes drones[its host]: point a retired instance elsewhere,
+                    # or its garbage collection would unregister the next link's drone at the same address
+                    v._tello.address = (f"retired-{id(v._tello)}", 0)
+                v._tello = None
+        except Exception:  # close never raises
+            log.exception("%s: close", self.uri)
+        self._open = False
+
+    # ----------------------------------------------------------- threads
+    def _state_loop(self) -> None:
+        sink = self.context.sink
+        while not self._stop.wait(STATE_POLL_S):
+            pushes: list[tuple[str, tuple[Odometry, list[RangeReading]]]] = []
+            with self.lock:
+                now = self.context.clock()
+                for aid, v in self.vehicles.items():
+                    assert isinstance(v, TelloVehicle)
+                    t = v._tello
+                    if t is None:
+                        continue
+                    try:
+                        raw = t.get_own_udp_object()["state"]
+                    except KeyError:
+                        continue
+                    if raw is v._state_obj or not raw:
+                        continue
+                    v._state_obj = raw
+                    od = v._on_state(dict(raw), now)
+                    if od is not None:
+                        pushes.append((aid, od))
+            # ranges first: a real-time service steps once every agent's new odometry is in
+            for aid, (_, rngs) in pushes:
+                try:
+                    if rngs:
+                        sink.ranges(aid, rngs)
+                except Exception:
+                    log.exception("%s: the telemetry sink raised", aid)
+            for aid, (od, _) in pushes:
+                try:
+                    sink.odometry(aid, od)
+                except Exception:
+                    log.exception("%s: the telemetry sink raised", aid)
+
+    def _rc_loop(self) -> None:
+        period = 1.0 / self.options.rc_rate_hz
+        next_rc = self.context.clock()
+        while not self._stop.is_set():
+            self._wake.clear()
+            sends: list[tuple[TelloVehicle, RcCommand | None, str | None]] = []
+            with self.lock:
+                now = self.context.clock()
+                rc_due = now >= next_rc
+                if rc_due:
+                    next_rc = max(next_rc + period, now - period)
+                wake_at = next_rc
+                for v in self.vehicles.values():
+                    assert isinstance(v, TelloVehicle)
+                    if not v._connected:
+                        continue
+                    rc, extra, nxt = v._service(now, rc_due)
+                    wake_at = min(wake_at, nxt)
+                    if rc is not None or extra is not None:
+                        sends.append((v, rc, extra))
+            for v, rc, extra in sends:
+                if rc is not None:
+                    v._send_rc(rc)
+                if extra is not None:
+                    v._send(extra)
+            self._wake.wait(max(0.0, wake_at - self.context.clock()))
+
+
+register_link("tello")(TelloLink)

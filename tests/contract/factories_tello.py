@@ -1,0 +1,160 @@
+"""The ``tello`` contract factory: the Tello driver (``drivers/tello.py``, djitellopy inside) against the
+Tello emulator (``sitl/tello_emulator.py``) on loopback, in real time.
+
+Vehicles ``v0 .. v{n-1}`` answer from 127.0.0.2, 127.0.0.3, ... on a free command port, start on the
+ground 3 m apart heading north (world yaw pi/2); each agent's frame is its take-off pose (origin where it
+stands, yaw its heading), as a real Tello's config would say. djitellopy's local ports are process-wide:
+the first rig of a process picks two free ones and every later rig reuses them (:func:`process_ports`).
+
+A Tello has no range sensor: the emulator stands one in (``range_targets``: ``rng_<id>:<cm>`` state fields,
+not a Tello's) to the two fixed targets of ``factories.TARGETS``, so that the suite's range checks run through
+the driver. Dead reckoning
+from a velocity quantised to 0.1 m/s and a yaw to 1 deg sets ``pos_tol_m`` and ``yaw_tol_rad``.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import numpy as np
+
+from contract.factories import LIMITS, TARGETS, Rig, Vec3
+from groundstation.core.frames import FrameParams, VehicleFrame
+from groundstation.drivers.base import Link, LinkContext, TelemetrySink, Vehicle
+from groundstation.drivers.tello import TelloLink, TelloLinkOptions, TelloVehicleOptions, bound_ports
+from groundstation.sitl.tello_emulator import TelloEmulator, TelloEmulatorOptions, free_udp_port
+from groundstation.sitl.world import SimVehicle
+
+T = TypeVar("T")
+
+_PORTS: list[int] = []
+
+
+def process_ports() -> tuple[int, int]:
+    """(local command port, state port) for djitellopy in this process: the bound ones, or two free ones."""
+    b = bound_ports()
+    if b is not None:
+        return b
+    if not _PORTS:
+        _PORTS.extend((free_udp_port(), free_udp_port()))
+    return _PORTS[0], _PORTS[1]
+
+
+EMULATOR_TAKEOFF_S = 0.8
+"""The emulated ``takeoff`` climb [s] (a real Tello's is about 4 s): the suite's waits stay short, and a take-off
+ends well within the suite's ``land_after_s`` (3 s), which its take-off watchdog test needs."""
+EMULATOR_TAKEOFF_HEIGHT_M = 1.3
+"""Where the emulated ``takeoff`` climbs to [m] (a real Tello: about 0.8 m); the driver climbs the rest with rc."""
+
+
+@dataclass
+class TelloHarness:
+    """``n`` emulated Tellos on the wall clock."""
+
+    n: int
+    name: str = "tello"
+    realtime: bool = True
+    target_ids: tuple[str, ...] = tuple(TARGETS)
+    emulator_options: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.local_port, self.state_port = process_ports()
+        self.command_port = free_udp_port("127.0.0.2")
+        self.start_m = {f"v{i}": (3.0 * i, 2.0, 0.0) for i in range(self.n)}
+        drones = {aid: (f"127.0.0.{i + 2}", SimVehicle(aid, np.array(p), yaw_rad=math.pi / 2))
+                  for i, (aid, p) in enumerate(self.start_m.items())}
+        self.ips = {aid: ip for aid, (ip, _) in drones.items()}
+        self.targets = {tid: (float(p.initial_m[0]), float(p.initial_m[1])) for tid, p in TARGETS.items()}
+        opts = {"command_port": self.command_port, "state_port": self.state_port, "takeoff_s": EMULATOR_TAKEOFF_S,
+                "takeoff_height_m": EMULATOR_TAKEOFF_HEIGHT_M,
+                "range_targets": tuple((tid, x, y) for tid, (x, y) in self.targets.items()), **self.emulator_options}
+        self.emulator = TelloEmulator(drones, TelloEmulatorOptions(**opts))
+        self.emulator.start()
+        self.frames = {aid: VehicleFrame(FrameParams(origin_m=p, yaw_rad=math.pi / 2))
+                       for aid, p in self.start_m.items()}
+        self.step_s = 0.2  # two state packets (10 Hz) per step: every step sees the odometry move
+        self.settle_s = 5.0
+        self.response_s = 0.6
+        self.turn_s = 3.5
+        self.command_latency_s = 0.15
+        self.pos_tol_m = 0.2
+        self.yaw_tol_rad = 0.06
+        self.stamp_tol_s = 0.03
+        self.call_s = 0.2
+        self.lifecycle_timeout_s = 5.0
+
+    def link_options(self) -> TelloLinkOptions:
+        return TelloLinkOptions(command_port=self.command_port, local_command_port=self.local_port,
+                                state_port=self.state_port)
+
+    def clock(self) -> float:
+        return time.monotonic()
+
+    def step(self) -> None:
+        time.sleep(self.step_s)
+
+    def advance(self, seconds: float, each: Callable[[], None] | None = None) -> None:
+        """Whole steps, as the SITL harness: ``ceil(seconds / step_s)`` of them, ``each()`` before every one."""
+        t = time.monotonic()
+        for _ in range(max(1, math.ceil(seconds / self.step_s - 1e-9))):
+            if each is not None:
+                each()
+            t += self.step_s
+            time.sleep(max(0.0, t - time.monotonic()))
+
+    def run_blocking(self, fn: Callable[[], T], timeout_s: float, each: Callable[[], None] | None = None) -> T:
+        out: list[Any] = []
+        err: list[BaseException] = []
+
+        def main() -> None:
+            try:
+                out.append(fn())
+            except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
+                err.append(exc)
+
+        th = threading.Thread(target=main, name="contract-blocking", daemon=True)
+        th.start()
+        deadline = time.monotonic() + timeout_s + 2.0
+        while th.is_alive() and time.monotonic() < deadline:
+            if each is not None:
+                each()
+            th.join(self.step_s)
+        if th.is_alive():
+            raise TimeoutError(f"{self.name}: a lifecycle call did not return within {timeout_s + 2.0:.1f} s")
+        if err:
+            raise err[0]
+        return out[0]
+
+    def truth_position(self, agent_id: str) -> Vec3 | None:
+        x, y, z, _ = self.emulator.truth(agent_id)
+        return x, y, z
+
+    def truth_yaw(self, agent_id: str) -> float | None:
+        return self.emulator.truth(agent_id)[3]
+
+    def truth_range(self, agent_id: str, target_id: str) -> float | None:
+        x, y, _, _ = self.emulator.truth(agent_id)
+        tx, ty = self.targets[target_id]
+        return math.hypot(x - tx, y - ty)
+
+    def unreachable(self, sink: TelemetrySink, land_after_s: float) -> tuple[Link, Vehicle]:
+        ctx = LinkContext(clock=self.clock, sink=sink, land_after_s=land_after_s)
+        link = TelloLink("tello://127.0.0.99", self.link_options(), ctx)  # nobody answers there
+        return link, link.add_vehicle("ghost", TelloVehicleOptions(), LIMITS)
+
+    def close(self) -> None:
+        self.emulator.close()
+
+
+def tello_factory(n: int, sink: TelemetrySink, land_after_s: float) -> Rig:
+    """``n`` emulated Tellos on one ``tello://`` link (each vehicle's ``ip`` its own 127.0.0.x)."""
+    h = TelloHarness(n)
+    ctx = LinkContext(clock=h.clock, sink=sink, land_after_s=land_after_s)
+    link = TelloLink("tello://127.0.0.2", h.link_options(), ctx)
+    vehicles = [link.add_vehicle(aid, TelloVehicleOptions(ip=ip), LIMITS) for aid, ip in h.ips.items()]
+    return Rig(link, vehicles, h, LIMITS)
