@@ -67,6 +67,7 @@ from groundstation.drivers.base import (
     LinkContext,
     Odometry,
     PreflightCheck,
+    RangeReading,
     Vehicle,
     VehicleLimits,
     VehicleStatus,
@@ -109,15 +110,18 @@ class MavlinkLinkOptions:
     setpoint_rate_hz: set-point stream and watchdog rate [Hz] (>= 10; PX4 needs > 2). telemetry_rate_hz:
     the LOCAL_POSITION_NED and ATTITUDE rate requested with SET_MESSAGE_INTERVAL [Hz]. status_rate_hz:
     EXTENDED_SYS_STATE and SYS_STATUS [Hz]. min_rate_fraction: connect fails unless LOCAL_POSITION_NED
-    arrives at least at this fraction of the requested rate. offboard_prestream_s: set-points streamed
-    before the switch to OFFBOARD [s]. gcs_system_id / gcs_component_id: our MAVLink identity.
+    arrives at least at this fraction of the requested rate. heartbeat_rate_hz: the vehicle's HEARTBEAT rate
+    asked for (mode changes and losses of OFFBOARD show sooner; a refusal is only logged).
+    offboard_prestream_s: set-points streamed before the switch to OFFBOARD [s].
+    gcs_system_id / gcs_component_id: our MAVLink identity.
     """
 
     setpoint_rate_hz: float = 20.0
     telemetry_rate_hz: float = 50.0
     status_rate_hz: float = 5.0
     min_rate_fraction: float = 0.5
-    offboard_prestream_s: float = 0.3
+    offboard_prestream_s: float = 0.2
+    heartbeat_rate_hz: float = 5.0
     gcs_system_id: int = 255
     gcs_component_id: int = mavlink.MAV_COMP_ID_MISSIONPLANNER
 
@@ -139,11 +143,16 @@ class MavlinkLinkOptions:
 @dataclass(frozen=True)
 class MavlinkVehicleOptions:
     """A MAVLink vehicle. system_id: its source system id (1..254). component_id: its autopilot's (1).
-    position_source: what its local position comes from (``gnss``, ``mocap``, ``vio``, ``simulation``)."""
+    position_source: what its local position comes from (``gnss``, ``mocap``, ``vio``, ``simulation``).
+    range_target: the target id its DISTANCE_SENSOR (a UWB or other range module reporting through the
+    autopilot) measures; empty: DISTANCE_SENSOR is ignored. range_sigma_m: that sensor's 1-sigma [m] when
+    the message's covariance is unknown."""
 
     system_id: int = 1
     component_id: int = mavlink.MAV_COMP_ID_AUTOPILOT1
     position_source: str = "gnss"
+    range_target: str = ""
+    range_sigma_m: float = 0.02
 
     def __post_init__(self) -> None:
         if not 1 <= self.system_id <= 254:
@@ -174,6 +183,8 @@ class MavlinkVehicle(Vehicle):
         self._landed: LandedState = LandedState.UNKNOWN
         self._battery_pct: float | None = None
         self._yaw_ned = 0.0
+        self._armed_ack_wall_s: float | None = None
+        self._z_ned = 0.0
         self._offset_s: float | None = None  # host clock - vehicle boot clock [s]
         self._lpn_count = 0
         self._acks: list[tuple[float, int, int]] = []  # (wall time, command, result)
@@ -208,6 +219,9 @@ class MavlinkVehicle(Vehicle):
 
     @property
     def armed(self) -> bool:
+        """The heartbeat's armed flag, or an ACCEPTED arm command newer than the last heartbeat."""
+        if self._armed_ack_wall_s is not None and (self._hb_wall_s is None or self._armed_ack_wall_s > self._hb_wall_s):
+            return True
         return bool(self._base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
 
     def _wait(self, pred: Callable[[], bool], timeout_s: float) -> bool:
@@ -266,7 +280,7 @@ class MavlinkVehicle(Vehicle):
 
     # ----------------------------------------------------------- the reader thread (lock held)
     def _on_message(self, msg: mavlink.MAVLink_message, addr: tuple[str, int], wall_s: float, host_s: float
-                    ) -> Odometry | None:
+                    ) -> Odometry | RangeReading | None:
         self._peer = addr
         kind = msg.get_type()
         if kind == "HEARTBEAT":
@@ -290,8 +304,17 @@ class MavlinkVehicle(Vehicle):
             if msg.param_type == mavlink.MAV_PARAM_TYPE_INT32:
                 val = float(struct.unpack("<i", struct.pack("<f", msg.param_value))[0])
             self._params[pid] = (val, wall_s)
+        elif kind == "DISTANCE_SENSOR":
+            if not self._connected or not self.options.range_target or self._offset_s is None:
+                return None
+            cov = msg.covariance
+            sigma = math.sqrt(cov) / 100.0 if 0 < cov < 255 else self.options.range_sigma_m
+            return RangeReading(t_s=min(msg.time_boot_ms / 1000.0 + self._offset_s, host_s),
+                                target_id=self.options.range_target, range_m=msg.current_distance / 100.0,
+                                sigma_m=sigma)
         elif kind == "LOCAL_POSITION_NED":
             self._lpn_count += 1
+            self._z_ned = float(msg.z)
             boot_s = msg.time_boot_ms / 1000.0
             sample = host_s - boot_s
             if self._offset_s is None or sample < self._offset_s - 1.0 or sample > self._offset_s + 5.0:
@@ -377,16 +400,22 @@ class MavlinkVehicle(Vehicle):
                  mavlink.MAVLINK_MSG_ID_ATTITUDE: o.telemetry_rate_hz,
                  mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: o.status_rate_hz,
                  mavlink.MAVLINK_MSG_ID_SYS_STATUS: o.status_rate_hz}
+        if self.options.range_target:
+            rates[mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR] = o.telemetry_rate_hz
+        rates[mavlink.MAVLINK_MSG_ID_HEARTBEAT] = o.heartbeat_rate_hz
         for mid, hz in rates.items():
             res = self._command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (mid, 1e6 / hz),
                                      max(0.3, end - time.monotonic()))
-            if res != mavlink.MAV_RESULT_ACCEPTED:
+            if res != mavlink.MAV_RESULT_ACCEPTED and mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+                log.info("%s: a faster HEARTBEAT refused (result %s): mode changes show within 1 s", self.agent_id,
+                         res)
+            elif res != mavlink.MAV_RESULT_ACCEPTED:
                 raise DriverError(f"{self._name()}: SET_MESSAGE_INTERVAL {mid} refused (result {res})")
         # check the rate arrives (over 0.5 s, after the change took effect)
         time.sleep(0.05)
         with self._link.lock:
             n0, t0 = self._lpn_count, time.monotonic()
-        window = min(0.5, max(0.1, end - time.monotonic()))
+        window = min(0.3, max(0.1, end - time.monotonic()))
         time.sleep(window)
         with self._link.lock:
             hz = (self._lpn_count - n0) / (time.monotonic() - t0)
@@ -424,10 +453,10 @@ class MavlinkVehicle(Vehicle):
                 return
             last = self._command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), max(0.2, end - time.monotonic()),
                                       retries=1)
-            if last == mavlink.MAV_RESULT_ACCEPTED:
-                if self._wait(lambda: self.armed, max(0.0, end - time.monotonic())):
-                    return
-                break
+            if last == mavlink.MAV_RESULT_ACCEPTED:  # the heartbeat confirms it (or not) within a period
+                with self._link.lock:
+                    self._armed_ack_wall_s = time.monotonic()
+                return
             time.sleep(min(0.5, max(0.0, end - time.monotonic())))  # PX4 denies until its estimator settles
         raise DriverError(f"{self._name()}: not armed within {timeout_s:.1f} s (last result {last})")
 
@@ -443,10 +472,10 @@ class MavlinkVehicle(Vehicle):
                                  max(0.3, end - time.monotonic()))
         if res != mavlink.MAV_RESULT_ACCEPTED:
             raise DriverError(f"{self._name()}: take-off refused (result {res})")
-        t_sent = time.monotonic()
-        if not self._wait(lambda: self._landed is LandedState.IN_AIR and self.mode == "auto.loiter"
-                          and self._hb_wall_s is not None and self._hb_wall_s > t_sent,
-                          max(0.0, end - time.monotonic())):
+        def climbed() -> bool:  # in the air at the altitude (PX4 then loiters); not waiting for the 1 Hz heartbeat
+            return self._landed is LandedState.IN_AIR and -self._z_ned >= altitude_m - 0.1 and self.mode != "auto.land"
+
+        if not self._wait(climbed, max(0.0, end - time.monotonic())):
             raise DriverError(f"{self._name()}: take-off did not finish within {timeout_s:.1f} s "
                               f"(mode {self.mode}, {self._landed})")
         self._enter_offboard(end)
@@ -543,9 +572,12 @@ class MavlinkVehicle(Vehicle):
             else:
                 auth = Authority.OURS
             mode = self.mode
+            landed = self._landed
+            if self._state == _Offboard.LANDING and landed in (LandedState.IN_AIR, LandedState.TAKING_OFF):
+                landed = LandedState.LANDING  # we commanded it; EXTENDED_SYS_STATE follows within a sample
             if self._state == _Offboard.ACTIVE and self._cmd is None:
                 mode = f"{mode} (hold)"
-            return VehicleStatus(self._landed, armed, ok, mode, auth, self._battery_pct, (), self._detail)
+            return VehicleStatus(landed, armed, ok, mode, auth, self._battery_pct, (), self._detail)
 
 
 @register_link("mavlink+udpin")
@@ -661,7 +693,7 @@ class MavlinkLink(Link):
                 msgs = self._rx.parse_buffer(data) or []
             except mavlink.MAVError:
                 continue
-            pushes: list[tuple[str, Odometry]] = []
+            pushes: list[tuple[str, Odometry | RangeReading]] = []
             with self.lock:
                 for msg in msgs:
                     veh = self._by_sysid.get(msg.get_srcSystem())
@@ -671,9 +703,13 @@ class MavlinkLink(Link):
                     if od is not None:
                         pushes.append((veh.agent_id, od))
                 self.cond.notify_all()
+            pushes.sort(key=lambda p: isinstance(p[1], Odometry))  # ranges first (the contract's order)
             for aid, od in pushes:
                 try:
-                    self.context.sink.odometry(aid, od)
+                    if isinstance(od, RangeReading):
+                        self.context.sink.ranges(aid, [od])
+                    else:
+                        self.context.sink.odometry(aid, od)
                 except Exception:  # the sink's problem must not stop the reader
                     log.exception("%s: the telemetry sink raised", aid)
 

@@ -65,7 +65,8 @@ MAX_RATE_HZ = 120.0
 SECOND_ACK_DELAY_S = 0.005
 """Delay of the commander's answer to DO_SET_MODE after the MAVLink module's ACCEPTED [s]."""
 FORCE_DISARM_MAGIC = 21196.0
-TAKEOFF_CLIMB_MPS = 1.0
+TAKEOFF_CLIMB_MPS = 1.5
+"""PX4's MPC_TKO_SPEED default [m/s]."""
 RTL_SPEED_MPS = 2.0
 
 PROFILES: dict[str, dict[int, float]] = {

@@ -236,3 +236,16 @@ def test_an_absent_system_id_fails_connect_within_its_timeout() -> None:
         v.connect(0.5)
     assert time.monotonic() - t0 < 1.0
     link.close()
+
+
+def test_a_refused_offboard_switch_is_not_trusted_from_its_first_ack(rig: Rig) -> None:
+    v0 = rig.vehicles[0]
+    emu_v = rig.emu.vehicle(1)
+    v0.arm(5.0)
+    with rig.emu.lock:  # the emulated PX4 now sees no set-point stream as recent enough: it refuses OFFBOARD
+        emu_v.params["COM_OF_LOSS_T"] = (1e-4, emu_v.params["COM_OF_LOSS_T"][1])
+    with pytest.raises(DriverError, match="OFFBOARD not entered"):
+        v0.takeoff(1.0, 4.0)
+    acks = [r for _, c, r in v0._acks if c == 176]  # MAV_CMD_DO_SET_MODE
+    assert acks[:2] == [0, 1], acks  # ACCEPTED (the MAVLink module), then TEMPORARILY_REJECTED (the commander)
+    assert emu_v.mode == "auto.loiter" and v0.status().landed_state is LandedState.IN_AIR
