@@ -120,7 +120,7 @@ class TelloLinkOptions:
     rc_rate_hz: float = 20.0
     mps_per_rc_unit: float = 0.01
     rad_s_per_rc_unit: float = math.radians(1.0)
-    yaw_gain_per_s: float = 2.0
+    yaw_gain_per_s: float = 4.0
     climb_gain_per_s: float = 1.5
     state_timeout_s: float = 0.5
     min_battery_pct: float = 20.0

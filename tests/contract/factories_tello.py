@@ -10,6 +10,14 @@ A Tello has no range sensor: the emulator stands one in (``range_targets``: ``rn
 not a Tello's) to the two fixed targets of ``factories.TARGETS``, so that the suite's range checks run through
 the driver. Dead reckoning
 from a velocity quantised to 0.1 m/s and a yaw to 1 deg sets ``pos_tol_m`` and ``yaw_tol_rad``.
+
+Not in ``factories.SHIPPED`` yet (issue 7): run against the suite (by registering it locally), 56 of 58 checks
+passed in about 280 s, more than the suite's time budget allows. The two that fail measure a speed from
+dead-reckoned odometry to 5 % (``test_the_direction_is_right_at_any_heading`` at some headings, 0.55 m/s for
+0.5: the state's vgx/vgy come in whole dm/s per axis, so at 45 deg to the start-up axes 0.35 m/s per axis reads
+0.4) and 2 % (``test_the_speed_is_clamped_to_the_vehicles_limits[up]``, 0.517 m/s for a 0.5 m/s limit: z is
+the state's height in whole cm, stamped on arrival). A quantisation-aware estimate (the commanded velocity
+through the response lag, kept within +-0.05 m/s of each measured axis) would likely pass them.
 """
 
 from __future__ import annotations
@@ -78,9 +86,9 @@ class TelloHarness:
         self.frames = {aid: VehicleFrame(FrameParams(origin_m=p, yaw_rad=math.pi / 2))
                        for aid, p in self.start_m.items()}
         self.step_s = 0.2  # two state packets (10 Hz) per step: every step sees the odometry move
-        self.settle_s = 5.0
+        self.settle_s = 4.5
         self.response_s = 0.6
-        self.turn_s = 3.5
+        self.turn_s = 3.0
         self.command_latency_s = 0.15
         self.pos_tol_m = 0.2
         self.yaw_tol_rad = 0.06
