@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Regenerate the "real output" excerpts of the docs from the code, instead of pasting them.
 
-    .venv/bin/python scripts/regen_doc_outputs.py          # rewrite the excerpts in place
-    .venv/bin/python scripts/regen_doc_outputs.py --check  # exit 1 if an excerpt drifted from what the code prints
+    .venv/bin/python docs/regen_outputs.py          # rewrite the excerpts in place
+    .venv/bin/python docs/regen_outputs.py --check  # exit 1 if an excerpt drifted from what the code prints
 
 Excerpts (each the first ```json block after its marker sentence):
 
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
         if _stable(shown) != _stable(summary):
             diff = sorted(k for k in set(shown) | set(summary) if k not in VARIABLE and shown.get(k) != summary.get(k))
             print(f"{METRICS.relative_to(ROOT)}: the summary.json excerpt drifted in {diff}; "
-                  "run scripts/regen_doc_outputs.py", file=sys.stderr)
+                  "run docs/regen_outputs.py", file=sys.stderr)
             return 1
         return 0
     METRICS.write_text(text[:start] + dumps(summary) + text[end:], encoding="utf-8")

@@ -13,7 +13,7 @@ Everything stays on loopback: the documented configs listen on ``tcp/127.0.0.1``
 flight whose port is taken picks a free one) and scouting is off. Each command must exit 0; a
 dry run or flight must write its ``summary.json``. The commands not run are in :data:`SKIPS`,
 each with its reason. The ``summary.json`` excerpt of docs/metrics.md is checked against what the
-code writes (``scripts/regen_doc_outputs.py --check``).
+code writes (``docs/regen_outputs.py --check``).
 """
 
 from __future__ import annotations
@@ -166,6 +166,6 @@ def test_every_documented_command_runs(scratch: Path) -> None:
 
 @pytest.mark.slow
 def test_the_summary_excerpt_is_what_the_code_writes() -> None:
-    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "regen_doc_outputs.py"), "--check"],
+    p = subprocess.run([sys.executable, str(ROOT / "docs" / "regen_outputs.py"), "--check"],
                        capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert p.returncode == 0, p.stderr
