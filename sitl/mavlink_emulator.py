@@ -9,6 +9,8 @@ What it reproduces of a real PX4 (``../shared/px4-sitl/README.md`` and issue 8, 
 
 - HEARTBEAT with ``MAV_AUTOPILOT_PX4``, ``MAV_TYPE_QUADROTOR`` and PX4's custom mode
   (``main_mode << 16 | sub_mode << 24``; :data:`PX4_MAIN`, :data:`PX4_AUTO_SUB`), 1 Hz;
+- HEARTBEAT at 1 Hz whatever is asked (SET_MESSAGE_INTERVAL for it: FAILED, as the real PX4 answers);
+  the ground mode is AUTO_LOITER, as the real PX4 SITL reports it without RC;
 - LOCAL_POSITION_NED (30 Hz, the offboard/API link's rate; 1 Hz with ``profile="normal"``, a GCS
   link's), ATTITUDE, EXTENDED_SYS_STATE (landed state), SYS_STATUS (battery) at default rates, and
   at the rates SET_MESSAGE_INTERVAL asks for (up to :data:`MAX_RATE_HZ`);
@@ -162,7 +164,7 @@ class _Autopilot:
         if spec.range_target is not None:
             self.rates_hz[mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR] = 10.0
         self.next_send_s: dict[int, float] = {}
-        self.main, self.sub = "posctl", None  # PX4 boots in POSCTL (no RC)
+        self.main, self.sub = "auto", "loiter"  # the real PX4 SITL (SIH, no RC) reports AUTO_LOITER on the ground
         self.last_setpoint_s: float | None = None
         self.offboard_lost = False  # in a fallback caused by the offboard loss: set-points resuming return to OFFBOARD
         self.setpoint_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -249,6 +251,9 @@ class _Autopilot:
         c, s = msg.command, self.sim
         if c == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             mid, interval_us = int(msg.param1), msg.param2
+            if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:  # the real PX4 answers FAILED: its heartbeat stays at 1 Hz
+                self.ack(c, mavlink.MAV_RESULT_FAILED)
+                return
             if interval_us < 0:
                 self.rates_hz[mid] = 0.0
             elif interval_us == 0:

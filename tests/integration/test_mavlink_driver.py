@@ -121,7 +121,7 @@ def test_two_vehicles_by_system_id_rates_arrive_and_odometry_is_native_ned_on_th
         assert rig.link.measured_rates_hz[v.agent_id] >= 25.0  # 50 Hz requested; the default is 30 Hz
         st = v.status()
         assert st.link_ok and st.landed_state is LandedState.ON_GROUND and not st.armed, st
-        assert st.mode == "posctl" and st.battery_pct == 100.0
+        assert st.mode == "auto.loiter" and st.battery_pct == 100.0
         samples = rig.sink.odom[v.agent_id][-20:]
         _, od = samples[-1]
         assert od.position_m == pytest.approx((0.0, 3.0 * i, 0.0), abs=1e-6)  # NED of the vehicle's own home
@@ -137,7 +137,7 @@ def test_two_vehicles_by_system_id_rates_arrive_and_odometry_is_native_ned_on_th
 def test_takeoff_enters_offboard_and_velocity_is_flown_in_local_ned(rig: Rig) -> None:
     v0 = rig.vehicles[0]
     rig.up(v0)
-    assert rig.emu.vehicle(1).mode == "offboard" and rig.emu.vehicle(2).mode == "posctl"
+    assert rig.emu.vehicle(1).mode == "offboard" and rig.emu.vehicle(2).mode == "auto.loiter"
     st = v0.status()
     assert st.landed_state is LandedState.IN_AIR and st.armed and st.authority is Authority.OURS, st
     assert rig.world.vehicles["v0"].position_m[2] == pytest.approx(1.0, abs=0.02)
@@ -242,8 +242,8 @@ def test_a_refused_offboard_switch_is_not_trusted_from_its_first_ack(rig: Rig) -
     v0 = rig.vehicles[0]
     emu_v = rig.emu.vehicle(1)
     v0.arm(5.0)
-    with rig.emu.lock:  # the emulated PX4 now sees no set-point stream as recent enough: it refuses OFFBOARD
-        emu_v.params["COM_OF_LOSS_T"] = (1e-4, emu_v.params["COM_OF_LOSS_T"][1])
+    with rig.emu.lock:  # the emulated PX4 now loses every set-point: it sees no stream and refuses OFFBOARD
+        emu_v.setpoint = lambda msg, now_s: None  # type: ignore[method-assign]
     with pytest.raises(DriverError, match="OFFBOARD not entered"):
         v0.takeoff(1.0, 4.0)
     acks = [r for _, c, r in v0._acks if c == 176]  # MAV_CMD_DO_SET_MODE

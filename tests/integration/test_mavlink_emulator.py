@@ -121,7 +121,11 @@ def take_off(client: Client, sysid: int) -> None:
     client.send(sysid, client.mav.param_set_encode(sysid, 1, b"MIS_TAKEOFF_ALT", 1.0, mavlink.MAV_PARAM_TYPE_REAL32))
     client.pump(0.05)
     client.command(sysid, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
-    assert client.wait(lambda: client.mode(sysid) == "auto.loiter", 4.0), client.mode(sysid)
+    t = time.monotonic()
+    assert client.wait(lambda: any(m.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR
+                                   for m in client.of(sysid, "EXTENDED_SYS_STATE", t))
+                       and any(px4_mode_name(m.custom_mode) == "auto.loiter" for m in client.of(sysid, "HEARTBEAT", t)),
+                       4.0), client.mode(sysid)
 
 
 def test_heartbeat_is_px4_with_its_custom_mode_and_each_vehicle_has_its_id(rig: tuple[MavlinkEmulator, Client]) -> None:
@@ -130,7 +134,7 @@ def test_heartbeat_is_px4_with_its_custom_mode_and_each_vehicle_has_its_id(rig: 
         hb = client.of(sysid, "HEARTBEAT")[-1]
         assert hb.autopilot == mavlink.MAV_AUTOPILOT_PX4 and hb.type == mavlink.MAV_TYPE_QUADROTOR
         assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        assert (hb.custom_mode >> 16) & 0xFF == PX4_MAIN["posctl"]
+        assert px4_mode_name(hb.custom_mode) == "auto.loiter"  # as the real PX4 SITL on the ground without RC
     assert client.peer[1] != client.peer[2]  # one UDP port each, as PX4 SITL instances
     assert px4_custom_mode("auto", "loiter") == (4 << 16) | (3 << 24)
 
@@ -162,6 +166,9 @@ def test_set_message_interval_changes_the_rate(rig: tuple[MavlinkEmulator, Clien
     t0 = time.monotonic()
     client.pump(1.0)
     assert 100 <= len(client.of(1, "LOCAL_POSITION_NED", t0)) <= 130  # capped at about 120 Hz, like PX4
+    t = client.command(1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_HEARTBEAT, 1e6 / 5)
+    client.pump(0.1)
+    assert client.acks(1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, t) == [mavlink.MAV_RESULT_FAILED]  # as the real PX4
 
 
 def test_offboard_without_a_stream_is_accepted_then_rejected_and_arming_in_offboard_is_refused(
@@ -172,7 +179,7 @@ def test_offboard_without_a_stream_is_accepted_then_rejected_and_arming_in_offbo
     assert client.acks(1, mavlink.MAV_CMD_DO_SET_MODE, t) == [mavlink.MAV_RESULT_ACCEPTED,
                                                                mavlink.MAV_RESULT_TEMPORARILY_REJECTED]
     client.pump(1.1)
-    assert client.mode(1) == "posctl"
+    assert client.mode(1) == "auto.loiter"
     # with a stream: OFFBOARD (the double ACK, both ACCEPTED); then arming without a stream is refused
     client.stream(1, 0.5)
     t = client.command(1, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN["offboard"])
