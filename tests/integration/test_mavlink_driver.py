@@ -182,7 +182,9 @@ def test_a_stall_of_our_stream_does_not_silently_take_the_vehicle_back(rig: Rig)
     assert wait(lambda: emu_v.mode == "auto.loiter", 0.5)
     time.sleep(0.3)
     st = v0.status()
-    assert st.authority is Authority.PILOT and "stalled" in st.detail, st
+    # whichever thread gets the lock first after the stall sees the loss: the stream (its gap) or the reader
+    # (a queued heartbeat out of OFFBOARD)
+    assert st.authority is Authority.PILOT and ("stalled" in st.detail or "left offboard" in st.detail), st
     n = emu_v.received.count("SET_POSITION_TARGET_LOCAL_NED")
     fly(v0, (1.0, 0.0, 0.0), 0.5)  # the service keeps sending: not flown, not streamed
     assert emu_v.received.count("SET_POSITION_TARGET_LOCAL_NED") == n

@@ -204,18 +204,29 @@ def test_velocity_set_points_fly_in_local_ned_then_loss_falls_back_and_resuming_
     t = client.command(1, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN["offboard"])
     client.stream(1, 0.2, vn=1.0)
     assert client.acks(1, mavlink.MAV_CMD_DO_SET_MODE, t)[-1] == mavlink.MAV_RESULT_ACCEPTED
-    y0 = float(emu.world.vehicles["v0"].position_m[1])
+    y0, t0 = float(emu.world.vehicles["v0"].position_m[1]), time.monotonic()
     client.stream(1, 1.0, vn=1.0)  # north in NED = world +y
-    assert float(emu.world.vehicles["v0"].position_m[1]) - y0 == pytest.approx(1.0, abs=0.15)
+    moved, took = float(emu.world.vehicles["v0"].position_m[1]) - y0, time.monotonic() - t0
+    assert moved == pytest.approx(took * 1.0, abs=0.15), (moved, took)
     assert client.mode(1) == "offboard"
-    client.pump(1.1)  # no set-points for more than COM_OF_LOSS_T: the fallback (no RC: RTL)
-    assert emu.vehicle(1).mode == "auto.rtl"
-    assert client.wait(lambda: client.mode(1) == "auto.rtl", 1.5)  # the 1 Hz heartbeat says so
+    t_loss = time.monotonic()
+    client.pump(0.9)  # no set-points for more than COM_OF_LOSS_T: the fallback (no RC: RTL; home is 1 m away,
+    assert client.wait(lambda: emu.vehicle(1).mode != "offboard", 1.0)  # so RTL soon becomes its landing)
+    assert emu.vehicle(1).mode in ("auto.rtl", "auto.land")
+    assert client.wait(lambda: any(px4_mode_name(m.custom_mode) != "offboard"  # the 1 Hz heartbeat says so
+                                   for m in client.of(1, "HEARTBEAT", t_loss + 1.0)), 1.5)
     t = time.monotonic()
-    client.setpoint(1, 0.0)  # a single set-point: PX4 goes back to OFFBOARD by itself
-    hb = client.wait(lambda: any(px4_mode_name(m.custom_mode) == "offboard" for m in client.of(1, "HEARTBEAT", t)),
-                     1.5)
-    assert hb and emu.vehicle(1).mode == "offboard"
+    client.setpoint(1, 0.0)  # a single set-point: PX4 goes back to OFFBOARD by itself (within about 25 ms)
+    assert client.wait(lambda: emu.vehicle(1).mode == "offboard", 0.2)
+    end = time.monotonic() + 1.5  # keep streaming (else it falls back again) until the heartbeat says so
+
+    def seen() -> bool:
+        return any(px4_mode_name(m.custom_mode) == "offboard" for m in client.of(1, "HEARTBEAT", t))
+
+    while time.monotonic() < end and not seen():
+        client.setpoint(1, 0.0)
+        client.pump(0.05)
+    assert seen() and emu.vehicle(1).mode == "offboard"
 
 
 def test_a_mode_commanded_after_the_loss_stops_the_automatic_return(rig: tuple[MavlinkEmulator, Client]) -> None:
