@@ -83,7 +83,19 @@ class ServiceConfig:
         world advances) or ``realtime`` (a fixed-rate loop on the freshest data).
     rate_hz: loop rate in real-time mode; 0 means ``1 / dt_s``.
     accept_new_agents: agents that appear on the bus but are not in the config join
-        the team of the target they range to.
+        the team of the target they range to (or name in ``status.target``) once they send
+        odometry. Off by default: only configured agents (and ``admit_agents``) take part.
+    admit_agents: ids of outside agents (not in ``[[agents]]``) admitted even when
+        ``accept_new_agents`` is false.
+    max_unknown_agents: how many outside agents the service tracks at once (docs/safety.md).
+    max_clock_lead_s, max_clock_lag_s: a sample whose ``t`` is further ahead of / behind the
+        sender's clock as the service learnt it is rejected [s] (in lockstep, a tick further
+        ahead / behind the clock's, in ticks of ``dt_s``).
+    reanchor_after_s: after this long [s] of only rejected times or positions, the agent's clock
+        or position is learnt again.
+    jump_margin_m: odometry further than ``limits.max_horizontal_speed_mps * dt + jump_margin_m``
+        from the last accepted position is a teleport and rejected [m].
+    min_range_m, max_range_m: ranges outside this interval are rejected [m].
     stale_after_s: odometry or a range older than this is not used; an agent with
         stale odometry is commanded to hold.
     cmd_ttl_s: every command expires this long after the driver received it.
@@ -94,11 +106,19 @@ class ServiceConfig:
 
     mode: str = "lockstep"
     rate_hz: float = 0.0
-    accept_new_agents: bool = True
+    accept_new_agents: bool = False
     stale_after_s: float = 0.5
     cmd_ttl_s: float = 0.25
     drop_after_s: float = 2.0
     lockstep_timeout_s: float = 2.0
+    admit_agents: tuple[str, ...] = ()
+    max_unknown_agents: int = 16
+    max_clock_lead_s: float = 1.0
+    max_clock_lag_s: float = 30.0
+    reanchor_after_s: float = 1.0
+    jump_margin_m: float = 1.0
+    min_range_m: float = 0.05
+    max_range_m: float = 10_000.0
 
 
 @dataclass(frozen=True)

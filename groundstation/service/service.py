@@ -44,6 +44,7 @@ import math
 import queue
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -52,15 +53,28 @@ import numpy as np
 
 from groundstation.bus import Bus
 from groundstation.config import Config, TargetConfig
+from groundstation.core import admission
 from groundstation.core.encircle import BoostState, team_commands
 from groundstation.core.encircle import make_estimator as core_make_estimator
 from groundstation.core.estimator import Estimate, PaperTpe
+from groundstation.core.plausibility import POSITION_REANCHORED, AgentGate, PlausibilityLimits, Verdict
 from groundstation.core.timealign import PoseHistory
 from groundstation.core.virtual_target import VirtualTarget
 from groundstation.core.window_estimator import WindowEstimator
 
 log = logging.getLogger("groundstation.service.service")
 
+REASON_EVENT: dict[str, str] = {
+    "time_ahead": "implausible_time", "time_behind": "implausible_time",
+    "tick_ahead": "implausible_time", "tick_behind": "implausible_time",
+    "teleport": "implausible_position",
+    "range_too_small": "implausible_range", "range_too_large": "implausible_range",
+    "unknown_agent": "agent_refused", "too_many_agents": "agent_refused",
+}
+"""The event code published the first time an agent's input is rejected for a reason."""
+
+MAX_REFUSED_REPORTED = 16
+"""Refused outside agents reported by id (an event, a log line); further ones are only counted."""
 
 
 @dataclass
@@ -79,10 +93,23 @@ class AgentTrack:
     alive: bool = False
     last_seen_s: float = -math.inf
     ever_seen: bool = False
-    clock_offset_s: float | None = None
-    """Smallest (receipt time - odometry ``t``) seen: puts the agent's clock on the service's [s]."""
     vrange_odom: dict[str, tuple[int, float]] = field(default_factory=dict)
     """Per virtual target, the (seq, t) of the odometry its last virtual range was computed from."""
+    gate: AgentGate = field(default_factory=lambda: AgentGate(PlausibilityLimits()))
+    """The plausibility checks of its odometry and ranges (times, positions, ranges)."""
+    has_odometry: bool = False
+    """It has sent odometry the gate accepted (an outside agent joins a team only then)."""
+    wants: str | None = None
+    """The team an outside agent asked for (its first range's target or ``status.target``)."""
+    rx_odom_tick: int | None = None
+    """The ``tick`` of the latest odometry received, accepted or not (the lockstep barrier)."""
+    rx_range_tick: dict[str, int | None] = field(default_factory=dict)
+    """Per target, the ``tick`` of the latest range received, accepted or not."""
+
+    @property
+    def clock_offset_s(self) -> float | None:
+        """Smallest (receipt time - odometry ``t``) accepted: puts the agent's clock on the service's [s]."""
+        return self.gate.offset_s
 
 
 @dataclass
@@ -120,9 +147,23 @@ class Service:
         self.bus = bus
         self.clock = clock
         self._lock = threading.Lock()
-        self.agents: dict[str, AgentTrack] = {
-            a.id: AgentTrack(a.id, configured=True) for a in cfg.agents
-        }
+        sc = cfg.service
+        self.plausibility = PlausibilityLimits(
+            max_lead_s=sc.max_clock_lead_s, max_lag_s=sc.max_clock_lag_s, reanchor_after_s=sc.reanchor_after_s,
+            max_speed_mps=cfg.limits.max_horizontal_speed_mps, jump_margin_m=sc.jump_margin_m,
+            min_range_m=sc.min_range_m, max_range_m=sc.max_range_m)
+        self.admission = admission.AdmissionPolicy(
+            frozenset(a.id for a in cfg.agents), sc.accept_new_agents, frozenset(sc.admit_agents),
+            sc.max_unknown_agents)
+        self.agents: dict[str, AgentTrack] = {a.id: self._new_track(a.id, True) for a in cfg.agents}
+        self.rejected_by_reason: Counter[str] = Counter()
+        """Valid inputs the service rejected (plausibility, admission), by reason."""
+        self.rejected_by_agent: dict[str, Counter[str]] = {}
+        """The same per tracked agent (forgotten agents' counts stay in :attr:`rejected_by_reason`)."""
+        self._reported: set[tuple[str, str]] = set()
+        self._refused_ids: set[str] = set()
+        self._clock_ref: tuple[float, int] | None = None
+        """(t, tick) of the latest lockstep ``clock`` received: the reference of the time checks."""
         self.teams: dict[str, Team] = {}
         self._limits = {a.id: cfg.limits_for(a.id) for a in cfg.agents}
         """Per configured agent, the central limits tightened by its own (others: the central ones)."""
@@ -147,6 +188,15 @@ class Service:
         """Agents the service holds for stale odometry (a failsafe_hold event raised)."""
         self._shut = False
         self._t0: float | None = None  # real time: the service-clock instant of virtual tick 0
+
+    def _new_track(self, agent_id: str, configured: bool) -> AgentTrack:
+        return AgentTrack(agent_id, configured=configured, gate=AgentGate(self.plausibility))
+
+    def input_report(self) -> dict[str, Any]:
+        """The valid-but-wrong inputs rejected so far: ``{"by_reason": {...}, "by_agent": {id: {...}}}``."""
+        with self._lock:
+            return {"by_reason": dict(self.rejected_by_reason),
+                    "by_agent": {a: dict(c) for a, c in self.rejected_by_agent.items()}}
 
     # ------------------------------------------------------------------ setup
     def start(self) -> None:
@@ -188,18 +238,91 @@ class Service:
                 log.exception("could not publish an event")
 
     # ------------------------------------------------------------------ bus callbacks
+    def _reject(self, tr: AgentTrack, key: str, v: Verdict, what: str, target: str | None = None,
+                tick: int | None = None) -> None:
+        """A valid input that cannot be true: counted (here and as the bus's ``rejected_by_reason``),
+        logged by the bus once per (key, reason), and an event the first time per (agent, reason)."""
+        reason = v.reason or "implausible"
+        self.bus.reject(key, reason, f"{what} from agent {tr.id!r}: {v.detail}")
+        self.rejected_by_reason[reason] += 1
+        self.rejected_by_agent.setdefault(tr.id, Counter())[reason] += 1
+        tag = (tr.id, reason)
+        if tag not in self._reported:
+            self._reported.add(tag)
+            self._event(f"agent {tr.id!r}: {what} rejected ({reason}): {v.detail}; further ones are counted",
+                        REASON_EVENT.get(reason, "input_rejected"), level="warning", agent=tr.id, target=target,
+                        tick=tick)
+
+    def _refuse(self, agent_id: str, key: str, reason: str, detail: str) -> None:
+        """An outside agent not admitted: counted; reported (event, log line) for the first
+        :data:`MAX_REFUSED_REPORTED` ids, then once more, then only counted."""
+        self.rejected_by_reason[reason] += 1
+        new = agent_id not in self._refused_ids
+        if new and len(self._refused_ids) < MAX_REFUSED_REPORTED:
+            self._refused_ids.add(agent_id)
+            self.bus.reject(key, reason, detail)
+            self._event(f"agent {agent_id!r} refused ({reason}): {detail}", "agent_refused", level="warning",
+                        agent=agent_id)
+            return
+        if agent_id in self._refused_ids:
+            self.bus.reject(key, reason, detail)  # (logged once per key and reason by the bus)
+            return
+        # beyond the reported ids: one key for all of them, so the bus logs the first only
+        self.bus.reject(f"{self.bus.keys.prefix}/agent/*", reason,
+                        f"{detail} (and further outside agents like it: counted, not reported)")
+        if len(self._refused_ids) == MAX_REFUSED_REPORTED:
+            self._refused_ids.add("*")
+            self._event(f"more than {MAX_REFUSED_REPORTED} outside agents refused: further ones are counted "
+                        f"(rejected_by_reason {reason!r}), not reported", "agent_refused", level="warning")
+
+    def _unknown_seen(self) -> dict[str, admission.Seen]:
+        return {a: admission.Seen(tr.has_odometry, tr.alive, tr.last_seen_s)
+                for a, tr in self.agents.items() if not tr.configured}
+
     def _track(self, agent_id: str, key: str, kind: str) -> AgentTrack | None:
         tr = self.agents.get(agent_id)
         if tr is None:
-            if not self.cfg.service.accept_new_agents:
-                self.bus.reject(key, "unknown_agent",
-                                f"{kind} from agent {agent_id!r}, which is not in the config "
-                                "(service.accept_new_agents is false)")
+            d = admission.decide(self.admission, agent_id, kind == "odom", self._unknown_seen())
+            if not d.admit:
+                why = ("which is not in the config (service.accept_new_agents is false)" if d.reason == "unknown_agent"
+                       else f"while {self.admission.max_unknown} outside agents are tracked "
+                            "(service.max_unknown_agents)")
+                self._refuse(agent_id, key, d.reason or "unknown_agent", f"{kind} from agent {agent_id!r}, {why}")
                 return None
-            tr = AgentTrack(agent_id, configured=False)
+            if d.evict is not None:
+                self._forget(d.evict, f"to make room for {agent_id!r}, which sends odometry")
+            tr = self._new_track(agent_id, configured=False)
             self.agents[agent_id] = tr
             self._event(f"agent {agent_id!r} appeared on the bus", "agent_appeared", agent=agent_id)
         return tr
+
+    def _forget(self, agent_id: str, why: str) -> None:
+        """Stop tracking an outside agent that has sent no odometry (it is in no team)."""
+        tr = self.agents.pop(agent_id, None)
+        if tr is None:
+            return
+        self.rejected_by_agent.pop(agent_id, None)
+        self._reported = {t for t in self._reported if t[0] != agent_id}
+        self._odom_since_step.discard(agent_id)
+        log.info("agent %r forgotten (%s)", agent_id, why)
+
+    def _forget_idle(self, now: float) -> None:
+        """Forget the outside agents without odometry, without a token and silent for ``drop_after_s``."""
+        for a in admission.to_forget(self._unknown_seen(), now, self.cfg.service.drop_after_s):
+            self._forget(a, f"no odometry, silent for more than {self.cfg.service.drop_after_s} s")
+
+    def _maybe_join(self, tr: AgentTrack) -> None:
+        """An outside agent joins the team it asked for once it has sent odometry."""
+        if tr.team is None and tr.has_odometry and tr.wants in self.teams:
+            self._join(tr, tr.wants)  # type: ignore[arg-type]
+
+    def _reference(self) -> tuple[float | None, int | None, float | None]:
+        """(receiver time [s], clock tick, tick length [s]) the time checks compare a sample with:
+        the service's clock in real time; the latest lockstep clock (None before the first)."""
+        if self.cfg.service.mode != "lockstep":
+            return self.clock(), None, None
+        ref = self._clock_ref
+        return (ref[0], ref[1], self.cfg.dt_s) if ref is not None else (None, None, self.cfg.dt_s)
 
     def _on_agent_msg(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
         aid = ids["agent"]
@@ -212,13 +335,24 @@ class Service:
                 return
             tr.last_seen_s = now
             tr.ever_seen = True
+            ref_s, clock_tick, tick_s = self._reference()
             if kind == "odom":
+                tr.rx_odom_tick = msg.get("tick")
+                self._odom_since_step.add(aid)  # (rejected or not: the real-time round does not wait for it)
+                v = tr.gate.odom(msg["t"], msg["x"], msg["y"], ref_s, msg.get("tick"), clock_tick, tick_s)
+                if not v.ok:
+                    self._reject(tr, key, v, "odometry", target=tr.team, tick=msg.get("tick"))
+                    self._odom_cond.notify_all()
+                    return
+                if v.note is not None:
+                    if v.note != POSITION_REANCHORED:
+                        tr.history.clear()  # the agent's clock changed: its old samples are on another
+                    self._event(f"agent {aid!r}: {v.detail}", v.note, level="warning", agent=aid, target=tr.team,
+                                tick=msg.get("tick"))
                 tr.odom, tr.odom_rx_s = msg, now
-                lag = now - msg["t"]  # the agent's clock onto ours: offset + latency, least latency wins
-                if tr.clock_offset_s is None or lag < tr.clock_offset_s or lag - tr.clock_offset_s > 1.0:
-                    tr.clock_offset_s = lag  # (> 1 s later than ever: the agent's clock was reset)
                 tr.history.add(msg["t"], msg["x"], msg["y"], msg["vx"], msg["vy"])
-                self._odom_since_step.add(aid)
+                tr.has_odometry = True
+                self._maybe_join(tr)
                 self._odom_cond.notify_all()
             elif kind == "range":
                 tid = ids["target"]
@@ -231,15 +365,23 @@ class Service:
                                     f"range from agent {aid!r} to target {tid!r}, which is virtual: the service "
                                     "computes its ranges from odometry (join its team with status.target)")
                     return
+                tr.rx_range_tick[tid] = msg.get("tick")
+                v = tr.gate.range(msg["t"], msg["range_m"], ref_s, msg.get("tick"), clock_tick, tick_s)
+                if not v.ok:
+                    self._reject(tr, key, v, f"range to {tid!r}", target=tid, tick=msg.get("tick"))
+                    self._odom_cond.notify_all()
+                    return
                 tr.ranges[tid] = (msg, now)
                 self._odom_cond.notify_all()
-                if tr.team is None:
-                    self._join(tr, tid)
+                if tr.wants is None:
+                    tr.wants = tid
+                self._maybe_join(tr)
             elif kind == "status":
                 tr.status = msg
                 want = msg.get("target")
-                if tr.team is None and want in self.teams:
-                    self._join(tr, want)
+                if want in self.teams and tr.team is None:
+                    tr.wants = want
+                self._maybe_join(tr)
 
     def _join(self, tr: AgentTrack, target_id: str) -> None:
         team = self.teams[target_id]
@@ -278,12 +420,14 @@ class Service:
         if team is not None and not tr.configured and tr.id in team.members:
             team.members.remove(tr.id)
             tr.team = None
+            tr.wants = None
         tr.odom = None
         tr.ranges.clear()
-        tr.clock_offset_s = None
+        tr.gate.reset()
         tr.vrange_odom.clear()
 
     def _on_clock(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+        self._clock_ref = (float(msg["t"]), int(msg["tick"]))  # (one assignment: read without the lock)
         self._clock_q.put(msg)
 
     # ------------------------------------------------------------------ the step
@@ -458,6 +602,7 @@ class Service:
 
     def _drop_silent(self, now: float) -> None:
         with self._lock:
+            self._forget_idle(now)
             for tr in self.agents.values():
                 if tr.ever_seen and tr.team and now - tr.last_seen_s > self.cfg.service.drop_after_s and (
                         tr.odom is not None):
@@ -467,13 +612,13 @@ class Service:
     def _have_tick(self, tick: int, agent_ids: list[str], ranges: dict[str, list[str]]) -> bool:
         """Odometry of ``tick`` from every agent, and every range the clock announced."""
         for a in agent_ids:
-            tr = self.agents[a]
-            if (tr.odom or {}).get("tick") != tick:
+            tr = self.agents.get(a)
+            if tr is None:
+                continue
+            if tr.rx_odom_tick != tick:  # (received: a sample the gate rejected does not block the barrier)
                 return False
             for tid in ranges.get(a, []):
-                got = tr.ranges.get(tid)
-                if tid in self.teams and self.teams[tid].virtual is None and (
-                        got is None or got[0].get("tick") != tick):
+                if tid in self.teams and self.teams[tid].virtual is None and tr.rx_range_tick.get(tid) != tick:
                     return False  # (a virtual target's range is computed in the step, not received)
         return True
 
@@ -484,6 +629,8 @@ class Service:
                 try:
                     msg = self._clock_q.get(timeout=0.05)
                 except queue.Empty:
+                    with self._lock:
+                        self._forget_idle(self.clock())
                     self.flush_events()  # joins and leaves while no clock comes
                     continue
                 tick = int(msg["tick"])

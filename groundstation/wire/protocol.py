@@ -410,6 +410,17 @@ EVENT_CODES: dict[str, str] = {
     "failsafe_resume": "an agent on hold sends fresh odometry again and is flown again",
     "failsafe_land": "the service stops: it commands every agent it has heard from to hold, then land",
     "lockstep_timeout": "a lockstep tick's observations did not all arrive in service.lockstep_timeout_s",
+    "implausible_time": "an agent's odom or range is stamped far from its clock (t) or the lockstep clock (tick): "
+                        "rejected",
+    "implausible_position": "an agent's odometry jumped further than it can fly (a teleport): rejected, the agent "
+                            "goes stale and is held",
+    "implausible_range": "an agent's range is below service.min_range_m or above service.max_range_m: rejected",
+    "clock_resynced": "an agent sent only implausible timestamps for service.reanchor_after_s: its clock is learnt "
+                      "again",
+    "position_reanchored": "an agent's odometry has been consistent at a new place for service.reanchor_after_s: "
+                           "accepted there",
+    "agent_refused": "an agent not in the config was refused (not admitted, or service.max_unknown_agents reached)",
+    "input_rejected": "another valid input of an agent was rejected as implausible",
 }
 """The ``code`` values the service publishes in ``event`` messages, with their meaning (docs/protocol.md).
 Receivers must accept codes they do not know (new ones may be added within v1)."""

@@ -180,7 +180,8 @@ def test_lockstep_virtual_target_is_the_sitl_target_run_bit_for_bit(tmp_path: Pa
 def test_a_sensor_range_to_a_virtual_target_is_rejected_and_status_target_joins() -> None:
     base = paper_scenario()
     t = dataclasses.replace(base.targets[0], virtual=True)
-    cfg = with_loopback_port(base.replace(targets=(t,), service=dataclasses.replace(base.service, mode="realtime")))
+    cfg = with_loopback_port(base.replace(targets=(t,), service=dataclasses.replace(
+        base.service, mode="realtime", accept_new_agents=True)))
     keys = Keys(cfg.zenoh.prefix)
     svc_bus = Bus(service_settings(cfg.zenoh), keys, name="service").open()
     peer = Bus(peer_settings(cfg.zenoh), keys, name="peer")
@@ -199,10 +200,12 @@ def test_a_sensor_range_to_a_virtual_target_is_rejected_and_status_target_joins(
         assert service.agents["ext9"].team is None  # a rejected message joins no team
         peer.publish("status", keys.status("ext9"), {"v": 1, "t": 0.0, "seq": 0, "armed": True, "flying": True,
                                                      "mode": "flying", "link_ok": True, "target": t.id})
-        assert wait_until(lambda: service.agents["ext9"].team == t.id)
+        assert wait_until(lambda: service.agents["ext9"].wants == t.id)
+        assert service.agents["ext9"].team is None  # status alone joins no team: odometry must come first
         peer.publish("odom", keys.odom("ext9"), {"v": 1, "t": 5.0, "seq": 0, "x": 3.0, "y": 4.0, "z": 1.0,
                                                  "yaw": 0.0, "vx": 0.0, "vy": 0.0, "vz": 0.0})
         assert wait_until(lambda: service.agents["ext9"].odom is not None)
+        assert service.agents["ext9"].team == t.id
         service.step(0, 100.0, None, step_s=0.1)
         assert wait_until(lambda: bool(got) and bool(truth))
         (msg,) = got
