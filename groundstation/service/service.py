@@ -4,10 +4,21 @@ It never touches a vehicle link: it reads ``odom``/``range``/``status`` from the
 bus and publishes ``cmd`` per agent and ``estimate`` per target.
 
 Teams: the config's ``[[targets]]`` list each team in formation order. With
-``service.accept_new_agents`` an agent that is not in the config joins, at run
-time, the team of the target it ranges to (or names in its status ``target``);
-an agent whose liveliness token disappears, or that stays silent for
-``service.drop_after_s``, leaves its formation, which re-spaces itself.
+``service.accept_new_agents`` (or its id in ``service.admit_agents``) an agent that is not
+in the config joins, at run time, the team of the target it ranges to (or names in its
+status ``target``), once it has sent odometry; at most ``service.max_unknown_agents`` such
+agents are tracked (:mod:`groundstation.core.admission`). An agent whose liveliness token
+disappears, or that stays silent for ``service.drop_after_s``, leaves its formation, which
+re-spaces itself.
+
+Inputs that are valid but wrong (:mod:`groundstation.core.plausibility`): every ``odom`` and
+``range`` is checked against the agent's learnt clock offset (real time: the service's clock;
+lockstep: the latest ``clock``, and its tick), odometry against the distance the agent can fly
+since its last accepted sample, ranges against ``[min_range_m, max_range_m]``. A rejected sample
+never reaches the pose history, the estimator or the controller; it is counted
+(:attr:`Service.rejected_by_reason`, and the bus's ``rejected_by_reason``), logged once per
+(key, reason) and reported by an event once per (agent, reason). An agent whose odometry is
+rejected goes stale and is held like any stale agent (docs/safety.md).
 
 Virtual targets (``[[targets]] virtual = true``): the service runs the target's motion
 itself (:class:`groundstation.core.virtual_target.VirtualTarget`), and at every step gives
@@ -44,7 +55,7 @@ import math
 import queue
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -101,10 +112,11 @@ class AgentTrack:
     """It has sent odometry the gate accepted (an outside agent joins a team only then)."""
     wants: str | None = None
     """The team an outside agent asked for (its first range's target or ``status.target``)."""
-    rx_odom_tick: int | None = None
-    """The ``tick`` of the latest odometry received, accepted or not (the lockstep barrier)."""
-    rx_range_tick: dict[str, int | None] = field(default_factory=dict)
-    """Per target, the ``tick`` of the latest range received, accepted or not."""
+    rx_odom_ticks: deque[int | None] = field(default_factory=lambda: deque(maxlen=16))
+    """The ``tick`` of the latest odometry samples received, accepted or not, unless their tick
+    itself was implausible (the lockstep barrier: a rejected sample must not keep it waiting)."""
+    rx_range_ticks: dict[str, deque[int | None]] = field(default_factory=dict)
+    """Per target, the same for ranges."""
 
     @property
     def clock_offset_s(self) -> float | None:
@@ -337,9 +349,10 @@ class Service:
             tr.ever_seen = True
             ref_s, clock_tick, tick_s = self._reference()
             if kind == "odom":
-                tr.rx_odom_tick = msg.get("tick")
                 self._odom_since_step.add(aid)  # (rejected or not: the real-time round does not wait for it)
                 v = tr.gate.odom(msg["t"], msg["x"], msg["y"], ref_s, msg.get("tick"), clock_tick, tick_s)
+                if v.reason not in ("tick_ahead", "tick_behind"):
+                    tr.rx_odom_ticks.append(msg.get("tick"))
                 if not v.ok:
                     self._reject(tr, key, v, "odometry", target=tr.team, tick=msg.get("tick"))
                     self._odom_cond.notify_all()
@@ -347,8 +360,12 @@ class Service:
                 if v.note is not None:
                     if v.note != POSITION_REANCHORED:
                         tr.history.clear()  # the agent's clock changed: its old samples are on another
-                    self._event(f"agent {aid!r}: {v.detail}", v.note, level="warning", agent=aid, target=tr.team,
-                                tick=msg.get("tick"))
+                    if (aid, v.note) not in self._reported:  # (once per agent: later ones are logged only)
+                        self._reported.add((aid, v.note))
+                        self._event(f"agent {aid!r}: {v.detail}", v.note, level="warning", agent=aid,
+                                    target=tr.team, tick=msg.get("tick"))
+                    else:
+                        log.debug("agent %r: %s", aid, v.detail)
                 tr.odom, tr.odom_rx_s = msg, now
                 tr.history.add(msg["t"], msg["x"], msg["y"], msg["vx"], msg["vy"])
                 tr.has_odometry = True
@@ -365,8 +382,9 @@ class Service:
                                     f"range from agent {aid!r} to target {tid!r}, which is virtual: the service "
                                     "computes its ranges from odometry (join its team with status.target)")
                     return
-                tr.rx_range_tick[tid] = msg.get("tick")
                 v = tr.gate.range(msg["t"], msg["range_m"], ref_s, msg.get("tick"), clock_tick, tick_s)
+                if v.reason not in ("tick_ahead", "tick_behind"):
+                    tr.rx_range_ticks.setdefault(tid, deque(maxlen=16)).append(msg.get("tick"))
                 if not v.ok:
                     self._reject(tr, key, v, f"range to {tid!r}", target=tid, tick=msg.get("tick"))
                     self._odom_cond.notify_all()
@@ -615,10 +633,10 @@ class Service:
             tr = self.agents.get(a)
             if tr is None:
                 continue
-            if tr.rx_odom_tick != tick:  # (received: a sample the gate rejected does not block the barrier)
+            if tick not in tr.rx_odom_ticks:  # (received: a sample the gate rejected does not block the barrier)
                 return False
             for tid in ranges.get(a, []):
-                if tid in self.teams and self.teams[tid].virtual is None and tr.rx_range_tick.get(tid) != tick:
+                if tid in self.teams and self.teams[tid].virtual is None and tick not in tr.rx_range_ticks.get(tid, ()):
                     return False  # (a virtual target's range is computed in the step, not received)
         return True
 

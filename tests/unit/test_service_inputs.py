@@ -1,0 +1,136 @@
+"""The service's handling of valid-but-wrong inputs, without Zenoh: its bus callbacks are called
+directly with a recording stand-in for the bus, on a fake clock [s]. (The same over real Zenoh:
+tests/integration/test_hostile_inputs.py.)"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import Counter
+from typing import Any
+
+import pytest
+
+from groundstation.config import Config, paper_scenario
+from groundstation.service.service import Service
+from groundstation.wire.protocol import Keys
+
+
+class FakeBus:
+    """What the service uses of a Bus: keys, reject (counted), publish (recorded)."""
+
+    def __init__(self) -> None:
+        self.keys = Keys("gs")
+        self.rejected: Counter[str] = Counter()
+        self.published: list[tuple[str, str, dict[str, Any]]] = []
+
+    def reject(self, key: str, reason: str, detail: str) -> None:
+        self.rejected[reason] += 1
+
+    def publish(self, kind: str, key: str, msg: dict[str, Any]) -> None:
+        self.published.append((kind, key, msg))
+
+
+def make(mode: str, **service: Any) -> tuple[Service, FakeBus, list[float]]:
+    base = paper_scenario()
+    cfg: Config = base.replace(service=dataclasses.replace(base.service, mode=mode, **service))
+    bus = FakeBus()
+    now = [50.0]
+    svc = Service(cfg, bus, clock=lambda: now[0])  # type: ignore[arg-type]
+    for a in ("a1", "a2"):
+        svc._on_presence(f"gs/alive/agent/{a}", True)
+    return svc, bus, now
+
+
+def odom(svc: Service, aid: str, t: float, x: float, y: float, tick: int | None = None) -> None:
+    msg = {"v": 1, "t": t, "seq": 0, "x": x, "y": y, "z": 1.0, "yaw": 0.0, "vx": 0.0, "vy": 0.0, "vz": 0.0}
+    if tick is not None:
+        msg["tick"] = tick
+    svc._on_agent_msg("odom", {"agent": aid}, msg)
+
+
+def rng(svc: Service, aid: str, t: float, r: float, tick: int | None = None) -> None:
+    msg = {"v": 1, "t": t, "seq": int(t * 10), "range_m": r, "sigma_m": 0.0}
+    if tick is not None:
+        msg["tick"] = tick
+    svc._on_agent_msg("range", {"agent": aid, "target": "target"}, msg)
+
+
+def test_lockstep_a_tick_from_far_ahead_is_rejected_and_does_not_block_the_barrier() -> None:
+    svc, bus, _ = make("lockstep")
+    svc._on_clock("clock", {}, {"t": 0.5, "tick": 5})
+    for aid, y in (("a1", 1.2), ("a2", 2.4)):
+        odom(svc, aid, 0.5, 0.0, y, tick=5)
+        rng(svc, aid, 0.5, y, tick=5)
+    odom(svc, "a1", 0.5, 0.0, 1.2, tick=5000)  # forged, after the honest one of tick 5
+    assert bus.rejected["tick_ahead"] == 1
+    assert svc.agents["a1"].odom["tick"] == 5  # type: ignore[index]
+    odom(svc, "a2", 0.6, 40.0, 2.4, tick=6)  # a teleport, stamped like the honest tick-6 sample
+    assert bus.rejected["teleport"] == 1
+    assert svc._have_tick(6, ["a2"], {}) and not svc._have_tick(6, ["a1"], {})  # received counts, accepted or not
+    assert svc._have_tick(5, ["a1"], {"a1": ["target"]})
+    commanded = svc.step(5, 0.5, tick=5)
+    assert sorted(commanded) == ["a1", "a2"]  # neither the forgery nor the teleport replaced tick 5's odometry
+    svc.step(6, 0.6, tick=6)
+    holds = [m for k, key, m in bus.published if k == "cmd" and key.endswith("/a2/cmd") and m["mode"] == "hold"]
+    assert holds, "a2, whose tick-6 odometry was rejected, is held"
+    codes = [m["code"] for k, _, m in bus.published if k == "event"]
+    assert codes.count("implausible_time") == 1 and codes.count("implausible_position") == 1
+
+
+def test_lockstep_odometry_stamped_far_from_the_clock_time_is_rejected() -> None:
+    svc, bus, _ = make("lockstep")
+    svc._on_clock("clock", {}, {"t": 1.0, "tick": 10})
+    odom(svc, "a1", 1.0, 0.0, 1.2, tick=10)
+    odom(svc, "a1", 1e12, 0.0, 1.2, tick=10)
+    assert bus.rejected["time_ahead"] == 1
+    svc._on_clock("clock", {}, {"t": 1.1, "tick": 11})
+    odom(svc, "a1", 1.1, 0.0, 1.2, tick=11)
+    assert svc.agents["a1"].odom["t"] == 1.1 and svc.agents["a1"].history.at(1.1) == pytest.approx((0.0, 1.2))  # type: ignore[index]
+
+
+def test_realtime_future_stamp_zero_range_and_their_counts() -> None:
+    svc, bus, now = make("realtime")
+    for k in range(10):
+        now[0] = 50.0 + 0.05 * k
+        odom(svc, "a1", 0.05 * k, 0.0, 1.2)
+    odom(svc, "a1", 1e12, 0.0, 1.2)
+    now[0] += 0.05
+    odom(svc, "a1", 0.5, 0.1, 1.2)
+    assert svc.agents["a1"].history.at(0.5) == pytest.approx((0.1, 1.2))
+    rng(svc, "a1", 0.5, 0.0)
+    rng(svc, "a1", 0.5, 1.2)
+    assert svc.agents["a1"].ranges["target"][0]["range_m"] == 1.2
+    assert svc.rejected_by_reason == {"time_ahead": 1, "range_too_small": 1} == dict(bus.rejected)
+    assert svc.input_report()["by_agent"] == {"a1": {"time_ahead": 1, "range_too_small": 1}}
+    rng(svc, "a1", 0.5, 0.0)  # a second one: counted, not reported again
+    codes = [m["code"] for m in svc._outbox]
+    assert codes.count("implausible_range") == 1 and svc.rejected_by_reason["range_too_small"] == 2
+
+
+def test_outside_agents_default_refused_then_admitted_by_id_and_joining_only_with_odometry() -> None:
+    svc, bus, _ = make("realtime")
+    odom(svc, "ghost", 0.0, 0.0, 0.0)
+    rng(svc, "ghost", 0.0, 12.0)
+    assert "ghost" not in svc.agents and bus.rejected["unknown_agent"] == 2
+    svc, bus, _ = make("realtime", admit_agents=("ext1",))
+    st = {"v": 1, "t": 0.0, "seq": 0, "armed": True, "flying": True, "mode": "flying", "link_ok": True,
+          "target": "target"}
+    svc._on_agent_msg("status", {"agent": "ext1"}, st)
+    assert svc.agents["ext1"].team is None and svc.agents["ext1"].wants == "target"
+    odom(svc, "ext1", 0.0, 0.0, 3.0)
+    assert svc.agents["ext1"].team == "target" and svc.teams["target"].members == ["a1", "a2", "ext1"]
+    svc._on_agent_msg("status", {"agent": "ext2"}, st)
+    assert "ext2" not in svc.agents
+
+
+def test_status_only_agents_are_capped_never_join_and_are_forgotten() -> None:
+    svc, bus, now = make("realtime", accept_new_agents=True, max_unknown_agents=4, drop_after_s=2.0)
+    st = {"v": 1, "t": 0.0, "seq": 0, "armed": True, "flying": True, "mode": "flying", "link_ok": True,
+          "target": "target"}
+    for i in range(100):
+        svc._on_agent_msg("status", {"agent": f"s{i}"}, st)
+    assert sorted(a for a in svc.agents if a.startswith("s")) == ["s0", "s1", "s2", "s3"]
+    assert bus.rejected["too_many_agents"] == 96 and svc.teams["target"].members == ["a1", "a2"]
+    now[0] += 2.5
+    svc._drop_silent(now[0])
+    assert set(svc.agents) == {"a1", "a2"}
