@@ -4,10 +4,12 @@
 - An agent that is not (an *outside* agent) is admitted only if ``service.accept_new_agents`` is
   true or its id is in ``service.admit_agents``; otherwise it is refused (``unknown_agent``).
 - At most ``service.max_unknown_agents`` outside agents are tracked at once. When the table is
-  full, a new outside agent that sends odometry takes the place of the tracked one without
-  odometry (only status, ranges or a liveliness token) seen least recently, token-less ones
-  first; otherwise it is refused (``too_many_agents``). A flood of ids that only send status
-  therefore costs a bounded table and never keeps an agent that flies from joining.
+  full, a new outside agent that sends odometry takes the place of a tracked one that does not
+  fly: one without odometry (only status, ranges or a liveliness token), token-less ones first,
+  or else one that has left its team and holds no token; the least recently seen of them.
+  Otherwise it is refused (``too_many_agents``). A flood of ids that only send status therefore
+  costs a bounded table and never keeps an agent that flies from joining, and agents that came
+  and went do not fill the table for good.
 - An outside agent joins a team only once it has sent odometry (see the service); one that has
   sent none is forgotten once it has been silent for ``forget_after_s`` and holds no liveliness
   token (:func:`to_forget`).
@@ -39,12 +41,13 @@ class Seen:
     """What the service knows of a tracked outside agent, for admission decisions.
 
     has_odometry: it has sent accepted odometry. alive: its liveliness token is present.
-    last_seen_s: its last message or token [s, service clock].
+    last_seen_s: its last message or token [s, service clock]. in_team: it is in a team now.
     """
 
     has_odometry: bool
     alive: bool
     last_seen_s: float
+    in_team: bool = False
 
 
 @dataclass(frozen=True)
@@ -67,6 +70,8 @@ def decide(policy: AdmissionPolicy, agent_id: str, sends_odometry: bool, tracked
         return Decision(True)
     if sends_odometry:
         idle = [(s.alive, s.last_seen_s, a) for a, s in tracked.items() if not s.has_odometry]
+        if not idle:
+            idle = [(False, s.last_seen_s, a) for a, s in tracked.items() if not (s.in_team or s.alive)]
         if idle:
             return Decision(True, evict=min(idle)[2])
     return Decision(False, "too_many_agents")

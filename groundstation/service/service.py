@@ -288,7 +288,7 @@ class Service:
                         f"(rejected_by_reason {reason!r}), not reported", "agent_refused", level="warning")
 
     def _unknown_seen(self) -> dict[str, admission.Seen]:
-        return {a: admission.Seen(tr.has_odometry, tr.alive, tr.last_seen_s)
+        return {a: admission.Seen(tr.has_odometry, tr.alive, tr.last_seen_s, tr.team is not None)
                 for a, tr in self.agents.items() if not tr.configured}
 
     def _track(self, agent_id: str, key: str, kind: str) -> AgentTrack | None:
@@ -309,7 +309,7 @@ class Service:
         return tr
 
     def _forget(self, agent_id: str, why: str) -> None:
-        """Stop tracking an outside agent that has sent no odometry (it is in no team)."""
+        """Stop tracking an outside agent that is in no team (it sent no odometry, or it left)."""
         tr = self.agents.pop(agent_id, None)
         if tr is None:
             return

@@ -30,9 +30,13 @@ def test_the_cap_refuses_status_only_ids_but_makes_room_for_one_that_flies() -> 
     d = decide(p, "f2", True, {"s2": Seen(False, True, 1.0), "f1": Seen(True, False, 0.0),
                                "f3": Seen(True, True, 0.0)})
     assert d.admit and d.evict == "s2"
-    full_of_fliers = {f"f{i}": Seen(True, False, 0.0) for i in range(3)}
+    full_of_fliers = {f"f{i}": Seen(True, True, 0.0, in_team=True) for i in range(3)}
     assert decide(p, "f9", True, full_of_fliers).reason == "too_many_agents"
     assert decide(p, "a1", True, full_of_fliers).admit  # configured agents never count
+    # agents that flew and left (no team, no token) give their place too, the longest gone first
+    came_and_went = {"f0": Seen(True, False, 5.0), "f1": Seen(True, False, 2.0), "f2": Seen(True, True, 0.0)}
+    assert decide(p, "f9", True, came_and_went).evict == "f1"
+    assert decide(p, "s9", False, came_and_went).reason == "too_many_agents"  # not for a status-only one
 
 
 def test_idle_outside_agents_are_forgotten_after_the_silence() -> None:
