@@ -14,7 +14,10 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import ipaddress
+import json
 import math
+import re
 import tomllib
 import types
 import typing
@@ -28,7 +31,7 @@ from groundstation.core.frames import FrameParams
 from groundstation.core.safety import SafetyLimits
 from groundstation.core.target import GAP_DISTRIBUTIONS, TargetParams
 from groundstation.core.window_estimator import WindowParams
-from groundstation.wire.protocol import ID_RE
+from groundstation.wire.protocol import ID_RE, MAX_ABS_SPEED_MPS
 
 
 class ConfigError(ValueError):
@@ -47,6 +50,10 @@ class ZenohSettings:
     multicast_scouting / gossip_scouting: off by default: with them on, Zenoh
         listens on every interface and multicasts to the LAN.
     prefix: the first chunk of every key expression.
+    bus_key_file: the swarm's bus key (``groundstation keygen FILE``), for a service and drivers
+        that run in separate processes: commands are signed with it and a driver host flies only
+        signed ones (docs/security.md). Empty (default): a run in one process makes a fresh key
+        per run; separate processes then send unsigned commands.
     """
 
     mode: str = "peer"
@@ -55,6 +62,7 @@ class ZenohSettings:
     multicast_scouting: bool = False
     gossip_scouting: bool = False
     prefix: str = "gs"
+    bus_key_file: str = ""
 
 
 from groundstation.core.encircle import ESTIMATORS  # noqa: E402 - kept beside EstimatorConfig
@@ -126,9 +134,13 @@ class FailsafeConfig:
     """Driver-side failsafe.
 
     land_after_s: with no fresh command for this long (or the service gone this long), land.
+    service_lost_after_s: a command arriving this long after the last fresh one expired means the
+        service was lost (stalled, restarted, or an impostor): the vehicle holds and then lands, and
+        flies again only when an operator resumes. Shorter gaps (a late tick) are not a loss.
     """
 
     land_after_s: float = 3.0
+    service_lost_after_s: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -318,6 +330,20 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def _key_text(key: object) -> str:
+    """A TOML key as it goes into an error's key path: bare if it can be, else quoted (one line, always)."""
+    return key if isinstance(key, str) and _BARE_KEY.fullmatch(key) else json.dumps(str(key))[:80]
+
+
+def _short(value: Any) -> str:
+    """``repr(value)`` cut to one reasonable line for an error message."""
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
 def _convert(value: Any, tp: Any, path: str) -> Any:
     """Convert a TOML value to annotation ``tp``; raise ConfigError naming ``path``."""
     origin = typing.get_origin(tp)
@@ -345,7 +371,10 @@ def _convert(value: Any, tp: Any, path: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{path}: must be a number, got {value!r}")
-        f = float(value)
+        try:
+            f = float(value)
+        except OverflowError:
+            raise ConfigError(f"{path}: must be a number, got an integer too large ({_short(value)})") from None
         if math.isnan(f):
             raise ConfigError(f"{path}: must be a number, got nan")
         return f
@@ -373,7 +402,7 @@ def _build(cls: Any, data: dict[str, Any], path: str) -> Any:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
-        where = f"{path}.{key}" if path else key
+        where = f"{path}.{_key_text(key)}" if path else _key_text(key)
         if key not in fields:
             close = difflib.get_close_matches(key, list(fields), n=1)
             hint = f"; did you mean {close[0]!r}?" if close else f"; known keys: {', '.join(fields)}"
@@ -400,7 +429,213 @@ def build_section(cls: Any, data: dict[str, Any], path: str) -> Any:
 
 def _require(cond: bool, path: str, what: str, value: Any) -> None:
     if not cond:
-        raise ConfigError(f"{path}: {what}, got {value!r}")
+        raise ConfigError(f"{path}: {what}, got {_short(value)}")
+
+
+# --------------------------------------------------------------------------- ranges
+# Bounds of every numeric key (SI units). A value outside them is a mistake, not a setting: these are
+# what issue 9 found getting through (``land_after_s = inf``, ``dt_s = 1e-9``, a start 1e308 m away).
+
+DT_MIN_S = 1e-3
+"""The shortest control tick [s] (1 kHz)."""
+DT_MAX_S = 10.0
+"""The longest control tick [s]."""
+MAX_CONFIG_POSITION_M = 1.0e4
+"""|x|, |y|, |z| of every position in a config [m, world]: a swarm within 10 km, so that every range
+stays far below the protocol's ``MAX_RANGE_M`` (1e5 m)."""
+MAX_CONFIG_SPEED_MPS = MAX_ABS_SPEED_MPS
+"""Every speed limit [m/s]: the protocol's own bound on a velocity (1000 m/s)."""
+CMD_TTL_MIN_S = 1e-3
+"""The shortest ``ttl_s`` the protocol's ``cmd`` schema accepts [s] (``SCHEMAS['cmd']['ttl_s']``)."""
+CMD_TTL_MAX_S = 10.0
+"""The longest ``ttl_s`` the protocol's ``cmd`` schema accepts [s]."""
+MAX_LAND_AFTER_S = 600.0
+"""failsafe.land_after_s at most [s]: a vehicle left alone lands within 10 minutes."""
+MAX_WAIT_S = 3600.0
+"""Every timeout and staleness bound at most [s]."""
+MAX_RATE_HZ = 1000.0
+MAX_ANGLE_RAD = 100.0
+"""|angle| [rad]: any wrap is accepted, a larger value is garbage (as in the protocol)."""
+MAX_TURN_RAD_PER_TICK = math.pi
+"""|rotation per tick| [rad/tick]: more than half a turn per tick aliases."""
+MAX_STEPS = 100_000_000
+MAX_SEED = 2**63 - 1
+"""Seeds are 0..2**63-1 (what a TOML integer holds, so ``groundstation config`` can print it)."""
+MAX_DURATION_S = 86_400.0
+ENDPOINT_PROTOCOLS = ("tcp", "udp")
+_ENDPOINT_RE = re.compile(
+    r"(?P<proto>[A-Za-z0-9_-]+)/(?P<host>\[[^\]]*\]|[^:/\[\]]*):(?P<port>[0-9]{1,5})(?P<meta>[?#].*)?")
+_HOSTNAME_LABEL = re.compile(r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)")
+
+
+def _interval(lo: float, hi: float, lo_open: bool, hi_open: bool) -> str:
+    def num(x: float) -> str:
+        return f"{x:g}" if isinstance(x, float) else str(x)
+
+    return f"{'(' if lo_open else '['}{num(lo)}, {num(hi)}{')' if hi_open else ']'}"
+
+
+def _in_range(path: str, value: float, lo: float, hi: float, unit: str = "", *, lo_open: bool = False,
+              hi_open: bool = False, allow_inf: bool = False) -> None:
+    """``value`` is a finite number in the interval (``allow_inf``: or +inf); else a ConfigError naming ``path``."""
+    if allow_inf and value == math.inf:
+        return
+    ok = (math.isfinite(value) and (lo < value if lo_open else lo <= value)
+          and (value < hi if hi_open else value <= hi))
+    if not ok:
+        what = "a finite number" if not allow_inf else "a number"
+        tail = f" {unit}" if unit else ""
+        extra = " or inf" if allow_inf else ""
+        raise ConfigError(f"{path}: must be {what} in {_interval(lo, hi, lo_open, hi_open)}{tail}{extra}, "
+                          f"got {_short(value)}")
+
+
+def _int_in(path: str, value: int, lo: int, hi: int, unit: str = "") -> None:
+    if not lo <= value <= hi:
+        tail = f" {unit}" if unit else ""
+        raise ConfigError(f"{path}: must be a whole number in [{lo}, {hi}]{tail}, got {_short(value)}")
+
+
+def _positions(path: str, values: tuple[float, ...]) -> None:
+    for i, v in enumerate(values):
+        _in_range(f"{path}[{i}]", v, -MAX_CONFIG_POSITION_M, MAX_CONFIG_POSITION_M, "m")
+
+
+def check_endpoint(path: str, endpoint: str) -> None:
+    """A Zenoh endpoint ``tcp/<host>:<port>`` or ``udp/<host>:<port>`` (host: IPv4, ``[IPv6]`` or a name;
+    port 1..65535; Zenoh's ``?``/``#`` metadata allowed after it). Raises ConfigError naming ``path``."""
+    like = "an endpoint like 'tcp/127.0.0.1:7447' (tcp/<host>:<port> or udp/<host>:<port>)"
+    m = _ENDPOINT_RE.fullmatch(endpoint)
+    if m is None:
+        raise ConfigError(f"{path}: must be {like}, got {_short(endpoint)}")
+    if m["proto"] not in ENDPOINT_PROTOCOLS:
+        raise ConfigError(f"{path}: protocol {m['proto']!r} is not supported (use {' or '.join(ENDPOINT_PROTOCOLS)}), "
+                          f"got {_short(endpoint)}")
+    port = int(m["port"])
+    if not 1 <= port <= 65535:
+        raise ConfigError(f"{path}: port must be in 1..65535, got {_short(endpoint)}")
+    host = m["host"]
+    if host.startswith("["):
+        try:
+            ipaddress.IPv6Address(host[1:-1])
+        except ValueError:
+            raise ConfigError(f"{path}: {host} is not an IPv6 address, got {_short(endpoint)}") from None
+        return
+    if host and all(c.isdigit() or c == "." for c in host):
+        try:
+            ipaddress.IPv4Address(host)
+        except ValueError:
+            raise ConfigError(f"{path}: {host!r} is not an IPv4 address, got {_short(endpoint)}") from None
+        return
+    if not (0 < len(host) <= 253 and all(_HOSTNAME_LABEL.fullmatch(lab) for lab in host.split("."))):
+        raise ConfigError(f"{path}: {host!r} is not a host name or address, got {_short(endpoint)}")
+
+
+def _check_finite_everywhere(obj: Any, path: str, allow_inf: frozenset[str]) -> None:
+    """Every float anywhere in the config is finite (a key without a range of its own too); ``allow_inf``:
+    the key paths where ``inf`` means "off"."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        for f in dataclasses.fields(obj):
+            _check_finite_everywhere(getattr(obj, f.name), f"{path}.{f.name}" if path else f.name, allow_inf)
+    elif isinstance(obj, tuple):
+        for i, v in enumerate(obj):
+            _check_finite_everywhere(v, f"{path}[{i}]", allow_inf)
+    elif isinstance(obj, float) and not math.isfinite(obj) and not (obj == math.inf and path in allow_inf):
+        raise ConfigError(f"{path}: must be a finite number, got {obj!r}")
+
+
+def check_ranges(cfg: Config) -> Config:
+    """Every numeric key finite and within its bounds, and the keys consistent with each other
+    (docs/config.md lists the ranges); raises ConfigError naming the key."""
+    _in_range("dt_s", cfg.dt_s, DT_MIN_S, DT_MAX_S, "s")
+    for name in ("listen", "connect"):
+        for i, ep in enumerate(getattr(cfg.zenoh, name)):
+            check_endpoint(f"zenoh.{name}[{i}]", ep)
+    s = cfg.service
+    if s.rate_hz != 0:
+        _in_range("service.rate_hz", s.rate_hz, 0.0, MAX_RATE_HZ, "Hz (0: 1/dt_s)", lo_open=True)
+    _in_range("service.stale_after_s", s.stale_after_s, 0.0, MAX_WAIT_S, "s", lo_open=True)
+    _in_range("service.drop_after_s", s.drop_after_s, 0.0, MAX_WAIT_S, "s", lo_open=True)
+    _in_range("service.lockstep_timeout_s", s.lockstep_timeout_s, 0.0, MAX_LAND_AFTER_S, "s", lo_open=True)
+    _in_range("service.cmd_ttl_s", s.cmd_ttl_s, CMD_TTL_MIN_S, CMD_TTL_MAX_S,
+              "s (what the protocol's cmd.ttl_s accepts)")
+    period_s = 1.0 / cfg.rate_hz
+    _require(s.cmd_ttl_s >= period_s, "service.cmd_ttl_s",
+             f"must be at least one command period, {period_s:g} s (1 / {'service.rate_hz' if s.rate_hz else 'dt_s'}),"
+             " or every command expires before the next one", s.cmd_ttl_s)
+    _in_range("failsafe.land_after_s", cfg.failsafe.land_after_s, 0.0, MAX_LAND_AFTER_S, "s", lo_open=True)
+    _in_range("failsafe.service_lost_after_s", cfg.failsafe.service_lost_after_s, 0.0, cfg.failsafe.land_after_s,
+              "s (at most failsafe.land_after_s)", lo_open=True)
+    e = cfg.estimator
+    _in_range("estimator.excitation_threshold_m2", e.excitation_threshold_m2, 0.0, 1e12, "m^2")
+    _in_range("estimator.min_baseline_m", e.min_baseline_m, 0.0, MAX_CONFIG_POSITION_M, "m")
+    info = e.initial_information
+    for i, v in enumerate(info if isinstance(info, tuple) else ((info,),)):
+        for j, x in enumerate(v):
+            where = f"estimator.initial_information[{i}][{j}]" if isinstance(info, tuple) else \
+                "estimator.initial_information"
+            _in_range(where, x, -1e12, 1e12)
+    w = e.window
+    _int_in("estimator.window.window_ticks", w.window_ticks, 2, 10_000, "ticks")
+    _int_in("estimator.window.iterations", w.iterations, 1, 1000)
+    _in_range("estimator.window.sigma_m", w.sigma_m, 0.0, 1e3, "m", lo_open=True)
+    _in_range("estimator.window.sigma_v_mps", w.sigma_v_mps, 0.0, MAX_CONFIG_SPEED_MPS, "m/s", lo_open=True)
+    _in_range("estimator.window.jump_gate", w.jump_gate, 0.0, 1e9, lo_open=True)
+    _in_range("estimator.window.jump_min_m", w.jump_min_m, 0.0, MAX_CONFIG_POSITION_M, "m")
+    _in_range("estimator.window.ambiguity_chi2", w.ambiguity_chi2, 0.0, 1e9, lo_open=True)
+    _in_range("estimator.window.excitation_threshold_m2", w.excitation_threshold_m2, 0.0, 1e12, "1/m^2")
+    c = cfg.controller
+    _in_range("controller.radius_m", c.radius_m, 0.0, MAX_CONFIG_POSITION_M, "m", lo_open=True)
+    _in_range("controller.omega_rad_per_tick", c.omega_rad_per_tick, -MAX_TURN_RAD_PER_TICK, MAX_TURN_RAD_PER_TICK,
+              "rad/tick")
+    _in_range("controller.phase_rad", c.phase_rad, -MAX_ANGLE_RAD, MAX_ANGLE_RAD, "rad")
+    _in_range("controller.max_step_m", c.max_step_m, 0.0, MAX_CONFIG_POSITION_M, "m per tick", lo_open=True,
+              allow_inf=True)
+    _in_range("controller.excitation_boost_rad_per_tick", c.excitation_boost_rad_per_tick, -MAX_TURN_RAD_PER_TICK,
+              MAX_TURN_RAD_PER_TICK, "rad/tick")
+    lim = cfg.limits
+    for name in ("max_axis_speed_mps", "max_horizontal_speed_mps", "max_vertical_speed_mps"):
+        _in_range(f"limits.{name}", getattr(lim, name), 0.0, MAX_CONFIG_SPEED_MPS, "m/s", lo_open=True)
+    _positions("limits.geofence_min_m", lim.geofence_min_m)
+    _positions("limits.geofence_max_m", lim.geofence_max_m)
+    sim = cfg.sim
+    _int_in("sim.steps", sim.steps, 0, MAX_STEPS, "ticks")
+    _int_in("sim.seed", sim.seed, 0, MAX_SEED)
+    _in_range("sim.range_noise_m", sim.range_noise_m, 0.0, 1e3, "m")
+    _in_range("sim.response_lag_s", sim.response_lag_s, 0.0, 60.0, "s")
+    _in_range("sim.max_axis_speed_mps", sim.max_axis_speed_mps, 0.0, MAX_CONFIG_SPEED_MPS, "m/s", lo_open=True)
+    _int_in("sim.substeps", sim.substeps, 1, 1000)
+    f = cfg.flight
+    for name in ("connect_timeout_s", "preflight_timeout_s", "takeoff_timeout_s", "land_timeout_s"):
+        _in_range(f"flight.{name}", getattr(f, name), 0.0, MAX_WAIT_S, "s", lo_open=True)
+    _in_range("flight.duration_s", f.duration_s, 0.0, MAX_DURATION_S, "s (0: until Ctrl-C)")
+    schemes = {ln.id: ln.uri.split("://", 1)[0] for ln in cfg.links}
+    for i, a in enumerate(cfg.agents):
+        _positions(f"agents[{i}].initial_position_m", a.initial_position_m)
+        if schemes.get(a.link) == "sitl":
+            for k in range(2):
+                _require(lim.geofence_min_m[k] <= a.initial_position_m[k] <= lim.geofence_max_m[k],
+                         f"agents[{i}].initial_position_m[{k}]", "must lie inside the geofence (limits.geofence_*_m)",
+                         a.initial_position_m[k])
+        _positions(f"agents[{i}].frame.origin_m", a.frame.origin_m)
+        _in_range(f"agents[{i}].frame.yaw_rad", a.frame.yaw_rad, -MAX_ANGLE_RAD, MAX_ANGLE_RAD, "rad")
+        for name, v in dataclasses.asdict(a.limits).items():
+            if v is not None:
+                _in_range(f"agents[{i}].limits.{name}", v, 0.0, MAX_CONFIG_SPEED_MPS, "m/s", lo_open=True)
+    for i, t in enumerate(cfg.targets):
+        _positions(f"targets[{i}].initial_estimate_m", t.initial_estimate_m)
+        m = t.motion
+        where = f"targets[{i}].motion"
+        _positions(f"{where}.initial_m", m.initial_m)
+        _in_range(f"{where}.drift_m", m.drift_m, -100.0, 100.0, "m per tick")
+        _in_range(f"{where}.drift_rad_per_tick", m.drift_rad_per_tick, -MAX_TURN_RAD_PER_TICK, MAX_TURN_RAD_PER_TICK,
+                  "rad/tick")
+        _in_range(f"{where}.jump_m", m.jump_m, -MAX_CONFIG_POSITION_M, MAX_CONFIG_POSITION_M, "m")
+        _int_in(f"{where}.first_jump_tick", m.first_jump_tick, 0, MAX_STEPS, "ticks")
+        _int_in(f"{where}.min_gap_ticks", m.min_gap_ticks, 1, MAX_STEPS, "ticks")
+        _in_range(f"{where}.extra_gap_mean_ticks", m.extra_gap_mean_ticks, 0.0, float(MAX_STEPS), "ticks")
+    _check_finite_everywhere(cfg, "", frozenset({"controller.max_step_m"}))
+    return cfg
 
 
 def check(cfg: Config) -> Config:
@@ -443,7 +678,7 @@ def check(cfg: Config) -> Config:
              e.initial_information)
     c = cfg.controller
     _require(-2 < c.alpha < 0, "controller.alpha", "must be in (-2, 0) for the loop to converge", c.alpha)
-    _require(c.radius_m >= 0, "controller.radius_m", "must be >= 0", c.radius_m)
+    _require(c.radius_m > 0, "controller.radius_m", "must be > 0", c.radius_m)
     _require(c.max_step_m > 0, "controller.max_step_m", "must be > 0 (inf disables it)", c.max_step_m)
     lim = cfg.limits
     for name in ("max_axis_speed_mps", "max_horizontal_speed_mps", "max_vertical_speed_mps"):
@@ -506,7 +741,7 @@ def check(cfg: Config) -> Config:
         _require(m.extra_gap_mean_ticks >= 0, f"targets[{i}].motion.extra_gap_mean_ticks", "must be >= 0",
                  m.extra_gap_mean_ticks)
     _require(len(cfg.targets) > 0, "targets", "at least one [[targets]] entry is needed", [])
-    return cfg
+    return check_ranges(cfg)
 
 
 def from_dict(data: dict[str, Any]) -> Config:
@@ -537,6 +772,8 @@ def load(path: str | Path) -> Config:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {str(p)!r} is not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"config file {str(p)!r} is not valid TOML: nested too deeply") from None
     try:
         return from_dict(data)
     except ConfigError as exc:

@@ -21,7 +21,7 @@ import threading
 import time
 from pathlib import Path
 
-from groundstation.config import Config, ConfigError, load, paper_scenario
+from groundstation.config import Config, ConfigError, check, load, paper_scenario
 
 EPILOG = """examples:
   groundstation --sitl                                  30 s of the paper's scenario with a live view
@@ -38,6 +38,18 @@ everything else connects there; multicast and gossip scouting are off. See docs/
 """
 
 
+SPEED_MIN = 0.01
+"""The slowest --speed (a factor of real time): slower than that, a run looks stopped."""
+SPEED_MAX = 1000.0
+"""The fastest numeric --speed (``max``: lockstep as fast as it goes)."""
+
+# The flags that override config keys, for error messages that name both.
+FLAG_KEYS: dict[str, str] = {
+    "sim.steps": "--steps", "sim.seed": "--seed", "sim.range_noise_m": "--range-noise",
+    "sim.dropout_probability": "--dropout", "flight.duration_s": "--duration",
+}
+
+
 def _speed(text: str) -> float:
     if text.lower() == "max":
         return math.inf
@@ -45,8 +57,9 @@ def _speed(text: str) -> float:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"--speed must be a positive number or 'max', got {text!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"--speed must be a positive number or 'max', got {text!r}")
+    if not (SPEED_MIN <= v <= SPEED_MAX):
+        raise argparse.ArgumentTypeError(
+            f"--speed must be a number in [{SPEED_MIN:g}, {SPEED_MAX:g}] or 'max', got {text!r}")
     return v
 
 
@@ -57,6 +70,16 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
     if v < 0:
         raise argparse.ArgumentTypeError(f"expected a number >= 0, got {v}")
+    return v
+
+
+def _count(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not 1 <= v <= 1_000_000:
+        raise argparse.ArgumentTypeError(f"expected a whole number in [1, 1000000], got {v}")
     return v
 
 
@@ -132,9 +155,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("which", nargs="*", metavar="WHICH",
                    help="any of: all (default: accuracy, speed, latency), accuracy, speed, latency, "
                         "estimators (paper TPE vs window estimator, ~10 min)")
-    b.add_argument("--seeds", type=int, default=None,
+    b.add_argument("--seeds", type=_count, default=None,
                    help="seeds (default: 50 for accuracy, 100 for estimators)")
-    b.add_argument("--ticks", type=int, default=1000, help="ticks per run of the estimators benchmark (default 1000)")
+    b.add_argument("--ticks", type=_count, default=1000,
+                   help="ticks per run of the estimators benchmark (default 1000)")
     b.add_argument("--quick", action="store_true", help="fewer seeds and shorter runs (smoke test)")
     b.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
@@ -171,7 +195,17 @@ def _load(args: argparse.Namespace) -> Config:
         mode = "lockstep"
     if mode:
         cfg = cfg.replace(service=dataclasses.replace(cfg.service, mode=mode))
-    return cfg
+    if getattr(args, "duration", None) is not None:
+        cfg = cfg.replace(flight=dataclasses.replace(cfg.flight, duration_s=args.duration))
+    try:
+        return check(cfg)  # the overridden keys get the config's own ranges
+    except ConfigError as exc:
+        msg = str(exc)
+        key = msg.split(":", 1)[0]
+        flag = FLAG_KEYS.get(key)
+        if flag is not None and getattr(args, flag[2:].replace("-", "_"), None) is not None:
+            raise ConfigError(f"{flag} {getattr(args, flag[2:].replace('-', '_'))}: {msg}") from None
+        raise ConfigError(f"config error in {str(args.config)!r}: {msg}" if args.config else msg) from None
 
 
 def _sigterm_as_interrupt(signum: int, frame: object) -> None:
