@@ -7,6 +7,11 @@ counted, logged once per (key, reason), and dropped; the handler is not called a
 nothing else is disturbed. A handler that raises is logged and counted, never
 propagated into Zenoh's threads.
 
+Signing (:mod:`groundstation.wire.auth`): a bus made with the swarm's key signs everything it
+publishes (a Zenoh attachment; the payload is unchanged), and a subscription made with
+``require_signed=True`` drops every sample not signed with that key (``unsigned``,
+``bad_signature``) and hands the handler the signer's session id as ``ids["sid"]``.
+
 Scouting: multicast and gossip scouting are off unless explicitly enabled, and
 endpoints are explicit, so tests and dry runs stay on the endpoints they name
 (loopback by default) and parallel runs never cross-talk.
@@ -26,6 +31,7 @@ from typing import Any
 import zenoh
 
 from groundstation.config import ZenohSettings
+from groundstation.wire.auth import Signer, Verifier
 from groundstation.wire.protocol import Keys, ProtocolError, classify_kind_cached, decode, encode
 
 log = logging.getLogger("groundstation.bus")
@@ -82,8 +88,11 @@ class BusStats:
 class Bus:
     """One Zenoh session speaking the v1 contract. Thread-safe for publishing."""
 
-    def __init__(self, settings: ZenohSettings, keys: Keys | None = None, name: str = "bus") -> None:
+    def __init__(self, settings: ZenohSettings, keys: Keys | None = None, name: str = "bus",
+                 bus_key: bytes | None = None) -> None:
         self.settings = settings
+        self.signer: Signer | None = Signer(bus_key) if bus_key is not None else None
+        self.verifier: Verifier | None = Verifier(bus_key) if bus_key is not None else None
         self.keys = keys or Keys()
         self.name = name
         self.stats = BusStats()
@@ -144,15 +153,23 @@ class Bus:
                     self._publishers[key] = pub
         return pub
 
+    @property
+    def sid(self) -> str | None:
+        """This session's signing id (None without a bus key)."""
+        return self.signer.sid if self.signer is not None else None
+
     def publish(self, kind: str, key: str, msg: dict[str, Any]) -> None:
-        """Encode ``msg`` as ``kind`` (validating it) and put it on ``key``."""
+        """Encode ``msg`` as ``kind`` (validating it) and put it on ``key`` (signed with a bus key)."""
         data = encode(kind, msg)
-        self._publisher(key).put(data)
+        if self.signer is not None:
+            self._publisher(key).put(data, attachment=self.signer.attachment(key, data))
+        else:
+            self._publisher(key).put(data)
         self.stats.published += 1
 
-    def put_raw(self, key: str, data: bytes) -> None:
-        """Put bytes without any validation (tests use it to inject garbage)."""
-        self.session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
+    def put_raw(self, key: str, data: bytes, attachment: bytes | None = None) -> None:
+        """Put bytes without any validation or signing (tests use it to inject garbage)."""
+        self.session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK, attachment=attachment)
 
     # ------------------------------------------------------------------ receiving
     def reject(self, key: str, reason: str, detail: str) -> None:
@@ -179,12 +196,18 @@ class Bus:
         self._memo[memo_key] = msg
         return msg
 
-    def subscribe(self, key_expr: str, handler: Handler, kinds: frozenset[str] | None = None) -> None:
+    def subscribe(self, key_expr: str, handler: Handler, kinds: frozenset[str] | None = None,
+                  require_signed: bool = False) -> None:
         """Deliver every valid sample under ``key_expr`` to ``handler(kind, ids, msg)``.
 
         kinds: if given, samples of other kinds are skipped unread (neither received nor rejected);
         keys outside the contract are still rejected. Handlers must not mutate ``msg``.
+        require_signed: accept only samples signed with this bus's key (the bus must have one);
+        the handler gets the signer's session id as ``ids["sid"]``.
         """
+        verifier = self.verifier
+        if require_signed and verifier is None:
+            raise ValueError(f"{self.name}: require_signed needs a bus made with a bus key")
 
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
@@ -197,8 +220,18 @@ class Bus:
             if kinds is not None and kind not in kinds:
                 return
             self.stats.received += 1
+            payload = sample.payload.to_bytes()
+            if require_signed:
+                assert verifier is not None
+                att = sample.attachment
+                try:
+                    sid = verifier.verify(key, payload, att.to_bytes() if att is not None else None)
+                except ProtocolError as exc:
+                    self.reject(key, exc.reason, str(exc))
+                    return
+                ids = {**ids, "sid": sid}
             try:
-                msg = self._decode(kind, key, sample.payload.to_bytes())
+                msg = self._decode(kind, key, payload)
             except ProtocolError as exc:
                 self.reject(key, exc.reason, str(exc))
                 return

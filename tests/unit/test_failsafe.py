@@ -57,13 +57,46 @@ def test_service_loss_voids_the_current_command_at_once() -> None:
     assert g.decide(4.11).action is Action.LAND  # 3 s after the loss
 
 
-def test_service_back_with_new_commands_flies_again() -> None:
+def test_service_back_is_not_flown_until_an_operator_resumes() -> None:
     g = CommandGate(land_after_s=3.0)
     g.arm(0.0)
     g.service_lost(0.5)
     g.service_back()
     g.receive(cmd(1.0))
+    d = g.decide(1.1)
+    assert d.action is Action.HOLD and "waiting for an operator" in d.reason
+    assert g.lost is not None
+    assert g.resume(1.15)
+    g.receive(cmd(1.2))
+    assert g.decide(1.3).action is Action.VELOCITY
+
+
+def test_a_long_command_gap_counts_as_a_lost_service() -> None:
+    g = CommandGate(land_after_s=3.0, lost_after_s=1.0)
+    g.arm(0.0)
+    g.receive(cmd(0.0, ttl_s=0.25))
+    g.receive(cmd(1.0, ttl_s=0.25))  # 0.75 s after the last expiry: a late tick, still flown
     assert g.decide(1.1).action is Action.VELOCITY
+    g.receive(cmd(2.5, ttl_s=0.25))  # 1.25 s after: a stalled, restarted or impostor service
+    d = g.decide(2.6)
+    assert d.action is Action.HOLD and "no command for 1.2 s" in d.reason
+    assert g.decide(4.26).action is Action.LAND  # land_after_s after the last fresh command expired
+
+
+def test_resume_after_landing_changes_nothing() -> None:
+    g = CommandGate(land_after_s=3.0)
+    g.arm(0.0)
+    g.service_lost(0.5)
+    assert g.decide(3.6).action is Action.LAND
+    assert not g.resume(3.65)
+    assert g.decide(3.7).action is Action.LAND
+    g.arm(10.0)  # a new take-off clears both
+    assert g.lost is None and not g.landed
+
+
+def test_bad_lost_after() -> None:
+    with pytest.raises(ValueError, match="lost_after_s"):
+        CommandGate(land_after_s=3.0, lost_after_s=0.0)
 
 
 def test_old_command_arriving_late_does_not_shorten_freshness() -> None:
