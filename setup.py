@@ -43,6 +43,6 @@ EXTRAS: dict[str, list[str]] = {
     "camera": ["opencv-python-headless>=4.8"],
 }
 EXTRAS["hardware"] = sorted({req for reqs in EXTRAS.values() for req in reqs})
-EXTRAS["dev"] = ["pytest>=8", "pytest-timeout>=2.2", "ruff>=0.5", "import-linter>=2.1"]
+EXTRAS["dev"] = ["pytest>=8", "pytest-timeout>=2.2", "ruff>=0.5", "import-linter>=2.1", "hypothesis>=6,<7"]
 
 setup(extras_require=EXTRAS)

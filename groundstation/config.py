@@ -335,7 +335,10 @@ _BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
 
 def _key_text(key: object) -> str:
     """A TOML key as it goes into an error's key path: bare if it can be, else quoted (one line, always)."""
-    return key if isinstance(key, str) and _BARE_KEY.fullmatch(key) else json.dumps(str(key))[:80]
+    if isinstance(key, str) and _BARE_KEY.fullmatch(key) and len(key) <= 64:
+        return key
+    text = str(key)
+    return json.dumps(text if len(text) <= 64 else text[:61] + "...")
 
 
 def _short(value: Any) -> str:
