@@ -69,6 +69,8 @@ class _Slot:
     ignored_before_takeoff: int = 0
     preflight: tuple[PreflightCheck, ...] = ()
     last_status: VehicleStatus | None = None
+    landing_on_its_own: bool = False
+    """A landing the host did not order was reported (a ``failsafe_vehicle_landing`` event went out)."""
 
 
 class DriverHost:
@@ -90,6 +92,11 @@ class DriverHost:
         """Called (on Zenoh's thread) after a valid command for an agent was accepted and applied."""
         self.on_phase: Callable[[PhaseResult], None] | None = None
         """Called after each vehicle's lifecycle phase (for a line per vehicle and phase)."""
+        self.event_source = "drivers"
+        """The ``source`` of the failsafe events this host publishes on ``<prefix>/event``."""
+        self._ev_lock = threading.Lock()
+        self._ev_outbox: list[dict[str, Any]] = []
+        self._ev_seq = 0
 
     # ------------------------------------------------------------------ setup
     def add(self, vehicle: Vehicle, frame: VehicleFrame = IDENTITY) -> None:
@@ -195,6 +202,7 @@ class DriverHost:
                 s.gate.arm(self.clock())
                 s.flight_armed = True
                 s.last_action = Action.HOLD
+                s.landing_on_its_own = False
 
         return self._parallel("takeoff", one, timeout_s, ids)
 
@@ -203,8 +211,11 @@ class DriverHost:
 
         def one(s: _Slot) -> None:
             with self._lock:
+                if s.flight_armed and not s.gate.landed:
+                    self._failsafe_event(s.vehicle.agent_id, "failsafe_shutdown", f"holding, then landing ({reason})")
                 s.gate.request_land(reason)
                 s.last_action = Action.LAND
+            self._flush_events()
             st = s.vehicle.status()
             if st.landed_state is not LandedState.ON_GROUND:
                 try:
@@ -229,6 +240,9 @@ class DriverHost:
             with self._lock:
                 s.gate.request_land(f"emergency stop: {reason}")
                 s.last_action = Action.LAND
+                self._failsafe_event(s.vehicle.agent_id, "emergency_stop", f"emergency stop: motors cut ({reason})",
+                                     level="error")
+            self._flush_events()
             s.vehicle.emergency_stop()
 
         return self._parallel("emergency_stop", one, 5.0, ids)
@@ -288,6 +302,15 @@ class DriverHost:
     def _publish_status(self, slot: _Slot, st: VehicleStatus, now_s: float) -> None:
         slot.last_status = st
         slot.last_status_s = now_s
+        if (slot.flight_armed and not slot.landing_on_its_own and not slot.gate.landed
+                and st.landed_state in (LandedState.LANDING, LandedState.ON_GROUND)):
+            slot.landing_on_its_own = True  # its link's watchdog or the autopilot: the host did not order it
+            aid = slot.vehicle.agent_id
+            log.warning("%s: the vehicle reports %s without a land from this host (its link's watchdog or "
+                        "the autopilot)", aid, st.landed_state)
+            self._failsafe_event(aid, "failsafe_vehicle_landing",
+                                 f"the vehicle reports {st.landed_state} without a land from this host")
+            self._flush_events()
         failed = [c for c in slot.preflight if not c.ok]
         with self._pub_lock:
             msg = {
@@ -326,6 +349,7 @@ class DriverHost:
                 slot.gate.receive(cmd)
                 self._act(slot, cmd.received_s)
             slot.last_cmd_tick = cmd.tick
+        self._flush_events()
         if self.on_command is not None:
             self.on_command(slot.vehicle.agent_id, cmd)
 
@@ -338,12 +362,42 @@ class DriverHost:
                 else:
                     slot.gate.service_lost(now)
                 if slot.flight_armed:
+                    if not slot.gate.landed:
+                        aid = slot.vehicle.agent_id
+                        if not alive:
+                            self._failsafe_event(aid, "failsafe_service_lost", "the service's liveliness token is "
+                                                 f"gone: holding, landing in {self.land_after_s:g} s unless it returns")
+                        else:
+                            self._failsafe_event(aid, "failsafe_service_back", "the service's liveliness token "
+                                                 "is back", level="info")
                     self._act(slot, now)
         if not alive:
             log.warning("the service's liveliness token is gone: holding, landing in %.1f s unless it returns",
                         self.land_after_s)
         else:
             log.info("the service is back")
+        self._flush_events()
+
+    # ------------------------------------------------------------------ failsafe events
+    def _failsafe_event(self, agent_id: str, code: str, text: str, level: str = "warning") -> None:
+        """Queue a failsafe event (``code`` of EVENT_CODES) for ``<prefix>/event``; any lock may be held."""
+        msg = {"v": 1, "t": self.clock(), "level": level, "source": self.event_source, "code": code,
+               "agent": agent_id, "text": f"{agent_id}: {text}"[:512]}
+        with self._ev_lock:
+            self._ev_outbox.append(msg)
+
+    def _flush_events(self) -> None:
+        """Publish the queued failsafe events (call without the host's lock)."""
+        with self._ev_lock:
+            out, self._ev_outbox = self._ev_outbox, []
+            for msg in out:
+                msg["seq"] = self._ev_seq
+                self._ev_seq += 1
+        for msg in out:
+            try:
+                self.bus.publish("event", self.bus.keys.event(), msg)
+            except Exception as exc:  # noqa: BLE001 - an event must never stop a failsafe
+                log.debug("could not publish a failsafe event: %s", exc)
 
     # ------------------------------------------------------------------ applying decisions
     def _note_error(self, slot: _Slot, text: str) -> None:
@@ -381,16 +435,21 @@ class DriverHost:
             if not self._call(slot, "command", lambda: v.command(vc)):
                 self._call(slot, "hold", v.hold)  # refused: never leave the previous velocity standing
                 slot.last_action = Action.HOLD
+                self._failsafe_event(v.agent_id, "failsafe_refused", "the vehicle refused a command: holding")
         elif decision.action is Action.HOLD:
             if prev is not Action.HOLD:
                 log.info("%s: holding (%s)", v.agent_id, decision.reason)
                 self._call(slot, "hold", v.hold)
+                if prev is Action.VELOCITY and decision.reason in ("command expired", "no command yet"):
+                    self._failsafe_event(v.agent_id, "failsafe_expired", f"holding ({decision.reason})")
             if decision.command is not None:  # a fresh "hold" command: zero velocity with its deadline, so that
                 stay = VelocityCommand(0.0, 0.0, 0.0, None, decision.command.expires_s)  # the link's watchdog
                 self._call(slot, "command", lambda: v.command(stay))  # does not land a vehicle held on purpose
         elif decision.action is Action.LAND and prev is not Action.LAND:
             log.warning("%s: landing (%s)", v.agent_id, decision.reason)
             self._call(slot, "land", v.land)
+            code = "failsafe_land_command" if decision.reason == "land command" else "failsafe_land_after"
+            self._failsafe_event(v.agent_id, code, f"landing ({decision.reason})")
 
     def tick(self, now_s: float | None = None) -> None:
         """Apply what every gate decides at ``now_s`` (default: the clock) and publish status when due."""
@@ -400,6 +459,7 @@ class DriverHost:
                 if slot.flight_armed:
                     self._act(slot, now)
             due = [s for s in self._slots.values() if now - s.last_status_s >= self.status_period_s]
+        self._flush_events()
         for slot in due:
             try:
                 st = slot.vehicle.status()
@@ -457,8 +517,11 @@ class DriverHost:
             for aid in todo:
                 s = self._slots[aid]
                 with self._lock:
+                    if s.flight_armed and not s.gate.landed:
+                        self._failsafe_event(aid, "failsafe_shutdown", f"holding, then landing ({reason})")
                     s.gate.request_land(reason)
                     s.last_action = Action.LAND
+                self._flush_events()
                 self._call(s, "hold", s.vehicle.hold)
                 log.info("%s: landing (%s)", aid, reason)
                 self._call(s, "land", s.vehicle.land)

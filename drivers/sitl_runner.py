@@ -166,8 +166,10 @@ class SimRunner:
         return self._ticks_run if self._ticks_run is not None else self.world.tick
 
     def land_silently(self, reason: str, max_sim_s: float = 60.0) -> dict[str, str]:
-        """Hold and land every vehicle and advance the world (unpaced, publishing nothing) until all are down."""
-        self._ticks_run = self.world.tick
+        """Hold and land every vehicle and advance the world (unpaced, publishing nothing) until all are down
+        (at most ``max_sim_s`` of simulated time). The descent is in :meth:`SimWorld.landing_report`."""
+        if self._ticks_run is None:
+            self._ticks_run = self.world.tick
         self.host.shutdown(reason)
         w = self.world
         for _ in range(int(max_sim_s / w.dt_s)):
@@ -201,7 +203,7 @@ class SimRunner:
                     t0, n = time.monotonic(), 0
         finally:
             if self.land_on_exit:
-                self.host.shutdown("simulation ended")
+                self.land_silently("simulation ended")  # the world steps on until every vehicle is down
 
     def close(self) -> None:
         self.fleet.close()

@@ -155,6 +155,12 @@ class SimWorld:
         """Called before every physics step (a SITL link's watchdog and set-point stream run here)."""
         self.tick_listeners: list[Callable[[], None]] = []
         """Called by :meth:`notify_tick` when a tick's state is ready (a SITL link pushes telemetry)."""
+        self.landings: dict[str, dict[str, float | None]] = {}
+        """Per vehicle, its latest landing as the physics saw it: ``landing_started_t_s`` (None: it came down
+        without a landing phase, e.g. an emergency stop), ``from_z_m``, then ``touchdown_t_s`` (simulated
+        time at the end of the physics step in which it touched down). See :meth:`landing_report`."""
+        self._airborne: dict[str, float] = {}
+        """Vehicles seen flying at the last physics step, with their height then [m]."""
 
     def notify_tick(self) -> None:
         """Tell the listeners (the SITL links) that the current tick's state is ready to be measured."""
@@ -184,18 +190,59 @@ class SimWorld:
         """Targets whose displacement at the current tick includes a jump (the paper's k_m)."""
         return [tid for tid, t in self.targets.items() if t.next_jump_tick == self.tick]
 
+    def _watch_landings_before(self) -> None:
+        """Before a physics step: note who flies and who has begun to land (at the current time)."""
+        for aid, v in self.vehicles.items():
+            if v.flying:
+                self._airborne[aid] = float(v.position_m[2])
+                rec = self.landings.get(aid)
+                if v.landing and (rec is None or rec.get("touchdown_t_s") is not None):
+                    self.landings[aid] = {"landing_started_t_s": self.t_s, "from_z_m": float(v.position_m[2])}
+        if self._airborne:
+            self._touchdowns(self.t_s)
+
+    def _touchdowns(self, t_s: float) -> None:
+        """Record, at ``t_s``, every vehicle that was flying and is not any more."""
+        for aid in [a for a in self._airborne if not self.vehicles[a].flying]:
+            z = self._airborne.pop(aid)
+            rec = self.landings.get(aid)
+            if rec is None or rec.get("touchdown_t_s") is not None:
+                rec = self.landings[aid] = {"landing_started_t_s": None, "from_z_m": z}
+            rec["touchdown_t_s"] = t_s
+
     def substep(self) -> bool:
         """Integrate one physics substep; returns True when that completed a tick."""
         h = self.dt_s / self.substeps
         for fn in self.before_substep:
             fn()
+        self._watch_landings_before()
         for v in self.vehicles.values():
             v.integrate(h)
         self._substep += 1
+        if self._airborne:
+            self._touchdowns(self.t_s)
         if self._substep < self.substeps:
             return False
         self._finish_tick()
         return True
+
+    def landing_report(self) -> dict[str, dict[str, float | None]]:
+        """Per vehicle that has flown: its latest landing (see :attr:`landings`), ``descent_s`` (touchdown minus
+        landing start) and its height now (``z_m``); a vehicle still in the air has ``touchdown_t_s`` None."""
+        self._touchdowns(self.t_s)  # one stopped between steps (an emergency stop) touched down now
+        out: dict[str, dict[str, float | None]] = {}
+        for aid, v in self.vehicles.items():
+            rec = dict(self.landings.get(aid, {}))
+            if not rec and aid not in self._airborne:
+                continue  # never flew
+            if aid in self._airborne:  # in the air (again): no touchdown yet
+                rec = {"landing_started_t_s": rec.get("landing_started_t_s") if v.landing else None,
+                       "from_z_m": rec.get("from_z_m") if v.landing else None}
+            t0, t1 = rec.get("landing_started_t_s"), rec.get("touchdown_t_s")
+            out[aid] = {"landing_started_t_s": t0, "from_z_m": rec.get("from_z_m"), "touchdown_t_s": t1,
+                        "descent_s": t1 - t0 if t0 is not None and t1 is not None else None,
+                        "z_m": float(v.position_m[2])}
+        return out
 
     def advance(self) -> None:
         """Integrate the rest of the tick (lockstep: commands are constant over it)."""
@@ -204,8 +251,11 @@ class SimWorld:
             # Constant velocity over the tick: one exact step, x(k+1) = x(k) + v dt.
             for fn in self.before_substep:
                 fn()
+            self._watch_landings_before()
             for v in self.vehicles.values():
                 v.integrate(self.dt_s)
+            if self._airborne:
+                self._touchdowns((self.tick + 1) * self.dt_s)
             self._finish_tick()
             return
         while not self.substep():

@@ -15,7 +15,9 @@ import argparse
 import dataclasses
 import logging
 import math
+import os
 import signal
+import socket
 import sys
 import threading
 import time
@@ -208,16 +210,109 @@ def _load(args: argparse.Namespace) -> Config:
         raise ConfigError(f"config error in {str(args.config)!r}: {msg}" if args.config else msg) from None
 
 
-def _sigterm_as_interrupt(signum: int, frame: object) -> None:
-    """SIGTERM takes the same path as Ctrl-C: vehicles hold, then land; the run folder is written."""
-    raise KeyboardInterrupt
+class Interrupts:
+    """Ctrl-C and SIGTERM, counted together (docs/safety.md, "Exit paths").
+
+    The first raises ``KeyboardInterrupt`` in the main thread: every command then lands its vehicles
+    (or, for the service, commands hold and land) and writes what it writes. The second starts an
+    emergency exit from a watcher thread, wherever the main thread is (even stuck in a call that
+    never returns): :func:`groundstation.app.launcher.emergency_exit` cuts the motors of every
+    vehicle the process drives, writes ``summary.json`` and exits with status 128 + the signal's
+    number within :data:`EMERGENCY_BUDGET_S`. Later ones are ignored: a third is never needed.
+
+    The watcher reads the signal numbers from :func:`signal.set_wakeup_fd`, which the interpreter
+    writes from its C-level handler as each signal arrives, so it counts every one even when the
+    main thread cannot run Python code.
+    """
+
+    EMERGENCY_BUDGET_S = 2.5
+
+    def __init__(self) -> None:
+        self.calls = 0
+        self.seen = 0
+        self._old: dict[int, object] = {}
+        self._old_fd = -1
+        self._pair: tuple[socket.socket, socket.socket] | None = None
+
+    def install(self) -> None:
+        r, w = socket.socketpair()
+        w.setblocking(False)
+        self._pair = (r, w)
+        self._old_fd = signal.set_wakeup_fd(w.fileno(), warn_on_full_buffer=False)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old = signal.getsignal(sig)
+            if sig == signal.SIGINT and old is signal.SIG_IGN:
+                continue  # started with Ctrl-C ignored (a background job): keep it so
+            self._old[sig] = old
+            signal.signal(sig, self._handler)
+        threading.Thread(target=self._watch, args=(r,), name="signal-watch", daemon=True).start()
+
+    def restore(self) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)  # type: ignore[arg-type]
+        self._old = {}
+        signal.set_wakeup_fd(self._old_fd)
+        if self._pair is not None:
+            for sk in self._pair:
+                sk.close()
+            self._pair = None
+
+    def _handler(self, signum: int, frame: object) -> None:
+        self.calls += 1
+        if self.calls == 1:
+            raise KeyboardInterrupt
+
+    def _watch(self, r: socket.socket) -> None:
+        while True:
+            try:
+                data = r.recv(64)
+            except OSError:
+                return
+            if not data:
+                return
+            for signum in data:
+                if signum not in (signal.SIGINT, signal.SIGTERM):
+                    continue
+                self.seen += 1
+                name = "Ctrl-C" if signum == signal.SIGINT else "SIGTERM"
+                if self.seen == 1:
+                    print(f"groundstation: {name}: stopping (vehicles hold, then land); Ctrl-C again for an "
+                          "emergency stop (motors cut)", file=sys.stderr, flush=True)
+                elif self.seen == 2:
+                    code = 128 + signum
+                    launcher = sys.modules.get("groundstation.app.launcher")
+                    if launcher is None:  # nothing was started
+                        os._exit(code)
+                    launcher.emergency_exit(f"second {name}", code, self.EMERGENCY_BUDGET_S)
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command line. Ctrl-C and SIGTERM: see :class:`Interrupts`."""
+    interrupts = Interrupts() if threading.current_thread() is threading.main_thread() else None
+    if interrupts is not None:
+        interrupts.install()
+    emergency = False
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # one that got past a command's own handling (its clean-up, say)
+        print("groundstation: interrupted", file=sys.stderr, flush=True)
+        return 130
+    finally:
+        launcher = sys.modules.get("groundstation.app.launcher")
+        if launcher is not None:
+            emergency = launcher.EMERGENCY.is_set()
+            if not emergency:
+                launcher.close_all("interrupted")  # an open Zenoh session would keep the process from exiting
+        if emergency:  # the watcher ends the process (status 128 + signal) once the summary is written
+            time.sleep(Interrupts.EMERGENCY_BUDGET_S + 0.5)
+            os._exit(130)
+        if interrupts is not None:
+            interrupts.restore()
+
+
+def _main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     logging.basicConfig(level=getattr(logging, args.log_level),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
@@ -322,6 +417,13 @@ def _run_service(cfg: Config) -> int:
     from groundstation.app.launcher import Stack
 
     stack = Stack(cfg, record=False, role="service")
+
+    def on_emergency() -> None:  # a second Ctrl-C: no vehicle of ours to stop; make sure hold and land went out
+        if stack.service is not None:
+            stack.service.shutdown("service stopped by the user (emergency exit)")
+            print(f"service: emergency exit after {stack.service.ticks_done} steps", file=sys.stderr, flush=True)
+
+    stack.on_emergency.append(on_emergency)
     try:
         stack.open()
         assert stack.svc_bus is not None
@@ -336,8 +438,8 @@ def _run_service(cfg: Config) -> int:
               f"{', '.join(t.id + (' (virtual)' if t.virtual else '') for t in cfg.targets)}{hint} "
               "(Ctrl-C to stop: agents hold, then land)", file=sys.stderr, flush=True)
         th = stack.start_service()
-        while th.is_alive():
-            th.join(0.2)
+        while th.is_alive():  # not th.join(): a Ctrl-C inside Thread.join() can leave the thread marked stopped
+            time.sleep(0.2)   # (CPython < 3.13), and the clean-up's join would then not wait for it
     except KeyboardInterrupt:
         pass
     finally:
@@ -359,12 +461,22 @@ def _run_sim(cfg: Config, args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     interrupted = False
     states: dict[str, str] = {}
+
+    def on_emergency() -> None:  # a second Ctrl-C: the motors are cut; say where everything is
+        now = stack.runner.host.final_states() if stack.runner is not None else {}
+        print(sim_summary_line(stack, time.monotonic() - t0, now, True) + " (emergency stop)", file=sys.stderr,
+              flush=True)
+
+    stack.on_emergency.append(on_emergency)
     try:
         stack.open(takeoff=True, wait_service_s=30.0)
         print(f"sim: {len(cfg.agents)} agent(s), {len(cfg.targets)} target(s), {cfg.sim.steps} ticks of "
               f"{cfg.dt_s} s, seed {cfg.sim.seed}, {cfg.service.mode}", file=sys.stderr, flush=True)
         t0 = time.monotonic()
-        stack.start_world(cfg.sim.steps, speed).join()  # (the world lands its vehicles when its loop ends)
+        done = threading.Event()  # (the world lands its vehicles when its loop ends)
+        stack.start_world(cfg.sim.steps, speed, on_done=done.set)
+        while not done.wait(0.2):  # not Thread.join(): see _run_service
+            pass
     except RuntimeError as exc:
         print(f"sim: {exc}", file=sys.stderr)
         return 1

@@ -23,8 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from groundstation.app.launcher import Stack
-from groundstation.app.run import RunOptions, _drive_view, _finish
+from groundstation.app.launcher import EMERGENCY, Stack
+from groundstation.app.run import RunOptions, SummaryWriter, _drive_view, _finish, emergency_extra
 from groundstation.config import Config
 from groundstation.drivers.base import DriverError
 from groundstation.drivers.host import PhaseResult
@@ -68,6 +68,29 @@ def run_fly(cfg: Config, opts: FlyOptions, console: Any = None) -> tuple[dict[st
     final_state: dict[str, str] = {}
     lock = threading.Lock()
     window: tuple[int, int] | None = None
+    writer = SummaryWriter()
+    reason = "not started"
+
+    def summary_now(more: dict[str, Any]) -> dict[str, Any]:
+        assert stack.recorder is not None and stack.svc_bus is not None
+        ticks = stack.runner.world.tick if stack.runner is not None else (
+            stack.service.ticks_done if stack.service else 0)
+        ropts = RunOptions(steps=ticks, out_dir=opts.out_dir, summary_json=opts.summary_json,
+                           headless=True, plots=opts.plots)
+        with lock:
+            done_phases = list(phases)
+        return _finish(cfg, ropts, stack.recorder, ticks, time.monotonic() - t_wall0, stack.svc_bus,
+                       stack.drv_bus, stack.runner, console,
+                       {"final_state": final_state, "phases": done_phases, "end_reason": reason,
+                        "encircle_s": encircle_s, "mode": "fly", "scored_ticks": list(window or ()), **more},
+                       window, writer=writer)
+
+    def emergency_summary() -> None:  # a second Ctrl-C: the motors are cut; write what there is
+        extra = emergency_extra(stack)
+        if not writer.amend(extra, 0.3) and stack.recorder is not None and stack.svc_bus is not None:
+            summary_now(extra)
+
+    stack.on_emergency.append(emergency_summary)
 
     def on_phase(r: PhaseResult) -> None:
         with lock:
@@ -155,27 +178,24 @@ def run_fly(cfg: Config, opts: FlyOptions, console: Any = None) -> tuple[dict[st
     try:
         if stack.fleet is not None:
             _say(console, "[bold]land[/]")
-            try:
-                final_state = stack.fleet.host.shutdown(reason, fl.land_timeout_s, wait=True)
-            except KeyboardInterrupt:  # a second Ctrl-C: the land commands are out; do not wait
-                final_state = stack.fleet.host.final_states()
+            host = stack.fleet.host
+            try:  # the landing, unless an emergency exit (a second Ctrl-C) cuts it short
+                landed, states = stack.wait_unless_emergency(
+                    lambda: host.shutdown(reason, fl.land_timeout_s, wait=True), fl.land_timeout_s + 5.0)
+            except KeyboardInterrupt:
+                landed, states = False, None
+            final_state = states if landed else host.final_states()
             _say(console, "final state: " + ", ".join(f"{a} {s}" for a, s in final_state.items()))
     finally:
-        stack.stop_world()
-        stack.stop_service()
-        if stack.service is not None:
-            stack.service.shutdown(reason)
-        if stack.recorder is not None and stack.svc_bus is not None:
-            ticks = stack.runner.world.tick if stack.runner is not None else (
-                stack.service.ticks_done if stack.service else 0)
-            ropts = RunOptions(steps=ticks, out_dir=opts.out_dir, summary_json=opts.summary_json,
-                               headless=True, plots=opts.plots)
-            summary = _finish(cfg, ropts, stack.recorder, ticks, time.monotonic() - t_wall0, stack.svc_bus,
-                              stack.drv_bus, stack.runner, console,
-                              {"final_state": final_state, "phases": phases, "end_reason": reason,
-                               "encircle_s": encircle_s, "mode": "fly", "scored_ticks": list(window or ())},
-                              window)
-        stack.close(reason)
+        try:
+            stack.stop_world()
+            stack.stop_service()
+            if stack.service is not None:
+                stack.service.shutdown(reason)
+            if stack.recorder is not None and stack.svc_bus is not None:
+                summary = summary_now(emergency_extra(stack) if EMERGENCY.is_set() else {})
+        finally:
+            stack.close(reason)
     if any(s != "landed" for s in final_state.values()) and code == 0:
         code = 1
     return summary, code

@@ -15,6 +15,16 @@ methods run the service loop, the world loop and the host's free-running loop in
 :meth:`Stack.close` stops them in the safe order (world and host first, so vehicles hold
 and land; then the service, which commands hold and land) and closes the sessions. It is
 idempotent and safe to call from ``finally``.
+
+With a recorder, the stack wires it in-process (:class:`TapBus`): what the service, the world and
+the host publish is handed to :meth:`Recorder.on_local` as it is published, so a stranger on the
+bus cannot forge the run record.
+
+Emergency exit (a second Ctrl-C or SIGTERM, see ``groundstation.app.cli``):
+:func:`emergency_exit` cuts the motors of every vehicle of every open stack
+(:meth:`DriverHost.emergency_stop_all`), runs each stack's :attr:`Stack.on_emergency` hooks (the
+dry run and a flight write ``summary.json`` there) and ends the process, all within a bounded
+time; :data:`EMERGENCY` tells the code still running on the main thread to skip what is slow.
 """
 
 from __future__ import annotations
@@ -22,10 +32,13 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
+import sys
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from groundstation.app.recorder import Recorder
 from groundstation.bus import Bus
@@ -37,6 +50,81 @@ from groundstation.sitl.build import build_world
 from groundstation.wire.protocol import Keys
 
 log = logging.getLogger("groundstation.launcher")
+
+EMERGENCY = threading.Event()
+"""Set once an emergency exit has begun (a second Ctrl-C or SIGTERM): skip what is slow (plots, waits)."""
+_OPEN_STACKS: list[Stack] = []
+_OPEN_LOCK = threading.Lock()
+
+
+def open_stacks() -> list[Stack]:
+    """The stacks of this process not closed yet."""
+    with _OPEN_LOCK:
+        return list(_OPEN_STACKS)
+
+
+def close_all(reason: str = "exiting") -> None:
+    """Close every stack still open (an open Zenoh session keeps the interpreter from exiting)."""
+    for st in open_stacks():
+        try:
+            st.close(reason)
+        except Exception:
+            log.exception("closing a stack failed")
+
+
+def _bounded(name: str, fn: Callable[[], Any], timeout_s: float) -> bool:
+    """Run ``fn`` in a daemon thread; True if it finished within ``timeout_s``."""
+    th = threading.Thread(target=fn, name=name, daemon=True)
+    th.start()
+    th.join(max(0.0, timeout_s))
+    return not th.is_alive()
+
+
+def emergency_exit(reason: str, code: int, budget_s: float = 2.5) -> None:
+    """Cut the motors of every vehicle this process drives, write what can be written, and exit with ``code``,
+    within ``budget_s`` of wall time whatever the rest of the process does. Never returns."""
+    t_end = time.monotonic() + budget_s
+    EMERGENCY.set()
+    stacks = open_stacks()
+    n = sum(len(st.fleet.host.agent_ids) for st in stacks if st.fleet is not None)
+    log.critical("emergency stop (%s): cutting the motors of %d vehicle(s) and exiting", reason, n)
+    print(f"groundstation: {reason}: emergency stop of {n} vehicle(s), exiting", file=sys.stderr, flush=True)
+    for st in stacks:
+        st.emergency_reason = reason
+        if st.fleet is not None:
+            host = st.fleet.host
+
+            def stop(h: Any = host) -> None:  # every vehicle not reporting itself on the ground
+                h.emergency_stop_all(reason, [a for a, state in h.final_states().items() if state != "landed"])
+
+            _bounded("emergency-stop", stop, min(1.0, t_end - time.monotonic()))
+    for st in stacks:
+        for hook in list(st.on_emergency):
+            left = t_end - 0.2 - time.monotonic()
+            if left <= 0 or not _bounded("emergency-hook", hook, left):
+                log.error("emergency exit: a hook did not finish in time")
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:  # noqa: BLE001
+            pass
+    os._exit(code)
+
+
+class TapBus:
+    """A :class:`Bus` as one in-process publisher uses it: every message it publishes also goes, as published, to
+    ``tap(kind, key, msg)`` (the recorder's :meth:`Recorder.on_local`); everything else is the bus's own."""
+
+    def __init__(self, bus: Bus, tap: Callable[[str, str, dict[str, Any]], None]) -> None:
+        self._bus = bus
+        self._tap = tap
+
+    def publish(self, kind: str, key: str, msg: dict[str, Any]) -> None:
+        self._bus.publish(kind, key, msg)
+        self._tap(kind, key, msg)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._bus, name)
 
 
 def service_settings(z: ZenohSettings) -> ZenohSettings:
@@ -75,6 +163,10 @@ class Stack:
     threads: dict[str, threading.Thread] = field(default_factory=dict)
     errors: list[BaseException] = field(default_factory=list)
     stop_host: threading.Event = field(default_factory=threading.Event)
+    on_emergency: list[Callable[[], None]] = field(default_factory=list)
+    """Run by :func:`emergency_exit` after the motors are cut (each bounded in time): write what can be written."""
+    emergency_reason: str | None = None
+    """Set by :func:`emergency_exit`: why the motors were cut."""
     _closed: bool = False
 
     def __post_init__(self) -> None:
@@ -95,12 +187,18 @@ class Stack:
         cfg = self.cfg
         if self.role not in ("all", "service", "drivers"):
             raise ValueError(f"role must be 'all', 'service' or 'drivers', got {self.role!r}")
+        with _OPEN_LOCK:
+            if not any(st is self for st in _OPEN_STACKS):
+                _OPEN_STACKS.append(self)
         if self.role != "drivers":
             self.svc_bus = Bus(service_settings(cfg.zenoh), self.keys, name="service").open()
+            svc_side: Any = self.svc_bus
             if self.record:
                 self.recorder = Recorder(self.svc_bus, {t.id: list(t.agents) for t in cfg.targets})
-                self.recorder.start()
-            self.service = Service(cfg, self.svc_bus, clock=self.service_clock())
+                self.recorder.start(wired=self.role == "all")
+                if self.role == "all":  # the service's own publications reach the recorder in-process
+                    svc_side = TapBus(self.svc_bus, self.recorder.on_local)
+            self.service = Service(cfg, svc_side, clock=self.service_clock())
             self.service.start()
         if self.role == "service":
             return self
@@ -108,16 +206,24 @@ class Stack:
         if not self.drv_bus.wait_for_presence(self.keys.alive_service(), wait_service_s):
             ep = ", ".join(peer_settings(cfg.zenoh).connect)
             raise RuntimeError(f"the drivers could not reach the service on {ep} within {wait_service_s:.0f} s")
+        drv_side: Any = self.drv_bus  # the world's and the host's publications reach the recorder in-process
+        if self.recorder is not None:
+            drv_side = TapBus(self.drv_bus, self.recorder.on_local)
         if cfg.agents_on("sitl"):
             world = build_world(cfg)
-            fleet = Fleet.from_config(cfg, self.drv_bus, clock=lambda: world.t_s, resources={"sitl_world": world},
+            fleet = Fleet.from_config(cfg, drv_side, clock=lambda: world.t_s, resources={"sitl_world": world},
                                       schemes={"sitl"} if self.sitl_only else None)
-            self.runner = SimRunner(cfg, self.drv_bus, world=world, fleet=fleet)
+            if self.recorder is not None:
+                self.recorder.local_agents.update(fleet.host.agent_ids)
+                self.recorder.run_clock = lambda: world.t_s
+            self.runner = SimRunner(cfg, drv_side, world=world, fleet=fleet)
             self.runner.start(takeoff=takeoff)
             self.fleet = fleet
         else:
-            self.fleet = Fleet.from_config(cfg, self.drv_bus, clock=time.monotonic,
+            self.fleet = Fleet.from_config(cfg, drv_side, clock=time.monotonic,
                                            schemes={"sitl"} if self.sitl_only else None)
+            if self.recorder is not None:
+                self.recorder.local_agents.update(self.fleet.host.agent_ids)
             self.fleet.host.start()
         if takeoff and wait_agents_s > 0 and self.service is not None:
             self.wait_agents_seen(wait_agents_s)
@@ -193,6 +299,29 @@ class Stack:
         if th is not None:
             th.join(timeout_s)
 
+    def wait_unless_emergency(self, fn: Callable[[], Any], timeout_s: float) -> tuple[bool, Any]:
+        """Run ``fn`` (a wait: a landing, say) in a thread until it returns, ``timeout_s`` passes or an emergency
+        exit begins; (finished, its result). Its exception, if any, is raised here."""
+        box: dict[str, Any] = {}
+        done = threading.Event()
+
+        def main() -> None:
+            try:
+                box["result"] = fn()
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller
+                box["error"] = exc
+            finally:
+                done.set()
+
+        threading.Thread(target=main, name="wait", daemon=True).start()
+        deadline = time.monotonic() + timeout_s
+        while not done.wait(0.05):
+            if EMERGENCY.is_set() or time.monotonic() > deadline:
+                return False, None
+        if "error" in box:
+            raise box["error"]
+        return True, box.get("result")
+
     def stop_service(self, timeout_s: float = 10.0) -> None:
         if self.service is not None:
             self.service.stop_event.set()
@@ -224,3 +353,5 @@ class Stack:
                 self.drv_bus.close()
             if self.svc_bus is not None:
                 self.svc_bus.close()
+            with _OPEN_LOCK:
+                _OPEN_STACKS[:] = [st for st in _OPEN_STACKS if st is not self]

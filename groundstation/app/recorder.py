@@ -22,12 +22,24 @@ such a sample carries the agent's previous one (at most :data:`ODOM_CARRY_TICKS`
 
 Both load with one line of pandas (``pd.read_csv(run / "ticks.csv")``). It never
 raises into the bus: bad messages are rejected by the bus layer before it sees them.
+
+Wired in-process (:meth:`Recorder.start` with ``wired=True``, as the launcher does for a dry run
+and a flight): what the process's own service, SITL world and driver host publish reaches the
+recorder through :meth:`on_local` as they publish it, not over the bus, so a stranger on the bus
+cannot forge the run record: truth, estimates, commands, virtual ranges and targets, events and
+the local vehicles' odometry and ranges come only from there; from the bus it takes only the
+odometry and ranges of agents the process does not drive (outside agents), and other sources'
+events for the live view.
+
+Failsafe events (an ``event`` whose ``code`` is in :data:`FAILSAFE_CODES`) are kept in
+:attr:`Recorder.failsafe_events` for ``summary.json`` (wired: only the process's own).
 """
 
 from __future__ import annotations
 
 import csv
 import dataclasses
+import logging
 import math
 import threading
 import time
@@ -43,11 +55,36 @@ import numpy as np
 from groundstation.app.status import AgentStatus, StatusSnapshot, TargetStatus
 from groundstation.bus import Bus
 from groundstation.core.controller import as_error
+from groundstation.wire.protocol import ProtocolError, classify_kind_cached, validate
+
+log = logging.getLogger("groundstation.recorder")
 
 TICK_COLUMNS = ["tick", "t_s", "target", "target_x_m", "target_y_m", "est_x_m", "est_y_m", "est_err_m",
                 "as_err_x_m", "as_err_y_m", "as_err_m", "health", "min_info_eig", "n_agents", "jump", "virtual"]
 AGENT_COLUMNS = ["tick", "t_s", "agent", "target", "x_m", "y_m", "z_m", "yaw_rad", "range_m", "cmd_vx_mps",
                  "cmd_vy_mps", "cmd_mode", "range_virtual", "odom_offset_s"]
+
+FAILSAFE_CODES: dict[str, tuple[str, str]] = {
+    # the service's
+    "failsafe_hold": ("stale_odometry", "hold"),
+    "failsafe_resume": ("fresh_odometry", "resume"),
+    "failsafe_land": ("service_stopped", "hold_then_land"),
+    # a driver host's
+    "failsafe_expired": ("command_expired", "hold"),
+    "failsafe_service_lost": ("service_lost", "hold"),
+    "failsafe_service_back": ("service_back", "none"),
+    "failsafe_land_after": ("no_fresh_command", "land"),
+    "failsafe_land_command": ("land_command", "land"),
+    "failsafe_shutdown": ("host_shutdown", "hold_then_land"),
+    "failsafe_refused": ("command_refused", "hold"),
+    "failsafe_vehicle_landing": ("vehicle", "land"),
+    "emergency_stop": ("operator", "emergency_stop"),
+    "operator_resume": ("operator", "resume"),
+}
+"""Event code -> (trigger, action) of the failsafe events ``summary.json`` lists (``failsafe_events``)."""
+LOCAL_SOURCES = frozenset({"service", "drivers"})
+"""Event sources of the process's own service and driver host: a wired recorder takes them only in-process."""
+MAX_FAILSAFE_EVENTS = 10_000
 
 
 @dataclass
@@ -90,9 +127,34 @@ class Recorder:
         for tid, members in self.teams.items():
             for a in members:
                 self._agent_target[a] = tid
+        self.wired = False
+        self.local_agents: set[str] = set()
+        """Agents driven by this process (wired: their odometry and ranges come only through :meth:`on_local`)."""
+        self.run_clock: Callable[[], float] | None = None
+        """The run's clock for ``failsafe_events`` ``t_s`` (the SITL world's simulated time); None: seconds
+        since the recorder was made, on :attr:`clock`."""
+        self._t_start = clock()
+        self.failsafe_events: list[dict[str, Any]] = []
 
-    def start(self) -> None:
+    def start(self, wired: bool = False) -> None:
+        """Subscribe on the bus. ``wired``: the process's own publishers feed :meth:`on_local`; take from the bus
+        only the odometry and ranges of agents not in :attr:`local_agents`, and other sources' events (shown,
+        not recorded as failsafe events)."""
         keys = self.bus.keys
+        self.wired = wired
+        if wired:
+            def outside(kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+                if ids.get("agent") not in self.local_agents:
+                    self._on_msg(kind, ids, msg)
+
+            def other_events(kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+                if msg.get("source") not in LOCAL_SOURCES:
+                    self._on_msg(kind, ids, msg)
+
+            self.bus.subscribe(f"{keys.prefix}/agent/*/range/*", outside)
+            self.bus.subscribe(f"{keys.prefix}/agent/*/odom", outside)
+            self.bus.subscribe(keys.event(), other_events)
+            return
         self.bus.subscribe(keys.truth(), self._on_msg)
         self.bus.subscribe(keys.all_estimates(), self._on_msg)
         self.bus.subscribe(f"{keys.prefix}/agent/*/cmd", self._on_msg)
@@ -102,11 +164,32 @@ class Recorder:
         self.bus.subscribe(f"{keys.prefix}/agent/*/odom", self._on_msg)
         self.bus.subscribe(keys.event(), self._on_msg)
 
+    def on_local(self, kind: str, key: str, msg: dict[str, Any]) -> None:
+        """A message this process's own service, world or host just published (as a receiver would see it).
+        Never raises."""
+        if kind not in ("truth", "estimate", "cmd", "range", "vrange", "target_truth", "odom", "event"):
+            return
+        try:
+            k, ids = classify_kind_cached(self.bus.keys, key)
+            self._on_msg(k, ids, validate(kind, dict(msg)), local=True)
+        except ProtocolError:
+            pass  # the bus refused to publish it too
+        except Exception:  # never into the publisher
+            log.exception("recording a local %s failed", kind)
+
+    def _run_time(self) -> float:
+        if self.run_clock is not None:
+            try:
+                return float(self.run_clock())
+            except Exception:  # noqa: BLE001
+                pass
+        return self.clock() - self._t_start
+
     def _tick_of(self, msg: dict[str, Any]) -> int:
         t = msg.get("tick")
         return int(t) if t is not None else max(self.latest_truth_tick, 0)
 
-    def _on_msg(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+    def _on_msg(self, kind: str, ids: dict[str, str], msg: dict[str, Any], local: bool = False) -> None:
         with self._lock:
             if kind == "truth":
                 k = int(msg["tick"])
@@ -169,6 +252,11 @@ class Recorder:
             elif kind == "event":  # the service's own (as the live view showed them before) without its name
                 src = msg.get("source")
                 self.events.append(msg["text"] if src == "service" else f"{src}: {msg.get('text')}")
+                fs = FAILSAFE_CODES.get(msg.get("code", ""))
+                if fs is not None and (local or not self.wired) and len(self.failsafe_events) < MAX_FAILSAFE_EVENTS:
+                    self.failsafe_events.append({"t_s": self._run_time(), "agent": msg.get("agent"),
+                                                 "trigger": fs[0], "action": fs[1], "source": src,
+                                                 "text": msg.get("text", "")})
 
     # ------------------------------------------------------------------ tables
     def _target_rows(self, k: int, rec: _Tick,

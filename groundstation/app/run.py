@@ -4,7 +4,9 @@
 only over loopback TCP, the service (with the recorder on its session) and the
 SITL world; drives the live view; and writes the run folder. Every way out
 (end of run, Ctrl-C, an exception) stops the world, whose driver host holds and
-lands the vehicles, and then the service, which commands hold and land.
+lands the vehicles while the world steps on until they are down, and then the
+service, which commands hold and land. An emergency exit (a second Ctrl-C) writes
+``summary.json`` from :attr:`Stack.on_emergency` once the motors are cut.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import socket
 import sys
 import threading
@@ -23,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from groundstation.app.launcher import Stack, peer_settings, service_settings  # noqa: F401 - re-exported
+from groundstation.app.launcher import EMERGENCY, Stack, peer_settings, service_settings  # noqa: F401 - re-exported
 from groundstation.app.recorder import Recorder
 from groundstation.bus import Bus, BusStats, free_loopback_port
 from groundstation.config import Config
@@ -125,6 +128,49 @@ def default_run_dir() -> Path:
     return Path("runs") / time.strftime("sitl-%Y%m%d-%H%M%S")
 
 
+class SummaryWriter:
+    """Writes a run's ``summary.json`` once, whoever gets there first: the main thread's orderly end or an
+    emergency exit's hook (which, if the summary is already out, only adds what the emergency changed)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.summary: dict[str, Any] | None = None
+        self.opts: RunOptions | None = None
+
+    def write(self, opts: RunOptions, summary: dict[str, Any]) -> None:
+        """Write ``summary`` where ``opts`` says (call holding :attr:`lock`)."""
+        self.summary, self.opts = summary, opts
+        if opts.out_dir is not None:
+            _write_json(opts.out_dir / "summary.json", summary)
+        if opts.summary_json is not None:
+            _write_json(opts.summary_json, summary)
+
+    def amend(self, more: dict[str, Any], timeout_s: float = 1.0) -> bool:
+        """Add ``more`` to the summary already written and write it again; False if there is none (yet)."""
+        if not self.lock.acquire(timeout=timeout_s):
+            return False
+        try:
+            if self.summary is None or self.opts is None:
+                return False
+            self.summary.update(more)
+            self.write(self.opts, self.summary)
+            return True
+        finally:
+            self.lock.release()
+
+
+def emergency_extra(stack: Stack) -> dict[str, Any]:
+    """What an emergency exit adds to ``summary.json``: each vehicle's state after the motors were cut."""
+    out: dict[str, Any] = {"emergency_stop": True, "end_reason": f"emergency stop ({stack.emergency_reason})"}
+    if stack.fleet is not None:
+        out["final_state"] = stack.fleet.host.final_states()
+    if stack.runner is not None:
+        out["landing"] = stack.runner.world.landing_report()
+    if stack.recorder is not None:
+        out["failsafe_events"] = list(stack.recorder.failsafe_events)
+    return out
+
+
 def run_sitl(cfg: Config, opts: RunOptions, console: Any = None) -> dict[str, Any]:
     """The dry run: service + recorder + SITL world over loopback Zenoh. Returns the summary."""
     lockstep = cfg.service.mode == "lockstep"
@@ -135,6 +181,19 @@ def run_sitl(cfg: Config, opts: RunOptions, console: Any = None) -> dict[str, An
     wall_s = 0.0
     summary: dict[str, Any] = {}
     final_state: dict[str, str] = {}
+    writer = SummaryWriter()
+
+    def emergency_summary() -> None:  # a second Ctrl-C: the motors are cut; write what there is
+        extra = emergency_extra(stack)
+        if writer.amend(extra, 0.3):
+            return
+        runner = stack.runner
+        if runner is None or stack.recorder is None or stack.svc_bus is None:
+            return
+        _finish(cfg, opts, stack.recorder, runner.ticks_run, time.monotonic() - t_wall0, stack.svc_bus,
+                stack.drv_bus, runner, None, extra, writer=writer)
+
+    stack.on_emergency.append(emergency_summary)
     try:
         stack.open(takeoff=True)
         runner, service, recorder = stack.runner, stack.service, stack.recorder
@@ -166,17 +225,22 @@ def run_sitl(cfg: Config, opts: RunOptions, console: Any = None) -> dict[str, An
         log.warning("interrupted: stopping the world (vehicles hold and land) and the service")
         wall_s = time.monotonic() - t_wall0
     finally:
-        runner = stack.runner
-        if runner is not None:
-            stack.stop_world()
-            final_state = runner.land_silently("dry run ended")
-        stack.stop_service()
-        if stack.service is not None:
-            stack.service.shutdown("dry run ended")
-        if runner is not None and stack.recorder is not None and stack.svc_bus is not None:
-            summary = _finish(cfg, opts, stack.recorder, runner.ticks_run, wall_s, stack.svc_bus, stack.drv_bus,
-                              runner, console, {"final_state": final_state})
-        stack.close("dry run ended")
+        try:
+            runner = stack.runner
+            if runner is not None:
+                stack.stop_world()
+                final_state = runner.land_silently("dry run ended")  # the world steps on until all are down
+            stack.stop_service()
+            if stack.service is not None:
+                stack.service.shutdown("dry run ended")
+            if runner is not None and stack.recorder is not None and stack.svc_bus is not None:
+                more: dict[str, Any] = {"final_state": final_state}
+                if EMERGENCY.is_set():
+                    more.update(emergency_extra(stack))
+                summary = _finish(cfg, opts, stack.recorder, runner.ticks_run, wall_s, stack.svc_bus,
+                                  stack.drv_bus, runner, console, more, writer=writer)
+        finally:
+            stack.close("dry run ended")
     return summary
 
 
@@ -209,34 +273,52 @@ def _drive_view(cfg: Config, opts: RunOptions, recorder: Recorder, service: Serv
 
 def _finish(cfg: Config, opts: RunOptions, recorder: Recorder, steps: int, wall_s: float, svc_bus: Bus,
             sim_bus: Bus | None, runner: SimRunner | None, console: Any,
-            more: dict[str, Any] | None = None, window: tuple[int, int] | None = None) -> dict[str, Any]:
-    stats = _sum_stats(svc_bus.stats, *([sim_bus.stats] if sim_bus else []))
-    reasons = svc_bus.stats.rejected_by_reason + (sim_bus.stats.rejected_by_reason if sim_bus else Counter())
-    extra = {"lockstep_timeouts": runner.timeouts if runner is not None else 0,
-             "rejected_by_reason": dict(reasons), **(more or {})}
-    summary = build_summary(cfg, recorder, steps, wall_s, stats, extra, window)
-    outputs: dict[str, str] = {}
-    if opts.out_dir is not None:
+            more: dict[str, Any] | None = None, window: tuple[int, int] | None = None,
+            writer: SummaryWriter | None = None) -> dict[str, Any]:
+    """Write the run folder (CSV files, ``summary.json``, then the plots unless an emergency exit has begun) and
+    return the summary. With ``writer``, only the first caller writes (the others get its summary)."""
+    writer = writer or SummaryWriter()
+    with writer.lock:
+        if writer.summary is not None:
+            return writer.summary
+        stats = _sum_stats(svc_bus.stats, *([sim_bus.stats] if sim_bus else []))
+        reasons = svc_bus.stats.rejected_by_reason + (sim_bus.stats.rejected_by_reason if sim_bus else Counter())
+        extra: dict[str, Any] = {"lockstep_timeouts": runner.timeouts if runner is not None else 0,
+                                 "rejected_by_reason": dict(reasons), **(more or {})}
+        if runner is not None:
+            extra.setdefault("landing", runner.world.landing_report())
+        extra.setdefault("failsafe_events", list(recorder.failsafe_events))
+        summary = build_summary(cfg, recorder, steps, wall_s, stats, extra, window)
+        outputs: dict[str, str] = {}
+        if opts.out_dir is not None:
+            try:
+                ticks, agents = recorder.write(opts.out_dir)
+                outputs.update(ticks_csv=str(ticks), agents_csv=str(agents))
+            except Exception:
+                log.exception("writing the run folder %s failed", opts.out_dir)
+            summary["outputs"] = outputs
+        writer.write(opts, summary)
+    if opts.out_dir is not None and opts.plots and not EMERGENCY.is_set():
         try:
-            ticks, agents = recorder.write(opts.out_dir)
-            outputs.update(ticks_csv=str(ticks), agents_csv=str(agents))
-            if opts.plots:
-                from groundstation.app.plots import write_plots
+            from groundstation.app.plots import write_plots
 
-                for p in write_plots(opts.out_dir):
-                    outputs[p.stem + "_png"] = str(p)
+            pngs = {p.stem + "_png": str(p) for p in write_plots(opts.out_dir)}
         except Exception:
-            log.exception("writing the run folder %s failed", opts.out_dir)
-        summary["outputs"] = outputs
-        _write_json(opts.out_dir / "summary.json", summary)
-    if opts.summary_json is not None:
-        _write_json(opts.summary_json, summary)
+            log.exception("writing the plots into %s failed", opts.out_dir)
+            pngs = {}
+        if pngs and not EMERGENCY.is_set():
+            with writer.lock:
+                outputs.update(pngs)
+                writer.write(opts, summary)
     return summary
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
+    """Write ``data`` to ``path`` at once (a temporary file renamed): a reader never sees half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=2, allow_nan=False, default=float) + "\n")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, allow_nan=False, default=float) + "\n")
+    os.replace(tmp, path)
 
 
 def with_loopback_port(cfg: Config, port: int | None = None) -> Config:

@@ -410,6 +410,19 @@ EVENT_CODES: dict[str, str] = {
     "failsafe_resume": "an agent on hold sends fresh odometry again and is flown again",
     "failsafe_land": "the service stops: it commands every agent it has heard from to hold, then land",
     "lockstep_timeout": "a lockstep tick's observations did not all arrive in service.lockstep_timeout_s",
+    # a driver host's failsafe actions (source "drivers", ``agent`` the vehicle; docs/safety.md)
+    "failsafe_expired": "a driver host: the agent's last command expired with no fresh one: the vehicle holds",
+    "failsafe_service_lost": "a driver host: the service's liveliness token is gone: the vehicle holds, and lands "
+                             "failsafe.land_after_s later unless it returns",
+    "failsafe_service_back": "a driver host: the service's liveliness token is back (whether its commands fly again "
+                             "is the gate's rule: docs/safety.md)",
+    "failsafe_land_after": "a driver host: no fresh command for failsafe.land_after_s: the vehicle lands",
+    "failsafe_land_command": "a driver host: a land command from the service: the vehicle lands",
+    "failsafe_shutdown": "a driver host stops (end of a run, Ctrl-C, SIGTERM): the vehicle holds, then lands",
+    "failsafe_refused": "a driver host: the vehicle refused a command: it is told to hold",
+    "failsafe_vehicle_landing": "a driver host: the vehicle reports landing or on the ground without a land from the "
+                                "host (its link's watchdog, or the autopilot)",
+    "emergency_stop": "a driver host: an operator's emergency stop (a second Ctrl-C or SIGTERM): the motors are cut",
     "implausible_time": "an agent's odom or range is stamped far from its clock (t) or the lockstep clock (tick): "
                         "rejected",
     "implausible_position": "an agent's odometry jumped further than it can fly (a teleport): rejected, the agent "
