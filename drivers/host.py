@@ -22,6 +22,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
@@ -39,6 +40,8 @@ from groundstation.drivers.base import (
     VehicleStatus,
     VelocityCommand,
 )
+from groundstation.wire.auth import ReplayGuard
+from groundstation.wire.protocol import ProtocolError
 
 log = logging.getLogger("groundstation.drivers")
 
@@ -78,10 +81,21 @@ class DriverHost:
     timestamp and deadline of its vehicles is on."""
 
     def __init__(self, bus: Bus, clock: Callable[[], float] = time.monotonic, land_after_s: float = 3.0,
-                 status_period_s: float = 0.5) -> None:
+                 status_period_s: float = 0.5, lost_after_s: float = 1.0) -> None:
         self.bus = bus
         self.clock = clock
         self.land_after_s = land_after_s
+        self.lost_after_s = lost_after_s
+        self.require_signed = bus.verifier is not None
+        """With a bus key, only commands signed with it are accepted (:mod:`groundstation.wire.auth`)."""
+        self.bound_sid: str | None = None
+        """The signing session id of the service this host takes commands from (:meth:`bind_service`,
+        else the first signed command's); commands of any other session are refused."""
+        self.refused: Counter[str] = Counter()
+        """Commands refused, by reason (``other_service``, ``replayed``, ``service_lost``)."""
+        self._refused_logged: set[str] = set()
+        self._replay = ReplayGuard()
+        self._ack_seq = 0
         self.status_period_s = status_period_s
         self._slots: dict[str, _Slot] = {}
         self._lock = threading.RLock()
@@ -101,7 +115,7 @@ class DriverHost:
     # ------------------------------------------------------------------ setup
     def add(self, vehicle: Vehicle, frame: VehicleFrame = IDENTITY) -> None:
         """Serve ``vehicle`` (before :meth:`start`), mapping its native frame to the world through ``frame``."""
-        self._slots[vehicle.agent_id] = _Slot(vehicle, frame, CommandGate(self.land_after_s))
+        self._slots[vehicle.agent_id] = _Slot(vehicle, frame, CommandGate(self.land_after_s, self.lost_after_s))
 
     def add_all(self, vehicles: Iterable[Vehicle], frames: dict[str, VehicleFrame] | None = None) -> None:
         for v in vehicles:
@@ -130,8 +144,116 @@ class DriverHost:
         keys = self.bus.keys
         for aid in self._slots:
             self.bus.declare_token(keys.alive_agent(aid))
-            self.bus.subscribe(keys.cmd(aid), self._on_cmd)
+            self.bus.subscribe(keys.cmd(aid), self._on_cmd, require_signed=self.require_signed)
         self.bus.watch_presence(keys.alive_service(), self._on_service_presence)
+        self.bus.subscribe(keys.control(), self._on_control, require_signed=self.require_signed)
+
+    def bind_service(self, sid: str | None) -> None:
+        """Take commands only from the session signing as ``sid`` (the launcher knows its service's)."""
+        with self._lock:
+            self.bound_sid = sid
+
+    def resume(self, reason: str = "operator", ids: Iterable[str] | None = None) -> list[str]:
+        """An operator's decision: end an operator hold, and after a loss of the service fly the
+        commands of the service that signs next (bind to it) again. Returns the agents that resume
+        (landed ones, and ones neither held nor cut off from the service, do not)."""
+        with self._lock:
+            now = self.clock()
+            slots = self._pick(ids)
+            if any(s.gate.lost for s in slots):
+                self.bound_sid = None
+            out = [s.vehicle.agent_id for s in slots if s.flight_armed and (s.gate.lost or s.gate.on_operator_hold)
+                   and s.gate.resume(now)]
+            for aid in out:
+                self._failsafe_event(aid, "operator_resume", f"flight resumed by an operator ({reason})", level="info")
+        if out:
+            log.warning("resuming %s (%s)", ", ".join(out), reason)
+        self._flush_events()
+        return out
+
+    def operator_hold(self, reason: str = "operator", ids: Iterable[str] | None = None) -> list[str]:
+        """Hover the flying vehicles (``ids``, default all) whatever the service commands, without
+        landing, until :meth:`resume`. Returns the agents now held."""
+        with self._lock:
+            out = []
+            for s in self._pick(ids):
+                if s.flight_armed and not s.gate.landed:
+                    s.gate.operator_hold()
+                    self._failsafe_event(s.vehicle.agent_id, "operator_hold", f"holding on an operator's request "
+                                         f"({reason}) until resumed", level="info")
+                    self._act(s, self.clock())
+                    out.append(s.vehicle.agent_id)
+        if out:
+            log.warning("operator hold of %s (%s)", ", ".join(out), reason)
+        self._flush_events()
+        return out
+
+    def operator_land(self, reason: str = "operator", ids: Iterable[str] | None = None) -> list[str]:
+        """Land the flying vehicles (``ids``, default all) now, without waiting. Returns the agents landing."""
+        with self._lock:
+            out = []
+            for s in self._pick(ids):
+                if s.flight_armed and not s.gate.landed:
+                    s.gate.request_land(f"operator: {reason}")
+                    self._failsafe_event(s.vehicle.agent_id, "operator_land", f"landing on an operator's request "
+                                         f"({reason})")
+                    self._act(s, self.clock())
+                    out.append(s.vehicle.agent_id)
+        self._flush_events()
+        return out
+
+    def _pick(self, ids: Iterable[str] | None) -> list[_Slot]:
+        if ids is None:
+            return list(self._slots.values())
+        return [self._slots[a] for a in ids if a in self._slots]
+
+    def _on_control(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+        """An operator's request on ``<prefix>/control/request`` (signed when the host has a bus key)."""
+        sid = ids.get("sid")
+        if sid is not None:
+            try:
+                with self._lock:
+                    self._replay.check(sid, self.bus.keys.control(), int(msg["seq"]))
+            except ProtocolError as exc:
+                self._refuse("replayed", str(exc))
+                return
+        wanted = msg.get("agents")
+        mine = [a for a in (wanted if wanted is not None else self._slots) if a in self._slots]
+        if not mine:
+            return  # for another host's vehicles
+        action, reason = msg["action"], msg.get("reason") or f"request {msg['id']}"
+        threading.Thread(target=self._answer_control, args=(msg["id"], action, reason, mine),
+                         name=f"control-{action}", daemon=True).start()  # never block Zenoh's thread
+
+    def _answer_control(self, request_id: str, action: str, reason: str, agents: list[str]) -> None:
+        if action == "hold":
+            done = self.operator_hold(reason, agents)
+        elif action == "resume":
+            done = self.resume(reason, agents)
+        elif action == "land":
+            done = self.operator_land(reason, agents)
+        else:
+            res = self.emergency_stop_all(f"operator: {reason}", agents)
+            done = [a for a, r in res.items() if r.ok]
+        rest = [a for a in agents if a not in done]
+        detail = f"{action}: {', '.join(done) or 'none'}"
+        if rest:
+            detail += f"; not applicable to {', '.join(rest)} (not flying, landed, or nothing to resume)"
+        with self._ev_lock:
+            seq = self._ack_seq
+            self._ack_seq += 1
+        try:
+            self.bus.publish("control_ack", self.bus.keys.control_ack(),
+                             {"v": 1, "t": self.clock(), "seq": seq, "id": request_id, "action": action,
+                              "source": self.event_source, "ok": bool(done), "agents": done, "detail": detail[:512]})
+        except Exception as exc:  # noqa: BLE001
+            log.warning("could not acknowledge the operator's %s: %s", action, exc)
+
+    def _refuse(self, reason: str, text: str) -> None:
+        self.refused[reason] += 1
+        if reason not in self._refused_logged:
+            self._refused_logged.add(reason)
+            log.warning("refused a command: %s (further ones like it are counted, not logged)", text)
 
     # ------------------------------------------------------------------ lifecycle, all vehicles at once
     def _parallel(self, phase: str, fn: Callable[[_Slot], Any], timeout_s: float,
@@ -338,6 +460,21 @@ class DriverHost:
         if slot is None:
             return
         with self._lock:
+            sid = ids.get("sid")
+            if sid is not None:  # signed (the bus checked the signature): bound service only, no replays
+                if self.bound_sid is None and not any(s.gate.lost for s in self._slots.values()):
+                    self.bound_sid = sid
+                    log.info("taking commands from the service signing as %s", sid)
+                if sid != self.bound_sid:
+                    self._refuse("other_service", f"{slot.vehicle.agent_id}: signed by session {sid}, not by the "
+                                                  f"service this host is bound to ({self.bound_sid}); a restarted "
+                                                  "service is flown only after an operator resumes")
+                    return
+                try:
+                    self._replay.check(sid, self.bus.keys.cmd(slot.vehicle.agent_id), int(msg["seq"]))
+                except ProtocolError as exc:
+                    self._refuse("replayed", str(exc))
+                    return
             cmd = Command(mode=msg["mode"], vx_mps=msg["vx"], vy_mps=msg["vy"], vz_mps=msg["vz"], yaw_rad=msg["yaw"],
                           ttl_s=msg["ttl_s"], received_s=self.clock(), tick=msg.get("tick"))
             self.commands_received += 1
@@ -346,7 +483,15 @@ class DriverHost:
                 if slot.ignored_before_takeoff == 1:
                     log.info("%s: commands before its take-off ended are not flown", slot.vehicle.agent_id)
             else:
+                was_lost = slot.gate.lost
                 slot.gate.receive(cmd)
+                if slot.gate.lost and not was_lost and not slot.gate.landed:
+                    aid = slot.vehicle.agent_id
+                    log.warning("%s: the service counts as lost (%s): holding, landing in %.1f s unless an operator "
+                                "resumes", aid, slot.gate.lost, self.land_after_s)
+                    self._failsafe_event(aid, "failsafe_service_lost", f"the service counts as lost "
+                                         f"({slot.gate.lost}): holding, landing in {self.land_after_s:g} s unless "
+                                         "an operator resumes")
                 self._act(slot, cmd.received_s)
             slot.last_cmd_tick = cmd.tick
         self._flush_events()
@@ -354,6 +499,11 @@ class DriverHost:
             self.on_command(slot.vehicle.agent_id, cmd)
 
     def _on_service_presence(self, key: str, alive: bool) -> None:
+        if key != self.bus.keys.alive_service():
+            # a token whose key expression only intersects the service's (``<p>/alive/**``): not the service
+            self._refuse("foreign_token", f"ignored a liveliness token {key!r}: only "
+                                          f"{self.bus.keys.alive_service()!r} is the service's")
+            return
         with self._lock:
             now = self.clock()
             for slot in self._slots.values():
@@ -366,16 +516,22 @@ class DriverHost:
                         aid = slot.vehicle.agent_id
                         if not alive:
                             self._failsafe_event(aid, "failsafe_service_lost", "the service's liveliness token is "
-                                                 f"gone: holding, landing in {self.land_after_s:g} s unless it returns")
-                        else:
-                            self._failsafe_event(aid, "failsafe_service_back", "the service's liveliness token "
-                                                 "is back", level="info")
+                                                 f"gone: holding, landing in {self.land_after_s:g} s unless an "
+                                                 "operator resumes")
+                        elif slot.gate.lost is not None:
+                            self._failsafe_event(aid, "failsafe_service_back", "the service's token is back: "
+                                                 "its commands are not flown until an operator resumes",
+                                                 level="info")
                     self._act(slot, now)
+            after_loss = any(s.gate.lost is not None for s in self._slots.values())
         if not alive:
-            log.warning("the service's liveliness token is gone: holding, landing in %.1f s unless it returns",
-                        self.land_after_s)
+            log.warning("the service's liveliness token is gone: holding, landing in %.1f s unless an operator "
+                        "resumes", self.land_after_s)
+        elif after_loss:
+            log.warning("the service's liveliness token is back: its commands are not flown until an operator "
+                        "resumes (motion never resumes by itself after a loss of the service)")
         else:
-            log.info("the service is back")
+            log.info("the service is present")
         self._flush_events()
 
     # ------------------------------------------------------------------ failsafe events
@@ -448,8 +604,9 @@ class DriverHost:
         elif decision.action is Action.LAND and prev is not Action.LAND:
             log.warning("%s: landing (%s)", v.agent_id, decision.reason)
             self._call(slot, "land", v.land)
-            code = "failsafe_land_command" if decision.reason == "land command" else "failsafe_land_after"
-            self._failsafe_event(v.agent_id, code, f"landing ({decision.reason})")
+            if not decision.reason.startswith("operator:"):  # an operator's land has its own event
+                code = "failsafe_land_command" if decision.reason == "land command" else "failsafe_land_after"
+                self._failsafe_event(v.agent_id, code, f"landing ({decision.reason})")
 
     def tick(self, now_s: float | None = None) -> None:
         """Apply what every gate decides at ``now_s`` (default: the clock) and publish status when due."""

@@ -163,6 +163,29 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ticks per run of the estimators benchmark (default 1000)")
     b.add_argument("--quick", action="store_true", help="fewer seeds and shorter runs (smoke test)")
     b.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    o = sub.add_parser("control", help="an operator's request to the driver hosts: hold, resume, land, emergency_stop",
+                       description="Send an operator's request to every driver host on the config's bus and print "
+                                   "their answers. hold: hover, fly no command, do not land, until resume. resume: "
+                                   "end a hold; after a loss of the service, fly the next service's commands (the "
+                                   "only way motion resumes after a loss). land: land now. emergency_stop: cut the "
+                                   "motors. Signed with zenoh.bus_key_file when the config names one.",
+                       epilog="examples:\n  groundstation control hold --config lab.toml\n"
+                              "  groundstation control resume --agents a1,a2 --config lab.toml\n",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    o.add_argument("action", choices=["hold", "resume", "land", "emergency_stop"])
+    _add_common(o)
+    o.add_argument("--agents", metavar="IDS", help="comma-separated agent ids (default: every vehicle)")
+    o.add_argument("--reason", default="", help="a note carried in the request and the hosts' events")
+    o.add_argument("--timeout", type=float, default=5.0, metavar="S", help="wait this long for answers (default 5)")
+    k = sub.add_parser("keygen", help="write a new bus key file (for a service and drivers in separate processes)",
+                       description="Write a new random bus key (32 bytes, hex, mode 0600) to FILE; refuses to "
+                                   "overwrite. Point zenoh.bus_key_file at it in the service's and the drivers' "
+                                   "configs: commands are then signed, and a driver host flies only signed ones "
+                                   "(docs/security.md).",
+                       epilog="example:\n  groundstation keygen ~/.config/groundstation/lab.key\n",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    k.add_argument("file", type=Path, metavar="FILE", help="where to write the key (must not exist)")
+    k.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
 
 
@@ -316,6 +339,20 @@ def _main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=getattr(logging, args.log_level),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
+        if args.command == "keygen":
+            from groundstation.wire.auth import write_key_file
+
+            try:
+                write_key_file(args.file)
+            except FileExistsError:
+                print(f"groundstation keygen: {args.file} exists; not overwriting it", file=sys.stderr)
+                return 2
+            except OSError as exc:
+                print(f"groundstation keygen: {args.file}: {exc.strerror or exc}", file=sys.stderr)
+                return 2
+            print(f"wrote a new bus key to {args.file} (mode 600); set zenoh.bus_key_file = \"{args.file}\" in the "
+                  "service's and the drivers' configs")
+            return 0
         if args.command == "bench":
             from groundstation.app.bench import main as bench_main
 
@@ -335,6 +372,12 @@ def _main(argv: list[str] | None = None) -> int:
                 args.seeds = 50
             return bench_main(args)
         cfg = _load(args)
+        if args.command == "control":
+            from groundstation.app.control import send_control
+
+            agents = [a.strip() for a in args.agents.split(",") if a.strip()] if args.agents else None
+            code, _ = send_control(cfg, args.action, agents, args.reason, args.timeout)
+            return code
         if args.command == "config":
             from groundstation.app.config_toml import dump
 

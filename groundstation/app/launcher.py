@@ -42,11 +42,12 @@ from typing import Any
 
 from groundstation.app.recorder import Recorder
 from groundstation.bus import Bus
-from groundstation.config import Config, ZenohSettings
+from groundstation.config import Config, ConfigError, ZenohSettings
 from groundstation.drivers.fleet import Fleet
 from groundstation.drivers.sitl_runner import SimRunner
 from groundstation.service.service import Service
 from groundstation.sitl.build import build_world
+from groundstation.wire.auth import KeyFileError, new_key, read_key_file
 from groundstation.wire.protocol import Keys
 
 log = logging.getLogger("groundstation.launcher")
@@ -127,6 +128,18 @@ class TapBus:
         return getattr(self._bus, name)
 
 
+def bus_key_for(cfg: Config, role: str) -> bytes | None:
+    """The swarm's bus key (:mod:`groundstation.wire.auth`): ``zenoh.bus_key_file`` if set (a
+    :class:`KeyFileError` names the file), else a fresh one when the service and the drivers share
+    this process (``role == "all"``), else None (unsigned)."""
+    if cfg.zenoh.bus_key_file:
+        try:
+            return read_key_file(cfg.zenoh.bus_key_file)
+        except KeyFileError as exc:
+            raise ConfigError(f"zenoh.bus_key_file: {exc}") from None
+    return new_key() if role == "all" else None
+
+
 def service_settings(z: ZenohSettings) -> ZenohSettings:
     """The service's session: it listens on ``zenoh.listen`` and connects to ``zenoh.connect``."""
     return z
@@ -167,6 +180,8 @@ class Stack:
     """Run by :func:`emergency_exit` after the motors are cut (each bounded in time): write what can be written."""
     emergency_reason: str | None = None
     """Set by :func:`emergency_exit`: why the motors were cut."""
+    bus_key: bytes | None = None
+    """The swarm's bus key, set by :meth:`open` (:func:`bus_key_for`)."""
     _closed: bool = False
 
     def __post_init__(self) -> None:
@@ -187,11 +202,12 @@ class Stack:
         cfg = self.cfg
         if self.role not in ("all", "service", "drivers"):
             raise ValueError(f"role must be 'all', 'service' or 'drivers', got {self.role!r}")
+        self.bus_key = bus_key_for(cfg, self.role)
         with _OPEN_LOCK:
             if not any(st is self for st in _OPEN_STACKS):
                 _OPEN_STACKS.append(self)
         if self.role != "drivers":
-            self.svc_bus = Bus(service_settings(cfg.zenoh), self.keys, name="service").open()
+            self.svc_bus = Bus(service_settings(cfg.zenoh), self.keys, name="service", bus_key=self.bus_key).open()
             svc_side: Any = self.svc_bus
             if self.record:
                 self.recorder = Recorder(self.svc_bus, {t.id: list(t.agents) for t in cfg.targets})
@@ -202,7 +218,7 @@ class Stack:
             self.service.start()
         if self.role == "service":
             return self
-        self.drv_bus = Bus(peer_settings(cfg.zenoh), self.keys, name="drivers").open()
+        self.drv_bus = Bus(peer_settings(cfg.zenoh), self.keys, name="drivers", bus_key=self.bus_key).open()
         if not self.drv_bus.wait_for_presence(self.keys.alive_service(), wait_service_s):
             ep = ", ".join(peer_settings(cfg.zenoh).connect)
             raise RuntimeError(f"the drivers could not reach the service on {ep} within {wait_service_s:.0f} s")
@@ -225,6 +241,8 @@ class Stack:
             if self.recorder is not None:
                 self.recorder.local_agents.update(self.fleet.host.agent_ids)
             self.fleet.host.start()
+        if self.svc_bus is not None:  # one process: the host flies this service's commands and no one else's
+            self.fleet.host.bind_service(self.svc_bus.sid)
         if takeoff and wait_agents_s > 0 and self.service is not None:
             self.wait_agents_seen(wait_agents_s)
         return self

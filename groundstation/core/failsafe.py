@@ -16,12 +16,20 @@ after the last fresh one expired (a stalled, restarted or impostor service). Fro
 gate holds (and lands after ``land_after_s``) whatever commands arrive, until
 :meth:`CommandGate.resume`, an operator's decision, clears the latch. A short gap (a late tick,
 under ``lost_after_s``) is not a loss: the next fresh command is flown.
+
+**Operator hold.** :meth:`CommandGate.operator_hold` makes the vehicle hover whatever the service
+commands, and without landing: each decision carries a zero-velocity hold with a short deadline
+(``OPERATOR_HOLD_TTL_S``) for the link's watchdog, renewed at every decision. :meth:`resume` ends it.
 """
 
 from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
+
+OPERATOR_HOLD_TTL_S = 0.5
+"""The deadline of each zero-velocity hold an operator hold hands the link [s] (the host decides at
+its loop's rate, far more often)."""
 
 
 class Action(enum.StrEnum):
@@ -66,6 +74,7 @@ class CommandGate:
         self.land_after_s = land_after_s
         self.lost_after_s = lost_after_s
         self._lost_reason: str | None = None
+        self._operator_hold = False
         self._cmd: Command | None = None
         self._armed_s: float | None = None
         self._fresh_until_s: float | None = None
@@ -78,6 +87,7 @@ class CommandGate:
         self._fresh_until_s = now_s
         self._landed_reason = None
         self._lost_reason = None
+        self._operator_hold = False
         self._cmd = None
 
     def receive(self, cmd: Command) -> None:
@@ -107,6 +117,14 @@ class CommandGate:
         """The service's token is back. Commands are still not flown until :meth:`resume`."""
         self._service_present = True
 
+    def operator_hold(self) -> None:
+        """An operator's hold: hover, fly no command, do not land, until :meth:`resume`."""
+        self._operator_hold = True
+
+    @property
+    def on_operator_hold(self) -> bool:
+        return self._operator_hold
+
     @property
     def lost(self) -> str | None:
         """Why the service counts as lost (commands are not flown), or None."""
@@ -119,6 +137,7 @@ class CommandGate:
         if self._landed_reason is not None:
             return False
         self._lost_reason = None
+        self._operator_hold = False
         self._cmd = None
         self._fresh_until_s = now_s
         return True
@@ -138,6 +157,10 @@ class CommandGate:
     def decide(self, now_s: float) -> Decision:
         if self._landed_reason is not None:
             return Decision(Action.LAND, reason=self._landed_reason)
+        if self._operator_hold:
+            self._fresh_until_s = now_s  # the land timer does not run while an operator holds
+            stay = Command("hold", 0.0, 0.0, 0.0, None, OPERATOR_HOLD_TTL_S, now_s)
+            return Decision(Action.HOLD, stay, "operator hold")
         cmd = self._cmd
         if cmd is not None and now_s < cmd.expires_s and self._service_present and self._lost_reason is None:
             if cmd.mode == "velocity":

@@ -30,6 +30,7 @@ MAX_RANGE_M = 1.0e5
 LANDED_STATES = ("on_ground", "taking_off", "in_air", "landing", "unknown")
 """A vehicle's landed state as it reports it (status ``landed_state``)."""
 AUTHORITIES = ("ours", "pilot", "none")
+CONTROL_ACTIONS = ("hold", "resume", "land", "emergency_stop")
 """Who controls the vehicle (status ``authority``): this ground station, a pilot (RC), or nobody."""
 
 
@@ -95,6 +96,14 @@ class Keys:
     def alive_sim(self) -> str:
         return f"{self.prefix}/alive/sim"
 
+    def control(self) -> str:
+        """An operator's request (hold, resume, land, emergency stop) to every driver host."""
+        return f"{self.prefix}/control/request"
+
+    def control_ack(self) -> str:
+        """A driver host's answer to an operator's request."""
+        return f"{self.prefix}/control/ack"
+
     # wildcards
     def all_agents(self) -> str:
         return f"{self.prefix}/agent/**"
@@ -115,7 +124,7 @@ class Keys:
         """Split a concrete key into (kind, ids). Raises ProtocolError for keys outside the contract.
 
         kinds: odom, range, vrange, status, cmd, estimate, target_truth, clock, tick_done, truth,
-        event, alive_agent, alive_service, alive_sim.
+        event, control, control_ack, alive_agent, alive_service, alive_sim.
         """
         pre = self.prefix + "/"
         if not key.startswith(pre):
@@ -128,6 +137,8 @@ class Keys:
             ("event",): "event",
             ("alive", "service"): "alive_service",
             ("alive", "sim"): "alive_sim",
+            ("control", "request"): "control",
+            ("control", "ack"): "control_ack",
         }
         if tuple(parts) in fixed:
             return fixed[tuple(parts)], {}
@@ -393,6 +404,22 @@ SCHEMAS: dict[str, Schema] = {
         "agent": (_id, False),
         "target": (_id, False),
     },
+    "control": {
+        **_COMMON,
+        "id": (_string(), True),
+        "action": (_choice(*CONTROL_ACTIONS), True),
+        "agents": (_id_list(), False),
+        "reason": (_string(256), False),
+    },
+    "control_ack": {
+        **_COMMON,
+        "id": (_string(), True),
+        "action": (_choice(*CONTROL_ACTIONS), True),
+        "source": (_string(), True),
+        "ok": (_boolean, True),
+        "agents": (_id_list(), True),
+        "detail": (_string(512), True),
+    },
 }
 
 
@@ -412,10 +439,14 @@ EVENT_CODES: dict[str, str] = {
     "lockstep_timeout": "a lockstep tick's observations did not all arrive in service.lockstep_timeout_s",
     # a driver host's failsafe actions (source "drivers", ``agent`` the vehicle; docs/safety.md)
     "failsafe_expired": "a driver host: the agent's last command expired with no fresh one: the vehicle holds",
-    "failsafe_service_lost": "a driver host: the service's liveliness token is gone: the vehicle holds, and lands "
-                             "failsafe.land_after_s later unless it returns",
-    "failsafe_service_back": "a driver host: the service's liveliness token is back (whether its commands fly again "
-                             "is the gate's rule: docs/safety.md)",
+    "failsafe_service_lost": "a driver host: the service is lost (its liveliness token is gone, or its commands "
+                             "stopped for failsafe.service_lost_after_s): the vehicle holds, and lands "
+                             "failsafe.land_after_s later unless an operator resumes",
+    "failsafe_service_back": "a driver host: the service's liveliness token is back: its commands are not flown "
+                             "until an operator resumes",
+    "operator_resume": "a driver host: an operator resumed flight (after an operator hold or a loss of the service)",
+    "operator_hold": "a driver host: an operator's hold: the vehicle hovers, flies no command and does not land",
+    "operator_land": "a driver host: an operator's land request: the vehicle lands",
     "failsafe_land_after": "a driver host: no fresh command for failsafe.land_after_s: the vehicle lands",
     "failsafe_land_command": "a driver host: a land command from the service: the vehicle lands",
     "failsafe_shutdown": "a driver host stops (end of a run, Ctrl-C, SIGTERM): the vehicle holds, then lands",

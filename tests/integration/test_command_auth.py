@@ -9,6 +9,8 @@ time, advanced by hand, so every timing is exact.
 
 from __future__ import annotations
 
+import dataclasses
+import io
 import threading
 from typing import Any
 
@@ -16,12 +18,13 @@ import numpy as np
 import pytest
 import zenoh
 
+from groundstation.app.control import send_control
 from groundstation.bus import Bus, free_loopback_port
-from groundstation.config import ZenohSettings
+from groundstation.config import ZenohSettings, paper_scenario
 from groundstation.core.target import TargetParams
 from groundstation.drivers.fleet import fly_now, sitl_fleet
 from groundstation.sitl.world import SimVehicle, SimWorld
-from groundstation.wire.auth import new_key
+from groundstation.wire.auth import new_key, write_key_file
 from integration.stack_helpers import wait_until
 
 LAND_AFTER_S = 1.0
@@ -29,10 +32,11 @@ LOST_AFTER_S = 0.5
 
 
 class Scene:
-    def __init__(self) -> None:
+    def __init__(self, ids: tuple[str, ...] = ("v1",)) -> None:
         self.key = new_key()
         self.ep = f"tcp/127.0.0.1:{free_loopback_port()}"
-        self.world = SimWorld(dt_s=0.1, vehicles={"v1": SimVehicle("v1", np.zeros(3))},
+        self.world = SimWorld(dt_s=0.1, vehicles={a: SimVehicle(a, np.array([2.0 * i, 0.0, 0.0]))
+                                                  for i, a in enumerate(ids)},
                               targets={"target": TargetParams(jumps_enabled=False)}, seed=0)
         self.hbus = Bus(ZenohSettings(listen=(self.ep,)), name="host", bus_key=self.key).open()
         self.buses: list[Bus] = [self.hbus]
@@ -51,11 +55,12 @@ class Scene:
         assert b.wait_for_presence(b.keys.alive_agent("v1"), 10.0)
         return b
 
-    def cmd(self, bus: Bus, vx_mps: float, mode: str = "velocity", seq: int | None = None) -> dict[str, Any]:
+    def cmd(self, bus: Bus, vx_mps: float, mode: str = "velocity", seq: int | None = None,
+            agent: str = "v1") -> dict[str, Any]:
         msg = {"v": 1, "t": self.world.t_s, "seq": self.seq if seq is None else seq, "mode": mode, "vx": vx_mps,
                "vy": 0.0, "vz": 0.0, "yaw": None, "ttl_s": 0.25}
         self.seq += 1
-        bus.publish("cmd", bus.keys.cmd("v1"), msg)
+        bus.publish("cmd", bus.keys.cmd(agent), msg)
         return msg
 
     def send_until_received(self, bus: Bus, vx_mps: float, mode: str = "velocity") -> None:
@@ -76,6 +81,9 @@ class Scene:
     @property
     def vx_mps(self) -> float:
         return float(self.world.vehicles["v1"].commanded_mps[0])
+
+    def vx_of(self, agent: str) -> float:
+        return float(self.world.vehicles[agent].commanded_mps[0])
 
     def close(self) -> None:
         self.host.shutdown("test over")
@@ -222,3 +230,67 @@ def test_without_an_operator_the_vehicle_lands(scene: Scene) -> None:
     scene.step(3.0)  # the SITL descent: 1 m at 0.5 m/s
     assert scene.host.final_states() == {"v1": "landed"}
     assert scene.world.vehicles["v1"].position_m[2] == pytest.approx(0.0)
+
+
+# --------------------------------------------------------------------------- operator control
+
+
+@pytest.fixture()
+def pair(tmp_path):
+    s = Scene(("v1", "v2"))
+    key_file = tmp_path / "bus.key"
+    write_key_file(key_file, s.key)
+    cfg = paper_scenario()
+    s.cfg = cfg.replace(zenoh=dataclasses.replace(cfg.zenoh, listen=(s.ep,), bus_key_file=str(key_file)))
+    yield s
+    s.close()
+
+
+def _fly_both(s: Scene, service: Bus, vx_mps: float) -> None:
+    for a in ("v1", "v2"):
+        s.cmd(service, vx_mps, agent=a)
+
+
+def _flying_both(s: Scene, service: Bus, vx_mps: float) -> bool:
+    _fly_both(s, service, vx_mps)
+    s.step(0.1)
+    return s.vx_of("v1") == pytest.approx(vx_mps) and s.vx_of("v2") == pytest.approx(vx_mps)
+
+
+def test_operator_hold_resume_and_land_over_the_bus(pair: Scene) -> None:
+    s = pair
+    service = s.bus("service", s.key)
+    service.declare_token(service.keys.alive_service())
+    assert wait_until(lambda: _flying_both(s, service, 1.0), 10.0)
+
+    code, acks = send_control(s.cfg, "hold", timeout_s=5.0, out=io.StringIO())
+    assert code == 0 and sorted(acks[0]["agents"]) == ["v1", "v2"] and acks[0]["ok"]
+    for _ in range(40):  # 4 s, beyond land_after_s: the service's commands are not flown, nobody lands
+        _fly_both(s, service, 1.0)
+        s.step(0.1)
+        assert s.vx_of("v1") == 0.0 and s.vx_of("v2") == 0.0
+    assert not s.host.gate("v1").landed and not s.host.gate("v2").landed
+
+    code, acks = send_control(s.cfg, "resume", ["v1"], timeout_s=5.0, out=io.StringIO())
+    assert code == 0 and acks[0]["agents"] == ["v1"]
+    _fly_both(s, service, 1.0)
+    assert wait_until(lambda: s.host.commands_received > 0 and s.host.gate("v1").command is not None, 5.0)
+    assert wait_until(lambda: (s.cmd(service, 1.0, agent="v1"), s.step(0.1), s.vx_of("v1"))[2] == 1.0, 5.0)
+    assert s.vx_of("v2") == 0.0  # still held
+
+    code, acks = send_control(s.cfg, "land", ["v2"], reason="test", timeout_s=5.0, out=io.StringIO())
+    assert code == 0 and acks[0]["agents"] == ["v2"]
+    assert s.host.gate("v2").landed and not s.host.gate("v1").landed
+
+
+def test_an_unsigned_control_request_is_ignored(pair: Scene) -> None:
+    s = pair
+    service = s.bus("service", s.key)
+    service.declare_token(service.keys.alive_service())
+    assert wait_until(lambda: _flying_both(s, service, 1.0), 10.0)
+    stranger_cfg = s.cfg.replace(zenoh=dataclasses.replace(s.cfg.zenoh, bus_key_file=""))
+    out = io.StringIO()
+    code, acks = send_control(stranger_cfg, "land", timeout_s=2.0, out=out)
+    assert code == 1 and acks == [] and "no acknowledgement" in out.getvalue()
+    assert s.hbus.stats.rejected_by_reason["unsigned"] >= 1
+    assert not s.host.gate("v1").landed and not s.host.gate("v2").landed

@@ -57,6 +57,9 @@ SAMPLES: dict[str, dict[str, Any]] = {
     "vrange": {**COMMON, "range_m": 2.5, "sigma_m": 0.05, "virtual": True, "tick": 7},
     "target_truth": {**COMMON, "tick": 7, "x": 0.5, "y": 0.25, "jumped": False, "virtual": True,
                      "last_jump_tick": 3},
+    "control": {**COMMON, "id": "3b53e3ad", "action": "hold", "agents": ["a1"], "reason": "wind"},
+    "control_ack": {**COMMON, "id": "3b53e3ad", "action": "hold", "source": "drivers", "ok": True,
+                    "agents": ["a1"], "detail": "hold: a1"},
 }
 
 KINDS = sorted(SCHEMAS)

@@ -112,3 +112,18 @@ def test_old_command_arriving_late_does_not_shorten_freshness() -> None:
 def test_bad_land_after() -> None:
     with pytest.raises(ValueError, match="land_after_s"):
         CommandGate(land_after_s=0.0)
+
+
+def test_operator_hold_hovers_without_landing_until_resume() -> None:
+    g = CommandGate(land_after_s=3.0)
+    g.arm(0.0)
+    g.receive(cmd(0.0, ttl_s=1.0))
+    g.operator_hold()
+    for t in (0.1, 2.0, 10.0, 60.0):
+        g.receive(cmd(t, ttl_s=1.0))  # the service goes on commanding: not flown
+        d = g.decide(t + 0.05)
+        assert d.action is Action.HOLD and d.reason == "operator hold"
+        assert d.command is not None and d.command.expires_s == pytest.approx(t + 0.55)  # for the link's watchdog
+    assert g.resume(61.0) and not g.on_operator_hold
+    g.receive(cmd(61.1, ttl_s=1.0))
+    assert g.decide(61.2).action is Action.VELOCITY
