@@ -263,6 +263,13 @@ class LiveView:
         self._enabled = True
         self._last_draw = -math.inf
         self._pending: StatusSnapshot | None = None
+        self.keys_help: str | None = None
+        """Shown under the view: the operator's keys (:mod:`groundstation.app.keys`)."""
+        self._notes: list[str] = []
+
+    def note(self, text: str) -> None:
+        """Show an operator message under the view (the last three are kept)."""
+        self._notes = [*self._notes, f"{time.strftime('%H:%M:%S')} {text}"][-3:]
 
     @property
     def enabled(self) -> bool:
@@ -326,6 +333,9 @@ class LiveView:
         self._pending = None
         try:
             renderable = render(snapshot)
+            if self.keys_help or self._notes:
+                lines = [Text(f"keys: {self.keys_help}", style="bold")] if self.keys_help else []
+                renderable = Group(renderable, *lines, *(Text(n, style="yellow") for n in self._notes))
             if self._live is not None:
                 self._live.update(renderable, refresh=True)
         except Exception as exc:  # noqa: BLE001 - visualisation must never stop the run
