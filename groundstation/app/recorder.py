@@ -29,7 +29,8 @@ recorder through :meth:`on_local` as they publish it, not over the bus, so a str
 cannot forge the run record: truth, estimates, commands, virtual ranges and targets, events and
 the local vehicles' odometry and ranges come only from there; from the bus it takes only the
 odometry and ranges of agents the process does not drive (outside agents), and other sources'
-events for the live view.
+events for the live view (it still subscribes to the rest, ignoring it, so that the bus validates
+it and counts what it rejects, as before).
 
 Failsafe events (an ``event`` whose ``code`` is in :data:`FAILSAFE_CODES`) are kept in
 :attr:`Recorder.failsafe_events` for ``summary.json`` (wired: only the process's own).
@@ -151,6 +152,12 @@ class Recorder:
                 if msg.get("source") not in LOCAL_SOURCES:
                     self._on_msg(kind, ids, msg)
 
+            def ignored(kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+                pass  # the bus still validates these (and counts what it rejects); their content comes in-process
+
+            for key in (keys.truth(), keys.all_estimates(), f"{keys.prefix}/agent/*/cmd", keys.all_vranges(),
+                        keys.all_target_truths()):
+                self.bus.subscribe(key, ignored)
             self.bus.subscribe(f"{keys.prefix}/agent/*/range/*", outside)
             self.bus.subscribe(f"{keys.prefix}/agent/*/odom", outside)
             self.bus.subscribe(keys.event(), other_events)
