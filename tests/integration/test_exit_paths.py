@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import signal
@@ -235,3 +236,38 @@ def test_a_stranger_on_the_bus_cannot_forge_the_run_record() -> None:
         assert rec["landing_started_t_s"] == steps * 0.1 and abs(rec["descent_s"] - 2.0) < 1e-9
     assert [(e["agent"], e["trigger"]) for e in clean["failsafe_events"]] == [
         ("a1", "host_shutdown"), ("a2", "host_shutdown"), (None, "service_stopped")]
+
+
+def test_a_lost_service_is_in_the_failsafe_events_with_the_landing() -> None:
+    """The service's session dies mid-flight (real time, 4x): the host holds, lands land_after_s later, and the
+    recorder lists both, on the world's clock, and each vehicle's touchdown."""
+    from groundstation.app.launcher import Stack
+
+    cfg = with_loopback_port(paper_scenario())
+    cfg = cfg.replace(service=dataclasses.replace(cfg.service, mode="realtime"))
+    stack = Stack(cfg, speed=4.0, sitl_only=True)
+    try:
+        stack.open(takeoff=True)
+        assert stack.recorder is not None and stack.runner is not None and stack.svc_bus is not None
+        stack.start_service()
+        stack.start_world(10_000, 4.0)
+        time.sleep(1.0)
+        t_lost = stack.runner.world.t_s
+        stack.svc_bus.close()  # the service's token goes with its session
+        deadline = time.monotonic() + 10.0
+        world = stack.runner.world
+        while any(v.flying for v in world.vehicles.values()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        events = list(stack.recorder.failsafe_events)
+        landing = world.landing_report()
+    finally:
+        stack.close("test over")
+    lost = {e["agent"]: e["t_s"] for e in events if e["trigger"] == "service_lost"}
+    landed = {e["agent"]: e["t_s"] for e in events if e["trigger"] == "no_fresh_command"}
+    assert set(lost) == set(landed) == {"a1", "a2"}, events
+    for aid in ("a1", "a2"):
+        assert lost[aid] >= t_lost - 0.2 and lost[aid] < t_lost + 1.0
+        assert abs(landed[aid] - lost[aid] - cfg.failsafe.land_after_s) < 0.5, (lost, landed)
+        assert [e["action"] for e in events if e["agent"] == aid][:2] == ["hold", "land"]
+        rec = landing[aid]
+        assert rec["touchdown_t_s"] is not None and abs(rec["landing_started_t_s"] - landed[aid]) < 0.3
