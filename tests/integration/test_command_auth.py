@@ -294,3 +294,20 @@ def test_an_unsigned_control_request_is_ignored(pair: Scene) -> None:
     assert code == 1 and acks == [] and "no acknowledgement" in out.getvalue()
     assert s.hbus.stats.rejected_by_reason["unsigned"] >= 1
     assert not s.host.gate("v1").landed and not s.host.gate("v2").landed
+
+
+def test_keygen_writes_a_private_key_file_and_never_overwrites(tmp_path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    from groundstation.wire.auth import read_key_file
+
+    path = tmp_path / "lab.key"
+    run = [sys.executable, "-m", "groundstation", "keygen", str(path)]
+    first = subprocess.run(run, capture_output=True, text=True, timeout=60)
+    assert first.returncode == 0 and "bus_key_file" in first.stdout
+    assert (os.stat(path).st_mode & 0o777) == 0o600 and len(read_key_file(path)) == 32
+    key = path.read_bytes()
+    again = subprocess.run(run, capture_output=True, text=True, timeout=60)
+    assert again.returncode == 2 and "not overwriting" in again.stderr and path.read_bytes() == key

@@ -1,4 +1,4 @@
-"""Every shell command shown in README.md and docs/*.md is run (issue 12: docs that are run, not trusted).
+"""Every shell command shown in README.md, docs/*.md and docs/*/*.md is run (issue 12: docs that are run, not trusted).
 
 The ``sh`` / ``bash`` blocks are extracted; each ``groundstation ...`` line is run in a scratch
 folder (``docs`` and ``.venv`` linked in, so the documented relative paths work), made short
@@ -29,7 +29,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "docs").glob("*/*.md"))]
 BLOCK = re.compile(r"```(?:sh|bash|shell)\n(.*?)```", re.S)
 
 SKIPS: dict[str, str] = {
@@ -41,6 +41,10 @@ SKIPS: dict[str, str] = {
     "groundstation service": "runs until Ctrl-C: tests/integration/test_events.py runs it with an outside agent",
     "groundstation sim": "needs a running service: tests/integration/test_events.py runs it against one",
     "groundstation bench": "minutes long (tests/integration/test_bench_smoke.py runs `bench --quick`)",
+    "GS_CONTRACT_FACTORIES=": "the unregistered emulator contract factories, minutes long (docs/drivers/*.md give "
+                              "their figures)",
+    "groundstation control": "needs driver hosts on a bus: tests/integration/test_command_auth.py runs it against them",
+    "groundstation keygen": "writes a key file: tests/integration/test_command_auth.py runs it",
 }
 """Command prefix -> why that command is not run here."""
 
@@ -52,7 +56,7 @@ class DocCommand:
 
     @property
     def argv(self) -> list[str]:
-        return shlex.split(self.line.split(" #", 1)[0])
+        return shlex.split(self.line if "\n" in self.line else self.line.split(" #", 1)[0])
 
 
 def _commands() -> list[DocCommand]:
@@ -60,11 +64,17 @@ def _commands() -> list[DocCommand]:
     out: list[DocCommand] = []
     for path in DOCS:
         for block in BLOCK.findall(path.read_text(encoding="utf-8")):
+            pending = ""
             for raw in block.splitlines():
-                line = raw.strip()
+                line = (pending + "\n" + raw) if pending else raw.strip()
                 if not line or line.startswith("#"):
                     continue
-                key = " ".join(shlex.split(line.split(" #", 1)[0]))
+                try:
+                    key = " ".join(shlex.split(line.split(" #", 1)[0] if not pending else line))
+                except ValueError:  # an open quote: the command goes on over the next lines
+                    pending = line
+                    continue
+                pending = ""
                 if key in seen:
                     continue  # the same command in two places: run once
                 seen.add(key)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import json
+import re
 import socket
 import subprocess
 import sys
@@ -123,6 +124,11 @@ def test_plain_agent_joins_a_realtime_team() -> None:
     assert result["summary"]["mode"] == "realtime"
     # the agent heard the service and flew its velocity commands
     assert report["agent"] == AGENT
+    # docs/protocol.md shows this line: the same fields (its values are an example)
+    doc = (ROOT / "docs" / "protocol.md").read_text(encoding="utf-8")
+    shown = json.loads(re.split(r"agent's last\s+line is, for example:", doc, maxsplit=1)[1]
+                       .split("```json", 1)[1].split("```", 1)[0])
+    assert set(shown) == set(report), (sorted(shown), sorted(report))
     assert report["commands"]["velocity"] >= 5, report
     assert report["rejected"] == 0, report
     assert not report["landed"], report
