@@ -672,9 +672,10 @@ def check(cfg: Config) -> Config:
     try:
         import numpy as np
 
-        info0 = e.information0()
-        ok = bool(np.all(np.isfinite(info0)) and np.allclose(info0, info0.T)
-                  and np.linalg.eigvalsh(info0)[0] >= 0)
+        with np.errstate(all="ignore"):  # inf * 0 in the identity: refused below, not warned about
+            info0 = e.information0()
+            ok = bool(np.all(np.isfinite(info0)) and np.allclose(info0, info0.T)
+                      and np.linalg.eigvalsh(info0)[0] >= 0)
     except Exception:  # noqa: BLE001
         ok = False
     _require(ok, "estimator.initial_information", "must be a number >= 0 or a symmetric PSD 2x2 array",

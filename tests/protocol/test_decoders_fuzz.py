@@ -70,7 +70,17 @@ FULL: dict[str, dict[str, Any]] = {
                      "last_jump_tick": 3},
     "event": {**COMMON, "level": "warning", "source": "service", "text": "agent a3 left", "tick": 7,
               "code": "agent_left", "agent": "a3", "target": "target"},
+    "control": {**COMMON, "id": "op-1", "action": "hold", "agents": ["a1"], "reason": "operator"},
+    "control_ack": {**COMMON, "id": "op-1", "action": "hold", "source": "drivers", "ok": True, "agents": ["a1"],
+                    "detail": "held"},
 }
+"""A valid message of each kind with its optional fields (a kind added to SCHEMAS needs one here)."""
+
+
+def test_every_kind_has_a_sample() -> None:
+    for kind in KINDS:
+        assert kind in FULL, f"add a sample of {kind!r} to FULL"
+        validate(kind, FULL[kind])
 
 json_scalars = st.one_of(
     st.none(), st.booleans(),
@@ -124,6 +134,8 @@ def valid_messages(draw: st.DrawFn, kind: str) -> dict[str, Any]:
     optional fields sometimes left out."""
     msg: dict[str, Any] = {}
     for name, base in FULL[kind].items():
+        if name not in SCHEMAS[kind]:
+            continue
         required = SCHEMAS[kind][name][1]
         if not required and draw(st.booleans()):
             continue

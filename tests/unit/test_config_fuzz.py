@@ -16,6 +16,7 @@ import math
 import re
 import tempfile
 import tomllib
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -92,6 +93,8 @@ def mutated_docs(draw: st.DrawFn) -> dict[str, Any]:
             parent[last]  # still there after the earlier mutations?
         except (KeyError, IndexError, TypeError):
             continue
+        if not isinstance(parent, (dict, list)):  # a path into a value an earlier mutation replaced
+            continue
         action = draw(st.sampled_from(["replace", "replace", "replace", "add_key", "drop"]))
         if action == "replace":
             parent[last] = draw(values)
@@ -142,7 +145,10 @@ def assert_names_a_key(msg: str) -> None:
 
 
 def load_like_the_cli(data: dict[str, Any]) -> None:
-    check_links(from_dict(data))
+    """``from_dict`` and the drivers' option checks, with a RuntimeWarning (numpy on inf or nan) an error."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        check_links(from_dict(data))
 
 
 def test_the_base_document_is_the_default() -> None:
