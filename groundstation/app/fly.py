@@ -152,7 +152,7 @@ def run_fly(cfg: Config, opts: FlyOptions, console: Any = None) -> tuple[dict[st
         view_opts = RunOptions(steps=steps or 0, headless=opts.headless)
         if stack.recorder is not None and stack.service is not None and stack.svc_bus is not None:
             _drive_view(cfg, view_opts, stack.recorder, stack.service, stack.svc_bus, stack.drv_bus or stack.svc_bus,
-                        done, t_enc0, console)
+                        done, t_enc0, console, host=stack.fleet.host if stack.fleet is not None else None)
         else:
             done.wait()
         encircle_s = time.monotonic() - t_enc0

@@ -81,6 +81,8 @@ FAILSAFE_CODES: dict[str, tuple[str, str]] = {
     "failsafe_vehicle_landing": ("vehicle", "land"),
     "emergency_stop": ("operator", "emergency_stop"),
     "operator_resume": ("operator", "resume"),
+    "operator_hold": ("operator", "hold"),
+    "operator_land": ("operator", "land"),
 }
 """Event code -> (trigger, action) of the failsafe events ``summary.json`` lists (``failsafe_events``)."""
 LOCAL_SOURCES = frozenset({"service", "drivers"})

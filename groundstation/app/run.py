@@ -213,7 +213,8 @@ def run_sitl(cfg: Config, opts: RunOptions, console: Any = None) -> dict[str, An
                     return
 
         threading.Thread(target=watchdog, name="watchdog", daemon=True).start()
-        _drive_view(cfg, opts, recorder, service, stack.svc_bus, stack.drv_bus, sim_done, t_wall0, console)
+        _drive_view(cfg, opts, recorder, service, stack.svc_bus, stack.drv_bus, sim_done, t_wall0, console,
+                    host=stack.fleet.host if stack.fleet is not None else None)
         wall_s = time.monotonic() - t_wall0
         # let the last estimates (of the final tick the world published) reach the recorder
         last = runner.world.tick
@@ -245,9 +246,11 @@ def run_sitl(cfg: Config, opts: RunOptions, console: Any = None) -> dict[str, An
 
 
 def _drive_view(cfg: Config, opts: RunOptions, recorder: Recorder, service: Service, svc_bus: Bus,
-                sim_bus: Bus, sim_done: threading.Event, t_wall0: float, console: Any) -> None:
-    """Show the live view (or periodic status lines) until the world is done."""
+                sim_bus: Bus, sim_done: threading.Event, t_wall0: float, console: Any, host: Any = None) -> None:
+    """Show the live view (or periodic status lines) until the world is done. With ``host`` (a
+    DriverHost) and a terminal on stdin, the operator's keys act on its vehicles."""
     from groundstation.app import liveview
+    from groundstation.app.keys import KeyReader, help_line, operator_actions
 
     def snap() -> Any:
         wall = time.monotonic() - t_wall0
@@ -266,9 +269,19 @@ def _drive_view(cfg: Config, opts: RunOptions, recorder: Recorder, service: Serv
                 next_line += 5.0
         return
     with liveview.LiveView(console) as view:
-        while not sim_done.wait(0.1):
+        keys = None
+        if host is not None:
+            actions = operator_actions(host)
+            keys = KeyReader(actions, view.note)
+            if keys.start():
+                view.keys_help = help_line(actions) + " · Ctrl-C end (hold, land)"
+        try:
+            while not sim_done.wait(0.1):
+                view.update(snap())
             view.update(snap())
-        view.update(snap())
+        finally:
+            if keys is not None:
+                keys.stop()
 
 
 def _finish(cfg: Config, opts: RunOptions, recorder: Recorder, steps: int, wall_s: float, svc_bus: Bus,
