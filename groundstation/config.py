@@ -104,6 +104,8 @@ class ServiceConfig:
     jump_margin_m: odometry further than ``limits.max_horizontal_speed_mps * dt + jump_margin_m``
         from the last accepted position is a teleport and rejected [m].
     min_range_m, max_range_m: ranges outside this interval are rejected [m].
+    outside_range_gate_m: a range of an outside agent further than this (+ 3 sigma) from what the
+        configured agents' estimate predicts is left out of the estimate [m]; ``inf``: never.
     stale_after_s: odometry or a range older than this is not used; an agent with
         stale odometry is commanded to hold.
     cmd_ttl_s: every command expires this long after the driver received it.
@@ -127,6 +129,7 @@ class ServiceConfig:
     jump_margin_m: float = 1.0
     min_range_m: float = 0.05
     max_range_m: float = 10_000.0
+    outside_range_gate_m: float = 1.0
 
 
 @dataclass(frozen=True)

@@ -80,6 +80,7 @@ REASON_EVENT: dict[str, str] = {
     "tick_ahead": "implausible_time", "tick_behind": "implausible_time",
     "teleport": "implausible_position",
     "range_too_small": "implausible_range", "range_too_large": "implausible_range",
+    "range_inconsistent": "implausible_range",
     "unknown_agent": "agent_refused", "too_many_agents": "agent_refused",
 }
 """The event code published the first time an agent's input is rejected for a reason."""
@@ -544,6 +545,7 @@ class Service:
                 pos_at_range = pos.copy()  # each agent where it was when its range was taken
                 sigma = 0.0
                 new_range = False
+                trusted = self._trusted_estimate(team)
                 for i, tr in enumerate(active):
                     got = tr.ranges.get(tid)
                     if got is None:
@@ -551,14 +553,25 @@ class Service:
                     msg, rx = got
                     fresh = msg.get("tick") == tick if tick is not None else now - rx <= cfg.service.stale_after_s
                     if fresh:
-                        rng[i] = msg["range_m"]
-                        sigma = max(sigma, msg["sigma_m"])
                         at = tr.history.at(msg["t"])
                         if at is not None:
                             pos_at_range[i] = at
-                        if tr.used_range_seq.get(tid) != msg["seq"]:
+                        seen = tr.used_range_seq.get(tid) == msg["seq"]
+                        tr.used_range_seq[tid] = msg["seq"]
+                        if trusted is not None and not tr.configured and team.virtual is None:
+                            resid_m = abs(msg["range_m"] - math.dist(pos_at_range[i], trusted))
+                            gate_m = cfg.service.outside_range_gate_m + 3.0 * msg["sigma_m"]
+                            if resid_m > gate_m:  # an outside agent's range the configured team contradicts
+                                if not seen:
+                                    self._reject(tr, keys.range(tr.id, tid), Verdict(
+                                        "range_inconsistent", f"range {msg['range_m']:.3g} m disagrees by "
+                                        f"{resid_m:.3g} m (more than {gate_m:.3g} m) with the estimate of the "
+                                        "configured agents"), f"range to {tid!r}", target=tid, tick=msg.get("tick"))
+                                continue
+                        rng[i] = msg["range_m"]
+                        sigma = max(sigma, msg["sigma_m"])
+                        if not seen:
                             new_range = True
-                            tr.used_range_seq[tid] = msg["seq"]
                 # lockstep: once per tick, even when every range dropped out (the estimator then
                 # predicts and its health figure falls); real time: only on new ranges, so that
                 # a range is never counted twice
@@ -612,6 +625,16 @@ class Service:
         self.flush_events()
         self.ticks_done += 1
         return commanded
+
+    def _trusted_estimate(self, team: Team) -> np.ndarray | None:
+        """The team's estimate [m, world xy] when outside agents' ranges are checked against it: at
+        least two configured agents' ranges made it (whatever its health: a jump of the target makes
+        it poor for a while, and a phantom must not get in then); else None."""
+        est = team.estimate
+        if est is None or not math.isfinite(self.cfg.service.outside_range_gate_m):
+            return None
+        n = sum(1 for a in team.estimate_agents if (tr := self.agents.get(a)) is not None and tr.configured)
+        return est.position_m if n >= 2 else None
 
     def _hold_cmd(self, agent_id: str, now: float, tick: int | None, mode: str = "hold") -> dict[str, Any]:
         return {"v": 1, "t": now, "seq": self._seq_for(self.bus.keys.cmd(agent_id)), "mode": mode,

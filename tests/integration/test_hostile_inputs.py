@@ -11,9 +11,11 @@ A real-time service and SITL world fly the paper scenario (a1, a2 encircle the e
 - a teleport (a2's odometry 50 m away) and a zero range from a1.
 
 The estimate error must stay where it was, ``ghost`` must get no command and join no team, and
-every rejection must be counted by reason and reported as one event per (agent, reason). A second
-test floods a service that accepts outside agents with 3000 ids that only send ``status``: its
-table stays bounded and none of them joins a team.
+every rejection must be counted by reason and reported as one event per (agent, reason). With
+``accept_new_agents = true`` the phantom is admitted (the operator's choice) but its ranges, which
+the configured agents' estimate contradicts, are left out (``range_inconsistent``). A third test
+floods a service that accepts outside agents with 3000 ids that only send ``status``: its table
+stays bounded and none of them joins a team.
 """
 
 from __future__ import annotations
@@ -72,9 +74,23 @@ class Scorer:
             return np.array([math.dist(self.est[k], self.truth[k]) for k in sorted(ks)])
 
 
-def realtime_config() -> Config:
-    cfg = with_loopback_port(paper_scenario())  # service.accept_new_agents: the default (false)
-    return cfg.replace(service=dataclasses.replace(cfg.service, mode="realtime"))
+def realtime_config(**service: Any) -> Config:
+    cfg = with_loopback_port(paper_scenario())  # service.accept_new_agents: the default (false) unless given
+    return cfg.replace(service=dataclasses.replace(cfg.service, mode="realtime", **service))
+
+
+def publish_phantom(attacker: Bus, world: Any, n: int = 20) -> None:
+    """``ghost``: a token, then odometry 2 m from the target and a range that says 12 m, at 20 Hz."""
+    keys = attacker.keys
+    attacker.declare_token(keys.alive_agent("ghost"))
+    tgt = world.targets["target"].position_m
+    for i in range(n):
+        attacker.publish("odom", keys.odom("ghost"), {
+            "v": 1, "t": 0.05 * i, "seq": i, "x": float(tgt[0]) + 2.0, "y": float(tgt[1]), "z": 1.0, "yaw": 0.0,
+            "vx": 0.0, "vy": 0.0, "vz": 0.0, "frame": "world"})
+        attacker.publish("range", keys.range("ghost", "target"),
+                         {"v": 1, "t": 0.05 * i, "seq": i, "range_m": 12.0, "sigma_m": 0.0})
+        time.sleep(0.05)
 
 
 def test_future_stamp_phantom_teleport_and_zero_range_change_nothing(
@@ -105,13 +121,7 @@ def test_future_stamp_phantom_teleport_and_zero_range_change_nothing(
     # finding 3: one odometry sample from the future, where a1 really is
     odom("a1", 1e12, float(a1.position_m[0]), float(a1.position_m[1]))
     # finding 4: a phantom with a token, odometry near the target and a range that lies by 10 m
-    attacker.declare_token(keys.alive_agent("ghost"))
-    tgt = world.targets["target"].position_m
-    for i in range(20):
-        odom("ghost", 0.05 * i, float(tgt[0]) + 2.0, float(tgt[1]), seq=i)
-        attacker.publish("range", keys.range("ghost", "target"),
-                         {"v": 1, "t": 0.05 * i, "seq": i, "range_m": 12.0, "sigma_m": 0.0})
-        time.sleep(0.05)
+    publish_phantom(attacker, world)
     # a teleport of a2 and a zero range from a1, stamped on the world's clock (the agents' clock)
     odom("a2", world.t_s, float(a2.position_m[0]) + 50.0, float(a2.position_m[1]))
     attacker.publish("range", keys.range("a1", "target"),
@@ -143,6 +153,37 @@ def test_future_stamp_phantom_teleport_and_zero_range_change_nothing(
         "implausible_time", "implausible_position", "implausible_range", "agent_refused"}]
     assert sorted(flagged) == [("a1", "implausible_range"), ("a1", "implausible_time"),
                                ("a2", "implausible_position"), ("ghost", "agent_refused")], flagged
+
+
+def test_an_admitted_phantom_does_not_move_the_estimate(make_stack: Callable[..., Stack], buses: list[Bus]) -> None:
+    st = make_stack(realtime_config(accept_new_agents=True), speed=SPEED)
+    svc: Service = st.service  # type: ignore[assignment]
+    scorer = Scorer(st.svc_bus)
+    events: list[dict[str, Any]] = []
+    svc.on_event = events.append
+    attacker = Bus(peer_settings(st.cfg.zenoh), Keys(st.cfg.zenoh.prefix), name="attacker")
+    buses.append(attacker)
+    attacker.open()
+    st.start_service()
+    st.start_world()
+    world = st.runner.world
+    assert wait_until(lambda: world.t_s >= SETTLE_S, 30.0)
+    k_attack = world.tick
+    publish_phantom(attacker, world)
+    joined = "ghost" in svc.teams["target"].members  # admitted: the operator allowed outside agents
+    assert wait_until(lambda: world.t_s >= SETTLE_S + 4.0, 30.0)
+    k_end = world.tick
+    st.stop_world()
+    st.stop_service()
+    after = scorer.errors_m(k_attack, k_end)
+    assert len(after) > 0.3 * (k_end - k_attack), (len(after), k_end - k_attack)
+    assert float(np.median(after)) < 0.1, np.round(after, 3)  # (the phantom got in: a 12 m spike)
+    assert float(after.max()) < 1.0, np.round(after, 3)
+    assert joined
+    assert svc.rejected_by_reason["range_inconsistent"] >= 10, svc.rejected_by_reason
+    assert st.svc_bus.stats.rejected_by_reason["range_inconsistent"] == svc.rejected_by_reason["range_inconsistent"]
+    assert [(e.get("agent"), e["code"]) for e in events if e["code"] == "implausible_range"] == [
+        ("ghost", "implausible_range")]
 
 
 def test_three_thousand_status_only_ids_join_nothing_and_cost_a_bounded_table(buses: list[Bus]) -> None:

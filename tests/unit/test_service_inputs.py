@@ -8,6 +8,7 @@ import dataclasses
 from collections import Counter
 from typing import Any
 
+import numpy as np
 import pytest
 
 from groundstation.config import Config, paper_scenario
@@ -134,3 +135,33 @@ def test_status_only_agents_are_capped_never_join_and_are_forgotten() -> None:
     now[0] += 2.5
     svc._drop_silent(now[0])
     assert set(svc.agents) == {"a1", "a2"}
+
+
+def test_an_outside_agents_range_the_configured_estimate_contradicts_is_left_out() -> None:
+    svc, bus, now = make("realtime", accept_new_agents=True)
+    svc._trusted_estimate = lambda team: np.array([0.0, 0.0])  # type: ignore[method-assign]
+    for aid, (x, y) in (("a1", (0.0, 1.2)), ("a2", (0.0, -2.4)), ("ext1", (3.0, 0.0))):
+        odom(svc, aid, 0.0, x, y)
+    rng(svc, "a1", 0.0, 1.2)
+    rng(svc, "a2", 0.0, 2.4)
+    rng(svc, "ext1", 0.0, 3.4)  # 0.4 m off: inside the 1 m gate
+    assert svc.teams["target"].members == ["a1", "a2", "ext1"]
+    svc.step(0, now[0], None, step_s=0.1)
+    assert svc.rejected_by_reason["range_inconsistent"] == 0
+    assert "ext1" in svc.teams["target"].estimate_agents
+    now[0] += 0.05
+    rng(svc, "ext1", 0.1, 12.0)  # 9 m off
+    svc.step(1, now[0], None, step_s=0.1)
+    svc.step(2, now[0], None, step_s=0.1)  # the same range again: counted once
+    assert svc.rejected_by_reason["range_inconsistent"] == 1 == bus.rejected["range_inconsistent"]
+    n = len(bus.published)
+    svc.step(3, now[0], None, step_s=0.1)  # (real time: no new range, no estimator update)
+    assert not any(k == "estimate" and m["agents"] != ["a1", "a2", "ext1"] for k, _, m in bus.published[n:])
+    rng(svc, "a1", 0.1, 1.2)
+    rng(svc, "a2", 0.1, 2.4)
+    svc.step(4, now[0], None, step_s=0.1)
+    assert svc.teams["target"].estimate_agents == ["a1", "a2"]  # the estimator was given no range of ext1
+    # a configured agent's range is never checked this way
+    rng(svc, "a1", 0.2, 12.0)
+    svc.step(5, now[0], None, step_s=0.1)
+    assert svc.rejected_by_reason["range_inconsistent"] == 1
