@@ -458,7 +458,8 @@ EVENT_CODES: dict[str, str] = {
                         "rejected",
     "implausible_position": "an agent's odometry jumped further than it can fly (a teleport): rejected, the agent "
                             "goes stale and is held",
-    "implausible_range": "an agent's range is below service.min_range_m or above service.max_range_m: rejected",
+    "implausible_range": "an agent's range is below service.min_range_m or above service.max_range_m, or (an outside "
+                         "agent's) contradicts the configured agents' estimate: rejected",
     "clock_resynced": "an agent sent only implausible timestamps for service.reanchor_after_s: its clock is learnt "
                       "again",
     "position_reanchored": "an agent's odometry has been consistent at a new place for service.reanchor_after_s: "
