@@ -15,22 +15,30 @@ publishes (a Zenoh attachment; the payload is unchanged), and a subscription mad
 Scouting: multicast and gossip scouting are off unless explicitly enabled, and
 endpoints are explicit, so tests and dry runs stay on the endpoints they name
 (loopback by default) and parallel runs never cross-talk.
+
+Transport security (:func:`zenoh_config`, docs/security.md): a Zenoh config file
+(``zenoh.config_file`` or ``$ZENOH_CONFIG``) is applied first and our keys on top; TLS
+(``zenoh.tls``), user/password (``zenoh.user``/``password_file``, ``zenoh.users_file``) and, in
+``groundstation router``, access control generated from our roles (:func:`acl_config`).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import socket
+import stat
 import threading
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import zenoh
 
-from groundstation.config import ZenohSettings
+from groundstation.config import ConfigError, ZenohSettings
 from groundstation.wire.auth import Signer, Verifier
 from groundstation.wire.protocol import Keys, ProtocolError, classify_kind_cached, decode, encode
 
@@ -40,15 +48,204 @@ Handler = Callable[[str, dict[str, str], dict[str, Any]], None]
 """``handler(kind, ids, msg)``: ``kind`` as in :meth:`Keys.classify`, ``ids`` the ids in the key."""
 
 
-def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
-    """The Zenoh configuration of :class:`ZenohSettings` (scouting off unless asked for)."""
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps(settings.mode))
-    cfg.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
-    cfg.insert_json5("scouting/gossip/enabled", json.dumps(settings.gossip_scouting))
-    cfg.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
-    cfg.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+ZENOH_CONFIG_ENV = "ZENOH_CONFIG"
+"""The environment variable naming a Zenoh config file, used when ``zenoh.config_file`` is empty."""
+
+ACL_MESSAGES_READ = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+                     "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
+"""Every message kind Zenoh 1.10's access control knows; all may flow *to* an identity of ours (it reads)."""
+ACL_MESSAGES_LISTEN = ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query")
+"""What any identity of ours may send: subscribe, watch liveliness tokens (with history)."""
+
+
+def read_secret_file(path: str, key: str) -> str:
+    """The first line of a secret file (a password); refuses a file others can read or write.
+    Raises ConfigError naming ``key``."""
+    p = Path(path)
+    try:
+        st = p.stat()
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{key}: cannot read {str(p)!r}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{key}: {str(p)!r} is not UTF-8 text") from None
+    if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise ConfigError(f"{key}: {str(p)!r} is readable or writable by others (mode "
+                          f"{stat.S_IMODE(st.st_mode):o}); run `chmod 600 {p}`")
+    lines = text.splitlines()
+    secret = lines[0].strip() if lines else ""
+    if not secret:
+        raise ConfigError(f"{key}: {str(p)!r} is empty (one line: the password)")
+    return secret
+
+
+def _check_private_file(path: str, key: str) -> None:
+    """A users dictionary or a private key: exists, and others cannot read it. ConfigError naming ``key``."""
+    p = Path(path)
+    try:
+        st = p.stat()
+    except OSError as exc:
+        raise ConfigError(f"{key}: cannot read {str(p)!r}: {exc.strerror or exc}") from None
+    if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise ConfigError(f"{key}: {str(p)!r} is readable or writable by others (mode "
+                          f"{stat.S_IMODE(st.st_mode):o}); run `chmod 600 {p}`")
+
+
+def _check_readable(path: str, key: str) -> None:
+    if not Path(path).is_file():
+        raise ConfigError(f"{key}: no such file {path!r}")
+
+
+def acl_config(settings: ZenohSettings) -> dict[str, Any]:
+    """Zenoh's ``access_control`` section for ``settings.access_control`` (docs/security.md).
+
+    Default deny. Every listed identity may subscribe and watch tokens under ``<p>/**`` and receive
+    everything there; beyond that each role may put and declare tokens only on its own keys. Subjects
+    match the identity as the certificate common name (mutual TLS) and, with a ``users_file``, as the
+    user name too (both must match when both are configured)."""
+    a = settings.access_control
+    p = settings.prefix
+    fields: list[str] = []
+    if settings.tls.enabled and settings.tls.mutual:
+        fields.append("cert_common_names")
+    if settings.users_file:
+        fields.append("usernames")
+    if not fields:  # a subject without a field would match every session
+        raise ConfigError("zenoh.access_control.enabled: needs mutual TLS (zenoh.tls) or zenoh.users_file")
+    rules: list[dict[str, Any]] = [
+        {"id": "read", "messages": list(ACL_MESSAGES_READ), "flows": ["egress"], "permission": "allow",
+         "key_exprs": [f"{p}/**"]},
+        {"id": "listen", "messages": list(ACL_MESSAGES_LISTEN), "flows": ["ingress"], "permission": "allow",
+         "key_exprs": [f"{p}/**"]},
+    ]
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    ids: dict[str, str] = {}
+
+    def subject(identity: str) -> str:
+        if identity not in ids:
+            ids[identity] = f"s{len(ids)}"
+            subjects.append({"id": ids[identity], **{f: [identity] for f in fields}})
+        return ids[identity]
+
+    def grant(rule_id: str, identities: list[str], puts: list[str], tokens: list[str]) -> None:
+        names: list[str] = []
+        if puts:
+            rules.append({"id": f"{rule_id}/put", "messages": ["put"], "flows": ["ingress"],
+                          "permission": "allow", "key_exprs": puts})
+            names.append(f"{rule_id}/put")
+        if tokens:
+            rules.append({"id": f"{rule_id}/token", "messages": ["liveliness_token"], "flows": ["ingress"],
+                          "permission": "allow", "key_exprs": tokens})
+            names.append(f"{rule_id}/token")
+        if names and identities:
+            policies.append({"id": rule_id, "rules": names, "subjects": [subject(i) for i in identities]})
+
+    grant("service", list(a.service),
+          [f"{p}/agent/*/cmd", f"{p}/agent/*/vrange/*", f"{p}/target/*/estimate", f"{p}/target/*/truth",
+           f"{p}/service/tick_done", f"{p}/event"], [f"{p}/alive/service"])
+    by_identity: dict[str, list[str]] = {}
+    for aid, ident in a.agents.items():
+        by_identity.setdefault(ident, []).append(aid)
+    for n, (ident, aids) in enumerate(sorted(by_identity.items())):
+        puts = [k for aid in sorted(aids) for k in
+                (f"{p}/agent/{aid}/odom", f"{p}/agent/{aid}/status", f"{p}/agent/{aid}/range/*")]
+        grant(f"agents{n}", [ident], [*puts, f"{p}/control/ack"], [f"{p}/alive/agent/{aid}" for aid in sorted(aids)])
+    grant("sim", list(a.sim), [f"{p}/clock", f"{p}/sim/**"], [f"{p}/alive/sim"])
+    grant("operators", list(a.operators), [f"{p}/control/request"], [])
+    everyone = [*a.service, *a.agents.values(), *a.sim, *a.operators, *a.observers]
+    policies.insert(0, {"id": "everyone", "rules": ["read", "listen"],
+                        "subjects": [subject(i) for i in dict.fromkeys(everyone)]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def _insert(cfg: zenoh.Config, key: str, value: Any) -> None:
+    try:
+        cfg.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as exc:  # a value Zenoh refuses
+        raise ConfigError(f"zenoh: Zenoh refused {key} = {json.dumps(value)[:200]}: {exc}") from None
+
+
+def config_file_in_use(settings: ZenohSettings) -> str:
+    """The Zenoh config file applied first: ``zenoh.config_file``, else ``$ZENOH_CONFIG``, else ''."""
+    return settings.config_file or os.environ.get(ZENOH_CONFIG_ENV, "")
+
+
+def zenoh_config(settings: ZenohSettings, mode: str | None = None) -> zenoh.Config:
+    """The Zenoh configuration of :class:`ZenohSettings`: the Zenoh config file first
+    (:func:`config_file_in_use`), then our keys on top: mode (``mode`` overrides it: the router
+    passes ``"router"``), scouting (off unless asked for), endpoints, TLS, user/password, and, in a
+    router, the access control of :func:`acl_config`. Raises ConfigError naming the key."""
+    path = config_file_in_use(settings)
+    if path:
+        key = "zenoh.config_file" if settings.config_file else f"${ZENOH_CONFIG_ENV}"
+        if not Path(path).is_file():
+            raise ConfigError(f"{key}: no such Zenoh config file {path!r}")
+        try:
+            cfg = zenoh.Config.from_file(path)
+        except zenoh.ZError as exc:
+            raise ConfigError(f"{key}: {path!r} is not a Zenoh config Zenoh accepts: {exc}") from None
+        log.info("Zenoh config file %s applied first (%s)", path, key)
+    else:
+        cfg = zenoh.Config()
+    mode = mode or settings.mode
+    _insert(cfg, "mode", mode)
+    _insert(cfg, "scouting/multicast/enabled", settings.multicast_scouting)
+    _insert(cfg, "scouting/gossip/enabled", settings.gossip_scouting)
+    _insert(cfg, "listen/endpoints", list(settings.listen))
+    _insert(cfg, "connect/endpoints", list(settings.connect))
+    t = settings.tls
+    if t.enabled:
+        _check_readable(t.root_ca_certificate, "zenoh.tls.root_ca_certificate")
+        tls: dict[str, Any] = {"root_ca_certificate": t.root_ca_certificate, "enable_mtls": t.mutual,
+                               "verify_name_on_connect": t.verify_name}
+        if t.certificate:
+            _check_readable(t.certificate, "zenoh.tls.certificate")
+            _check_private_file(t.private_key, "zenoh.tls.private_key")
+            tls.update(listen_certificate=t.certificate, listen_private_key=t.private_key,
+                       connect_certificate=t.certificate, connect_private_key=t.private_key)
+        _insert(cfg, "transport/link/tls", tls)
+    if settings.user:
+        _insert(cfg, "transport/auth/usrpwd/user", settings.user)
+        _insert(cfg, "transport/auth/usrpwd/password", read_secret_file(settings.password_file, "zenoh.password_file"))
+    if settings.users_file:
+        _check_private_file(settings.users_file, "zenoh.users_file")
+        _insert(cfg, "transport/auth/usrpwd/dictionary_file", settings.users_file)
+    if mode == "router" and settings.access_control.enabled:
+        _insert(cfg, "access_control", acl_config(settings))
     return cfg
+
+
+class Router:
+    """A Zenoh router: a zenoh-python session in mode ``router`` with the settings' endpoints, TLS,
+    user/password dictionary and access control (:func:`zenoh_config`); ``groundstation router``."""
+
+    def __init__(self, settings: ZenohSettings) -> None:
+        self.settings = settings
+        self._session: zenoh.Session | None = None
+
+    def open(self) -> Router:
+        """Start routing; raises ConfigError when the config cannot be used or the router cannot listen."""
+        if self._session is None:
+            cfg = zenoh_config(self.settings, mode="router")
+            try:
+                self._session = zenoh.open(cfg)
+            except zenoh.ZError as exc:
+                raise ConfigError(f"zenoh.listen: the router could not start on "
+                                  f"{', '.join(self.settings.listen)}: {exc}") from None
+        return self
+
+    def close(self) -> None:
+        session, self._session = self._session, None
+        if session is not None:
+            session.close()
+
+    def __enter__(self) -> Router:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def free_loopback_port() -> int:

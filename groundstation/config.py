@@ -42,18 +42,81 @@ class ConfigError(ValueError):
 
 
 @dataclass(frozen=True)
+class TlsSettings:
+    """TLS on the bus's links (endpoints ``tls/<host>:<port>``; docs/security.md).
+
+    root_ca_certificate: the CA (PEM) that signed the other side's certificate.
+    certificate / private_key: this session's own certificate and key (PEM), used both when it
+        listens and when it connects; the certificate's common name is its identity in
+        ``zenoh.access_control``.
+    mutual: a listener demands a client certificate signed by the CA (mutual TLS); without it
+        anyone can connect (the link is only encrypted).
+    verify_name: a connecting session checks that the listener's certificate names the address
+        it connects to (a SAN ``IP:`` or ``DNS:`` entry).
+    """
+
+    root_ca_certificate: str = ""
+    certificate: str = ""
+    private_key: str = ""
+    mutual: bool = True
+    verify_name: bool = True
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.root_ca_certificate or self.certificate or self.private_key)
+
+
+@dataclass(frozen=True)
+class AccessControlSettings:
+    """Zenoh access control generated from our roles, enforced by ``groundstation router``
+    (docs/security.md). Identities are certificate common names (mutual TLS) and/or user names
+    (``zenoh.users_file``); everything not allowed here is denied.
+
+    service: may put ``<p>/agent/*/cmd`` (and the service's other outputs) and declare
+        ``<p>/alive/service``.
+    agents: agent id -> the identity that speaks for it (a driver host flying several agents: the
+        same identity for each). That identity may put only ``<p>/agent/<id>/{odom,status,range/*}``
+        and ``<p>/control/ack``, and declare only ``<p>/alive/agent/<id>``, for its own agents.
+    sim: the SITL runner: ``<p>/clock``, ``<p>/sim/**``, ``<p>/alive/sim``.
+    operators: ``<p>/control/request`` (``groundstation control``).
+    observers: read only (every listed identity may read everything under ``<p>``).
+    """
+
+    enabled: bool = False
+    service: tuple[str, ...] = ()
+    agents: dict[str, str] = field(default_factory=dict)
+    sim: tuple[str, ...] = ()
+    operators: tuple[str, ...] = ()
+    observers: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
 class ZenohSettings:
     """How a session joins the bus.
 
-    mode: ``peer`` (default, no router needed) or ``client`` (through a router).
-    listen / connect: explicit endpoints such as ``tcp/127.0.0.1:7447``.
+    mode: ``peer`` (default, no router needed) or ``client`` (through a router: every session
+        behind ``groundstation router`` must be a client; a router does not route between peers
+        without gossip).
+    listen / connect: explicit endpoints such as ``tcp/127.0.0.1:7447`` (``tls/...`` with ``tls``).
     multicast_scouting / gossip_scouting: off by default: with them on, Zenoh
-        listens on every interface and multicasts to the LAN.
+        listens on every interface and multicasts to the LAN. Refused with TLS, user/password or
+        access control: scouting can bypass the node that enforces them.
     prefix: the first chunk of every key expression.
     bus_key_file: the swarm's bus key (``groundstation keygen FILE``), for a service and drivers
         that run in separate processes: commands are signed with it and a driver host flies only
         signed ones (docs/security.md). Empty (default): a run in one process makes a fresh key
         per run; separate processes then send unsigned commands.
+    config_file: a Zenoh JSON5 config file applied first; the keys here are applied on top (mode,
+        endpoints and scouting always). Empty: the file named by the ``ZENOH_CONFIG`` environment
+        variable, if set; else none.
+    tls: TLS of the links (:class:`TlsSettings`).
+    user / password_file: this session's user/password authentication when it connects; the
+        password is read from the file (mode 600, one line), never from the TOML.
+    users_file: a listener's user/password dictionary (``user:password`` lines, mode 600): only
+        sessions that present one of them may connect.
+    access_control: :class:`AccessControlSettings` (applied by ``groundstation router``).
+    allow_insecure_network: listening on an address beyond loopback without mutual TLS or a
+        ``users_file`` is refused unless this is true.
     """
 
     mode: str = "peer"
@@ -63,6 +126,18 @@ class ZenohSettings:
     gossip_scouting: bool = False
     prefix: str = "gs"
     bus_key_file: str = ""
+    config_file: str = ""
+    tls: TlsSettings = field(default_factory=TlsSettings)
+    user: str = ""
+    password_file: str = ""
+    users_file: str = ""
+    access_control: AccessControlSettings = field(default_factory=AccessControlSettings)
+    allow_insecure_network: bool = False
+
+    @property
+    def secured(self) -> bool:
+        """TLS, user/password or access control is configured."""
+        return bool(self.tls.enabled or self.user or self.users_file or self.access_control.enabled)
 
 
 from groundstation.core.encircle import ESTIMATORS  # noqa: E402 - kept beside EstimatorConfig
@@ -468,7 +543,7 @@ MAX_STEPS = 100_000_000
 MAX_SEED = 2**63 - 1
 """Seeds are 0..2**63-1 (what a TOML integer holds, so ``groundstation config`` can print it)."""
 MAX_DURATION_S = 86_400.0
-ENDPOINT_PROTOCOLS = ("tcp", "udp")
+ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls")
 _ENDPOINT_RE = re.compile(
     r"(?P<proto>[A-Za-z0-9_-]+)/(?P<host>\[[^\]]*\]|[^:/\[\]]*):(?P<port>[0-9]{1,5})(?P<meta>[?#].*)?")
 _HOSTNAME_LABEL = re.compile(r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)")
@@ -508,9 +583,9 @@ def _positions(path: str, values: tuple[float, ...]) -> None:
 
 
 def check_endpoint(path: str, endpoint: str) -> None:
-    """A Zenoh endpoint ``tcp/<host>:<port>`` or ``udp/<host>:<port>`` (host: IPv4, ``[IPv6]`` or a name;
+    """A Zenoh endpoint ``tcp/``, ``udp/`` or ``tls/<host>:<port>`` (host: IPv4, ``[IPv6]`` or a name;
     port 1..65535; Zenoh's ``?``/``#`` metadata allowed after it). Raises ConfigError naming ``path``."""
-    like = "an endpoint like 'tcp/127.0.0.1:7447' (tcp/<host>:<port> or udp/<host>:<port>)"
+    like = "an endpoint like 'tcp/127.0.0.1:7447' (tcp/, udp/ or tls/<host>:<port>)"
     m = _ENDPOINT_RE.fullmatch(endpoint)
     if m is None:
         raise ConfigError(f"{path}: must be {like}, got {_short(endpoint)}")
@@ -535,6 +610,81 @@ def check_endpoint(path: str, endpoint: str) -> None:
         return
     if not (0 < len(host) <= 253 and all(_HOSTNAME_LABEL.fullmatch(lab) for lab in host.split("."))):
         raise ConfigError(f"{path}: {host!r} is not a host name or address, got {_short(endpoint)}")
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """The endpoint's host is a loopback address (127.0.0.0/8, ``[::1]``) or ``localhost``."""
+    m = _ENDPOINT_RE.fullmatch(endpoint)
+    if m is None:
+        return False
+    host = m["host"].strip("[]")
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def check_zenoh_security(z: ZenohSettings) -> None:
+    """TLS, user/password, access control and the loopback rule of ``[zenoh]`` (docs/security.md);
+    raises ConfigError naming the key. Files are only named here: they are read when a session opens."""
+    t = z.tls
+    if t.enabled:
+        _require(bool(t.root_ca_certificate), "zenoh.tls.root_ca_certificate",
+                 "must name the CA certificate (PEM) when zenoh.tls is used", t.root_ca_certificate)
+        _require(bool(t.certificate) == bool(t.private_key), "zenoh.tls.private_key" if t.certificate else
+                 "zenoh.tls.certificate", "zenoh.tls.certificate and zenoh.tls.private_key go together",
+                 t.private_key if t.certificate else t.certificate)
+        if t.mutual:
+            _require(bool(t.certificate), "zenoh.tls.certificate",
+                     "must name this session's certificate (PEM) with zenoh.tls.mutual = true", t.certificate)
+        if z.listen:
+            _require(bool(t.certificate), "zenoh.tls.certificate",
+                     "must name this session's certificate (PEM): it listens on a tls/ endpoint", t.certificate)
+    for name in ("listen", "connect"):
+        for i, ep in enumerate(getattr(z, name)):
+            proto = ep.split("/", 1)[0]
+            if proto == "tls":
+                _require(t.enabled, f"zenoh.{name}[{i}]", "a tls/ endpoint needs zenoh.tls "
+                         "(root_ca_certificate, certificate, private_key)", ep)
+            elif t.enabled:
+                _require(False, f"zenoh.{name}[{i}]", "with zenoh.tls set, every endpoint must be tls/ "
+                         "(this one would carry the bus unencrypted)", ep)
+    _require(bool(z.user) == bool(z.password_file), "zenoh.password_file" if z.user else "zenoh.user",
+             "zenoh.user and zenoh.password_file go together (the password is read from the file, never "
+             "written in the TOML)", z.password_file if z.user else z.user)
+    _require(":" not in z.user and z.user.strip() == z.user, "zenoh.user",
+             "must not contain ':' or surrounding spaces", z.user)
+    a = z.access_control
+    if a.enabled:
+        _require((t.enabled and t.mutual) or bool(z.users_file), "zenoh.access_control.enabled",
+                 "needs mutual TLS (zenoh.tls) or zenoh.users_file: the rules match the identity a session "
+                 "authenticated with", a.enabled)
+        _require(bool(a.service), "zenoh.access_control.service", "must name the service's identity", a.service)
+    seen: dict[str, str] = {}
+    for role in ("service", "sim", "operators", "observers"):
+        for i, ident in enumerate(getattr(a, role)):
+            where = f"zenoh.access_control.{role}[{i}]"
+            _require(bool(ident) and ident.strip() == ident and ":" not in ident, where,
+                     "must be a certificate common name or user name (no ':', no surrounding spaces)", ident)
+            seen[ident] = where
+    for aid, ident in a.agents.items():
+        where = f"zenoh.access_control.agents.{_key_text(aid)}"
+        _require(bool(ID_RE.fullmatch(aid)), where, "the key must be an agent id matching [A-Za-z0-9_-]{1,64}", aid)
+        _require(isinstance(ident, str) and bool(ident) and ident.strip() == ident and ":" not in ident, where,
+                 "must be the identity (certificate common name or user name) that speaks for this agent", ident)
+    if z.secured:
+        for name in ("multicast_scouting", "gossip_scouting"):
+            _require(not getattr(z, name), f"zenoh.{name}", "must be false with TLS, user/password or access "
+                     "control: scouting can bypass the node that enforces them", True)
+    if not z.allow_insecure_network:
+        for i, ep in enumerate(z.listen):
+            if is_loopback_endpoint(ep):
+                continue
+            _require((t.enabled and t.mutual) or bool(z.users_file), f"zenoh.listen[{i}]",
+                     "listens beyond loopback without authentication: set zenoh.tls (mutual) or "
+                     "zenoh.users_file, or zenoh.allow_insecure_network = true (docs/security.md)", ep)
 
 
 def _check_finite_everywhere(obj: Any, path: str, allow_inf: frozenset[str]) -> None:
@@ -653,6 +803,8 @@ def check(cfg: Config) -> Config:
     for name in ("listen", "connect"):
         for i, ep in enumerate(getattr(z, name)):
             _require("/" in ep, f"zenoh.{name}[{i}]", "must be an endpoint like 'tcp/127.0.0.1:7447'", ep)
+            check_endpoint(f"zenoh.{name}[{i}]", ep)
+    check_zenoh_security(z)
     s = cfg.service
     _require(s.mode in ("lockstep", "realtime"), "service.mode", "must be 'lockstep' or 'realtime'", s.mode)
     for name in ("stale_after_s", "cmd_ttl_s", "drop_after_s", "lockstep_timeout_s"):

@@ -7,6 +7,7 @@
     groundstation sim --config FILE      the SITL world alone (connects to the service)
     groundstation config                 print the built-in default config (the paper's example) as TOML
     groundstation bench                  benchmarks (accuracy, lockstep speed, loop latency)
+    groundstation router --config FILE   a Zenoh router with the config's TLS, passwords and access control
 """
 
 from __future__ import annotations
@@ -177,6 +178,14 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--agents", metavar="IDS", help="comma-separated agent ids (default: every vehicle)")
     o.add_argument("--reason", default="", help="a note carried in the request and the hosts' events")
     o.add_argument("--timeout", type=float, default=5.0, metavar="S", help="wait this long for answers (default 5)")
+    r = sub.add_parser("router", help="run a Zenoh router with the config's TLS, passwords and access control",
+                       description="Run a Zenoh router (zenoh-python, mode router) on zenoh.listen with the config's "
+                                   "zenoh.tls, zenoh.users_file and the access control of zenoh.access_control; "
+                                   "scouting off. The service, drivers and observers connect to it in client mode. "
+                                   "Ctrl-C stops it (docs/security.md).",
+                       epilog="example:\n  groundstation router --config router.toml\n",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    _add_common(r)
     k = sub.add_parser("keygen", help="write a new bus key file (for a service and drivers in separate processes)",
                        description="Write a new random bus key (32 bytes, hex, mode 0600) to FILE; refuses to "
                                    "overwrite. Point zenoh.bus_key_file at it in the service's and the drivers' "
@@ -378,6 +387,10 @@ def _main(argv: list[str] | None = None) -> int:
             agents = [a.strip() for a in args.agents.split(",") if a.strip()] if args.agents else None
             code, _ = send_control(cfg, args.action, agents, args.reason, args.timeout)
             return code
+        if args.command == "router":
+            from groundstation.app.router import run_router
+
+            return run_router(cfg)
         if args.command == "config":
             from groundstation.app.config_toml import dump
 
