@@ -520,6 +520,8 @@ def _run_sim(cfg: Config, args: argparse.Namespace) -> int:
 
     def on_emergency() -> None:  # a second Ctrl-C: the motors are cut; say where everything is
         now = stack.runner.host.final_states() if stack.runner is not None else {}
+        if states and any(st == "unknown" for st in now.values()):
+            now = states  # the orderly end had closed the links: what they reported before
         print(sim_summary_line(stack, time.monotonic() - t0, now, True) + " (emergency stop)", file=sys.stderr,
               flush=True)
 

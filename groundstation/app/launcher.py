@@ -365,11 +365,16 @@ class Stack:
             if self.service is not None:
                 self.service.shutdown(reason)
         finally:
-            if self.fleet is not None:
-                self.fleet.close()
-            if self.drv_bus is not None:
-                self.drv_bus.close()
-            if self.svc_bus is not None:
-                self.svc_bus.close()
-            with _OPEN_LOCK:
-                _OPEN_STACKS[:] = [st for st in _OPEN_STACKS if st is not self]
+            if not EMERGENCY.is_set():  # (the emergency exit ends the process: it keeps the links for its stop)
+                self._release()
+
+    def _release(self) -> None:
+        """Close the links and both sessions; forget the stack."""
+        if self.fleet is not None:
+            self.fleet.close()
+        if self.drv_bus is not None:
+            self.drv_bus.close()
+        if self.svc_bus is not None:
+            self.svc_bus.close()
+        with _OPEN_LOCK:
+            _OPEN_STACKS[:] = [st for st in _OPEN_STACKS if st is not self]

@@ -61,16 +61,17 @@ class Proc:
             assert time.monotonic() < deadline, f"no {marker!r} within {timeout_s} s:\n{self.text}"
             time.sleep(0.05)
 
-    def twice(self, sig: int = signal.SIGINT, gap_s: float = 0.3,
-              must_outlast_first: bool = True) -> tuple[int | None, float]:
-        """Send ``sig``, then again ``gap_s`` later; (exit status or None if still running after the bound,
-        seconds from the second signal to the end). ``must_outlast_first``: the first must not have ended it."""
+    def twice(self, sig: int = signal.SIGINT, gap_s: float = 0.3, must_outlast_first: bool = True,
+              sig2: int | None = None) -> tuple[int | None, float]:
+        """Send ``sig``, then ``sig2`` (default: ``sig``) ``gap_s`` later; (exit status or None if still running
+        after the bound, seconds from the second signal to the end). ``must_outlast_first``: the first must not
+        have ended it."""
         self.p.send_signal(sig)
         time.sleep(gap_s)
         if self.p.poll() is not None and not must_outlast_first:
             return self.p.returncode, 0.0
         assert self.p.poll() is None, f"the first signal ended it already (no second one to test):\n{self.text}"
-        self.p.send_signal(sig)
+        self.p.send_signal(sig if sig2 is None else sig2)
         t0 = time.monotonic()
         try:
             code = self.p.wait(timeout=EXIT_BOUND_S + 5.0)
@@ -155,15 +156,16 @@ def test_service_and_sim_second_ctrl_c_exit_promptly(tmp_path: Path) -> None:
         sim = Proc(["sim", "--config", cfg, "--steps", "3000", "--speed", "1"])
         sim.wait_for("sim: 2 agent(s)")
         time.sleep(1.0)
-        # the first Ctrl-C's orderly end takes ~0.1 s here: the second comes in the middle of it
-        code, took_s = sim.twice(gap_s=0.02, must_outlast_first=False)
-        print(f"sim: second Ctrl-C to exit {took_s:.3f} s, status {code}")
-        # 130: the emergency exit; -2: the orderly end was over, the interpreter was exiting; 0: it had ended
-        assert code in (0, 130, -signal.SIGINT) and took_s < EXIT_BOUND_S, sim.text
-        assert "vehicles: a1 landed, a2 landed" in sim.text, sim.text
-        code, took_s = svc.twice(gap_s=0.02, must_outlast_first=False)
-        print(f"service: second Ctrl-C to exit {took_s:.3f} s, status {code}")
-        assert code in (0, 130, -signal.SIGINT) and took_s < EXIT_BOUND_S, svc.text
+        # their orderly end takes a few ms, and two SIGINTs sent at once are one by the time they arrive: a
+        # Ctrl-C and a SIGTERM at once (counted together), so that the second comes before the first is over
+        code, took_s = sim.twice(gap_s=0.0, sig2=signal.SIGTERM)
+        print(f"sim: Ctrl-C + SIGTERM to exit {took_s:.3f} s, status {code}")
+        assert code in (130, 143) and took_s < EXIT_BOUND_S, sim.text  # (either may arrive second)
+        assert "emergency stop" in sim.text and "vehicles: a1 landed, a2 landed" in sim.text, sim.text
+        code, took_s = svc.twice(gap_s=0.0, sig2=signal.SIGTERM)
+        print(f"service: Ctrl-C + SIGTERM to exit {took_s:.3f} s, status {code}")
+        assert code in (130, 143) and took_s < EXIT_BOUND_S, svc.text
+        assert "emergency exit" in svc.text, svc.text
     finally:
         for p in (sim, svc):
             if p is not None:
