@@ -265,6 +265,7 @@ class Interrupts:
         self._old: dict[int, object] = {}
         self._old_fd = -1
         self._pair: tuple[socket.socket, socket.socket] | None = None
+        self._tty: list[object] | None = None
 
     def install(self) -> None:
         r, w = socket.socketpair()
@@ -277,7 +278,29 @@ class Interrupts:
                 continue  # started with Ctrl-C ignored (a background job): keep it so
             self._old[sig] = old
             signal.signal(sig, self._handler)
+        try:  # the terminal's modes now (the live view's keys change them), to put back on an emergency exit
+            import termios
+
+            self._tty = termios.tcgetattr(sys.stdin.fileno()) if sys.stdin.isatty() else None
+        except (ImportError, OSError, ValueError):
+            self._tty = None
         threading.Thread(target=self._watch, args=(r,), name="signal-watch", daemon=True).start()
+
+    def restore_terminal(self) -> None:
+        """Put the terminal back as it was (echo, line mode, the cursor shown): os._exit runs no clean-up."""
+        if self._tty is not None:
+            try:
+                import termios
+
+                termios.tcsetattr(sys.stdin.fileno(), termios.TCSADRAIN, self._tty)
+            except (ImportError, OSError, ValueError):
+                pass
+        try:
+            if sys.stdout.isatty():
+                sys.stdout.write("\x1b[?25h\n")  # the live view hides the cursor
+                sys.stdout.flush()
+        except (OSError, ValueError):
+            pass
 
     def restore(self) -> None:
         for sig, old in self._old.items():
@@ -314,8 +337,9 @@ class Interrupts:
                     code = 128 + signum
                     launcher = sys.modules.get("groundstation.app.launcher")
                     if launcher is None:  # nothing was started
+                        self.restore_terminal()
                         os._exit(code)
-                    launcher.emergency_exit(f"second {name}", code, self.EMERGENCY_BUDGET_S)
+                    launcher.emergency_exit(f"second {name}", code, self.EMERGENCY_BUDGET_S, self.restore_terminal)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -81,9 +81,11 @@ def _bounded(name: str, fn: Callable[[], Any], timeout_s: float) -> bool:
     return not th.is_alive()
 
 
-def emergency_exit(reason: str, code: int, budget_s: float = 2.5) -> None:
+def emergency_exit(reason: str, code: int, budget_s: float = 2.5,
+                   before_exit: Callable[[], None] | None = None) -> None:
     """Cut the motors of every vehicle this process drives, write what can be written, and exit with ``code``,
-    within ``budget_s`` of wall time whatever the rest of the process does. Never returns."""
+    within ``budget_s`` of wall time whatever the rest of the process does (``before_exit``: last, e.g. the
+    terminal's modes back). Never returns."""
     t_end = time.monotonic() + budget_s
     EMERGENCY.set()
     stacks = open_stacks()
@@ -104,6 +106,8 @@ def emergency_exit(reason: str, code: int, budget_s: float = 2.5) -> None:
             left = t_end - 0.2 - time.monotonic()
             if left <= 0 or not _bounded("emergency-hook", hook, left):
                 log.error("emergency exit: a hook did not finish in time")
+    if before_exit is not None:
+        _bounded("before-exit", before_exit, 0.2)
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
