@@ -75,8 +75,9 @@ class AccessControlSettings:
     service: may put ``<p>/agent/*/cmd`` (and the service's other outputs) and declare
         ``<p>/alive/service``.
     agents: agent id -> the identity that speaks for it (a driver host flying several agents: the
-        same identity for each). That identity may put only ``<p>/agent/<id>/{odom,status,range/*}``
-        and ``<p>/control/ack``, and declare only ``<p>/alive/agent/<id>``, for its own agents.
+        same identity for each). That identity may put only ``<p>/agent/<id>/{odom,status,range/*}``,
+        ``<p>/control/ack`` and ``<p>/event`` (the host's failsafe events), and declare only
+        ``<p>/alive/agent/<id>``, for its own agents.
     sim: the SITL runner: ``<p>/clock``, ``<p>/sim/**``, ``<p>/alive/sim``.
     operators: ``<p>/control/request`` (``groundstation control``).
     observers: read only (every listed identity may read everything under ``<p>``).
@@ -720,6 +721,12 @@ def check_ranges(cfg: Config) -> Config:
              f"must be at least one command period, {period_s:g} s (1 / {'service.rate_hz' if s.rate_hz else 'dt_s'}),"
              " or every command expires before the next one", s.cmd_ttl_s)
     _in_range("failsafe.land_after_s", cfg.failsafe.land_after_s, 0.0, MAX_LAND_AFTER_S, "s", lo_open=True)
+    _require(s.stale_after_s >= cfg.dt_s, "service.stale_after_s",
+             f"must be at least one tick, dt_s = {cfg.dt_s:g} s (odometry comes once a tick), or every agent is "
+             "held between two", s.stale_after_s)
+    _require(s.drop_after_s >= s.stale_after_s, "service.drop_after_s",
+             f"must be at least service.stale_after_s = {s.stale_after_s:g} s (an agent leaves its team only after "
+             "its data went stale)", s.drop_after_s)
     _in_range("failsafe.service_lost_after_s", cfg.failsafe.service_lost_after_s, 0.0, cfg.failsafe.land_after_s,
               "s (at most failsafe.land_after_s)", lo_open=True)
     e = cfg.estimator

@@ -58,6 +58,8 @@ OTHERS = [
     ({"service": {"cmd_ttl_s": 0.05}}, "service.cmd_ttl_s"),  # shorter than one tick (0.1 s)
     ({"service": {"rate_hz": 2.0}}, "service.cmd_ttl_s"),  # 0.5 s between commands, ttl 0.25 s
     ({"service": {"rate_hz": 5000.0}}, "service.rate_hz"),
+    ({"service": {"stale_after_s": 0.05}}, "service.stale_after_s"),  # shorter than one tick (0.1 s)
+    ({"service": {"stale_after_s": 3.0}}, "service.drop_after_s"),  # dropped (2 s) before it is stale
     ({"service": {"stale_after_s": math.inf}}, "service.stale_after_s"),
     ({"service": {"drop_after_s": 1e9}}, "service.drop_after_s"),
     ({"service": {"lockstep_timeout_s": 1e9}}, "service.lockstep_timeout_s"),
@@ -144,7 +146,8 @@ def test_good_endpoints(ep: str) -> None:
 
 def test_edges_are_accepted() -> None:
     from_dict({"dt_s": DT_MIN_S, "service": {"cmd_ttl_s": CMD_TTL_MAX_S, "rate_hz": 1000.0}})
-    from_dict({"dt_s": DT_MAX_S, "service": {"cmd_ttl_s": CMD_TTL_MAX_S}})
+    from_dict({"dt_s": DT_MAX_S, "service": {"cmd_ttl_s": CMD_TTL_MAX_S, "stale_after_s": DT_MAX_S,
+                                             "drop_after_s": DT_MAX_S}})
     from_dict({"failsafe": {"land_after_s": 600.0}, "controller": {"max_step_m": math.inf}, "sim": {"seed": 2**63 - 1}})
 
 
@@ -171,7 +174,8 @@ def bad_toml(tmp_path: Path) -> Path:
     return p
 
 
-@pytest.mark.parametrize("command", [["--sitl"], ["service"], ["sim"], ["fly"], ["config"], []])
+@pytest.mark.parametrize("command", [["--sitl"], ["service"], ["sim"], ["fly"], ["config"], ["control", "hold"],
+                                     ["router"], []])
 def test_every_command_with_a_config_refuses_it(command: list[str], bad_toml: Path,
                                                  capsys: pytest.CaptureFixture[str]) -> None:
     assert main([*command, "--config", str(bad_toml)] if command else ["--config", str(bad_toml)]) == 2
