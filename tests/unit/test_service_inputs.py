@@ -165,3 +165,14 @@ def test_an_outside_agents_range_the_configured_estimate_contradicts_is_left_out
     rng(svc, "a1", 0.2, 12.0)
     svc.step(5, now[0], None, step_s=0.1)
     assert svc.rejected_by_reason["range_inconsistent"] == 1
+
+
+def test_a_flood_of_refused_ids_is_counted_but_reported_a_bounded_number_of_times() -> None:
+    svc, bus, _ = make("realtime")  # outside agents not admitted (the default)
+    st = {"v": 1, "t": 0.0, "seq": 0, "armed": True, "flying": True, "mode": "flying", "link_ok": True}
+    for i in range(500):
+        svc._on_agent_msg("status", {"agent": f"s{i}"}, st)
+    assert bus.rejected["unknown_agent"] == 500 == svc.rejected_by_reason["unknown_agent"]
+    refused = [m for m in svc._outbox if m["code"] == "agent_refused"]
+    assert len(refused) == 17 and "agent" not in refused[-1]  # 16 by name, then one for the rest
+    assert set(svc.agents) == {"a1", "a2"} and len(svc._refused_ids) == 17
