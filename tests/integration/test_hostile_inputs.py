@@ -180,7 +180,7 @@ def test_an_admitted_phantom_does_not_move_the_estimate(make_stack: Callable[...
     assert float(np.median(after)) < 0.1, np.round(after, 3)  # (the phantom got in: a 12 m spike)
     assert float(after.max()) < 1.0, np.round(after, 3)
     assert joined
-    assert svc.rejected_by_reason["range_inconsistent"] >= 10, svc.rejected_by_reason
+    assert svc.rejected_by_reason["range_inconsistent"] >= 5, svc.rejected_by_reason  # (one per range a step saw)
     assert st.svc_bus.stats.rejected_by_reason["range_inconsistent"] == svc.rejected_by_reason["range_inconsistent"]
     assert [(e.get("agent"), e["code"]) for e in events if e["code"] == "implausible_range"] == [
         ("ghost", "implausible_range")]
