@@ -150,7 +150,8 @@ def acl_config(settings: ZenohSettings) -> dict[str, Any]:
     for n, (ident, aids) in enumerate(sorted(by_identity.items())):
         puts = [k for aid in sorted(aids) for k in
                 (f"{p}/agent/{aid}/odom", f"{p}/agent/{aid}/status", f"{p}/agent/{aid}/range/*")]
-        grant(f"agents{n}", [ident], [*puts, f"{p}/control/ack"], [f"{p}/alive/agent/{aid}" for aid in sorted(aids)])
+        grant(f"agents{n}", [ident], [*puts, f"{p}/control/ack", f"{p}/event"],
+              [f"{p}/alive/agent/{aid}" for aid in sorted(aids)])
     grant("sim", list(a.sim), [f"{p}/clock", f"{p}/sim/**"], [f"{p}/alive/sim"])
     grant("operators", list(a.operators), [f"{p}/control/request"], [])
     everyone = [*a.service, *a.agents.values(), *a.sim, *a.operators, *a.observers]

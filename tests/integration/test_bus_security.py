@@ -417,3 +417,61 @@ def test_groundstation_router_cli_prints_its_endpoints_and_stops_on_ctrl_c(
             proc.kill()
     assert proc.returncode == 0, rest
     assert "router: stopped" in rest
+
+
+# --------------------------------------------------------------------------- the documented set-up
+
+SECURITY_MD = REPO / "docs" / "security.md"
+
+
+def _doc_blocks(lang: str) -> list[str]:
+    """The ``lang`` fenced blocks of docs/security.md, dedented (they sit in a numbered list)."""
+    import re
+    import textwrap
+
+    text = SECURITY_MD.read_text(encoding="utf-8")
+    return [textwrap.dedent(m.group(2)) for m in re.finditer(rf"(?m)^( *)```{lang}\n(.*?)^\1```", text, re.S)]
+
+
+def test_the_lab_set_up_of_docs_security_md_flies(tmp_path: Path) -> None:
+    """The certificate script and router/service/drivers TOML of docs/security.md, on 127.0.0.1 and a
+    free port instead of 192.168.1.10:7447: the router, the service and the SITL drivers (each its own
+    ``groundstation`` process, mutual TLS, the access control, the bus key) fly the default scenario."""
+    script = next(b for b in _doc_blocks("console") if b.startswith("#!/bin/sh"))
+    tomls = {b.splitlines()[0][2:]: b for b in _doc_blocks("toml") if b.startswith("# ")}
+    assert set(tomls) >= {"router.toml", "service.toml", "drivers.toml"}
+    ep_doc = "192.168.1.10:7447"
+    ep = f"127.0.0.1:{free_loopback_port()}"
+    (tmp_path / "mkcerts.sh").write_text(script, encoding="utf-8")
+    subprocess.run(["sh", "mkcerts.sh", "127.0.0.1", "router", "service", "drivers"], cwd=tmp_path, check=True,
+                   capture_output=True, timeout=30)
+    for name in ("router.toml", "service.toml", "drivers.toml"):
+        assert ep_doc in tomls[name]
+        (tmp_path / name).write_text(tomls[name].replace(ep_doc, ep), encoding="utf-8")
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_CONFIG"}
+    gs = [sys.executable, "-m", "groundstation"]
+    subprocess.run([*gs, "keygen", "lab.key"], cwd=tmp_path, check=True, capture_output=True, timeout=30, env=env)
+    procs: list[subprocess.Popen[str]] = []
+    try:
+        router_p = subprocess.Popen([*gs, "router", "--config", "router.toml"], cwd=tmp_path, env=env, text=True,
+                                    stderr=subprocess.PIPE)
+        procs.append(router_p)
+        assert router_p.stderr is not None
+        line = router_p.stderr.readline()
+        assert line.startswith(f"router: listening on tls/{ep}; mutual TLS, access control"), line
+        svc = subprocess.Popen([*gs, "service", "--config", "service.toml"], cwd=tmp_path, env=env, text=True,
+                               stderr=subprocess.DEVNULL)
+        procs.append(svc)
+        sim = subprocess.run([*gs, "sim", "--config", "drivers.toml", "--steps", "50", "--speed", "max"],
+                             cwd=tmp_path, env=env, text=True, capture_output=True, timeout=60)
+        assert sim.returncode == 0, sim.stderr
+        assert "sim: done: 50 ticks" in sim.stderr and "a1 landed, a2 landed" in sim.stderr, sim.stderr
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
