@@ -35,9 +35,11 @@ EPILOG = """examples:
   groundstation config > my.toml && groundstation --sitl --config my.toml
   groundstation service --config my.toml                the service alone (agents attach over Zenoh)
   groundstation sim --config my.toml                    the SITL world alone, against that service
+  groundstation router --config router.toml             a Zenoh router with TLS, passwords, access control
 
 Zenoh: peer mode, no router; the service listens on zenoh.listen (default tcp/127.0.0.1:7447),
 everything else connects there; multicast and gossip scouting are off. See docs/protocol.md.
+Beyond loopback: mutual TLS or passwords, and a router with access control (docs/security.md).
 """
 
 
