@@ -855,6 +855,16 @@ def check(cfg: Config) -> Config:
                  "must be below limits.geofence_max_m", lim.geofence_min_m[i])
     _require(lim.geofence_min_m[2] <= lim.altitude_m <= lim.geofence_max_m[2], "limits.altitude_m",
              "must lie inside the geofence's z range", lim.altitude_m)
+    if lim.geofence_polygon_m:
+        from groundstation.core.swarm_safety import polygon_ok
+
+        why = polygon_ok(lim.geofence_polygon_m)
+        _require(why is None, "limits.geofence_polygon_m", f"must be a simple polygon of [x, y] vertices ({why})",
+                 lim.geofence_polygon_m)
+        for k, (x, y) in enumerate(lim.geofence_polygon_m):
+            _positions(f"limits.geofence_polygon_m[{k}]", (x, y, 0.0))
+    _in_range("limits.min_separation_m", lim.min_separation_m, 0.0, 100.0, "m")
+    _in_range("limits.max_accel_mps2", lim.max_accel_mps2, 0.0, 1000.0, "m/s^2 (0: off)")
     _require(cfg.failsafe.land_after_s > 0, "failsafe.land_after_s", "must be > 0", cfg.failsafe.land_after_s)
     sim = cfg.sim
     _require(sim.steps >= 0, "sim.steps", "must be >= 0", sim.steps)

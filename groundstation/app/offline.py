@@ -45,6 +45,7 @@ def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
     teams = {t.id: (t, make_estimator(cfg.estimator.kind, cfg.estimator, cfg.estimator.window,
                                           t.initial_estimate_m)) for t in cfg.targets}
     boost = {t.id: BoostState() for t in cfg.targets}
+    last_v: dict[str, tuple[float, float, float]] = {}  # each agent's last commanded velocity, as the service keeps it
     # a virtual target's ranges come from the service's model, as in a lockstep run (the world senses nothing)
     virtual = {t.id: VirtualTarget(t.motion, cfg.dt_s, cfg.sim.seed, i, cfg.sim.range_noise_m,
                                    cfg.sim.dropout_probability) for i, t in enumerate(cfg.targets) if t.virtual}
@@ -76,8 +77,10 @@ def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
             agents_m[tid][k, : len(members)] = pos
             target_m[tid][k] = truth
             tc = team_commands(k, pos, [float(world.vehicles[a].position_m[2]) for a in members], est.position_m,
-                               est.health, boost[tid], cfg.controller, cfg.limits, cfg.dt_s)
+                               est.health, boost[tid], cfg.controller, cfg.limits, cfg.dt_s,
+                               [last_v.get(a) for a in members])
             for a, f, yaw in zip(members, tc.commands, tc.yaw_rad, strict=True):
+                last_v[a] = (f.vx_mps, f.vy_mps, f.vz_mps)
                 world.vehicles[a].command((max(-lim, min(lim, f.vx_mps)), max(-lim, min(lim, f.vy_mps)),
                                            max(-lim, min(lim, f.vz_mps))), float(yaw))
         world.advance()

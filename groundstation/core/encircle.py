@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 from groundstation.core.controller import DascParams, dasc_step, displacement_to_velocity
 from groundstation.core.estimator import EstimateHealth, PaperTpe, TpeParams
 from groundstation.core.safety import FilteredCommand, SafetyLimits, filter_velocity
+from groundstation.core.swarm_safety import keep_separation, limit_acceleration, polygon_fence
 from groundstation.core.window_estimator import WindowEstimator, WindowParams
 
 ALTITUDE_GAIN_PER_S = 1.0
@@ -63,10 +64,14 @@ class TeamCommands:
 
 def team_commands(k: int, positions_m: NDArray[np.float64], altitudes_m: list[float], s_hat_m: NDArray[np.float64],
                   health: EstimateHealth, boost: BoostState, controller: DascParams,
-                  limits: SafetyLimits | list[SafetyLimits], step_s: float) -> TeamCommands:
+                  limits: SafetyLimits | list[SafetyLimits], step_s: float,
+                  previous_mps: list[tuple[float, float, float] | None] | None = None) -> TeamCommands:
     """Commands of tick ``k`` for a team at ``positions_m`` (N, 2) [m] and ``altitudes_m`` (N) [m, world z].
 
     limits: the central limits, or one per agent (per-agent ``limits`` tighten the central ones).
+    previous_mps: each agent's last commanded velocity [m/s, world] (for ``max_accel_mps2``).
+    Order: acceleration limit, then :func:`filter_velocity` (speeds, box geofence), then minimum
+    separation within the team and the polygon geofence (``groundstation/core/swarm_safety.py``).
     Updates ``boost`` in place.
     """
     poor = health in POORLY_OBSERVED
@@ -84,6 +89,33 @@ def team_commands(k: int, positions_m: NDArray[np.float64], altitudes_m: list[fl
     per_agent = limits if isinstance(limits, list) else [limits] * len(altitudes_m)
     for i, (z, lim) in enumerate(zip(altitudes_m, per_agent, strict=True)):
         vz = ALTITUDE_GAIN_PER_S * (lim.altitude_m - z)
-        out.append(filter_velocity((float(v[i, 0]), float(v[i, 1]), vz),
-                                   (float(positions_m[i, 0]), float(positions_m[i, 1]), z), step_s, lim))
-    return TeamCommands(out, yaw, changed)
+        want = (float(v[i, 0]), float(v[i, 1]), vz)
+        accel = False
+        if lim.max_accel_mps2 > 0 and previous_mps is not None and previous_mps[i] is not None:
+            want, accel = limit_acceleration(want, previous_mps[i], step_s, lim.max_accel_mps2)
+        fc = filter_velocity(want, (float(positions_m[i, 0]), float(positions_m[i, 1]), z), step_s, lim)
+        out.append(dataclasses.replace(fc, limited=("acceleration", *fc.limited)) if accel else fc)
+    return TeamCommands(_swarm_rules(out, positions_m, per_agent, step_s), yaw, changed)
+
+
+def _swarm_rules(cmds: list[FilteredCommand], positions_m: NDArray[np.float64], limits: list[SafetyLimits],
+                 step_s: float) -> list[FilteredCommand]:
+    """Minimum separation within the team, then the polygon geofence (each only reduces a command)."""
+    n = len(cmds)
+    sep = max((lim.min_separation_m for lim in limits), default=0.0)
+    if sep > 0 and n > 1:
+        pos = {str(i): (float(positions_m[i, 0]), float(positions_m[i, 1])) for i in range(n)}
+        vel = {str(i): (c.vx_mps, c.vy_mps) for i, c in enumerate(cmds)}
+        new, moved = keep_separation(pos, vel, step_s, sep)
+        for key in moved:
+            i = int(key)
+            c = cmds[i]
+            cmds[i] = dataclasses.replace(c, vx_mps=new[key][0], vy_mps=new[key][1],
+                                          limited=(*c.limited, "separation"))
+    for i, (c, lim) in enumerate(zip(cmds, limits, strict=True)):
+        if lim.geofence_polygon_m:
+            (vx, vy), cut = polygon_fence(lim.geofence_polygon_m, (float(positions_m[i, 0]), float(positions_m[i, 1])),
+                                          (c.vx_mps, c.vy_mps), step_s)
+            if cut:
+                cmds[i] = dataclasses.replace(c, vx_mps=vx, vy_mps=vy, limited=(*c.limited, "geofence_polygon"))
+    return cmds

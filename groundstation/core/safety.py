@@ -30,6 +30,11 @@ class SafetyLimits:
     geofence_min_m / geofence_max_m: the box [m, world xyz] a vehicle may not leave:
         a command that would take it further out is cut to zero on that axis.
     altitude_m: flying altitude the service holds [m, world z].
+    geofence_polygon_m: a polygon [m, world xy, vertices in order] the vehicles may not leave,
+        within the box (empty: the box alone); the box's z range is the altitude band.
+    min_separation_m: the closest two agents of a team may be commanded to come [m] (0: off).
+    max_accel_mps2: the largest change of an agent's commanded velocity per second [m/s^2]
+        (0: off); slowing down is never limited. See groundstation/core/swarm_safety.py.
     """
 
     max_axis_speed_mps: float = 5.0
@@ -38,6 +43,9 @@ class SafetyLimits:
     geofence_min_m: tuple[float, float, float] = (-1000.0, -1000.0, 0.0)
     geofence_max_m: tuple[float, float, float] = (1000.0, 1000.0, 20.0)
     altitude_m: float = 1.0
+    geofence_polygon_m: tuple[tuple[float, float], ...] = ()
+    min_separation_m: float = 0.5
+    max_accel_mps2: float = 0.0
 
 
 

@@ -123,6 +123,22 @@ def polygon_fence(polygon: Sequence[Point], p: Point, v: Point, dt_s: float) -> 
             t_hit = t
     if t_hit >= 1.0 and inside(polygon, end):
         return v, False
+    if t_hit >= 1.0:  # it leaves from the boundary itself (a crossing at t = 0): slide along its edge
+        for i in range(n):
+            a, b = polygon[i], polygon[(i + 1) % n]
+            if not _on_segment(a, b, p):
+                continue
+            e = (b[0] - a[0], b[1] - a[1])
+            e2 = e[0] ** 2 + e[1] ** 2
+            if e2 == 0:
+                continue
+            along = (v[0] * e[0] + v[1] * e[1]) / e2
+            slide = (along * e[0], along * e[1])
+            slid, _ = polygon_fence(polygon, p, slide, dt_s) if slide != v else (slide, False)
+            tip = (p[0] + slid[0] * dt_s, p[1] + slid[1] * dt_s)
+            if inside(polygon, tip):
+                return slid, True
+        return (0.0, 0.0), True
     k = max(0.0, min(1.0, t_hit))
     return (v[0] * k, v[1] * k), True
 

@@ -190,6 +190,8 @@ class Service:
         self._odom_cond = threading.Condition(self._lock)
         self._odom_since_step: set[str] = set()
         self._seq: dict[str, int] = {}
+        self._last_velocity: dict[str, tuple[float, float, float]] = {}
+        """Each agent's last commanded velocity [m/s, world], for ``limits.max_accel_mps2``."""
         self.stop_event = threading.Event()
         self.ticks_done = 0
         self.events: list[str] = []
@@ -599,7 +601,8 @@ class Service:
                 }))
                 tc = team_commands(k, pos, [float(tr.odom["z"]) for tr in active],  # type: ignore[index]
                                    s_hat, est.health, team.boost, cfg.controller,
-                                   [self._limits.get(tr.id, cfg.limits) for tr in active], step_s)
+                                   [self._limits.get(tr.id, cfg.limits) for tr in active], step_s,
+                                   [self._last_velocity.get(tr.id) for tr in active])
                 if tc.boost_changed is not None:
                     at = label if label >= 0 else None
                     if tc.boost_changed:
@@ -608,6 +611,7 @@ class Service:
                     else:
                         self._event(f"target {tid!r} observed again", "target_reacquired", target=tid, tick=at)
                 for tr, f, yaw in zip(active, tc.commands, tc.yaw_rad, strict=True):
+                    self._last_velocity[tr.id] = (f.vx_mps, f.vy_mps, f.vz_mps)
                     out.append(("cmd", keys.cmd(tr.id), {
                         "v": 1, "t": now, "seq": self._seq_for(keys.cmd(tr.id)), "mode": "velocity",
                         "vx": f.vx_mps, "vy": f.vy_mps, "vz": f.vz_mps, "yaw": float(yaw),
@@ -637,6 +641,7 @@ class Service:
         return est.position_m if n >= 2 else None
 
     def _hold_cmd(self, agent_id: str, now: float, tick: int | None, mode: str = "hold") -> dict[str, Any]:
+        self._last_velocity[agent_id] = (0.0, 0.0, 0.0)  # an agent told to hold starts again from rest
         return {"v": 1, "t": now, "seq": self._seq_for(self.bus.keys.cmd(agent_id)), "mode": mode,
                 "vx": 0.0, "vy": 0.0, "vz": 0.0, "yaw": None, "ttl_s": self.cfg.service.cmd_ttl_s,
                 **({"tick": tick} if tick is not None else {})}

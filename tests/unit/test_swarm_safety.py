@@ -72,3 +72,10 @@ def test_acceleration_is_bounded_and_slowing_down_is_not() -> None:
     v, changed = limit_acceleration((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), 0.1, 4.0)
     assert changed and v == pytest.approx((0.0, 0.0, 0.4))
     assert limit_acceleration((5.0, 0.0, 0.0), None, 0.1, 4.0) == ((5.0, 0.0, 0.0), False)
+
+
+def test_on_the_boundary_a_vehicle_slides_along_it_or_stops() -> None:
+    v, changed = polygon_fence(SQUARE, (10.0, 5.0), (5.0, 1.0), 0.1)  # on the east edge, pushing out
+    assert changed and v == pytest.approx((0.0, 1.0))
+    v, changed = polygon_fence(SQUARE, (10.0, 5.0), (-1.0, 1.0), 0.1)  # on it, heading in: untouched
+    assert not changed
