@@ -316,6 +316,30 @@ def test_acl_an_agent_cannot_command_another_nor_pose_as_the_service(
     assert cmds and min(cmds) >= 100.0, "the service's command to a2 should cross, and only it"
 
 
+def test_acl_observers_and_unlisted_identities_publish_nothing(pki: Pki, router: Callable[..., str],
+                                                              sessions: Sessions) -> None:
+    """An observer (listed, read only) and a CA-signed identity in no role ("router") put nothing that crosses;
+    the observer still reads, the unlisted one reads nothing."""
+    ep = router("tls", tls=pki.tls("router"), access_control=ACL)
+    a2 = sessions.open(client(ep, tls=pki.tls("a2")), "a2")
+    got: list[str] = []  # a2 also gets its own odometry (local delivery): only the others' count
+    a2.subscribe(f"{KEYS.prefix}/**", lambda kind, ids, msg: got.append(f"{kind} {ids.get('agent')}"))
+    obs = sessions.open(client(ep, tls=pki.tls("obs")), "obs")
+    unlisted = sessions.open(client(ep, tls=pki.tls("router")), "unlisted")
+    unlisted_rx = sessions.open(client(ep, tls=pki.tls("router")), "unlisted-reader")  # (not its own puts)
+    unlisted_got: list[str] = []
+    unlisted_rx.subscribe(f"{KEYS.prefix}/**", lambda kind, ids, msg: unlisted_got.append(kind))
+    assert crosses(a2, obs, "a2", CROSS_S), "the observer reads"
+    for bus in (obs, unlisted):
+        for i in range(5):
+            bus.publish("cmd", KEYS.cmd("a2"), _cmd(1.0 + i))
+            bus.publish("odom", KEYS.odom("a1"), _odom(1.0 + i))
+    assert crosses(a2, obs, "a2", CROSS_S)  # after the denied puts: the path still works
+    time.sleep(NOT_CROSS_S)
+    assert [g for g in got if g != "odom a2"] == [], got
+    assert unlisted_got == [], "an identity in no role reads nothing"
+
+
 def test_acl_config_shape() -> None:
     """Default deny; subjects by common name with mutual TLS, by user name with a users file, both with both."""
     z = settings(users_file="/nonexistent/users.txt", access_control=ACL)
