@@ -43,7 +43,8 @@ class Fleet:
         """The links of ``cfg`` (only those of ``schemes``, if given) with their agents' vehicles."""
         wanted = set(schemes) if schemes is not None else None
         host = DriverHost(bus, clock=clock, land_after_s=cfg.failsafe.land_after_s,
-                          lost_after_s=cfg.failsafe.service_lost_after_s)
+                          lost_after_s=cfg.failsafe.service_lost_after_s,
+                          land_below_battery_pct=cfg.failsafe.land_below_battery_pct)
         ctx = LinkContext(clock=clock, sink=host, land_after_s=cfg.failsafe.land_after_s,
                           resources=dict(resources or {}))
         fleet = cls(host)

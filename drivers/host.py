@@ -81,11 +81,14 @@ class DriverHost:
     timestamp and deadline of its vehicles is on."""
 
     def __init__(self, bus: Bus, clock: Callable[[], float] = time.monotonic, land_after_s: float = 3.0,
-                 status_period_s: float = 0.5, lost_after_s: float = 1.0) -> None:
+                 status_period_s: float = 0.5, lost_after_s: float = 1.0,
+                 land_below_battery_pct: float = 0.0) -> None:
         self.bus = bus
         self.clock = clock
         self.land_after_s = land_after_s
         self.lost_after_s = lost_after_s
+        self.land_below_battery_pct = land_below_battery_pct
+        """A flying vehicle whose status reports a battery below this [%] is landed (0: off)."""
         self.require_signed = bus.verifier is not None
         """With a bus key, only commands signed with it are accepted (:mod:`groundstation.wire.auth`)."""
         self.bound_sid: str | None = None
@@ -424,6 +427,16 @@ class DriverHost:
     def _publish_status(self, slot: _Slot, st: VehicleStatus, now_s: float) -> None:
         slot.last_status = st
         slot.last_status_s = now_s
+        low = self.land_below_battery_pct
+        if (low > 0 and st.battery_pct is not None and st.battery_pct < low and slot.flight_armed
+                and not slot.gate.landed):
+            aid = slot.vehicle.agent_id
+            with self._lock:
+                slot.gate.request_land(f"low battery: {st.battery_pct:.0f} % (below {low:g} %)")
+                self._failsafe_event(aid, "failsafe_low_battery", f"battery at {st.battery_pct:.0f} %, below "
+                                     f"failsafe.land_below_battery_pct = {low:g} %: landing")
+                self._act(slot, now_s)
+            self._flush_events()
         if (slot.flight_armed and not slot.landing_on_its_own and not slot.gate.landed
                 and st.landed_state in (LandedState.LANDING, LandedState.ON_GROUND)):
             slot.landing_on_its_own = True  # its link's watchdog or the autopilot: the host did not order it

@@ -188,6 +188,8 @@ class ServiceConfig:
     drop_after_s: an agent silent (or whose liveliness token is gone) this long leaves its team.
     lockstep_timeout_s: in lockstep, how long (wall clock) the world waits for the
         service before it advances anyway (the agents then run out their last command).
+    ranges_lost_hold_s: a team with fewer than two usable ranges to its target for this long
+        stops circling the aging estimate and holds position until ranges return [s] (0: never).
     """
 
     mode: str = "lockstep"
@@ -197,6 +199,7 @@ class ServiceConfig:
     cmd_ttl_s: float = 0.25
     drop_after_s: float = 2.0
     lockstep_timeout_s: float = 2.0
+    ranges_lost_hold_s: float = 3.0
     admit_agents: tuple[str, ...] = ()
     max_unknown_agents: int = 16
     max_clock_lead_s: float = 1.0
@@ -216,10 +219,13 @@ class FailsafeConfig:
     service_lost_after_s: a command arriving this long after the last fresh one expired means the
         service was lost (stalled, restarted, or an impostor): the vehicle holds and then lands, and
         flies again only when an operator resumes. Shorter gaps (a late tick) are not a loss.
+    land_below_battery_pct: a flying vehicle reporting a battery below this [%] is landed by its
+        driver host (0: off).
     """
 
     land_after_s: float = 3.0
     service_lost_after_s: float = 1.0
+    land_below_battery_pct: float = 15.0
 
 
 @dataclass(frozen=True)
@@ -729,6 +735,8 @@ def check_ranges(cfg: Config) -> Config:
              "its data went stale)", s.drop_after_s)
     _in_range("failsafe.service_lost_after_s", cfg.failsafe.service_lost_after_s, 0.0, cfg.failsafe.land_after_s,
               "s (at most failsafe.land_after_s)", lo_open=True)
+    _in_range("service.ranges_lost_hold_s", cfg.service.ranges_lost_hold_s, 0.0, MAX_WAIT_S, "s (0: never)")
+    _in_range("failsafe.land_below_battery_pct", cfg.failsafe.land_below_battery_pct, 0.0, 100.0, "% (0: off)")
     e = cfg.estimator
     _in_range("estimator.excitation_threshold_m2", e.excitation_threshold_m2, 0.0, 1e12, "m^2")
     _in_range("estimator.min_baseline_m", e.min_baseline_m, 0.0, MAX_CONFIG_POSITION_M, "m")

@@ -45,7 +45,8 @@ def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
     teams = {t.id: (t, make_estimator(cfg.estimator.kind, cfg.estimator, cfg.estimator.window,
                                           t.initial_estimate_m)) for t in cfg.targets}
     boost = {t.id: BoostState() for t in cfg.targets}
-    last_v: dict[str, tuple[float, float, float]] = {}  # each agent's last commanded velocity, as the service keeps it
+    last_v: dict[str, tuple[float, float, float]] = {}
+    ranged_s: dict[str, float] = {}  # each agent's last commanded velocity, as the service keeps it
     # a virtual target's ranges come from the service's model, as in a lockstep run (the world senses nothing)
     virtual = {t.id: VirtualTarget(t.motion, cfg.dt_s, cfg.sim.seed, i, cfg.sim.range_noise_m,
                                    cfg.sim.dropout_probability) for i, t in enumerate(cfg.targets) if t.virtual}
@@ -69,6 +70,8 @@ def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
             else:
                 rng = np.array([(sensed[a][tid].range_m if sensed[a][tid].range_m is not None else np.nan)
                                 for a in members])
+            if int(np.count_nonzero(np.isfinite(rng))) >= 2 or tid not in ranged_s:
+                ranged_s[tid] = t_s  # as the service: service.ranges_lost_hold_s
             est = estimator.update(pos, rng, t_s, cfg.sim.range_noise_m)  # as the service in lockstep
             truth = world.targets[tid].position_m
             est_err[tid][k] = float(np.linalg.norm(truth - est.position_m))
@@ -79,6 +82,12 @@ def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
             tc = team_commands(k, pos, [float(world.vehicles[a].position_m[2]) for a in members], est.position_m,
                                est.health, boost[tid], cfg.controller, cfg.limits, cfg.dt_s,
                                [last_v.get(a) for a in members])
+            hold_s = cfg.service.ranges_lost_hold_s
+            if hold_s > 0 and t_s - ranged_s[tid] > hold_s:  # ranges lost: the team holds position
+                for a in members:
+                    world.vehicles[a].command((0.0, 0.0, 0.0), None)
+                    last_v[a] = (0.0, 0.0, 0.0)
+                continue
             for a, f, yaw in zip(members, tc.commands, tc.yaw_rad, strict=True):
                 last_v[a] = (f.vx_mps, f.vy_mps, f.vz_mps)
                 world.vehicles[a].command((max(-lim, min(lim, f.vx_mps)), max(-lim, min(lim, f.vy_mps)),

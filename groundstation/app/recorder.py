@@ -82,6 +82,9 @@ FAILSAFE_CODES: dict[str, tuple[str, str]] = {
     "emergency_stop": ("operator", "emergency_stop"),
     "operator_resume": ("operator", "resume"),
     "operator_hold": ("operator", "hold"),
+    "failsafe_low_battery": ("low_battery", "land"),
+    "failsafe_ranges_lost": ("ranges_lost", "hold"),
+    "failsafe_ranges_back": ("ranges_back", "resume"),
     "operator_land": ("operator", "land"),
 }
 """Event code -> (trigger, action) of the failsafe events ``summary.json`` lists (``failsafe_events``)."""

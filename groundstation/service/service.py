@@ -144,6 +144,10 @@ class Team:
     """The estimator's count of detected jumps at the last step."""
     jump_event_k: int | None = None
     """The controller tick of the latest ``jump_detected`` event."""
+    ranged_s: float | None = None
+    """The service time of the latest step with at least two usable ranges (None: none yet)."""
+    ranges_lost: bool = False
+    """True while the team holds position for want of ranges (``service.ranges_lost_hold_s``)."""
 
 
 def make_estimator(cfg: Config, target: TargetConfig) -> PaperTpe | WindowEstimator:
@@ -577,6 +581,8 @@ class Service:
                 # lockstep: once per tick, even when every range dropped out (the estimator then
                 # predicts and its health figure falls); real time: only on new ranges, so that
                 # a range is never counted twice
+                if int(np.count_nonzero(np.isfinite(rng))) >= 2 or team.ranged_s is None:
+                    team.ranged_s = now  # (from the first step: a team that never ranged starts its clock)
                 if new_range or tick is not None or team.estimate is None:
                     team.estimate = team.estimator.update(pos_at_range, rng, now, sigma)
                     # ids now: the indices refer to this step's list of active agents
@@ -610,6 +616,23 @@ class Service:
                                     f"estimate_{est.health.value}", level="warning", target=tid, tick=at)
                     else:
                         self._event(f"target {tid!r} observed again", "target_reacquired", target=tid, tick=at)
+                hold_s = cfg.service.ranges_lost_hold_s
+                lost = hold_s > 0 and team.ranged_s is not None and now - team.ranged_s > hold_s
+                if lost != team.ranges_lost:
+                    team.ranges_lost = lost
+                    at = label if label >= 0 else None
+                    if lost:
+                        self._event(f"target {tid!r}: fewer than two ranges for over {hold_s:g} s: the team holds "
+                                    "position until ranges return", "failsafe_ranges_lost", level="warning",
+                                    target=tid, tick=at)
+                    else:
+                        self._event(f"target {tid!r}: ranges are back: the team circles again",
+                                    "failsafe_ranges_back", target=tid, tick=at)
+                if lost:
+                    for tr in active:
+                        out.append(("cmd", keys.cmd(tr.id), self._hold_cmd(tr.id, now, label if label >= 0 else None)))
+                    team.k = k
+                    continue
                 for tr, f, yaw in zip(active, tc.commands, tc.yaw_rad, strict=True):
                     self._last_velocity[tr.id] = (f.vx_mps, f.vy_mps, f.vz_mps)
                     out.append(("cmd", keys.cmd(tr.id), {

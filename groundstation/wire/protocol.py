@@ -445,6 +445,10 @@ EVENT_CODES: dict[str, str] = {
     "failsafe_service_back": "a driver host: the service's liveliness token is back: its commands are not flown "
                              "until an operator resumes",
     "operator_resume": "a driver host: an operator resumed flight (after an operator hold or a loss of the service)",
+    "failsafe_ranges_lost": "a team had fewer than two usable ranges for service.ranges_lost_hold_s: it holds "
+                            "position (after circling the aging estimate until then)",
+    "failsafe_ranges_back": "ranges to a target that had been lost are back: its team circles again",
+    "failsafe_low_battery": "a driver host: the vehicle's battery is below failsafe.land_below_battery_pct: it lands",
     "operator_hold": "a driver host: an operator's hold: the vehicle hovers, flies no command and does not land",
     "operator_land": "a driver host: an operator's land request: the vehicle lands",
     "failsafe_land_after": "a driver host: no fresh command for failsafe.land_after_s: the vehicle lands",

@@ -249,3 +249,27 @@ def test_realtime_run_completes_with_finite_errors_and_ttl_on_every_command(tmp_
     assert all(m["ttl_s"] == cfg.service.cmd_ttl_s for m in cmds)
     assert {m["mode"] for m in cmds} >= {"velocity"}
     assert (tmp_path / "rt" / "ticks.csv").is_file()
+
+
+def test_a_team_without_ranges_circles_the_aging_estimate_then_holds_position() -> None:
+    """Every range lost from tick 0: for ``ranges_lost_hold_s`` the team circles its (aging)
+    estimate, then it holds position, and the event is in the log, on the bus and in summary.json."""
+    cfg = quick_failsafe_config(seed=3)
+    cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, dropout_probability=1.0),
+                      service=dataclasses.replace(cfg.service, ranges_lost_hold_s=2.0))
+    watcher = CommandWatcher(cfg)
+    try:
+        summary = run_sitl(cfg, RunOptions(steps=50, speed=math.inf, headless=True, plots=False,
+                                           on_tick=watcher.on_tick))
+        if watcher.error is not None:
+            raise watcher.error
+        for a in ("a1", "a2"):
+            modes = watcher.modes(a)
+            first_hold = modes.index("hold")
+            assert "velocity" in modes[:first_hold]  # circling at first
+            assert 18 <= first_hold <= 23, first_hold  # 2 s of 0.1 s ticks (the first answer is tick 0 or 1)
+            assert "velocity" not in modes[first_hold:], modes[first_hold:]
+        lost = [e for e in summary["failsafe_events"] if e["trigger"] == "ranges_lost"]
+        assert lost and lost[0]["action"] == "hold"
+    finally:
+        watcher.close()

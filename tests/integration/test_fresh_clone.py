@@ -5,8 +5,9 @@ uncommitted, or a set-up step done by hand, fails here) into ``tmp_path`` and ru
 of README.md's "Quick start" code blocks, parsed from README so that this test follows README:
 the dry run (``groundstation --sitl``, 30 s of real time, no TTY so the live view goes headless)
 and the tests (``make test``, which installs the dev and hardware extras and runs ruff and the
-unit, protocol and packaging tests in the clone; the outer suite runs the rest). The inner ``make test`` would run this file again: ``GS_IN_FRESH_CLONE=1`` skips
-it there. pip's cache is used as usual, so a warm machine installs without downloading.
+unit, protocol and packaging tests in the clone; the outer suite runs the rest). The inner
+``make test`` would run this file again: ``GS_IN_FRESH_CLONE=1`` skips it there. pip's cache is
+used as usual, so a warm machine installs without downloading.
 """
 
 from __future__ import annotations
