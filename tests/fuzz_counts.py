@@ -219,6 +219,29 @@ def mavlink_inputs(rng: random.Random) -> Iterator[bytes]:
         yield bytes(buf)
 
 
+def mavlink_field(rng: random.Random, ftype: str, length: int) -> Any:
+    if ftype == "char":
+        return bytes(rng.randrange(256) for _ in range(rng.randint(0, length or 1)))
+    if ftype in ("float", "double"):
+        def one() -> Any:
+            return rng.choice([math.nan, math.inf, -math.inf, 0.0, -0.0, 3.4e38, 1e-45, rng.uniform(-1e4, 1e4)])
+    else:
+        lo, hi = dfz._INT_RANGES[ftype]
+
+        def one() -> Any:
+            return rng.choice([lo, hi, 0, rng.randint(lo, hi)])
+    return [one() for _ in range(length)] if length else one()
+
+
+def mavlink_message_inputs(rng: random.Random) -> Iterator[Any]:
+    mavlink, _ = dfz._mav()
+    classes = [getattr(mavlink, f"MAVLink_{t}_message") for t in dfz._MAV_TYPES]
+    while True:
+        cls = rng.choice(classes)
+        lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+        yield cls(*[mavlink_field(rng, t, lengths[n]) for n, t in zip(cls.fieldnames, cls.fieldtypes, strict=True)])
+
+
 def config_inputs(rng: random.Random) -> Iterator[dict[str, Any]]:
     while True:
         doc = cfz._deep(cfz.BASE)
@@ -324,6 +347,24 @@ def run_mavlink(data: bytes) -> Outcome:
     return "rejected:BAD_DATA" if msgs else "rejected:nothing parsed"
 
 
+_VEHICLE: list[Any] = []
+
+
+def run_mavlink_handler(msg: Any) -> Outcome:
+    if not _VEHICLE:
+        _VEHICLE.append(dfz._mavlink_vehicle())
+    outs = dfz._feed(_VEHICLE[0], msg)
+    if not outs:
+        return "rejected:not parsed"
+    for out in outs:
+        if out is None:
+            continue  # a state update (heartbeat, ack, attitude, ...) or ignored: handled without raising
+        values = (*out.position_m, *out.velocity_mps) if hasattr(out, "position_m") else (out.range_m, out.sigma_m)
+        if not all(math.isfinite(v) for v in values):
+            return f"unclean:{msg.get_type()} gave a non-finite {type(out).__name__}"
+    return "accepted"
+
+
 def run_config(doc: dict[str, Any]) -> Outcome:
     try:
         check_links(from_dict(doc))
@@ -341,6 +382,7 @@ DECODERS: list[tuple[str, Callable[[random.Random], Iterator[Any]], Callable[[An
     ("tello.parse_reply + parse_read_reply", tello_reply_inputs, run_tello_reply, 1.0),
     ("tello.parse_rc", tello_rc_inputs, run_tello_rc, 1.0),
     ("pymavlink parse_buffer (drivers/mavlink.py)", mavlink_inputs, run_mavlink, 1.0),
+    ("drivers/mavlink.py MavlinkVehicle._on_message", mavlink_message_inputs, run_mavlink_handler, 1.0),
     ("config.from_dict + check_links", config_inputs, run_config, 1.0),
 ]
 

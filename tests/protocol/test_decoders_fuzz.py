@@ -7,7 +7,8 @@
 * The Tello SDK text (``groundstation/wire/tello.py``): state strings, replies, read replies and
   ``rc`` commands raise only :class:`TelloProtocolError`, and what they return is finite.
 * MAVLink (``drivers/mavlink.py``'s receive path, pymavlink's ``parse_buffer`` with robust parsing):
-  garbage and damaged packets raise only ``MAVError``, the one exception the reader thread catches.
+  garbage and damaged packets raise only ``MAVError``, the one exception the reader thread catches;
+  the vehicle's handler of the messages it acts on survives any field values.
 
 Settings: derandomized (the same examples on every run), no example database, no deadline; the
 example counts keep the file under ~10 s. ``tests/fuzz_counts.py`` runs the same generators over
@@ -217,7 +218,7 @@ def test_random_bytes_are_rejected_with_a_reason(kind: str, payload: bytes) -> N
 
 
 @pytest.mark.parametrize("kind", KINDS)
-@fuzz(150)
+@fuzz(100)
 @given(data=st.data())
 def test_near_valid_payloads_are_accepted_cleanly_or_rejected_with_a_reason(kind: str, data: st.DataObject) -> None:
     out = decode_or_reason(kind, data.draw(near_valid_payloads(kind)))
@@ -452,3 +453,80 @@ def test_mavlink_valid_packets_parse() -> None:
     msgs = mavlink_parse(b"".join(_packets()))
     assert [m.get_type() for m in msgs] == ["HEARTBEAT", "LOCAL_POSITION_NED", "DISTANCE_SENSOR", "COMMAND_ACK",
                                             "EXTENDED_SYS_STATE", "ATTITUDE", "PARAM_VALUE"]
+
+
+# the messages drivers/mavlink.py acts on, with any field values (NaN, inf, every integer the wire holds)
+_MAV_TYPES = ("heartbeat", "local_position_ned", "distance_sensor", "command_ack", "extended_sys_state", "attitude",
+              "param_value", "sys_status")
+_INT_RANGES = {"uint8_t": (0, 2**8 - 1), "int8_t": (-(2**7), 2**7 - 1), "uint16_t": (0, 2**16 - 1),
+               "int16_t": (-(2**15), 2**15 - 1), "uint32_t": (0, 2**32 - 1), "int32_t": (-(2**31), 2**31 - 1),
+               "uint64_t": (0, 2**64 - 1), "int64_t": (-(2**63), 2**63 - 1)}
+
+
+def _field_strategy(ftype: str, length: int) -> st.SearchStrategy[Any]:
+    if ftype == "char":
+        return st.binary(max_size=length or 1)
+    if ftype in ("float", "double"):
+        one: st.SearchStrategy[Any] = st.one_of(
+            st.sampled_from([math.nan, math.inf, -math.inf, 0.0, -0.0, 3.4e38, 1e-45]),
+            st.floats(allow_nan=True, allow_infinity=True, width=32 if ftype == "float" else 64))
+    else:
+        lo, hi = _INT_RANGES[ftype]
+        one = st.one_of(st.sampled_from([lo, hi, 0]), st.integers(lo, hi))
+    return st.lists(one, min_size=length, max_size=length) if length else one
+
+
+@st.composite
+def mavlink_messages(draw: st.DrawFn) -> Any:
+    mavlink, _ = _mav()
+    cls = getattr(mavlink, f"MAVLink_{draw(st.sampled_from(_MAV_TYPES))}_message")
+    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+    return cls(*[draw(_field_strategy(t, lengths[n])) for n, t in zip(cls.fieldnames, cls.fieldtypes, strict=True)])
+
+
+def _mavlink_vehicle() -> Any:
+    pytest.importorskip("pymavlink")
+    import time
+
+    from groundstation.drivers.base import LinkContext, VehicleLimits
+    from groundstation.drivers.mavlink import MavlinkLink, MavlinkLinkOptions, MavlinkVehicleOptions
+
+    class Sink:
+        def odometry(self, *args: Any) -> None: ...
+
+        def ranges(self, *args: Any) -> None: ...
+
+    link = MavlinkLink("mavlink+udpin://127.0.0.1:14550", MavlinkLinkOptions(),
+                       LinkContext(clock=time.monotonic, sink=Sink()))  # not opened: no socket
+    veh = link.add_vehicle("a1", MavlinkVehicleOptions(system_id=1, component_id=1, range_target="target"),
+                           VehicleLimits())
+    veh._connected = True  # the odometry and range paths too
+    return veh
+
+
+def _feed(veh: Any, msg: Any) -> list[Any]:
+    """``msg`` over the wire (packed as system 1, parsed as the reader does) into the vehicle's handler."""
+    mavlink, rx = _mav()
+    tx = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    out = []
+    for parsed in mavlink_parse(msg.pack(tx), rx):
+        out.append(veh._on_message(parsed, ("127.0.0.1", 14580), 100.0, 100.0))
+    return out
+
+
+@fuzz(400)
+@given(st.lists(mavlink_messages(), min_size=1, max_size=4))
+def test_mavlink_handler_survives_any_field_values(msgs: list[Any]) -> None:
+    """drivers/mavlink.py's handler of each parsed message never raises, whatever the values."""
+    veh = _mavlink_vehicle()
+    for msg in msgs:
+        for out in _feed(veh, msg):
+            assert out is None or type(out).__name__ in ("Odometry", "RangeReading")
+
+
+@pytest.mark.xfail(strict=True, reason="drivers/mavlink.py passes LOCAL_POSITION_NED's NaN/inf into Odometry "
+                                       "unchecked (found by the test above; the host refuses it downstream)")
+def test_mavlink_odometry_is_finite() -> None:
+    mavlink, _ = _mav()
+    (od,) = _feed(_mavlink_vehicle(), mavlink.MAVLink_local_position_ned_message(1000, math.nan, 0, 0, 0, 0, 0))
+    assert all(math.isfinite(v) for v in (*od.position_m, *od.velocity_mps))

@@ -156,7 +156,7 @@ def test_the_base_document_is_the_default() -> None:
     assert len(PATHS) > 60
 
 
-@fuzz(600)
+@fuzz(400)
 @given(mutated_docs())
 def test_mutated_documents_raise_only_config_errors_naming_a_key(doc: dict[str, Any]) -> None:
     try:
