@@ -187,6 +187,7 @@ class MavlinkVehicle(Vehicle):
         self._z_ned = 0.0
         self._offset_s: float | None = None  # host clock - vehicle boot clock [s]
         self._lpn_count = 0
+        self._bad_lpn = 0
         self._acks: list[tuple[float, int, int]] = []  # (wall time, command, result)
         self._params: dict[str, tuple[float, float]] = {}  # name -> (value, wall time received)
         self._of_loss_t_s = 1.0
@@ -313,6 +314,12 @@ class MavlinkVehicle(Vehicle):
                                 target_id=self.options.range_target, range_m=msg.current_distance / 100.0,
                                 sigma_m=sigma)
         elif kind == "LOCAL_POSITION_NED":
+            if not all(math.isfinite(float(c)) for c in (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)):
+                self._bad_lpn += 1
+                if self._bad_lpn == 1:
+                    log.warning("%s: LOCAL_POSITION_NED with a non-finite value (not used; further ones counted)",
+                                self._name())
+                return None  # no odometry: the service sees the agent go stale and holds it
             self._lpn_count += 1
             self._z_ned = float(msg.z)
             boot_s = msg.time_boot_ms / 1000.0

@@ -347,7 +347,14 @@ def parse_length_m(data: bytes | str, query: str = "length") -> float:
     if m is None or m.group(2).lower() not in ("", *_LENGTH_UNITS):
         raise TelloProtocolError(f"{query!r}: {text!r} is not a length (like 15dm, 875mm)")
     unit = m.group(2).lower()
-    return float(m.group(1)) * (_LENGTH_UNITS[unit] if unit else 0.01)
+    return _finite(float(m.group(1)) * (_LENGTH_UNITS[unit] if unit else 0.01), query, text)
+
+
+def _finite(v: float, query: str, text: str) -> float:
+    """``v``, or TelloProtocolError when a reply's number overflows (a 400-digit value reads as inf)."""
+    if not math.isfinite(v):
+        raise TelloProtocolError(f"{query!r}: {text[:40]!r} is not a finite number")
+    return v
 
 
 def parse_temperature_c(data: bytes | str, query: str = "temp?") -> tuple[float, float]:
@@ -356,8 +363,8 @@ def parse_temperature_c(data: bytes | str, query: str = "temp?") -> tuple[float,
     m = _TEMP_RE.fullmatch(text)
     if m is None:
         raise TelloProtocolError(f"{query!r}: {text!r} is not a temperature (like 85~88C)")
-    lo = float(m.group(1))
-    hi = float(m.group(2)) if m.group(2) is not None else lo
+    lo = _finite(float(m.group(1)), query, text)
+    hi = _finite(float(m.group(2)), query, text) if m.group(2) is not None else lo
     return lo, hi
 
 
@@ -367,7 +374,7 @@ def parse_duration_s(data: bytes | str, query: str = "time?") -> float:
     m = _VALUE_RE.fullmatch(text)
     if m is None or m.group(2).lower() not in ("", "s"):
         raise TelloProtocolError(f"{query!r}: {text!r} is not a duration (like 11s)")
-    return float(m.group(1))
+    return _finite(float(m.group(1)), query, text)
 
 
 def parse_number(data: bytes | str, query: str = "value") -> float:

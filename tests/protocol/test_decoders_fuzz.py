@@ -372,12 +372,10 @@ def test_tello_replies_are_classified_or_rejected(query: str, data: bytes | str)
 
 
 NON_FINITE_KNOWN = ("height?", "tof?", "temp?", "time?")
-"""Queries whose parsers (parse_length_m, parse_temperature_c, parse_duration_s) return inf for a number too
-large for a float (``'9' * 400``): found by the test above, pinned by the next one until tello.py is fixed."""
+"""Queries whose parsers (parse_length_m, parse_temperature_c, parse_duration_s) returned inf for a number too
+large for a float (``'9' * 400``), found by the test above; they now refuse it (TelloProtocolError)."""
 
 
-@pytest.mark.xfail(strict=True, reason="tello.py: parse_length_m/parse_temperature_c/parse_duration_s accept "
-                                       "a number that overflows to inf (found by the fuzz test above)")
 @pytest.mark.parametrize("query", NON_FINITE_KNOWN)
 def test_tello_read_replies_are_finite(query: str) -> None:
     try:
@@ -524,9 +522,14 @@ def test_mavlink_handler_survives_any_field_values(msgs: list[Any]) -> None:
             assert out is None or type(out).__name__ in ("Odometry", "RangeReading")
 
 
-@pytest.mark.xfail(strict=True, reason="drivers/mavlink.py passes LOCAL_POSITION_NED's NaN/inf into Odometry "
-                                       "unchecked (found by the test above; the host refuses it downstream)")
 def test_mavlink_odometry_is_finite() -> None:
+    """A non-finite LOCAL_POSITION_NED gives no odometry (the agent goes stale and is held), a finite one does."""
     mavlink, _ = _mav()
-    (od,) = _feed(_mavlink_vehicle(), mavlink.MAVLink_local_position_ned_message(1000, math.nan, 0, 0, 0, 0, 0))
+    veh = _mavlink_vehicle()
+    assert [o for o in _feed(veh, mavlink.MAVLink_local_position_ned_message(1000, math.nan, 0, 0, 0, 0, 0))
+            if o is not None] == []
+    assert [o for o in _feed(veh, mavlink.MAVLink_local_position_ned_message(1000, 0, 0, 0, 0, math.inf, 0))
+            if o is not None] == []
+    (od,) = [o for o in _feed(veh, mavlink.MAVLink_local_position_ned_message(1100, 1.0, 2.0, -1.0, 0, 0, 0))
+             if o is not None]
     assert all(math.isfinite(v) for v in (*od.position_m, *od.velocity_mps))
