@@ -1,0 +1,58 @@
+"""Fault injection on loopback (issue 9, part 5): each test runs one fault once; tests/faults/run_matrix.py
+repeats them and prints the table of docs/safety.md ("Fault injection: measured").
+
+The service is a real subprocess (signed with a key from ``groundstation keygen``); the measured vehicles
+are SITL vehicles in real time in this process, timed on the world's clock (tests/faults/harness.py).
+"""
+
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+from faults import harness as h
+
+
+def _ok(r: h.Result) -> None:
+    print(r)
+    assert r.ok, "; ".join(r.notes)
+
+
+def test_service_kill9_mid_flight_holds_at_once_and_lands_land_after_s_later(tmp_path: Path) -> None:
+    r = h.service_signal(tmp_path, signal.SIGKILL)
+    _ok(r)
+    assert r.hold_s is not None and r.hold_s <= h.TTL_S  # the token goes with the process: at once
+    assert r.land_s is not None and h.LAND_AFTER_S - 0.1 <= r.land_s
+
+
+def test_service_sigstop_then_sigcont_its_resumed_commands_are_not_flown(tmp_path: Path) -> None:
+    r = h.service_signal(tmp_path, signal.SIGSTOP, stop_s=1.2)
+    _ok(r)
+    assert r.extra["commands_after_fault"] > 0 and r.bad == 0
+    assert r.hold_s is not None and r.hold_s >= h.TTL_S - 0.05  # the token stays: the command's own expiry
+
+
+def test_a_restarted_service_is_not_flown_without_an_operator(tmp_path: Path) -> None:
+    r = h.service_restart(tmp_path)
+    _ok(r)
+    assert r.extra["refused_other_service"] > 0
+
+
+def test_one_driver_process_killed_the_other_team_flies_on(tmp_path: Path) -> None:
+    r = h.driver_kill(tmp_path)
+    _ok(r)
+
+
+def test_a_lossy_bus_never_applies_a_command_out_of_order_and_a_returning_link_replays_nothing(
+        tmp_path: Path) -> None:
+    r = h.bus_lossy(tmp_path)
+    _ok(r)
+    assert r.extra["replays_refused"] == r.extra["replays_sent"] > 0
+    assert r.extra["proxy"]["dropped"] > 0 and r.extra["proxy"]["duplicated"] > 0 and r.extra["proxy"]["held"] > 0
+    assert r.bad == 0
+
+
+def test_a_restarted_router_reconnects_and_the_vehicles_wait_for_an_operator(tmp_path: Path) -> None:
+    r = h.router_restart(tmp_path)
+    _ok(r)
+    assert r.extra["commands_after_reconnect"] > 0
