@@ -45,6 +45,9 @@ from groundstation.wire.protocol import ProtocolError
 
 log = logging.getLogger("groundstation.drivers")
 
+HOST_ACTIONS = frozenset({"hold", "resume", "land", "emergency_stop"})
+"""The ``control`` actions a driver host answers (the others are a flight's: ``groundstation fly``)."""
+
 
 @dataclass(frozen=True)
 class PhaseResult:
@@ -220,6 +223,8 @@ class DriverHost:
             except ProtocolError as exc:
                 self._refuse("replayed", str(exc))
                 return
+        if msg["action"] not in HOST_ACTIONS:
+            return  # ``takeoff``, ``start``: phases of a flight, answered by ``groundstation fly``, not by a host
         wanted = msg.get("agents")
         mine = [a for a in (wanted if wanted is not None else self._slots) if a in self._slots]
         if not mine:
@@ -315,9 +320,10 @@ class DriverHost:
         return self._parallel("preflight", one, timeout_s, ids)
 
     def takeoff_all(self, altitude_m: float, timeout_s: float,
-                    ids: Iterable[str] | None = None) -> dict[str, PhaseResult]:
+                    ids: Iterable[str] | None = None, hold: str | None = None) -> dict[str, PhaseResult]:
         """Arm and take off every vehicle at once to ``altitude_m`` [m, world z]; each gate is armed when that
-        vehicle's own take-off ends."""
+        vehicle's own take-off ends. With ``hold`` (a reason), each vehicle is put on an operator hold as its
+        gate is armed, so it hovers until :meth:`resume` (``groundstation fly --operator``)."""
 
         def one(s: _Slot) -> None:
             s.vehicle.arm(timeout_s)
@@ -328,6 +334,12 @@ class DriverHost:
                 s.flight_armed = True
                 s.last_action = Action.HOLD
                 s.landing_on_its_own = False
+                if hold is not None:
+                    s.gate.operator_hold()
+                    self._failsafe_event(s.vehicle.agent_id, "operator_hold", f"holding on an operator's request "
+                                         f"({hold}) until resumed", level="info")
+                    self._act(s, self.clock())
+            self._flush_events()
 
         return self._parallel("takeoff", one, timeout_s, ids)
 

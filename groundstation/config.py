@@ -190,6 +190,9 @@ class ServiceConfig:
         service before it advances anyway (the agents then run out their last command).
     ranges_lost_hold_s: a team with fewer than two usable ranges to its target for this long
         stops circling the aging estimate and holds position until ranges return [s] (0: never).
+    on_agent_lost: what the rest of a team does when one of its agents leaves (liveliness token
+        gone, or silent for ``drop_after_s``): ``respace`` (carry on, evenly re-spaced) or ``hold``
+        (hold position until an operator's ``control`` ``resume`` or ``start``, or the agent returns).
     """
 
     mode: str = "lockstep"
@@ -209,6 +212,7 @@ class ServiceConfig:
     min_range_m: float = 0.05
     max_range_m: float = 10_000.0
     outside_range_gate_m: float = 1.0
+    on_agent_lost: str = "respace"
 
 
 @dataclass(frozen=True)
@@ -301,6 +305,9 @@ class FlightConfig:
         (the run goes on without that vehicle).
     *_timeout_s: how long each vehicle may take for each phase [s].
     duration_s: how long to encircle before landing [s] (0: until Ctrl-C); ``--duration`` overrides.
+    operator: operator-driven phases (``fly --operator`` sets it too): after pre-flight, wait for an
+        operator's take-off (key ``t`` or ``control takeoff``), hover until ``start`` (key ``s`` or
+        ``control start``), then encircle for ``duration_s``.
     """
 
     on_failure: str = "abort"
@@ -309,6 +316,7 @@ class FlightConfig:
     takeoff_timeout_s: float = 20.0
     land_timeout_s: float = 30.0
     duration_s: float = 30.0
+    operator: bool = False
 
 
 @dataclass(frozen=True)
@@ -736,6 +744,8 @@ def check_ranges(cfg: Config) -> Config:
     _in_range("failsafe.service_lost_after_s", cfg.failsafe.service_lost_after_s, 0.0, cfg.failsafe.land_after_s,
               "s (at most failsafe.land_after_s)", lo_open=True)
     _in_range("service.ranges_lost_hold_s", cfg.service.ranges_lost_hold_s, 0.0, MAX_WAIT_S, "s (0: never)")
+    _require(cfg.service.on_agent_lost in ("respace", "hold"), "service.on_agent_lost", "must be 'respace' or 'hold'",
+             cfg.service.on_agent_lost)
     _in_range("failsafe.land_below_battery_pct", cfg.failsafe.land_below_battery_pct, 0.0, 100.0, "% (0: off)")
     e = cfg.estimator
     _in_range("estimator.excitation_threshold_m2", e.excitation_threshold_m2, 0.0, 1e12, "m^2")

@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 from groundstation.config import Config, ConfigError, check, load, paper_scenario
+from groundstation.wire.protocol import CONTROL_ACTIONS
 
 EPILOG = """examples:
   groundstation --sitl                                  30 s of the paper's scenario with a live view
@@ -146,6 +147,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="no live view: a status line every 5 s on stderr and the summary at the end")
     f.add_argument("--no-plots", action="store_true", help="skip errors.png and trajectory.png")
     f.add_argument("--seed", type=int, metavar="N", help="random seed of the SITL target and sensors")
+    f.add_argument("--operator", action="store_true",
+                   help="operator-driven phases (also flight.operator): after pre-flight wait for take-off (key t, "
+                        "or `groundstation control takeoff`), hover until start (key s, or `groundstation control "
+                        "start`), then encircle for the duration")
     s = sub.add_parser("service", help="run the TPE/DASC service alone", description="Run the service alone.")
     _add_common(s)
     s.add_argument("--mode", choices=["lockstep", "realtime"], help="service mode (default: service.mode)")
@@ -166,20 +171,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ticks per run of the estimators benchmark (default 1000)")
     b.add_argument("--quick", action="store_true", help="fewer seeds and shorter runs (smoke test)")
     b.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
-    o = sub.add_parser("control", help="an operator's request to the driver hosts: hold, resume, land, emergency_stop",
-                       description="Send an operator's request to every driver host on the config's bus and print "
-                                   "their answers. hold: hover, fly no command, do not land, until resume. resume: "
+    o = sub.add_parser("control", help="an operator's request on the bus: hold, resume, land, emergency_stop, "
+                                       "takeoff, start",
+                       description="Send an operator's request on the config's bus and print the answers. Driver "
+                                   "hosts answer: hold: hover, fly no command, do not land, until resume. resume: "
                                    "end a hold; after a loss of the service, fly the next service's commands (the "
                                    "only way motion resumes after a loss). land: land now. emergency_stop: cut the "
-                                   "motors. Signed with zenoh.bus_key_file when the config names one.",
+                                   "motors. An operator-driven `groundstation fly --operator` answers: takeoff: take "
+                                   "off and hover; start: encircle. The service answers resume and start when "
+                                   "service.on_agent_lost = 'hold'. Signed with zenoh.bus_key_file when the config "
+                                   "names one.",
                        epilog="examples:\n  groundstation control hold --config lab.toml\n"
-                              "  groundstation control resume --agents a1,a2 --config lab.toml\n",
+                              "  groundstation control resume --agents a1,a2 --config lab.toml\n"
+                              "  groundstation control takeoff --config lab.toml\n",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    o.add_argument("action", choices=["hold", "resume", "land", "emergency_stop"])
+    o.add_argument("action", choices=list(CONTROL_ACTIONS))
     _add_common(o)
     o.add_argument("--agents", metavar="IDS", help="comma-separated agent ids (default: every vehicle)")
     o.add_argument("--reason", default="", help="a note carried in the request and the hosts' events")
-    o.add_argument("--timeout", type=float, default=5.0, metavar="S", help="wait this long for answers (default 5)")
+    o.add_argument("--timeout", type=float, default=None, metavar="S",
+                   help="wait this long for answers (default 5; takeoff: flight.takeoff_timeout_s + 5)")
     r = sub.add_parser("router", help="run a Zenoh router with the config's TLS, passwords and access control",
                        description="Run a Zenoh router (zenoh-python, mode router) on zenoh.listen with the config's "
                                    "zenoh.tls, zenoh.users_file and the access control of zenoh.access_control; "
@@ -408,10 +419,11 @@ def _main(argv: list[str] | None = None) -> int:
             return bench_main(args)
         cfg = _load(args)
         if args.command == "control":
-            from groundstation.app.control import send_control
+            from groundstation.app.control import default_timeout_s, send_control
 
             agents = [a.strip() for a in args.agents.split(",") if a.strip()] if args.agents else None
-            code, _ = send_control(cfg, args.action, agents, args.reason, args.timeout)
+            timeout_s = args.timeout if args.timeout is not None else default_timeout_s(cfg, args.action)
+            code, _ = send_control(cfg, args.action, agents, args.reason, timeout_s)
             return code
         if args.command == "router":
             from groundstation.app.router import run_router
@@ -480,7 +492,8 @@ def _run_fly(cfg: Config, args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / time.strftime("fly-%Y%m%d-%H%M%S")
     console = Console(stderr=False)
     opts = FlyOptions(duration_s=duration, out_dir=out, summary_json=args.summary_json,
-                      headless=args.headless or not sys.stdout.isatty(), plots=not args.no_plots)
+                      headless=args.headless or not sys.stdout.isatty(), plots=not args.no_plots,
+                      operator=bool(getattr(args, "operator", False)))
     summary, code = run_fly(cfg, opts, console)
     if summary:
         print_summary(summary, console)

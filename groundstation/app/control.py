@@ -1,15 +1,20 @@
-"""``groundstation control ACTION``: an operator's request to every driver host, over the bus.
+"""``groundstation control ACTION``: an operator's request on the bus, and the answers.
 
 The request goes to ``<prefix>/control/request`` (signed with ``zenoh.bus_key_file`` when the
-config names one: a host with a bus key obeys only signed requests); each host that serves one of
-the named vehicles answers on ``<prefix>/control/ack`` with what it did. Actions
-(:data:`groundstation.wire.protocol.CONTROL_ACTIONS`):
+config names one: a receiver with a bus key obeys only signed requests); whoever it concerns
+answers on ``<prefix>/control/ack`` with what it did. Actions
+(:data:`groundstation.wire.protocol.CONTROL_ACTIONS`), and who answers:
 
-- ``hold``: hover, fly no command from the service, do not land, until ``resume``;
+- ``hold``: hover, fly no command from the service, do not land, until ``resume`` (each driver
+  host serving a named vehicle);
 - ``resume``: end an operator hold; after a loss of the service, fly the commands of the service
-  that signs next (the only way motion resumes after a loss);
-- ``land``: land now;
-- ``emergency_stop``: cut the motors (the vehicles fall).
+  that signs next (the only way motion resumes after a loss) (the hosts; and the service with
+  ``service.on_agent_lost = "hold"``: a team held for a lost agent flies again, re-spaced);
+- ``land``: land now (the hosts);
+- ``emergency_stop``: cut the motors (the vehicles fall) (the hosts);
+- ``takeoff``: take off and hover (an operator-driven ``groundstation fly --operator``, once its
+  take-off has ended: ok when some vehicle flies);
+- ``start``: the hovering vehicles encircle (the same ``fly``; and the service as for ``resume``).
 """
 
 from __future__ import annotations
@@ -24,6 +29,12 @@ from groundstation.app.launcher import bus_key_for, peer_settings
 from groundstation.bus import Bus
 from groundstation.config import Config
 from groundstation.wire.protocol import Keys
+
+
+def default_timeout_s(cfg: Config, action: str) -> float:
+    """How long to wait for answers [s]: 5, or for ``takeoff`` (answered once the vehicles are up) the
+    take-off's own timeout plus 5."""
+    return cfg.flight.takeoff_timeout_s + 5.0 if action == "takeoff" else 5.0
 
 
 def send_control(cfg: Config, action: str, agents: list[str] | None = None, reason: str = "",

@@ -29,6 +29,7 @@ class KeyAction:
     key: str
     label: str
     run: Callable[[], object]
+    """Returns the agents it acted on (a list), or a sentence saying what it did (a string)."""
     confirm: bool = False
     """Needs the key twice within :attr:`KeyReader.confirm_s`."""
 
@@ -80,6 +81,9 @@ class KeyReader:
 
     def stop(self) -> None:
         self._stop.set()
+        th = self._thread
+        if th is not None and th is not threading.current_thread():
+            th.join(0.5)  # so that the next reader of the terminal gets the next key, not this one
         saved, self._saved = self._saved, None
         if saved is not None:
             try:
@@ -118,6 +122,9 @@ class KeyReader:
         except Exception as exc:
             log.exception("operator key %r (%s) failed", ch, action.label)
             self.say(f"{action.label}: failed: {exc}")
+            return
+        if isinstance(result, str):  # an action that says itself what it did
+            self.say(f"{action.label}: {result}")
             return
         done = ", ".join(result) if isinstance(result, list | tuple) else ""
         self.say(f"{action.label}: {done or 'nothing to do'}")

@@ -9,7 +9,11 @@ in the config joins, at run time, the team of the target it ranges to (or names 
 status ``target``), once it has sent odometry; at most ``service.max_unknown_agents`` such
 agents are tracked (:mod:`groundstation.core.admission`). An agent whose liveliness token
 disappears, or that stays silent for ``service.drop_after_s``, leaves its formation, which
-re-spaces itself.
+re-spaces itself; with ``service.on_agent_lost = "hold"`` the rest of that team holds position
+instead (event ``failsafe_agent_lost``) until an operator's ``control`` ``resume`` or ``start``
+on ``<prefix>/control/request`` (signed when the service's bus has a key; answered on
+``<prefix>/control/ack``, ``source = "service"``) or until the agent flies in the team again
+(``failsafe_agent_lost_resume``).
 
 Inputs that are valid but wrong (:mod:`groundstation.core.plausibility`): every ``odom`` and
 ``range`` is checked against the agent's learnt clock offset (real time: the service's clock;
@@ -72,6 +76,8 @@ from groundstation.core.plausibility import POSITION_REANCHORED, AgentGate, Plau
 from groundstation.core.timealign import PoseHistory
 from groundstation.core.virtual_target import VirtualTarget
 from groundstation.core.window_estimator import WindowEstimator
+from groundstation.wire.auth import ReplayGuard
+from groundstation.wire.protocol import ProtocolError
 
 log = logging.getLogger("groundstation.service.service")
 
@@ -148,6 +154,9 @@ class Team:
     """The service time of the latest step with at least two usable ranges (None: none yet)."""
     ranges_lost: bool = False
     """True while the team holds position for want of ranges (``service.ranges_lost_hold_s``)."""
+    lost_hold: set[str] = field(default_factory=set)
+    """``service.on_agent_lost = "hold"``: the agents whose loss holds the team (until an operator
+    resumes or they fly in it again); empty: the team flies."""
 
 
 def make_estimator(cfg: Config, target: TargetConfig) -> PaperTpe | WindowEstimator:
@@ -207,6 +216,7 @@ class Service:
         """Agents the service holds for stale odometry (a failsafe_hold event raised)."""
         self._shut = False
         self._t0: float | None = None  # real time: the service-clock instant of virtual tick 0
+        self._control_replay = ReplayGuard()
 
     def _new_track(self, agent_id: str, configured: bool) -> AgentTrack:
         return AgentTrack(agent_id, configured=configured, gate=AgentGate(self.plausibility))
@@ -225,6 +235,9 @@ class Service:
         self.bus.watch_presence(keys.all_alive_agents(), self._on_presence)
         if self.cfg.service.mode == "lockstep":
             self.bus.subscribe(keys.clock(), self._on_clock)
+        if self.cfg.service.on_agent_lost == "hold":  # an operator's resume releases a team held for a lost agent
+            self.bus.subscribe(keys.control(), self._on_control,
+                               require_signed=getattr(self.bus, "verifier", None) is not None)
 
     def _event(self, text: str, code: str, level: str = "info", agent: str | None = None,
                target: str | None = None, tick: int | None = None) -> None:
@@ -441,6 +454,13 @@ class Service:
         self._event(f"agent {tr.id!r} left" + (f" the team of target {team.target.id!r}" if team else "")
                     + f" ({why})", "agent_left", level=level, agent=tr.id,
                     target=team.target.id if team else None)
+        if (team is not None and self.cfg.service.on_agent_lost == "hold" and tr.odom is not None
+                and tr.id in team.members and tr.id not in team.lost_hold):
+            team.lost_hold.add(tr.id)  # it was flying in the team: the others hold
+            self._event(f"agent {tr.id!r} lost: the rest of the team of target {team.target.id!r} holds until an "
+                        "operator resumes (control resume or start) or the agent returns "
+                        "(service.on_agent_lost = 'hold')", "failsafe_agent_lost", level="warning", agent=tr.id,
+                        target=team.target.id)
         self._holding.discard(tr.id)
         if team is not None and not tr.configured and tr.id in team.members:
             team.members.remove(tr.id)
@@ -450,6 +470,48 @@ class Service:
         tr.ranges.clear()
         tr.gate.reset()
         tr.vrange_odom.clear()
+
+    def _on_control(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+        """An operator's request (``service.on_agent_lost = "hold"``): ``resume`` or ``start`` releases
+        the teams held for a lost agent (those with an agent named in ``agents``, default all); the
+        team then re-spaces without it. Answered on ``<prefix>/control/ack`` (``source = "service"``)."""
+        action = msg["action"]
+        if action not in ("resume", "start"):
+            return
+        wanted = set(msg["agents"]) if msg.get("agents") is not None else None
+        with self._lock:
+            sid = ids.get("sid")
+            if sid is not None:
+                try:
+                    self._control_replay.check(sid, self.bus.keys.control(), int(msg["seq"]))
+                except ProtocolError as exc:
+                    log.warning("ignored an operator's request: %s", exc)
+                    return
+            released: list[str] = []
+            for team in self.teams.values():
+                if not team.lost_hold or (wanted is not None and not wanted & (set(team.members) | team.lost_hold)):
+                    continue
+                lost = sorted(team.lost_hold)
+                team.lost_hold.clear()
+                rest = [a for a in team.members if a not in lost and (tr := self.agents.get(a)) is not None
+                        and tr.alive]
+                released.extend(rest)
+                self._event(f"an operator resumed the team of target {team.target.id!r} (held since "
+                            f"{', '.join(lost)} left): it flies again, re-spaced", "failsafe_agent_lost_resume",
+                            target=team.target.id)
+            ack = {"v": 1, "t": self.clock(), "seq": self._seq_for(self.bus.keys.control_ack()), "id": msg["id"],
+                   "action": action, "source": "service", "ok": bool(released), "agents": released,
+                   "detail": (f"{action}: {', '.join(released)} fly again (their team was held for a lost agent)"
+                              if released else f"{action}: no team is held for a lost agent")[:512]}
+
+        def answer() -> None:  # not on Zenoh's thread
+            self.flush_events()
+            try:
+                self.bus.publish("control_ack", self.bus.keys.control_ack(), ack)
+            except Exception:
+                log.exception("could not acknowledge the operator's %s", action)
+
+        threading.Thread(target=answer, name=f"service-control-{action}", daemon=True).start()
 
     def _on_clock(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
         self._clock_ref = (float(msg["t"]), int(msg["tick"]))  # (one assignment: read without the lock)
@@ -538,6 +600,13 @@ class Service:
                             **({"last_jump_tick": last_jump} if last_jump is not None else {})}))
                     for tr in active:
                         out.extend(self._virtual_range(team, tr, tick))
+                if team.lost_hold:  # a lost agent flying in the team again releases the hold
+                    back = team.lost_hold & {tr.id for tr in active}
+                    if back:
+                        team.lost_hold -= back
+                        if not team.lost_hold:
+                            self._event(f"agent(s) {', '.join(sorted(back))} back in the team of target {tid!r}: "
+                                        "it flies again", "failsafe_agent_lost_resume", target=tid, tick=tick)
                 if not active:
                     continue
                 pos = np.array([[tr.odom["x"], tr.odom["y"]] for tr in active])  # type: ignore[index]
@@ -628,7 +697,7 @@ class Service:
                     else:
                         self._event(f"target {tid!r}: ranges are back: the team circles again",
                                     "failsafe_ranges_back", target=tid, tick=at)
-                if lost:
+                if lost or team.lost_hold:
                     for tr in active:
                         out.append(("cmd", keys.cmd(tr.id), self._hold_cmd(tr.id, now, label if label >= 0 else None)))
                     team.k = k

@@ -30,8 +30,12 @@ MAX_RANGE_M = 1.0e5
 LANDED_STATES = ("on_ground", "taking_off", "in_air", "landing", "unknown")
 """A vehicle's landed state as it reports it (status ``landed_state``)."""
 AUTHORITIES = ("ours", "pilot", "none")
-CONTROL_ACTIONS = ("hold", "resume", "land", "emergency_stop")
 """Who controls the vehicle (status ``authority``): this ground station, a pilot (RC), or nobody."""
+CONTROL_ACTIONS = ("hold", "resume", "land", "emergency_stop", "takeoff", "start")
+"""An operator's requests (``control.action``). The driver hosts answer ``hold``, ``resume``, ``land`` and
+``emergency_stop`` (they act on vehicles); an operator-driven ``groundstation fly`` answers ``takeoff`` and
+``start`` (phases of the flight); the service answers ``resume`` and ``start`` when
+``service.on_agent_lost = "hold"`` (a team held for a lost agent flies again). docs/protocol.md."""
 
 
 class ProtocolError(ValueError):
@@ -470,6 +474,13 @@ EVENT_CODES: dict[str, str] = {
                            "accepted there",
     "agent_refused": "an agent not in the config was refused (not admitted, or service.max_unknown_agents reached)",
     "input_rejected": "another valid input of an agent was rejected as implausible",
+    "failsafe_agent_lost": "an agent left its team and service.on_agent_lost = \"hold\": the rest of the team "
+                           "holds until an operator resumes (control resume or start) or the agent returns",
+    "failsafe_agent_lost_resume": "a team held for a lost agent flies again: an operator resumed (the team "
+                                  "re-spaces without it) or the agent returned",
+    "operator_takeoff": "groundstation fly --operator: an operator's take-off request: the vehicles take off and "
+                        "hover on an operator hold until start",
+    "operator_start": "groundstation fly --operator: an operator's start request: the hovering vehicles encircle",
 }
 """The ``code`` values the service publishes in ``event`` messages, with their meaning (docs/protocol.md).
 Receivers must accept codes they do not know (new ones may be added within v1)."""
