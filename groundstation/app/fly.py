@@ -331,9 +331,9 @@ def run_fly(cfg: Config, opts: FlyOptions, console: Any = None) -> tuple[dict[st
                          "h hold · r resume · l land · E E emergency stop · Ctrl-C lands")
 
             def started_or_over() -> bool:
-                # a start request; or an operator's resume of the hold (it flies the service's commands:
-                # that is a start too); or every vehicle landed or stopped by an operator
-                return control.start.is_set() or not _hovering(host, alive) or _all_landed(host, alive)
+                # a start request; or an operator's resume of a vehicle's hold (it flies the service's
+                # commands: a start, for all); or every vehicle landed or stopped by an operator
+                return control.start.is_set() or _some_resumed(host, alive) or _all_landed(host, alive)
 
             _wait(console, opts.headless, WAIT_START, hint, started_or_over)
             if _all_landed(host, alive):
@@ -430,9 +430,9 @@ class OperatorLandedError(Exception):
     """Every vehicle was landed (or stopped) by an operator before the encirclement: go to the landing."""
 
 
-def _hovering(host: DriverHost, ids: list[str]) -> bool:
-    """Some vehicle of ``ids`` is still on its operator hold, or none flies (all landed)."""
-    return any(host.gate(a).on_operator_hold or host.gate(a).landed for a in ids)
+def _some_resumed(host: DriverHost, ids: list[str]) -> bool:
+    """Some vehicle of ``ids`` flies off its operator hold (an operator resumed it)."""
+    return any(not host.gate(a).on_operator_hold and not host.gate(a).landed for a in ids)
 
 
 def _all_landed(host: DriverHost, ids: list[str]) -> bool:
