@@ -135,7 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "real time, through the same code as hardware. Ctrl-C or SIGTERM lands every "
                                    "vehicle and writes the run folder.",
                        epilog="examples:\n  groundstation fly --headless --duration 20\n"
-                              "  groundstation fly --config lab.toml --out runs/lab1\n",
+                              "  groundstation fly --config lab.toml --out runs/lab1\n"
+                              "  groundstation fly --operator --config lab.toml   (t: take off, s: start; or "
+                              "groundstation control takeoff|start --config lab.toml)\n",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_common(f)
     f.add_argument("--duration", type=float, metavar="S",
