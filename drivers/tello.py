@@ -26,9 +26,10 @@ Control: the link's rc thread sends ``rc a b c d`` to every flying vehicle with 
 the vehicle's heading **at sending time** (the last state's yaw) and a yaw rate towards the yaw
 set-point (``yaw_gain_per_s`` x error, at most ``max_yaw_rate_rad_s``), scaled by ``mps_per_rc_unit``
 and clamped to -100..100. The same thread is the watchdog: it wakes at the earliest deadline, sends
-``rc 0 0 0 0`` at once (and twice more over the next 0.1 s against loss), and sends ``land``
-``land_after_s`` later if no newer command came. It sends nothing while no command is valid, so a
-dead ground station still ends in the Tello's own 15 s auto-land.
+``rc 0 0 0 0`` at once, then keeps sending it at the stream's rate while the vehicle holds (a lost zero
+or a late, reordered rc from before the deadline would otherwise leave the drone flying its last
+velocity: the Tello SDK's rc has no sequence number), and sends ``land`` ``land_after_s`` later if no
+newer command came. A dead ground station (nothing sends) still ends in the Tello's own 15 s auto-land.
 
 Odometry: dead reckoning in the **take-off frame** (x forward, y left, z up at ``connect``; the
 agent's ``frame`` maps it to the world): the state's velocity rotated from the Tello's start-up
@@ -94,7 +95,8 @@ def bound_ports() -> tuple[int, int] | None:
 STATE_POLL_S = 0.005
 """How often the state thread looks for a new state packet [s] (the stamping error bound)."""
 STOP_REPEATS = 3
-"""``rc 0 0 0 0`` is sent this many times, 50 ms apart, at a deadline or a hold (against packet loss)."""
+"""``rc 0 0 0 0`` is sent at least this many times, 50 ms apart, at a deadline or a hold (against packet loss);
+while the vehicle holds in the air it goes on at the rc rate until the landing."""
 LANDED_HEIGHT_M = 0.05
 """At or below this height [m] a landing vehicle is on the ground."""
 
@@ -495,8 +497,10 @@ class TelloVehicle(Vehicle):
             if cmd is not None or self._climb_to_m is not None:
                 if rc_due:
                     rc = self._rc_now()
-            elif self._stop_sends > 0 and rc_due:
-                self._stop_sends -= 1
+            elif rc_due and (self._stop_sends > 0 or self._hold_since_s is not None):
+                # holding in the air: rc 0 0 0 0 at the stream's rate until the landing, so that a lost zero, or
+                # a late (reordered) rc from before the deadline, is overwritten within one rc period
+                self._stop_sends = max(0, self._stop_sends - 1)
                 rc = RC_ZERO
         if (self._hold_since_s is not None and self._landed is LandedState.IN_AIR and not self._watchdog_landed):
             land_at = self._hold_since_s + land_after

@@ -7,7 +7,8 @@ direction is, with a seeded random generator:
 
 - dropped with probability ``loss``;
 - delayed by ``delay_s`` plus a uniform ``[0, jitter_s]``;
-- with probability ``reorder``, held back ``reorder_s`` more (so later ones overtake it);
+- with probability ``reorder`` (or always, when ``late(datagram)`` is true), held back ``reorder_s`` more
+  (so later ones overtake it);
 - with probability ``duplicate``, sent a second time ``duplicate_after_s`` later.
 
 ``cut()`` drops everything until ``restore()`` (a link outage); ``stall()`` holds everything and
@@ -24,6 +25,7 @@ import select
 import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 
@@ -44,6 +46,8 @@ class Faults:
     reorder_s: float = 0.08
     duplicate: float = 0.0
     duplicate_after_s: float = 0.03
+    late: Callable[[bytes], bool] | None = None
+    """Datagrams for which this is true are always held back ``reorder_s`` (a targeted late delivery)."""
 
 
 @dataclass
@@ -60,11 +64,13 @@ class UdpProxy:
     """``UdpProxy(upstream=("127.0.0.1", port))``; ``start()``; clients send to :attr:`address`.
 
     ``directions``: which way the faults apply, ``"up"`` (client to upstream), ``"down"`` or both.
+    ``bind_ip``: the source address of the upstream sockets (what the upstream sees as the client's address).
     """
 
     def __init__(self, upstream: tuple[str, int], faults: Faults | None = None, seed: int = 0,
                  listen: tuple[str, int] = ("127.0.0.1", 0), directions: tuple[str, ...] = ("up", "down"),
-                 active: bool = False) -> None:
+                 active: bool = False, bind_ip: str = "127.0.0.1") -> None:
+        self.bind_ip = _loopback(bind_ip)
         self.upstream = (_loopback(upstream[0]), upstream[1])
         self.faults = faults or Faults()
         self.rng = random.Random(seed)
@@ -147,7 +153,7 @@ class UdpProxy:
                 c.dropped += 1
                 return
             at += f.delay_s + self.rng.uniform(0.0, f.jitter_s)
-            if self.rng.random() < f.reorder:
+            if self.rng.random() < f.reorder or (f.late is not None and f.late(data)):
                 at += f.reorder_s
                 c.reordered += 1
             if self.rng.random() < f.duplicate:
@@ -159,7 +165,7 @@ class UdpProxy:
         s = self._clients.get(client)
         if s is None:
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
+            s.bind((self.bind_ip, 0))
             self._clients[client] = s
             self._owner[s] = client
         return s

@@ -10,7 +10,10 @@ from __future__ import annotations
 import signal
 from pathlib import Path
 
+import pytest
+
 from faults import harness as h
+from faults import links
 
 
 def _ok(r: h.Result) -> None:
@@ -56,3 +59,30 @@ def test_a_restarted_router_reconnects_and_the_vehicles_wait_for_an_operator(tmp
     r = h.router_restart(tmp_path)
     _ok(r)
     assert r.extra["commands_after_reconnect"] > 0
+
+
+# --------------------------------------------------------------------------- the vehicle links
+
+
+@pytest.mark.slow
+def test_a_lossy_tello_link_holds_at_every_deadline_and_lands() -> None:
+    r = links.tello_link()
+    _ok(r)
+    assert r.land_s is not None
+
+
+@pytest.mark.slow
+def test_a_late_tello_rc_from_before_the_deadline_never_outlasts_the_hold() -> None:
+    # the bug it found: three rc 0 0 0 0 at the deadline, then nothing; a late rc from before it left the drone
+    # flying its last velocity until the landing. Now the zeros go on at the rc rate while it holds.
+    r = links.tello_link(faults=links.LATE_RC, cycles=4, directions=("up",))
+    _ok(r)
+    assert r.hold_s is not None and r.hold_s <= links.LATE_RC.reorder_s + 0.1  # the late rc, then a zero
+
+
+@pytest.mark.slow
+def test_a_lossy_mavlink_link_holds_at_every_deadline_and_lands() -> None:
+    pytest.importorskip("pymavlink")
+    r = links.mavlink_link()
+    _ok(r)
+    assert r.land_s is not None and r.land_s <= links.LAND_AFTER_S + 0.3
