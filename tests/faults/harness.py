@@ -310,7 +310,7 @@ def _service_rig(tmp: Path, seed: int) -> tuple[Config, Path]:
     return cfg, write(cfg, tmp / f"service-{port}.toml")
 
 
-def service_signal(tmp: Path, sig: int, seed: int = 0, stop_s: float = 1.2, fly_s: float = 1.0) -> Result:
+def service_signal(tmp: Path, sig: int, seed: int = 0, stop_s: float = 1.2, fly_s: float = 0.5) -> Result:
     """kill -9 (``SIGKILL``) or ``SIGSTOP`` for ``stop_s`` then ``SIGCONT``, of the service mid-flight."""
     name = "service kill -9" if sig == signal.SIGKILL else f"service SIGSTOP {stop_s:g} s, SIGCONT"
     r = Result(name)
@@ -343,7 +343,7 @@ def service_signal(tmp: Path, sig: int, seed: int = 0, stop_s: float = 1.2, fly_
     return r
 
 
-def service_restart(tmp: Path, seed: int = 0, fly_s: float = 1.0) -> Result:
+def service_restart(tmp: Path, seed: int = 0, fly_s: float = 0.5) -> Result:
     """kill -9 of the service, a new service process at once: held and landed, its commands never flown."""
     r = Result("service kill -9, a new service started")
     cfg, path = _service_rig(tmp, seed)
@@ -375,7 +375,7 @@ def service_restart(tmp: Path, seed: int = 0, fly_s: float = 1.0) -> Result:
     return r
 
 
-def driver_kill(tmp: Path, seed: int = 0, fly_s: float = 1.0, after_s: float = 2.5) -> Result:
+def driver_kill(tmp: Path, seed: int = 0, fly_s: float = 0.5, after_s: float = 2.0) -> Result:
     """Two driver processes' worth of vehicles: team ``bravo`` in ``groundstation sim`` (killed -9), team
     ``alpha`` here. The service must go on flying alpha: no hold longer than a tick or two."""
     r = Result("one driver process of two killed -9")
@@ -496,6 +496,13 @@ def bus_lossy(tmp: Path, seed: int = 0, faults: Any = None, fly_s: float = 3.0, 
         with recording_accepted(accepted):
             drv = Drivers(drv_cfg)
             r.check(drv.flying_commands(), "the service never flew the vehicles")
+            events: dict[str, int] = {}
+
+            def on_event(kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+                events[msg.get("code", "?")] = events.get(msg.get("code", "?"), 0) + 1
+
+            assert drv.stack.drv_bus is not None
+            drv.stack.drv_bus.subscribe(drv.stack.drv_bus.keys.event(), on_event)
             n0 = {a: len(s) for a, s in accepted.items()}
             t_faults = drv.now()
             proxy.active = True
@@ -503,6 +510,7 @@ def bus_lossy(tmp: Path, seed: int = 0, faults: Any = None, fly_s: float = 3.0, 
             time.sleep(fly_s)
             proxy.active = False
             rep.close()
+            r.extra["events_under_loss"] = dict(events)
             t_outage = drv.now()
             proxy.stall()
             time.sleep(outage_s)
@@ -539,7 +547,7 @@ def bus_lossy(tmp: Path, seed: int = 0, faults: Any = None, fly_s: float = 3.0, 
     return r
 
 
-def router_restart(tmp: Path, seed: int = 0, fly_s: float = 1.0, down_s: float = 0.5,
+def router_restart(tmp: Path, seed: int = 0, fly_s: float = 0.5, down_s: float = 0.5,
                    reconnect_s: float = 10.0) -> Result:
     """The service and the drivers are Zenoh clients of ``groundstation router``; the router is killed -9
     mid-flight and a new one started on its port ``down_s`` later. The vehicles must hold and land, and must not

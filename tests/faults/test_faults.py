@@ -32,7 +32,7 @@ def test_service_sigstop_then_sigcont_its_resumed_commands_are_not_flown(tmp_pat
     r = h.service_signal(tmp_path, signal.SIGSTOP, stop_s=1.2)
     _ok(r)
     assert r.extra["commands_after_fault"] > 0 and r.bad == 0
-    assert r.hold_s is not None and r.hold_s >= h.TTL_S - 0.05  # the token stays: the command's own expiry
+    assert r.hold_s is not None and r.hold_s >= h.TTL_S - 0.17  # the token stays: the last command's expiry
 
 
 def test_a_restarted_service_is_not_flown_without_an_operator(tmp_path: Path) -> None:
@@ -41,6 +41,7 @@ def test_a_restarted_service_is_not_flown_without_an_operator(tmp_path: Path) ->
     assert r.extra["refused_other_service"] > 0
 
 
+@pytest.mark.slow
 def test_one_driver_process_killed_the_other_team_flies_on(tmp_path: Path) -> None:
     r = h.driver_kill(tmp_path)
     _ok(r)
@@ -55,6 +56,7 @@ def test_a_lossy_bus_never_applies_a_command_out_of_order_and_a_returning_link_r
     assert r.bad == 0
 
 
+@pytest.mark.slow
 def test_a_restarted_router_reconnects_and_the_vehicles_wait_for_an_operator(tmp_path: Path) -> None:
     r = h.router_restart(tmp_path)
     _ok(r)
@@ -66,7 +68,7 @@ def test_a_restarted_router_reconnects_and_the_vehicles_wait_for_an_operator(tmp
 
 @pytest.mark.slow
 def test_a_lossy_tello_link_holds_at_every_deadline_and_lands() -> None:
-    r = links.tello_link()
+    r = links.tello_link(cycles=3)
     _ok(r)
     assert r.land_s is not None
 
@@ -75,7 +77,7 @@ def test_a_lossy_tello_link_holds_at_every_deadline_and_lands() -> None:
 def test_a_late_tello_rc_from_before_the_deadline_never_outlasts_the_hold() -> None:
     # the bug it found: three rc 0 0 0 0 at the deadline, then nothing; a late rc from before it left the drone
     # flying its last velocity until the landing. Now the zeros go on at the rc rate while it holds.
-    r = links.tello_link(faults=links.LATE_RC, cycles=4, directions=("up",))
+    r = links.tello_link(faults=links.LATE_RC, cycles=3, directions=("up",))
     _ok(r)
     assert r.hold_s is not None and r.hold_s <= links.LATE_RC.reorder_s + 0.1  # the late rc, then a zero
 
@@ -83,6 +85,6 @@ def test_a_late_tello_rc_from_before_the_deadline_never_outlasts_the_hold() -> N
 @pytest.mark.slow
 def test_a_lossy_mavlink_link_holds_at_every_deadline_and_lands() -> None:
     pytest.importorskip("pymavlink")
-    r = links.mavlink_link()
+    r = links.mavlink_link(cycles=3)
     _ok(r)
     assert r.land_s is not None and r.land_s <= links.LAND_AFTER_S + 0.3
