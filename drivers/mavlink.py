@@ -74,6 +74,8 @@ from groundstation.drivers.base import (
     VelocityCommand,
     YawControl,
 )
+from groundstation.drivers.px4_params import PARAMS as PX4_PARAMS
+from groundstation.drivers.px4_params import judge as judge_param
 from groundstation.drivers.registry import register_link
 
 log = logging.getLogger("groundstation.drivers.mavlink")
@@ -87,6 +89,10 @@ FORCE_DISARM_MAGIC = 21196.0
 STREAM_GAP_FRACTION = 0.8
 """A stream gap of this fraction of COM_OF_LOSS_T counts as a loss of our stream."""
 HEARTBEAT_LOST_S = 3.0
+PEER_SILENT_S = 3.0
+"""A vehicle's address is its own while it sent a packet within this [s]; after that a new one may take over."""
+DUPLICATE_MEMORY_S = 10.0
+"""Pre-flight fails while a second source of the system id was seen within this [s]."""
 """No heartbeat for this long [s]: ``link_ok`` false."""
 _VEL_YAW_MASK = 0b111 | (0b111 << 6) | (1 << 11)  # ignore position, acceleration, yaw rate
 _IGNORE_YAW = 1 << 10
@@ -146,13 +152,15 @@ class MavlinkVehicleOptions:
     position_source: what its local position comes from (``gnss``, ``mocap``, ``vio``, ``simulation``).
     range_target: the target id its DISTANCE_SENSOR (a UWB or other range module reporting through the
     autopilot) measures; empty: DISTANCE_SENSOR is ignored. range_sigma_m: that sensor's 1-sigma [m] when
-    the message's covariance is unknown."""
+    the message's covariance is unknown. allow_unsafe_params: fly even when pre-flight finds a failsafe
+    parameter unsafe (``drivers/px4_params.py``: an action that cuts the motors, a long offboard-loss time)."""
 
     system_id: int = 1
     component_id: int = mavlink.MAV_COMP_ID_AUTOPILOT1
     position_source: str = "gnss"
     range_target: str = ""
     range_sigma_m: float = 0.02
+    allow_unsafe_params: bool = False
 
     def __post_init__(self) -> None:
         if not 1 <= self.system_id <= 254:
@@ -188,6 +196,9 @@ class MavlinkVehicle(Vehicle):
         self._offset_s: float | None = None  # host clock - vehicle boot clock [s]
         self._lpn_count = 0
         self._bad_lpn = 0
+        self._peer_wall_s = -1e18  # when the vehicle's address last sent a packet [s, monotonic]
+        self._dup_wall_s: float | None = None
+        self._dup_addr: tuple[str, int] | None = None
         self._acks: list[tuple[float, int, int]] = []  # (wall time, command, result)
         self._params: dict[str, tuple[float, float]] = {}  # name -> (value, wall time received)
         self._of_loss_t_s = 1.0
@@ -282,7 +293,15 @@ class MavlinkVehicle(Vehicle):
     # ----------------------------------------------------------- the reader thread (lock held)
     def _on_message(self, msg: mavlink.MAVLink_message, addr: tuple[str, int], wall_s: float, host_s: float
                     ) -> Odometry | RangeReading | None:
-        self._peer = addr
+        if self._peer is not None and addr != self._peer and wall_s - self._peer_wall_s < PEER_SILENT_S:
+            # the same system id from a second address while the first is alive: two vehicles share it;
+            # the second one is ignored (its telemetry is not ours, our commands never go to it)
+            if self._dup_wall_s is None or wall_s - self._dup_wall_s >= DUPLICATE_MEMORY_S:
+                log.error("%s: system id %d also arrives from %s (the vehicle is at %s): two vehicles share it; "
+                          "ignoring the second", self._name(), self.options.system_id, addr, self._peer)
+            self._dup_wall_s, self._dup_addr = wall_s, addr
+            return None
+        self._peer, self._peer_wall_s = addr, wall_s
         kind = msg.get_type()
         if kind == "HEARTBEAT":
             if msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
@@ -444,12 +463,25 @@ class MavlinkVehicle(Vehicle):
                                  "unknown" if self._battery_pct is None else f"{self._battery_pct:.0f} %"),
                   PreflightCheck("heartbeat", self._hb_wall_s is not None
                                  and time.monotonic() - self._hb_wall_s < HEARTBEAT_LOST_S, self.mode)]
-        per = max(0.2, timeout_s / 4)
-        for name in ("COM_OF_LOSS_T", "COM_OBL_RC_ACT", "NAV_DLL_ACT"):
+        dup = self._duplicate_seen(time.monotonic())
+        checks.append(PreflightCheck("unique system id", dup is None, dup or f"system {self.options.system_id}"))
+        per = max(0.2, timeout_s / 5)
+        for name in PX4_PARAMS:
             val = self._param(name, per)
-            checks.append(PreflightCheck(f"param {name}", val is not None,
-                                         "no reply" if val is None else f"{val:g}"))
+            safe, why = judge_param(name, val)
+            if not safe and self.options.allow_unsafe_params and val is not None:
+                safe, why = True, f"{why}; flown anyway (allow_unsafe_params)"
+            elif not safe and val is not None:
+                why += "; set the vehicle option allow_unsafe_params = true to fly anyway"
+            checks.append(PreflightCheck(f"param {name}", safe, why))
         return tuple(checks)
+
+    def _duplicate_seen(self, wall_s: float) -> str | None:
+        """Another source of this system id within the last DUPLICATE_MEMORY_S, else None."""
+        if self._dup_wall_s is not None and wall_s - self._dup_wall_s < DUPLICATE_MEMORY_S:
+            return (f"system id {self.options.system_id} is sent from {self._dup_addr} as well as from "
+                    f"{self._peer}: two vehicles share it (set MAV_SYS_ID)")
+        return None
 
     def arm(self, timeout_s: float) -> None:
         self._need()

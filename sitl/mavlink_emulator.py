@@ -88,6 +88,7 @@ DEFAULT_PARAMS: dict[str, tuple[float, int]] = {
     "COM_OF_LOSS_T": (1.0, REAL32),   # s without set-points before the offboard-loss failsafe
     "COM_OBL_RC_ACT": (0, INT32),     # 0 position (no RC: RTL), 1 altitude, 2 manual, 3 RTL, 4 land, 5 hold
     "NAV_DLL_ACT": (0, INT32),        # data-link loss action: 0 disabled
+    "GF_ACTION": (2, INT32),          # geofence breach action: 2 hold (PX4's default)
     "MIS_TAKEOFF_ALT": (2.5, REAL32),  # m above home
 }
 """The parameters the emulator knows: name -> (default, MAV_PARAM_TYPE)."""

@@ -9,6 +9,7 @@ the set-point stream's rate, land, and the registry's scheme.
 
 from __future__ import annotations
 
+import dataclasses
 import socket
 import statistics
 import threading
@@ -70,7 +71,7 @@ class Rig:
     def __init__(self, n: int = 2) -> None:
         self.world = SimWorld(dt_s=0.1, vehicles={f"v{i}": SimVehicle(f"v{i}", np.array([5.0 + 3 * i, -3.0, 0.0]))
                                                   for i in range(n)}, targets={}, seed=0)
-        port = free_udp_port()
+        port = self.port = free_udp_port()
         self.sink = Sink(time.monotonic)
         ctx = LinkContext(clock=time.monotonic, sink=self.sink, land_after_s=LAND_AFTER_S)
         self.link = MavlinkLink(f"mavlink+udpin://127.0.0.1:{port}", MavlinkLinkOptions(), ctx)
@@ -131,7 +132,8 @@ def test_two_vehicles_by_system_id_rates_arrive_and_odometry_is_native_ned_on_th
     n = sum(1 for at, _ in rig.sink.odom["a0"] if at >= t0)
     assert 40 <= n <= 60, n  # the requested 50 Hz
     pre = {c.name: c for c in rig.vehicles[0].preflight(3.0)}
-    assert pre["param COM_OF_LOSS_T"].ok and pre["param COM_OF_LOSS_T"].detail == "1"
+    assert pre["param COM_OF_LOSS_T"].ok and pre["param COM_OF_LOSS_T"].detail == "1 s"
+    assert pre["param GF_ACTION"].ok and pre["unique system id"].ok
 
 
 def test_takeoff_enters_offboard_and_velocity_is_flown_in_local_ned(rig: Rig) -> None:
@@ -251,3 +253,47 @@ def test_a_refused_offboard_switch_is_not_trusted_from_its_first_ack(rig: Rig) -
     acks = [r for _, c, r in v0._acks if c == 176]  # MAV_CMD_DO_SET_MODE
     assert acks[:2] == [0, 1], acks  # ACCEPTED (the MAVLink module), then TEMPORARILY_REJECTED (the commander)
     assert emu_v.mode == "auto.loiter" and v0.status().landed_state is LandedState.IN_AIR
+
+
+def test_unsafe_failsafe_parameters_fail_preflight_unless_allowed() -> None:
+    r = Rig(n=1)
+    try:
+        v = r.vehicles[0]
+        v.connect(5.0)
+        ap = r.emu.vehicle(1)
+        with r.emu.lock:
+            ap.params["COM_OBL_RC_ACT"] = (7, ap.params["COM_OBL_RC_ACT"][1])  # disarm on an offboard loss
+            ap.params["COM_OF_LOSS_T"] = (10.0, ap.params["COM_OF_LOSS_T"][1])
+        pre = {c.name: c for c in v.preflight(5.0)}
+        assert not pre["param COM_OBL_RC_ACT"].ok and "falls" in pre["param COM_OBL_RC_ACT"].detail
+        assert "allow_unsafe_params" in pre["param COM_OBL_RC_ACT"].detail
+        assert not pre["param COM_OF_LOSS_T"].ok and "10 s" in pre["param COM_OF_LOSS_T"].detail
+        v.options = dataclasses.replace(v.options, allow_unsafe_params=True)
+        pre = {c.name: c for c in v.preflight(5.0)}
+        assert pre["param COM_OBL_RC_ACT"].ok and "flown anyway" in pre["param COM_OBL_RC_ACT"].detail
+    finally:
+        r.close()
+
+
+def test_a_second_vehicle_with_the_same_system_id_is_detected_and_ignored() -> None:
+    r = Rig(n=1)
+    twin_world = SimWorld(dt_s=0.1, vehicles={"twin": SimVehicle("twin", np.array([40.0, 40.0, 0.0]))},
+                          targets={}, seed=0)
+    twin = MavlinkEmulator(twin_world, [EmulatedVehicle("twin", 1, r.port, native=HOME)])
+    try:
+        v = r.vehicles[0]
+        v.connect(5.0)
+        twin.start()
+        assert wait(lambda: v._duplicate_seen(time.monotonic()) is not None, 5.0)
+        pre = {c.name: c for c in v.preflight(5.0)}
+        assert not pre["unique system id"].ok and "two vehicles share it" in pre["unique system id"].detail
+        # the twin's telemetry never becomes ours: every odometry is of the first vehicle (near its home)
+        with r.sink.lock:
+            r.sink.odom.clear()
+        time.sleep(0.5)
+        with r.sink.lock:
+            got = list(r.sink.odom.get("a0", []))
+        assert got and all(abs(o.position_m[0]) < 1.0 for _, o in got)  # the twin is 35 m away in its NED
+    finally:
+        twin.stop()
+        r.close()

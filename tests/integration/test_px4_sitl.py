@@ -45,6 +45,8 @@ v.connect(20.0)
 assert link.measured_rates_hz["a1"] >= 25.0, link.measured_rates_hz
 checks = {c.name: c for c in v.preflight(5.0)}
 assert checks["param COM_OF_LOSS_T"].ok, checks
+# the real PX4's defaults are all judged safe (drivers/px4_params.py), and its id is unique here
+assert all(c.ok for n, c in checks.items() if n.startswith("param ") or n == "unique system id"), checks
 v.arm(30.0)
 v.takeoff(2.0, 40.0)
 st = v.status()
