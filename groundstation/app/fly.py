@@ -178,7 +178,7 @@ class FlightControl:
         log.warning("%s", text)
         bus = self.host.bus
         try:
-            bus.publish("event", bus.keys.event(), {"v": 1, "t": time.time(), "seq": self._next_seq(),
+            bus.publish("event", bus.keys.event(), {"v": 1, "t": self.host.clock(), "seq": self._next_seq(),
                                                     "level": "info", "source": "fly", "code": code,
                                                     "text": text[:512]})
         except Exception as exc:  # noqa: BLE001

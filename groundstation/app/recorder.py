@@ -85,6 +85,10 @@ FAILSAFE_CODES: dict[str, tuple[str, str]] = {
     "failsafe_low_battery": ("low_battery", "land"),
     "failsafe_ranges_lost": ("ranges_lost", "hold"),
     "failsafe_ranges_back": ("ranges_back", "resume"),
+    "failsafe_agent_lost": ("agent_lost", "hold"),
+    "failsafe_agent_lost_resume": ("agent_lost", "resume"),
+    "operator_takeoff": ("operator", "takeoff"),
+    "operator_start": ("operator", "start"),
     "operator_land": ("operator", "land"),
 }
 """Event code -> (trigger, action) of the failsafe events ``summary.json`` lists (``failsafe_events``)."""
