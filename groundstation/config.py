@@ -774,6 +774,8 @@ def check_ranges(cfg: Config) -> Config:
               allow_inf=True)
     _in_range("controller.excitation_boost_rad_per_tick", c.excitation_boost_rad_per_tick, -MAX_TURN_RAD_PER_TICK,
               MAX_TURN_RAD_PER_TICK, "rad/tick")
+    _in_range("controller.command_latency_s", c.command_latency_s, 0.0, 60.0, "s")
+    _in_range("controller.response_lag_s", c.response_lag_s, 0.0, 60.0, "s")
     lim = cfg.limits
     for name in ("max_axis_speed_mps", "max_horizontal_speed_mps", "max_vertical_speed_mps"):
         _in_range(f"limits.{name}", getattr(lim, name), 0.0, MAX_CONFIG_SPEED_MPS, "m/s", lo_open=True)
@@ -864,6 +866,9 @@ def check(cfg: Config) -> Config:
     _require(-2 < c.alpha < 0, "controller.alpha", "must be in (-2, 0) for the loop to converge", c.alpha)
     _require(c.radius_m > 0, "controller.radius_m", "must be > 0", c.radius_m)
     _require(c.max_step_m > 0, "controller.max_step_m", "must be > 0 (inf disables it)", c.max_step_m)
+    _require(c.command_latency_s + c.response_lag_s < cfg.dt_s, "controller.command_latency_s",
+             "plus controller.response_lag_s must be below dt_s (the predictive controller predicts the agents "
+             "with their last command only)", c.command_latency_s + c.response_lag_s)
     lim = cfg.limits
     for name in ("max_axis_speed_mps", "max_horizontal_speed_mps", "max_vertical_speed_mps"):
         v = getattr(lim, name)

@@ -44,17 +44,22 @@ CRB_WINDOW_TICKS = 16
 P95_RADIUS = 2.45 / math.sqrt(2.0)
 
 
-Job = tuple[str, float, bool, float, float, int, int]
-"""(estimator kind, gamma1, excitation boost on, noise [m], dropout, seed, ticks)"""
+CONTROLLERS = ("paper", "predictive", "both")
+"""``--controller``: the paper's eq. (10) (the table as it was), the predictive DASC, or both side by side."""
+
+Job = tuple[str, float, bool, float, float, int, int, bool]
+"""(estimator kind, gamma1, excitation boost on, noise [m], dropout, seed, ticks, predictive DASC)"""
 
 
 def _config(estimator: str, gamma1: float, boost: bool, noise_m: float, dropout: float, seed: int,
-            ticks: int) -> Config:
+            ticks: int, predictive: bool = False) -> Config:
     cfg = paper_scenario()
+    ctrl = cfg.controller if boost else dataclasses.replace(cfg.controller, excitation_boost_rad_per_tick=0.0)
+    if predictive:
+        ctrl = dataclasses.replace(ctrl, predictive=True)
     return cfg.replace(
         estimator=dataclasses.replace(cfg.estimator, kind=estimator, gamma1=gamma1),
-        controller=cfg.controller if boost else dataclasses.replace(cfg.controller,
-                                                                     excitation_boost_rad_per_tick=0.0),
+        controller=ctrl,
         sim=dataclasses.replace(cfg.sim, seed=seed, steps=ticks, range_noise_m=noise_m,
                                 dropout_probability=dropout),
     )
@@ -77,8 +82,8 @@ def crb_rms_m(agents_m: np.ndarray, target_m: np.ndarray, k: int, sigma_m: float
 
 def run_one(job: Job) -> dict[str, Any]:
     """One seed of one setting; returns its raw figures."""
-    estimator, gamma1, boost, noise, dropout, seed, ticks = job
-    trace = simulate(_config(estimator, gamma1, boost, noise, dropout, seed, ticks))["target"]
+    estimator, gamma1, boost, noise, dropout, seed, ticks, predictive = job
+    trace = simulate(_config(estimator, gamma1, boost, noise, dropout, seed, ticks, predictive))["target"]
     t = np.arange(ticks)
     settled = settled_mask(t, trace.jumps)
     out: dict[str, Any] = {
@@ -123,13 +128,31 @@ def _map(jobs: list[Job], workers: int, label: str) -> list[dict[str, Any]]:
     return out
 
 
-def run(seeds: int = 100, ticks: int = 1000, workers: int | None = None) -> dict[str, Any]:
-    """The whole benchmark; returns ``{"best_gamma1": g, "rows": [...]}``."""
+def run(seeds: int = 100, ticks: int = 1000, workers: int | None = None, controller: str = "paper") -> dict[str, Any]:
+    """The whole benchmark; returns ``{"best_gamma1": g, "rows": [...]}``.
+
+    controller: ``paper`` (eq. 10: every setup, the gamma1 sweep), ``predictive`` (the window
+    estimator with the predictive DASC only: the paper's TPE has no velocity, so the predictive
+    controller is eq. 10 for it) or ``both`` (the window estimator with eq. 10 and with the
+    predictive DASC, per condition); the last two skip the sweep.
+    """
+    if controller not in CONTROLLERS:
+        raise ValueError(f"unknown controller {controller!r} (one of {list(CONTROLLERS)})")
     workers = workers or max(1, min(4, os.cpu_count() or 1))
+    if controller != "paper":
+        window_setups = ([("window + excitation boost", False)] if controller == "both" else []) + [
+            ("window + excitation boost + predictive DASC", True)]
+        rows = []
+        for noise, drop in CONDITIONS:
+            for name, pred in window_setups:
+                res = _aggregate(_map([("window", 0.3, True, noise, drop, s, ticks, pred) for s in range(seeds)],
+                                      workers, f"{name}, noise {noise} m, dropout {drop}"))
+                rows.append({"estimator": name, "noise_m": noise, "dropout": drop, **res})
+        return {"best_gamma1": None, "sweep": [], "rows": rows, "seeds": seeds, "ticks": ticks}
     sweep_seeds = max(4, seeds // 4)
     scores = []
     for g in GAMMA1_SWEEP:
-        res = _aggregate(_map([("paper", g, False, 0.0, 0.0, s, ticks) for s in range(sweep_seeds)], workers,
+        res = _aggregate(_map([("paper", g, False, 0.0, 0.0, s, ticks, False) for s in range(sweep_seeds)], workers,
                               f"gamma1 sweep {g}"))
         scores.append((res["lost_rate"], res["est_p95_m"], g))
     best_g = min(scores)[2]
@@ -141,7 +164,7 @@ def run(seeds: int = 100, ticks: int = 1000, workers: int | None = None) -> dict
     rows = []
     for noise, drop in CONDITIONS:
         for name, kind, g, boost in setups:
-            res = _aggregate(_map([(kind, g, boost, noise, drop, s, ticks) for s in range(seeds)], workers,
+            res = _aggregate(_map([(kind, g, boost, noise, drop, s, ticks, False) for s in range(seeds)], workers,
                                   f"{name}, noise {noise} m, dropout {drop}"))
             rows.append({"estimator": name, "noise_m": noise, "dropout": drop, **res})
     return {"best_gamma1": best_g, "sweep": [{"gamma1": g, "lost_rate": lr, "est_p95_m": p} for lr, p, g in scores],
@@ -150,15 +173,27 @@ def run(seeds: int = 100, ticks: int = 1000, workers: int | None = None) -> dict
 
 def print_table(result: dict[str, Any], console: Any = None) -> None:
     from rich.console import Console
-    from rich.table import Table
 
     console = console or Console(width=max(160, Console().width))
+    if result["sweep"]:
+        _print_sweep(result, console)
+    _print_rows(result, console)
+
+
+def _print_sweep(result: dict[str, Any], console: Any) -> None:
+    from rich.table import Table
+
     sweep = Table(title=f"paper TPE gamma1 sweep (noise-free, {max(4, result['seeds'] // 4)} seeds)")
     for c in ("gamma1", "lost rate", "settled p95 |e_hat| [m]"):
         sweep.add_column(c, justify="right")
     for s in result["sweep"]:
         sweep.add_row(f"{s['gamma1']}", f"{s['lost_rate']:.2f}", f"{s['est_p95_m']:.3f}")
     console.print(sweep)
+
+
+def _print_rows(result: dict[str, Any], console: Any) -> None:
+    from rich.table import Table
+
     t = Table(title=f"estimators, paper scenario, {result['seeds']} seeds x {result['ticks']} ticks")
     for c in ("estimator", "noise [m]", "dropout", "lost rate", "p95 |e_hat| [m]", "p95 |e_s| [m]",
               "recovery median", "recovery p90", "never recovered", "CRB rms [m]", "CRB p95 [m]"):
@@ -174,7 +209,7 @@ def print_table(result: dict[str, Any], console: Any = None) -> None:
                   "median recovery <= 5 ticks. The paper reports |e_hat| <= 0.12 m noise-free.")
 
 
-def main(seeds: int, ticks: int) -> int:
-    result = run(seeds=seeds, ticks=ticks)
+def main(seeds: int, ticks: int, controller: str = "paper") -> int:
+    result = run(seeds=seeds, ticks=ticks, controller=controller)
     print_table(result)
     return 0

@@ -171,6 +171,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seeds (default: 50 for accuracy, 100 for estimators)")
     b.add_argument("--ticks", type=_count, default=1000,
                    help="ticks per run of the estimators benchmark (default 1000)")
+    b.add_argument("--controller", choices=["paper", "predictive", "both"], default="paper",
+                   help="estimators benchmark only: the paper's eq. (10) DASC (default: the whole table), the "
+                        "predictive DASC with the window estimator, or both side by side")
     b.add_argument("--quick", action="store_true", help="fewer seeds and shorter runs (smoke test)")
     b.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     o = sub.add_parser("control", help="an operator's request on the bus: hold, resume, land, emergency_stop, "
@@ -412,7 +415,7 @@ def _main(argv: list[str] | None = None) -> int:
                 from groundstation.app.bench_estimators import main as est_main
 
                 seeds = args.seeds or (10 if args.quick else 100)
-                code = est_main(seeds, 300 if args.quick else args.ticks)
+                code = est_main(seeds, 300 if args.quick else args.ticks, args.controller)
                 args.which = [w for w in args.which if w != "estimators"]
                 if not args.which:
                     return code

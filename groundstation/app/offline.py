@@ -33,6 +33,8 @@ class TargetTrace:
     """(steps, N, 2) team positions [m, world xy] at each tick."""
     target_m: np.ndarray
     """(steps, 2) true target position [m]."""
+    estimate_m: np.ndarray | None = None
+    """(steps, 2) the estimate of each tick [m] (what the controller was given)."""
 
 
 def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
@@ -55,6 +57,7 @@ def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
     health: dict[str, list[str]] = {t.id: [] for t in cfg.targets}
     agents_m = {t.id: np.full((steps, len(t.agents), 2), np.nan) for t in cfg.targets}
     target_m = {t.id: np.full((steps, 2), np.nan) for t in cfg.targets}
+    estimate_m = {t.id: np.full((steps, 2), np.nan) for t in cfg.targets}
     lim = cfg.limits.max_axis_speed_mps
     for k in range(steps):
         t_s = world.t_s
@@ -79,9 +82,10 @@ def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
             health[tid].append(est.health.value)
             agents_m[tid][k, : len(members)] = pos
             target_m[tid][k] = truth
+            estimate_m[tid][k] = est.position_m
             tc = team_commands(k, pos, [float(world.vehicles[a].position_m[2]) for a in members], est.position_m,
                                est.health, boost[tid], cfg.controller, cfg.limits, cfg.dt_s,
-                               [last_v.get(a) for a in members])
+                               [last_v.get(a) for a in members], est.velocity_mps)
             hold_s = cfg.service.ranges_lost_hold_s
             if hold_s > 0 and t_s - ranged_s[tid] > hold_s:  # ranges lost: the team holds position
                 for a in members:
@@ -94,7 +98,7 @@ def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
                                            max(-lim, min(lim, f.vz_mps))), float(yaw))
         world.advance()
     return {tid: TargetTrace(est_err[tid], as_err[tid], list(world.targets[tid].jump_ticks), health[tid],
-                             agents_m[tid], target_m[tid]) for tid in teams}
+                             agents_m[tid], target_m[tid], estimate_m[tid]) for tid in teams}
 
 
 def lost(trace: TargetTrace, settled: np.ndarray, threshold_m: float = 5.0) -> bool:

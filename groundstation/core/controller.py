@@ -20,6 +20,21 @@ example has r = 2 m and omega = pi/24 rad per tick.
 Eq. (11)'s yaw makes each agent face the estimate:
 ``phi_i = atan2(s_hat_y - y_i, s_hat_x - x_i)``.
 
+Predictive DASC (ours, ``controller.predictive = true``; off by default): eq. (10) chases where
+the target *is*, so under a drift of ``h`` metres per tick the formation's centre settles
+``h / |alpha|`` behind it (``|e_s| = 2 |h| / |alpha|``, 0.047 m in the paper's example). With the
+estimate's drift velocity ``v_hat`` [m/s] and a prediction horizon ``lambda_s`` (the command
+latency plus the agents' response lag, from the instant of the estimate to the instant the
+command acts)::
+
+    s_aim   = s_hat + v_hat lambda_s                 (the target where the command acts)
+    x_i^p   = x_i + c_i lambda_s                     (agent i there, flying its last command c_i)
+    u_i(k)  = alpha (x_i^p - s_aim + R(2 pi i / N) zeta(r, k)) + v_hat dt_s
+
+The last term moves the formation with the target, so a constant drift is tracked with zero
+settled error; with no velocity (``v_hat`` None) this is exactly eq. (10). See
+docs/architecture.md for both error recursions.
+
 NOTE on eq. (11)'s body-frame displacement: as printed it is not the inverse of
 eq. (1) (its two rows are swapped). :func:`world_to_body` implements the true
 inverse of eq. (1) (forward, left), tested by round trip.
@@ -49,6 +64,12 @@ class DascParams:
     excitation_boost_rad_per_tick: extra rotation of the formation per tick while the
         estimator reports the target poorly observed (unexcited, ambiguous, no baseline):
         a turning baseline observes the axis a frozen one misses. 0 disables it.
+    predictive: aim at the target's predicted position with the estimate's velocity
+        (:func:`predictive_raw`); False (the default) is the paper's eq. (10) exactly.
+    command_latency_s: the predictive controller's command latency [s]: from the instant of
+        the estimate's ranges to the instant the command starts acting (0 in lockstep).
+    response_lag_s: the agents' first-order velocity response time [s] the predictive
+        controller assumes (the mean delay of a first-order response).
     """
 
     alpha: float = -0.85
@@ -57,6 +78,14 @@ class DascParams:
     phase_rad: float = 0.0
     max_step_m: float = 0.5
     excitation_boost_rad_per_tick: float = math.pi / 24.0
+    predictive: bool = False
+    command_latency_s: float = 0.0
+    response_lag_s: float = 0.0
+
+    @property
+    def horizon_s(self) -> float:
+        """The predictive controller's horizon [s]: from the estimate to the instant the command acts."""
+        return self.command_latency_s + self.response_lag_s
 
 
 def zeta(k: int | float, params: DascParams) -> FloatArray:
@@ -96,6 +125,25 @@ def dasc_raw(k: int | float, positions_m: FloatArray, s_hat_m: FloatArray, param
     return params.alpha * (x - np.asarray(s_hat_m, dtype=float).reshape(1, 2) + offsets)
 
 
+def predictive_raw(k: int | float, positions_m: FloatArray, s_hat_m: FloatArray, velocity_mps: FloatArray,
+                   params: DascParams, dt_s: float,
+                   agent_velocity_mps: FloatArray | None = None) -> tuple[FloatArray, FloatArray]:
+    """The predictive DASC before saturation: (N, 2) displacement [m/tick] and the aim point [m].
+
+    velocity_mps: the target's estimated velocity [m/s, world xy]. agent_velocity_mps: (N, 2) each
+    agent's last commanded velocity [m/s] (None: the agents are taken to be where they are at the
+    instant the command acts). ``dt_s``: one tick [s]. See the module docstring.
+    """
+    x = np.asarray(positions_m, dtype=float).reshape(-1, 2)
+    v = np.asarray(velocity_mps, dtype=float).reshape(1, 2)
+    lam = params.horizon_s
+    aim = np.asarray(s_hat_m, dtype=float).reshape(1, 2) + v * lam
+    if agent_velocity_mps is not None and lam > 0.0:
+        x = x + np.asarray(agent_velocity_mps, dtype=float).reshape(-1, 2) * lam
+    offsets = formation_offsets(k, x.shape[0], params)
+    return params.alpha * (x - aim + offsets) + v * dt_s, aim.reshape(2)
+
+
 def saturate(displacement_m: FloatArray, max_step_m: float) -> FloatArray:
     """Per-axis clamp to ``[-max_step_m, max_step_m]`` (the paper's example)."""
     if not math.isfinite(max_step_m):
@@ -104,9 +152,19 @@ def saturate(displacement_m: FloatArray, max_step_m: float) -> FloatArray:
 
 
 def dasc_step(
-    k: int | float, positions_m: FloatArray, s_hat_m: FloatArray, params: DascParams
+    k: int | float, positions_m: FloatArray, s_hat_m: FloatArray, params: DascParams,
+    velocity_mps: FloatArray | None = None, dt_s: float | None = None,
+    agent_velocity_mps: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray]:
-    """Saturated displacement (N, 2) [m/tick] and facing yaw (N,) [rad] for tick ``k``."""
+    """Saturated displacement (N, 2) [m/tick] and facing yaw (N,) [rad] for tick ``k``.
+
+    Eq. (10) unless ``params.predictive`` and a finite ``velocity_mps`` [m/s] and ``dt_s`` [s] are
+    given: then :func:`predictive_raw`, each agent facing the aim point.
+    """
+    if params.predictive and velocity_mps is not None and dt_s is not None and bool(
+            np.all(np.isfinite(velocity_mps))):
+        raw, aim = predictive_raw(k, positions_m, s_hat_m, velocity_mps, params, dt_s, agent_velocity_mps)
+        return saturate(raw, params.max_step_m), facing_yaw(positions_m, aim)
     u = saturate(dasc_raw(k, positions_m, s_hat_m, params), params.max_step_m)
     return u, facing_yaw(positions_m, s_hat_m)
 

@@ -65,11 +65,15 @@ class TeamCommands:
 def team_commands(k: int, positions_m: NDArray[np.float64], altitudes_m: list[float], s_hat_m: NDArray[np.float64],
                   health: EstimateHealth, boost: BoostState, controller: DascParams,
                   limits: SafetyLimits | list[SafetyLimits], step_s: float,
-                  previous_mps: list[tuple[float, float, float] | None] | None = None) -> TeamCommands:
+                  previous_mps: list[tuple[float, float, float] | None] | None = None,
+                  velocity_mps: NDArray[np.float64] | None = None) -> TeamCommands:
     """Commands of tick ``k`` for a team at ``positions_m`` (N, 2) [m] and ``altitudes_m`` (N) [m, world z].
 
     limits: the central limits, or one per agent (per-agent ``limits`` tighten the central ones).
-    previous_mps: each agent's last commanded velocity [m/s, world] (for ``max_accel_mps2``).
+    previous_mps: each agent's last commanded velocity [m/s, world] (for ``max_accel_mps2``, and the
+        predictive controller's agent prediction; None: at rest).
+    velocity_mps: the estimate's target velocity [m/s, world xy] (``Estimate.velocity_mps``); used only
+        with ``controller.predictive`` (None, or eq. (10): ignored).
     Order: acceleration limit, then :func:`filter_velocity` (speeds, box geofence), then minimum
     separation within the team and the polygon geofence (``groundstation/core/swarm_safety.py``).
     Updates ``boost`` in place.
@@ -83,7 +87,12 @@ def team_commands(k: int, positions_m: NDArray[np.float64], altitudes_m: list[fl
         changed = poor
     params = controller if boost.extra_phase_rad == 0.0 else dataclasses.replace(
         controller, phase_rad=controller.phase_rad + boost.extra_phase_rad)
-    u, yaw = dasc_step(k, positions_m, s_hat_m, params)
+    if controller.predictive and velocity_mps is not None:
+        agent_v = None if previous_mps is None else np.array(
+            [(0.0, 0.0) if p is None else (p[0], p[1]) for p in previous_mps], dtype=float).reshape(-1, 2)
+        u, yaw = dasc_step(k, positions_m, s_hat_m, params, velocity_mps, step_s, agent_v)
+    else:
+        u, yaw = dasc_step(k, positions_m, s_hat_m, params)
     v = displacement_to_velocity(u, step_s)
     out = []
     per_agent = limits if isinstance(limits, list) else [limits] * len(altitudes_m)

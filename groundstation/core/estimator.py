@@ -118,6 +118,9 @@ class Estimate:
     health: see :class:`EstimateHealth`.
     pairs_used: number of agent pairs that carried information this update.
     agents_used: indices (into the positions passed in) of agents whose range was used.
+    velocity_mps: the target's estimated drift velocity [m/s, world xy] at the estimate's time, or
+        None when the estimator has no velocity (the paper's TPE); the predictive controller
+        (``controller.predictive``) extrapolates with it, eq. (10) ignores it.
     """
 
     position_m: FloatArray
@@ -127,6 +130,7 @@ class Estimate:
     health: EstimateHealth
     pairs_used: int
     agents_used: tuple[int, ...] = field(default_factory=tuple)
+    velocity_mps: FloatArray | None = None
 
 
 def pair_measurement(

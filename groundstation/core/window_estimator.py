@@ -296,5 +296,6 @@ class WindowEstimator:
             health = EstimateHealth.UNEXCITED
         shown = self.s_m if self._mirror_m is None else 0.5 * (self.s_m + self._mirror_m)
         self.last = Estimate(position_m=shown.copy(), covariance=cov, information=info, min_information_eig=min_eig,
-                             health=health, pairs_used=max(0, len(used) - 1), agents_used=used)
+                             health=health, pairs_used=max(0, len(used) - 1), agents_used=used,
+                             velocity_mps=self.v_mps.copy() if p.velocity else None)
         return self.last
