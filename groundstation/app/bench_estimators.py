@@ -213,3 +213,64 @@ def main(seeds: int, ticks: int, controller: str = "paper") -> int:
     result = run(seeds=seeds, ticks=ticks, controller=controller)
     print_table(result)
     return 0
+
+
+# ----------------------------------------------------------------------------- floors (issue 11)
+
+FLOOR_ROWS: tuple[tuple[str, float | None, bool, bool, float], ...] = (
+    # (label, target turn rate [rad/tick] (None: the paper's 0.01), predictive DASC, oracle, sim response lag [s])
+    ("window, eq. 10 (the default)", None, False, False, 0.0),
+    ("window, eq. 10, straight drift (turn 0)", 0.0, False, False, 0.0),
+    ("window, eq. 10, turn 0.02 rad/tick (twice the paper's)", 0.02, False, False, 0.0),
+    ("true position and velocity, eq. 10", None, False, True, 0.0),
+    ("true position and velocity, predictive", None, True, True, 0.0),
+    ("window, predictive", None, True, False, 0.0),
+    ("window, predictive, straight drift (turn 0)", 0.0, True, False, 0.0),
+    ("window, eq. 10, agents' response lag 0.05 s", None, False, False, 0.05),
+    ("window, predictive, agents' response lag 0.05 s", None, True, False, 0.05),
+)
+
+
+def floor_one(job: tuple[int, int, int]) -> dict[str, Any]:
+    """One seed of one row of :data:`FLOOR_ROWS` (noise-free): the settled errors, |e_hat| scored
+    against s(k) and against s(k-1)."""
+    row, seed, ticks = job
+    _, turn, predictive, oracle, lag_s = FLOOR_ROWS[row]
+    cfg = _config("window", 0.3, True, 0.0, 0.0, seed, ticks, predictive)
+    t0 = cfg.targets[0]
+    if turn is not None:
+        cfg = cfg.replace(targets=(dataclasses.replace(t0, motion=dataclasses.replace(t0.motion,
+                                                                                      drift_rad_per_tick=turn)),))
+    cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, response_lag_s=lag_s))
+    trace = simulate(cfg, oracle=oracle)["target"]
+    t = np.arange(ticks)
+    settled = settled_mask(t, trace.jumps) & (t > 0)
+    assert trace.estimate_m is not None
+    prev = np.roll(trace.target_m, 1, axis=0)
+    return {"est": np.linalg.norm(trace.target_m - trace.estimate_m, axis=1)[settled].tolist(),
+            "est_prev": np.linalg.norm(prev - trace.estimate_m, axis=1)[settled].tolist(),
+            "as": trace.as_err_m[settled].tolist(),
+            "recovery": recovery_ticks(t, trace.est_err_m, trace.as_err_m, trace.jumps)}
+
+
+def floors(seeds: int = 20, ticks: int = 1000, workers: int | None = None) -> list[dict[str, Any]]:
+    """Where the noise-free floors come from (docs/architecture.md): every row of :data:`FLOOR_ROWS`."""
+    workers = workers or max(1, min(2, os.cpu_count() or 1))
+    out = []
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        for row, (label, *_rest) in enumerate(FLOOR_ROWS):
+            res = list(pool.map(floor_one, [(row, s, ticks) for s in range(seeds)]))
+            got = [x for r in res for x in r["recovery"] if x is not None]
+            out.append({"row": label,
+                        **{f"{key}_p95_m": float(np.percentile(np.concatenate([r[key] for r in res]), 95))
+                           for key in ("est", "est_prev", "as")},
+                        "recovery_median": float(np.median(got)) if got else math.nan})
+            r = out[-1]
+            print(f"{label:55s} p95 |e_hat| vs s(k) {r['est_p95_m']:.4f}, vs s(k-1) {r['est_prev_p95_m']:.4f}; "
+                  f"p95 |e_s| {r['as_p95_m']:.4f}; recovery median {r['recovery_median']:.1f}", flush=True)
+    return out
+
+
+if __name__ == "__main__":  # python -m groundstation.app.bench_estimators floors [SEEDS [TICKS]]
+    if len(sys.argv) > 1 and sys.argv[1] == "floors":
+        floors(*(int(a) for a in sys.argv[2:4]))

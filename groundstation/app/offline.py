@@ -9,6 +9,7 @@ test checks that it reproduces a lockstep run over Zenoh tick for tick. Pure: no
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -37,8 +38,13 @@ class TargetTrace:
     """(steps, 2) the estimate of each tick [m] (what the controller was given)."""
 
 
-def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
-    """Run ``steps`` ticks (default ``sim.steps``) of the config's scenario; per-target traces."""
+def simulate(cfg: Config, steps: int | None = None, oracle: bool = False) -> dict[str, TargetTrace]:
+    """Run ``steps`` ticks (default ``sim.steps``) of the config's scenario; per-target traces.
+
+    oracle: a study of the controller alone (not a real run): the controller is given the true
+    target position and drift velocity (the displacement of the tick without its jump, per second)
+    instead of the estimator's (which still runs, for its health; ``est_err_m`` is then 0).
+    """
     steps = cfg.sim.steps if steps is None else steps
     world = build_world(cfg)
     for v in world.vehicles.values():  # take-off, as the SITL driver does it
@@ -77,6 +83,11 @@ def simulate(cfg: Config, steps: int | None = None) -> dict[str, TargetTrace]:
                 ranged_s[tid] = t_s  # as the service: service.ranges_lost_hold_s
             est = estimator.update(pos, rng, t_s, cfg.sim.range_noise_m)  # as the service in lockstep
             truth = world.targets[tid].position_m
+            if oracle:
+                tp = world.targets[tid].params
+                a = tp.drift_rad_per_tick * world.tick
+                drift = tp.drift_m * np.array([math.cos(a), math.sin(a)]) / cfg.dt_s
+                est = dataclasses.replace(est, position_m=truth.copy(), velocity_mps=drift)
             est_err[tid][k] = float(np.linalg.norm(truth - est.position_m))
             as_err[tid][k] = float(np.linalg.norm(as_error(pos, truth)))
             health[tid].append(est.health.value)

@@ -142,3 +142,26 @@ def test_config_keys(tmp_path: Path) -> None:
         f.write_text(f"[controller]\n{bad}\n")
         with pytest.raises(ConfigError):
             load(f)
+
+
+def test_closed_loop_with_the_true_target_has_no_settled_error() -> None:
+    """The paper scenario (turning drift, jumps) in the offline loop, the controller given the true
+    position and velocity: eq. (10) settles at 2 |h| / |alpha|, the predictive DASC at zero."""
+    from groundstation.app.offline import simulate
+    from groundstation.core.metrics import settled_mask
+
+    cfg = paper_scenario()
+    cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, seed=1))
+    pred = cfg.replace(controller=dataclasses.replace(cfg.controller, predictive=True))
+    for c, want in ((cfg, 2 * 0.02 / 0.85), (pred, 0.0)):
+        tr = simulate(c, 300, oracle=True)["target"]
+        settled = settled_mask(np.arange(300), tr.jumps)
+        assert settled.sum() > 50
+        assert float(np.max(tr.as_err_m[settled])) == pytest.approx(want, abs=2e-4)
+
+
+def test_bench_controller_choice() -> None:
+    from groundstation.app.bench_estimators import run
+
+    with pytest.raises(ValueError, match="unknown controller"):
+        run(seeds=1, ticks=10, workers=1, controller="pid")
