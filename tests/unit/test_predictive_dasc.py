@@ -165,3 +165,13 @@ def test_bench_controller_choice() -> None:
 
     with pytest.raises(ValueError, match="unknown controller"):
         run(seeds=1, ticks=10, workers=1, controller="pid")
+
+
+def test_a_horizon_the_plant_lacks_is_unstable_beyond_0_68_tick() -> None:
+    """docs/architecture.md: with no latency in the plant, z^2 - (1 + alpha + alpha l) z + alpha l has a root
+    beyond -1 once l > -(2 + alpha) / (2 alpha) = 0.676 tick; with that latency really there it is fine."""
+    limit_ticks = -(2 - 0.85) / (2 * -0.85)
+    for ticks, diverges in ((limit_ticks - 0.05, False), (limit_ticks + 0.05, True)):
+        p = dataclasses.replace(DascParams(max_step_m=math.inf), predictive=True, command_latency_s=ticks * DT_S)
+        assert (_loop(p, 400, velocity=True)[-1] > 1.0) is diverges
+        assert _loop(p, 400, velocity=True, plant_latency_s=ticks * DT_S)[-1] < 1e-9
