@@ -498,8 +498,12 @@ def bus_lossy(tmp: Path, seed: int = 0, faults: Any = None, fly_s: float = 3.0, 
             r.check(drv.flying_commands(), "the service never flew the vehicles")
             events: dict[str, int] = {}
 
+            lost_why: list[str] = []
+
             def on_event(kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
                 events[msg.get("code", "?")] = events.get(msg.get("code", "?"), 0) + 1
+                if msg.get("code") == "failsafe_service_lost" and not proxy.counts.held:
+                    lost_why.append(str(msg.get("text", "")))
 
             assert drv.stack.drv_bus is not None
             drv.stack.drv_bus.subscribe(drv.stack.drv_bus.keys.event(), on_event)
@@ -511,6 +515,7 @@ def bus_lossy(tmp: Path, seed: int = 0, faults: Any = None, fly_s: float = 3.0, 
             proxy.active = False
             rep.close()
             r.extra["events_under_loss"] = dict(events)
+            r.extra["latched_under_loss"] = list(lost_why)
             t_outage = drv.now()
             proxy.stall()
             time.sleep(outage_s)

@@ -23,7 +23,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from faults import harness as h
-from faults import links
+from faults import links, px4
 
 Scenario = Callable[[Path, int], h.Result]
 
@@ -37,7 +37,10 @@ SCENARIOS: dict[str, Scenario] = {
     "tello": lambda tmp, seed: links.tello_link(seed),
     "tello-late": lambda tmp, seed: links.tello_link(seed, faults=links.LATE_RC, directions=("up",)),
     "mavlink": lambda tmp, seed: links.mavlink_link(seed),
+    "px4": lambda tmp, seed: px4.px4_kill9(tmp, seed),
 }
+DEFAULT = [n for n in SCENARIOS if n != "px4"]
+"""The real PX4 SITL takes about a core and half a minute per run: only with ``--only px4``."""
 
 
 def _fmt(x: float | None) -> str:
@@ -49,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", type=int, default=5, help="runs per fault (default 5)")
     p.add_argument("--only", default="", help=f"comma-separated subset of: {', '.join(SCENARIOS)}")
     args = p.parse_args(argv)
-    names = [n.strip() for n in args.only.split(",") if n.strip()] or list(SCENARIOS)
+    names = [n.strip() for n in args.only.split(",") if n.strip()] or DEFAULT
     bad = [n for n in names if n not in SCENARIOS]
     if bad:
         p.error(f"unknown fault {bad[0]!r}")
@@ -62,12 +65,17 @@ def main(argv: list[str] | None = None) -> int:
             with tempfile.TemporaryDirectory(prefix=f"fault-{name}-") as tmp:
                 try:
                     r = SCENARIOS[name](Path(tmp), seed)
+                except px4.UnavailableError as exc:
+                    print(f"{name}: skipped: {exc}", file=sys.stderr)
+                    break
                 except Exception as exc:  # noqa: BLE001 - a run that cannot even be set up counts as failed
                     r = h.Result(name, ok=False, notes=[f"{type(exc).__name__}: {exc}"[:300]])
             results.append(r)
             print(f"{name} run {seed}: {'ok' if r.ok else 'FAILED'} hold {_fmt(r.hold_s)} land {_fmt(r.land_s)} "
                   f"lost {r.lost} bad {r.bad} {r.extra}", file=sys.stderr, flush=True)
             notes += [f"{name} run {seed}: {n}" for n in r.notes]
+        if not results:
+            continue
         holds = [r.hold_s for r in results if r.hold_s is not None]
         lands = [r.land_s for r in results if r.land_s is not None]
         extra = ""

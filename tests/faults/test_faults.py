@@ -88,3 +88,20 @@ def test_a_lossy_mavlink_link_holds_at_every_deadline_and_lands() -> None:
     r = links.mavlink_link(cycles=3)
     _ok(r)
     assert r.land_s is not None and r.land_s <= links.LAND_AFTER_S + 0.3
+
+
+@pytest.mark.slow
+def test_service_kill9_against_a_real_px4(tmp_path: Path) -> None:
+    """Opt-in (GS_FAULTS_PX4=1): about 16 s and most of a core for PX4; tests/faults/run_matrix.py --only px4."""
+    import os
+
+    from faults import px4
+
+    if os.environ.get("GS_FAULTS_PX4") != "1":
+        pytest.skip("set GS_FAULTS_PX4=1 (a real PX4 SITL: about 16 s and most of a core)")
+    try:
+        r = px4.px4_kill9(tmp_path)
+    except px4.UnavailableError as exc:
+        pytest.skip(str(exc))
+    _ok(r)
+    assert r.hold_s is not None and r.hold_s <= h.TTL_S and r.bad == 0
