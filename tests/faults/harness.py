@@ -598,3 +598,54 @@ def router_restart(tmp: Path, seed: int = 0, fly_s: float = 0.5, down_s: float =
             if p is not None:
                 p.kill()
     return r
+
+
+def service_restart_resume(tmp: Path, seed: int = 0, fly_s: float = 0.5, land_after_s: float = 6.0) -> Result:
+    """kill -9 of the service, a new one at once: the vehicles hold and fly none of its commands until an operator
+    sends ``groundstation control resume``; then they fly the new service's commands (a longer ``land_after_s``,
+    so that the operator comes before the landing)."""
+    r = Result("service kill -9, a new service, then `groundstation control resume`")
+    cfg, _ = _service_rig(tmp, seed)
+    cfg = cfg.replace(failsafe=dataclasses.replace(cfg.failsafe, land_after_s=land_after_s))
+    path = write(cfg, tmp / "service-resume.toml")
+    svc = start_service(path)
+    new: Proc | None = None
+    drv: Drivers | None = None
+    try:
+        drv = Drivers(cfg)
+        r.check(drv.flying_commands(), "the service never flew the vehicles")
+        time.sleep(fly_s)
+        t_fault = drv.now()
+        svc.signal(signal.SIGKILL)
+        svc.p.wait(5)
+        new = start_service(path)
+        deadline = time.monotonic() + 5.0
+        while drv.host.refused["other_service"] < 5 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        r.extra["refused_other_service"] = drv.host.refused["other_service"]
+        r.check(drv.host.refused["other_service"] > 0, "the new service's commands never reached the host")
+        t_resume = drv.now()
+        held = drv.trace(t_fault)
+        for aid, tr in held.items():
+            r.check(tr.land_s is None, f"{aid} landed before the operator came")
+        ctl = subprocess.run([*EXE, "control", "resume", "--config", str(path), "--timeout", "3"],
+                             capture_output=True, text=True, timeout=60)
+        r.extra["control"] = ctl.returncode
+        r.check(ctl.returncode == 0, f"groundstation control resume: {ctl.returncode} {ctl.stdout} {ctl.stderr}")
+        r.check(drv.flying_commands(5.0), "the vehicles did not fly the new service's commands after the resume")
+        before = [s for s in drv.samples if t_fault <= s.t_s < t_resume]
+        traces = drv.trace(t_fault)
+        holds = [t.hold_s for t in traces.values() if t.hold_s is not None]
+        r.hold_s = max(holds) if len(holds) == len(traces) else None
+        r.check(r.hold_s is not None and r.hold_s <= TTL_S + SLACK_S, f"hold after {r.hold_s} s")
+        hold_at = {aid: t_fault + (t.hold_s or 0.0) for aid, t in traces.items()}
+        r.bad = sum(1 for s in before for aid, v in s.v.items() if s.t_s > hold_at[aid] and v[0] > 0.0)
+        r.check(r.bad == 0, f"{r.bad} samples flew the new service's commands before the resume")
+        r.extra["resumed_after_s"] = round(drv.now() - t_fault, 2)
+    finally:
+        if drv is not None:
+            drv.close()
+        svc.kill()
+        if new is not None:
+            new.kill()
+    return r

@@ -31,6 +31,7 @@ SCENARIOS: dict[str, Scenario] = {
     "kill9": lambda tmp, seed: h.service_signal(tmp, signal.SIGKILL, seed),
     "sigstop": lambda tmp, seed: h.service_signal(tmp, signal.SIGSTOP, seed, stop_s=1.2),
     "restart": lambda tmp, seed: h.service_restart(tmp, seed),
+    "resume": lambda tmp, seed: h.service_restart_resume(tmp, seed),
     "driver": lambda tmp, seed: h.driver_kill(tmp, seed),
     "bus": lambda tmp, seed: h.bus_lossy(tmp, seed),
     "router": lambda tmp, seed: h.router_restart(tmp, seed),

@@ -105,3 +105,9 @@ def test_service_kill9_against_a_real_px4(tmp_path: Path) -> None:
         pytest.skip(str(exc))
     _ok(r)
     assert r.hold_s is not None and r.hold_s <= h.TTL_S and r.bad == 0
+
+
+def test_a_restarted_service_flies_only_after_groundstation_control_resume(tmp_path: Path) -> None:
+    r = h.service_restart_resume(tmp_path)
+    _ok(r)
+    assert r.extra["control"] == 0 and r.bad == 0
