@@ -18,6 +18,7 @@ import contextlib
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -54,8 +55,20 @@ class _Sink:
         pass
 
 
+@dataclass
+class Stall:
+    """Freeze the link (every datagram held, both ways) ``after_s`` into the second cycle for ``for_s``, then
+    release the backlog at once. Filled in: when it was released and the index of the newest command then."""
+
+    proxies: tuple[UdpProxy, ...]
+    after_s: float = 0.2
+    for_s: float = 0.5
+    restored_at: float | None = None
+    newest_k: int = -1
+
+
 def _fly_cycles(cmd: Callable[[VelocityCommand], None], cycles: int, fly_s: float,
-                pause_s: float) -> tuple[list[float], list[float], list[float]]:
+                pause_s: float, stall: Stall | None = None) -> tuple[list[float], list[float], list[float]]:
     """Command the ramp for ``fly_s``, pause ``pause_s`` (the last pause: until landed, by the caller);
     returns (each cycle's start, the deadline of each cycle's last command, the speed of every command sent)."""
     starts: list[float] = []
@@ -67,6 +80,15 @@ def _fly_cycles(cmd: Callable[[VelocityCommand], None], cycles: int, fly_s: floa
         end = time.monotonic() + fly_s
         dl = time.monotonic()
         while time.monotonic() < end:
+            if stall is not None and c == 1:
+                into = time.monotonic() - starts[-1]
+                if stall.restored_at is None and into >= stall.after_s + stall.for_s:
+                    for p in stall.proxies:
+                        p.restore()
+                    stall.restored_at, stall.newest_k = time.monotonic(), k - 1
+                elif stall.restored_at is None and into >= stall.after_s and not stall.proxies[0].counts.held:
+                    for p in stall.proxies:
+                        p.stall()
             v = RAMP0 + RAMP_STEP * k
             k += 1
             speeds.append(v)
@@ -81,6 +103,19 @@ def _fly_cycles(cmd: Callable[[VelocityCommand], None], cycles: int, fly_s: floa
 
 HOLD_BOUND_S = 0.5
 """A hold must come within this of the deadline on the faulted links (20 Hz streams, 20 % loss, late ones)."""
+
+
+def _analyse_stall(r: Result, applied: list[tuple[float, float]], stall: Stall) -> None:
+    """After the link returned: set-points applied from commands older than the newest one sent before the
+    release (the backlog replayed), and for how long."""
+    if stall.restored_at is None:
+        r.check(False, "the stall never ended")
+        return
+    stale = [t for t, v in applied if t >= stall.restored_at and v > 0.0
+             and round((v - RAMP0) / RAMP_STEP) < stall.newest_k - 1]
+    r.extra["replayed_after_return"] = len(stale)
+    r.extra["replay_lasted_s"] = round(max(stale) - stall.restored_at, 3) if stale else 0.0
+    r.bad += len(stale)
 
 
 def _analyse(r: Result, applied: list[tuple[float, float]], starts: list[float], deadlines: list[float],
@@ -118,7 +153,8 @@ def _analyse(r: Result, applied: list[tuple[float, float]], starts: list[float],
 
 
 def tello_link(seed: int = 0, faults: Faults | None = None, cycles: int = 4, fly_s: float = 0.8,
-               pause_s: float = 0.5, directions: tuple[str, ...] = ("up", "down")) -> Result:
+               pause_s: float = 0.5, directions: tuple[str, ...] = ("up", "down"),
+               stall_s: float | None = None) -> Result:
     from contract.factories_tello import process_ports
 
     from groundstation.drivers.tello import TelloLink, TelloLinkOptions
@@ -127,7 +163,8 @@ def tello_link(seed: int = 0, faults: Faults | None = None, cycles: int = 4, fly
 
     f = faults or LINK_FAULTS
     way = "both ways" if len(directions) == 2 else "to the drone"
-    r = Result(f"Tello SDK link: every moving rc {f.reorder_s * 1000:.0f} ms late ({way})" if f.late else
+    r = Result(f"Tello SDK link frozen {stall_s:g} s mid-flight, the backlog released at once" if stall_s else
+               f"Tello SDK link: every moving rc {f.reorder_s * 1000:.0f} ms late ({way})" if f.late else
                f"Tello SDK link: {f.loss:.0%} loss, {f.delay_s * 1000:.0f}+{f.jitter_s * 1000:.0f} ms, "
                f"{f.duplicate:.0%} dup, {f.reorder:.0%} reorder by {f.reorder_s * 1000:.0f} ms ({way})")
     local, state = process_ports()
@@ -169,11 +206,15 @@ def tello_link(seed: int = 0, faults: Faults | None = None, cycles: int = 4, fly
         v.takeoff(1.0, 10.0)
         flying.set()
         cmd_proxy.active = st_proxy.active = True
-        starts, deadlines, speeds = _fly_cycles(v.command, cycles, fly_s, pause_s)
+        stall = None if stall_s is None else Stall((cmd_proxy, st_proxy), for_s=stall_s)
+        starts, deadlines, speeds = _fly_cycles(v.command, cycles, max(fly_s, 0.4 + (stall_s or 0.0)), pause_s,
+                                                stall)
         end = time.monotonic() + LAND_AFTER_S + 3.0
         while not landed_at and time.monotonic() < end:
             time.sleep(0.02)
         _analyse(r, applied, starts, deadlines, speeds, landed_at[0] if landed_at else None)
+        if stall is not None:
+            _analyse_stall(r, applied, stall)
         r.extra["proxy"] = {"cmd": cmd_proxy.counts.dropped, "state": st_proxy.counts.dropped}
     finally:
         with contextlib.suppress(Exception):
@@ -185,13 +226,14 @@ def tello_link(seed: int = 0, faults: Faults | None = None, cycles: int = 4, fly
 
 
 def mavlink_link(seed: int = 0, faults: Faults | None = None, cycles: int = 4, fly_s: float = 0.8,
-                 pause_s: float = 0.5) -> Result:
+                 pause_s: float = 0.5, stall_s: float | None = None) -> Result:
     from groundstation.drivers.mavlink import MavlinkLink, MavlinkLinkOptions, MavlinkVehicleOptions
     from groundstation.sitl.mavlink_emulator import EmulatedVehicle, MavlinkEmulator
     from groundstation.sitl.world import SimVehicle, SimWorld
 
     f = faults or LINK_FAULTS
-    r = Result(f"MAVLink link: {f.loss:.0%} loss, {f.delay_s * 1000:.0f}+{f.jitter_s * 1000:.0f} ms, "
+    r = Result(f"MAVLink link frozen {stall_s:g} s mid-flight, the backlog released at once" if stall_s else
+               f"MAVLink link: {f.loss:.0%} loss, {f.delay_s * 1000:.0f}+{f.jitter_s * 1000:.0f} ms, "
                f"{f.duplicate:.0%} dup, {f.reorder:.0%} reorder by {f.reorder_s * 1000:.0f} ms (both ways)")
     import socket
 
@@ -223,7 +265,9 @@ def mavlink_link(seed: int = 0, faults: Faults | None = None, cycles: int = 4, f
         v.takeoff(1.0, 10.0)
         flying.set()
         proxy.active = True
-        starts, deadlines, speeds = _fly_cycles(v.command, cycles, fly_s, pause_s)
+        stall = None if stall_s is None else Stall((proxy,), for_s=stall_s)
+        starts, deadlines, speeds = _fly_cycles(v.command, cycles, max(fly_s, 0.4 + (stall_s or 0.0)), pause_s,
+                                                stall)
         end = time.monotonic() + LAND_AFTER_S + 3.0
         while time.monotonic() < end:
             if ev.mode == "auto.land":
@@ -231,6 +275,8 @@ def mavlink_link(seed: int = 0, faults: Faults | None = None, cycles: int = 4, f
                 break
             time.sleep(0.005)
         _analyse(r, applied, starts, deadlines, speeds, landed_at[0] if landed_at else None)
+        if stall is not None:
+            _analyse_stall(r, applied, stall)
         r.extra["proxy"] = dataclasses_counts(proxy)
     finally:
         with contextlib.suppress(Exception):

@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from faults import harness as h
 from faults import links, px4
+from faults.proxy import Faults
 
 Scenario = Callable[[Path, int], h.Result]
 
@@ -38,6 +39,8 @@ SCENARIOS: dict[str, Scenario] = {
     "tello": lambda tmp, seed: links.tello_link(seed),
     "tello-late": lambda tmp, seed: links.tello_link(seed, faults=links.LATE_RC, directions=("up",)),
     "mavlink": lambda tmp, seed: links.mavlink_link(seed),
+    "tello-stall": lambda tmp, seed: links.tello_link(seed, faults=Faults(), cycles=3, stall_s=0.5),
+    "mavlink-stall": lambda tmp, seed: links.mavlink_link(seed, faults=Faults(), cycles=3, stall_s=0.5),
     "px4": lambda tmp, seed: px4.px4_kill9(tmp, seed),
 }
 DEFAULT = [n for n in SCENARIOS if n != "px4"]
@@ -90,6 +93,10 @@ def main(argv: list[str] | None = None) -> int:
             latched = sum(1 for r in results if r.extra.get("events_under_loss", {}).get("failsafe_service_lost"))
             extra = (f"longest hold under loss {longest:.2f} s; replays refused {refused} of {sent}; runs where "
                      f"the loss alone latched a vehicle (held, landed) {latched}")
+        if name.endswith("-stall"):
+            n_stale = sum(r.extra.get("replayed_after_return", 0) for r in results)
+            lasted = max(r.extra.get("replay_lasted_s", 0.0) for r in results)
+            extra = f"stale set-points applied after the link returned {n_stale}, within {lasted * 1000:.0f} ms"
         rows.append((results[0].fault, len(results), max(holds) if holds else None, max(lands) if lands else None,
                      sum(r.lost for r in results), sum(r.bad for r in results),
                      sum(1 for r in results if not r.ok), extra))
