@@ -151,7 +151,8 @@ class Trace:
     hold_s: float | None = None
     land_s: float | None = None
     flown_after_hold: int = 0
-    """Samples after the hold, before the landing, with a non-zero commanded velocity (stale commands flown)."""
+    """Samples later than a command sent before the fault can live, before the landing, with a non-zero
+    commanded velocity (stale commands flown)."""
 
 
 class Drivers:
@@ -205,24 +206,28 @@ class Drivers:
             time.sleep(0.02)
         return False
 
-    def trace(self, t_fault: float, agents: list[str] | None = None) -> dict[str, Trace]:
-        """Per vehicle: time from ``t_fault`` to its first zero commanded velocity and to its landing's start."""
+    def trace(self, t_fault: float, agents: list[str] | None = None, stale_after_s: float = TTL_S + SLACK_S,
+              until: float | None = None) -> dict[str, Trace]:
+        """Per vehicle, from ``t_fault`` (to ``until``): the time to its hold (the first sample after the last one
+        with a non-zero commanded velocity before the landing) and to its landing's start; the samples that flew
+        later than ``stale_after_s`` after the fault (no command sent before the fault lives that long)."""
         out: dict[str, Trace] = {}
         for aid in agents or list(self.world.vehicles):
             tr = Trace()
-            for s in self.samples:
-                if s.t_s < t_fault:
-                    continue
+            seq = [s for s in self.samples if s.t_s >= t_fault and (until is None or s.t_s < until)]
+            last_moving: float | None = None
+            for s in seq:
                 c, _, _, fl, ld = s.v[aid]
-                if tr.land_s is None and (ld or not fl):
+                if ld or not fl:
                     tr.land_s = s.t_s - t_fault
-                    if tr.hold_s is None:
-                        tr.hold_s = tr.land_s
                     break
-                if tr.hold_s is None and c == 0.0:
-                    tr.hold_s = s.t_s - t_fault
-                elif tr.hold_s is not None and c > 0.0:
-                    tr.flown_after_hold += 1
+                if c > 0.0:
+                    last_moving = s.t_s
+                    if s.t_s > t_fault + stale_after_s:
+                        tr.flown_after_hold += 1
+            after = [s for s in seq if last_moving is None or s.t_s > last_moving]
+            if after:
+                tr.hold_s = after[0].t_s - t_fault
             out[aid] = tr
         return out
 
@@ -541,7 +546,10 @@ def bus_lossy(tmp: Path, seed: int = 0, faults: Any = None, fly_s: float = 3.0, 
             r.extra["proxy"] = dataclasses.asdict(proxy.counts)
             r.check(rep.sent > 0 and drv.host.refused["replayed"] > 0, "no replay reached the host")
             r.check(r.bad == 0, f"{r.bad} commands applied out of order or twice")
-            _worst(drv.trace(t_outage), r, TTL_S + SLACK_S, LAND_AFTER_S + TTL_S + SLACK_S)
+            # a command already in the proxy when the link froze still arrives, up to its largest delay late
+            late = f.delay_s + f.jitter_s + f.reorder_s + f.duplicate_after_s
+            _worst(drv.trace(t_outage, stale_after_s=TTL_S + late + SLACK_S), r, TTL_S + late + SLACK_S,
+                   LAND_AFTER_S + TTL_S + late + SLACK_S)
     finally:
         if rep is not None:
             rep.close()
@@ -625,7 +633,7 @@ def service_restart_resume(tmp: Path, seed: int = 0, fly_s: float = 0.5, land_af
         r.extra["refused_other_service"] = drv.host.refused["other_service"]
         r.check(drv.host.refused["other_service"] > 0, "the new service's commands never reached the host")
         t_resume = drv.now()
-        held = drv.trace(t_fault)
+        held = drv.trace(t_fault, until=t_resume)
         for aid, tr in held.items():
             r.check(tr.land_s is None, f"{aid} landed before the operator came")
         ctl = subprocess.run([*EXE, "control", "resume", "--config", str(path), "--timeout", "3"],
@@ -633,13 +641,10 @@ def service_restart_resume(tmp: Path, seed: int = 0, fly_s: float = 0.5, land_af
         r.extra["control"] = ctl.returncode
         r.check(ctl.returncode == 0, f"groundstation control resume: {ctl.returncode} {ctl.stdout} {ctl.stderr}")
         r.check(drv.flying_commands(5.0), "the vehicles did not fly the new service's commands after the resume")
-        before = [s for s in drv.samples if t_fault <= s.t_s < t_resume]
-        traces = drv.trace(t_fault)
-        holds = [t.hold_s for t in traces.values() if t.hold_s is not None]
-        r.hold_s = max(holds) if len(holds) == len(traces) else None
+        holds = [t.hold_s for t in held.values() if t.hold_s is not None]
+        r.hold_s = max(holds) if len(holds) == len(held) else None
         r.check(r.hold_s is not None and r.hold_s <= TTL_S + SLACK_S, f"hold after {r.hold_s} s")
-        hold_at = {aid: t_fault + (t.hold_s or 0.0) for aid, t in traces.items()}
-        r.bad = sum(1 for s in before for aid, v in s.v.items() if s.t_s > hold_at[aid] and v[0] > 0.0)
+        r.bad = sum(t.flown_after_hold for t in held.values())
         r.check(r.bad == 0, f"{r.bad} samples flew the new service's commands before the resume")
         r.extra["resumed_after_s"] = round(drv.now() - t_fault, 2)
     finally:
