@@ -27,3 +27,11 @@ def test_quick_speed_bench_prints_ticks_per_second(capsys: pytest.CaptureFixture
     wall_s, ticks_per_s = float(row.group(1)), float(row.group(2))
     assert wall_s > 0 and ticks_per_s > 0
     assert ticks_per_s == pytest.approx(60 / wall_s, rel=0.01)
+
+
+def test_the_mavlink_benchmark_runs_one_vehicle() -> None:
+    """groundstation/app/bench_mavlink.py on one emulated vehicle: it measures something (figures are its job)."""
+    from groundstation.app.bench_mavlink import run
+
+    r = run(1, 0.5, 2)
+    assert r["vehicles"] == 1 and r["odom_median_hz"] > 0 and 0 < r["cmd_max_ms"] < 1000
