@@ -261,7 +261,7 @@ class DriverHost:
         self.refused[reason] += 1
         if reason not in self._refused_logged:
             self._refused_logged.add(reason)
-            log.warning("refused a command: %s (further ones like it are counted, not logged)", text)
+            log.warning("refused: %s (further ones like it are counted, not logged)", text)
 
     # ------------------------------------------------------------------ lifecycle, all vehicles at once
     def _parallel(self, phase: str, fn: Callable[[_Slot], Any], timeout_s: float,

@@ -18,7 +18,6 @@ Everything stays on loopback. Run::
 from __future__ import annotations
 
 import argparse
-import socket
 import statistics
 import threading
 import time
@@ -37,6 +36,7 @@ from groundstation.drivers.base import (
 )
 from groundstation.drivers.mavlink import MavlinkLink, MavlinkLinkOptions, MavlinkVehicle, MavlinkVehicleOptions
 from groundstation.sitl.mavlink_emulator import EmulatedVehicle, MavlinkEmulator
+from groundstation.sitl.tello_emulator import free_udp_port
 from groundstation.sitl.world import SimVehicle, SimWorld
 
 
@@ -58,18 +58,12 @@ class _Counter:
         pass
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def run(n: int, seconds: float, commands: int) -> dict[str, float]:
     """One case: ``n`` vehicles. Returns the figures (see the module docstring)."""
     starts = {f"v{i}": (3.0 * (i % 8), 3.0 * (i // 8), 0.0) for i in range(n)}
     world = SimWorld(dt_s=0.1, vehicles={a: SimVehicle(a, np.array(p)) for a, p in starts.items()}, targets={},
                      seed=0)
-    port = _free_udp_port()
+    port = free_udp_port()
     sink = _Counter()
     link = MavlinkLink(f"mavlink+udpin://127.0.0.1:{port}", MavlinkLinkOptions(),
                        LinkContext(clock=time.monotonic, sink=sink, land_after_s=5.0))

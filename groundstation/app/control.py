@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import secrets
+import sys
 import threading
 import time
 from typing import Any
@@ -96,6 +97,4 @@ def send_control(cfg: Config, action: str, agents: list[str] | None = None, reas
 
 
 def _say(out: Any, text: str) -> None:
-    import sys
-
     print(text, file=out or sys.stdout, flush=True)
