@@ -883,8 +883,13 @@ def test_the_host_publishes_what_the_vehicles_push_in_the_world_frame(flying: Ho
         for m in env.msgs("range", a):
             assert m["target"] in h.target_ids and finite(m["range_m"]) and m["range_m"] >= 0, m
         for tid, r in rngs.items():
-            assert any(m["target"] == tid and m["t"] == r.t_s and m["range_m"] == pytest.approx(r.range_m)
-                       for m in env.msgs("range", a)), (a, tid)
+            # The snapshot may hold a range pushed after the wait above, still on its way over the
+            # bus (delivery is asynchronous): wait for it rather than race it.
+            def on_bus(a: str = a, tid: str = tid, r: Any = r) -> bool:
+                return any(m["target"] == tid and m["t"] == r.t_s and m["range_m"] == pytest.approx(r.range_m)
+                           for m in env.msgs("range", a))
+
+            assert wait_until(on_bus, 10.0), (a, tid, r)
         st = env.msgs("status", a)[-1]
         assert st["flying"] and st["armed"] and st["link_ok"] and st["landed_state"] == "in_air", st
 
