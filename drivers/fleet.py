@@ -45,8 +45,11 @@ class Fleet:
         host = DriverHost(bus, clock=clock, land_after_s=cfg.failsafe.land_after_s,
                           lost_after_s=cfg.failsafe.service_lost_after_s,
                           land_below_battery_pct=cfg.failsafe.land_below_battery_pct)
+        # links may use the bus (``"bus"``: an external pose source) and their agents' frames (``"frames"``:
+        # agent id -> VehicleFrame, for a source that measures in the world frame)
+        frames: dict[str, VehicleFrame] = {}
         ctx = LinkContext(clock=clock, sink=host, land_after_s=cfg.failsafe.land_after_s,
-                          resources=dict(resources or {}))
+                          resources={"bus": bus, "frames": frames, **dict(resources or {})})
         fleet = cls(host)
         for i, lc in enumerate(cfg.links):
             agents = [(j, a) for j, a in enumerate(cfg.agents) if a.link == lc.id]
@@ -55,8 +58,9 @@ class Fleet:
             link = make_link(lc.uri, lc.options, ctx, path=f"links[{i}]")
             for j, a in agents:
                 opts = vehicle_options(lc.uri, a.vehicle, f"agents[{j}].vehicle")
+                frames[a.id] = VehicleFrame(a.frame)
                 veh = link.add_vehicle(a.id, opts, vehicle_limits(cfg, a.id))
-                host.add(veh, VehicleFrame(a.frame))
+                host.add(veh, frames[a.id])
             fleet.links[lc.id] = link
         return fleet
 
