@@ -66,6 +66,9 @@ class SimRunner:
         # Instrumentation (benchmarks): called as on_published(tick, t) once a tick's telemetry, truth and clock
         # are published, with t = time.perf_counter() taken just before the tick's first odometry was published.
         self.on_published: Callable[[int, float], None] | None = None
+        self.extra_truth: Callable[[], dict[str, dict[str, float]]] | None = None
+        """Vehicles the world does not step (emulated ones, stepped by their emulators): agent id -> their true
+        ``{"x", "y", "z"}`` [m, world], added to every tick's ``truth.agents``."""
 
     def start(self, takeoff: bool = True) -> None:
         """Presence, subscriptions; with ``takeoff`` also open the links, connect and take off (instant in SITL)."""
@@ -107,6 +110,8 @@ class SimRunner:
         w.notify_tick()  # the SITL links push this tick's odometry and ranges; the host publishes them
         ranges = self.host.take_published_ranges()
         truth = w.truth()
+        if self.extra_truth is not None:
+            truth["agents"] = {**truth["agents"], **self.extra_truth()}  # type: ignore[dict-item]
         self.bus.publish("truth", keys.truth(), {"v": 1, "t": w.t_s, "seq": self._seq, **truth})
         # The clock names what was published for this tick: Zenoh orders samples per
         # subscriber, not across subscribers, so the service waits for exactly these.

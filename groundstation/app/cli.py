@@ -1,6 +1,8 @@
 """The ``groundstation`` command line.
 
     groundstation --sitl                 dry run: the paper's scenario in the SITL world, lockstep, live view
+    groundstation --sitl --driver tello  the same, in real time, through the real Tello driver (or mavlink, px4)
+                                         against emulated vehicles on loopback
     groundstation fly [--config FILE]    fly the config's vehicles: connect, pre-flight, take off, encircle, land
     groundstation --config FILE          the same as ``fly --config FILE``
     groundstation service --config FILE  the service alone
@@ -24,6 +26,7 @@ import threading
 import time
 from pathlib import Path
 
+from groundstation.app.emulated import DRIVERS
 from groundstation.config import Config, ConfigError, check, load, paper_scenario
 from groundstation.wire.protocol import CONTROL_ACTIONS
 
@@ -33,6 +36,9 @@ EPILOG = """examples:
   groundstation fly --config lab.toml --duration 60     the vehicles of lab.toml (see docs/drivers.md)
   groundstation --sitl --speed max --steps 1000 --headless --out runs/long
   groundstation --sitl --seed 7 --summary-json /tmp/s.json
+  groundstation --sitl --driver tello                   the real Tello driver against emulated Tellos, real time
+  groundstation --sitl --driver mavlink --duration 20   the pymavlink driver against PX4-like emulated vehicles
+  groundstation --sitl --driver tello --driver-agents a1   a mixed team: a1 an emulated Tello, a2 a SITL agent
   groundstation config > my.toml && groundstation --sitl --config my.toml
   groundstation service --config my.toml                the service alone (agents attach over Zenoh)
   groundstation sim --config my.toml                    the SITL world alone, against that service
@@ -127,7 +133,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="no live view: a status line every 5 s on stderr and the summary at the end")
     p.add_argument("--no-plots", action="store_true", help="skip errors.png and trajectory.png")
     p.add_argument("--duration", type=float, metavar="S",
-                   help="with --config (a flight): seconds to encircle before landing (default: flight.duration_s)")
+                   help="with --config (a flight) or --driver: seconds to encircle before landing "
+                        "(default: flight.duration_s; with --driver and --steps: steps x dt_s)")
+    p.add_argument("--driver", choices=list(DRIVERS), default="sitl",
+                   help="with --sitl: what flies the agents. sitl (default): the SITL link, lockstep. tello: the "
+                        "real Tello driver (djitellopy) against emulated Tellos, each on its own 127.0.0.x; "
+                        "mavlink: the real pymavlink driver against PX4-like emulated vehicles on 127.0.0.1 UDP "
+                        "ports; px4: the MAVSDK driver (px4+mavsdk://) against the same emulator, once it is "
+                        "built. A real driver runs in real time as `groundstation fly` does (connect, pre-flight, "
+                        "take off, encircle for --duration, land), in the same SITL world (its target), with the "
+                        "same live view, run folder and summary.json (see docs/drivers/tello.md, "
+                        "docs/drivers/px4.md)")
+    p.add_argument("--driver-agents", metavar="IDS",
+                   help="with --driver: only these comma-separated agents go through that driver; the others stay "
+                        "on the SITL link (a mixed team; default: every agent)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     f = sub.add_parser("fly", help="fly the config's vehicles (default: SITL links, real time)",
                        description="Fly the vehicles the config's [[links]] and [[agents]] name: connect, pre-flight, "
@@ -443,6 +462,8 @@ def _main(argv: list[str] | None = None) -> int:
             return _run_service(cfg)
         if args.command == "sim":
             return _run_sim(cfg, args)
+        if args.command is None and (args.driver != "sitl" or args.driver_agents) and not args.sitl:
+            parser.error("--driver and --driver-agents go with --sitl (a dry run: groundstation --sitl --driver tello)")
         if args.command == "fly" or (not args.sitl and args.config is not None):
             return _run_fly(cfg, args)
         if not args.sitl:
@@ -465,6 +486,8 @@ def _run_dry(cfg: Config, args: argparse.Namespace) -> int:
               "(fly real vehicles with `groundstation fly --config FILE`)", file=sys.stderr)
         return 2
     cfg = resolve_dry_run_endpoint(cfg)
+    if args.driver != "sitl" or args.driver_agents:
+        return _run_driver_dry(cfg, args)
     out = args.out or default_run_dir()
     opts = RunOptions(steps=cfg.sim.steps, speed=args.speed or 1.0, out_dir=out, summary_json=args.summary_json,
                       headless=args.headless or not sys.stdout.isatty(), plots=not args.no_plots)
@@ -479,6 +502,47 @@ def _run_dry(cfg: Config, args: argparse.Namespace) -> int:
     print_summary(summary, console)
     console.print(f"run folder: {out}")
     return 0
+
+
+def _run_driver_dry(cfg: Config, args: argparse.Namespace) -> int:
+    """``--sitl --driver tello|mavlink|px4``: the scenario flown through a real driver against emulated vehicles
+    (:mod:`groundstation.app.emulated`), in real time, as ``groundstation fly`` flies (phases, landing)."""
+    from rich.console import Console
+
+    from groundstation.app.emulated import prepare
+    from groundstation.app.fly import FlyOptions, run_fly
+    from groundstation.app.liveview import print_summary
+
+    if args.driver == "sitl":
+        raise ConfigError("--driver-agents needs a real driver: --driver tello, mavlink or px4")
+    if args.mode == "lockstep" or (args.speed is not None and args.speed != 1.0):
+        raise ConfigError(f"--driver {args.driver} runs in real time at speed 1 (the emulated vehicles fly on the wall "
+                          "clock): drop --mode lockstep and --speed")
+    agents = [a.strip() for a in args.driver_agents.split(",") if a.strip()] if args.driver_agents else None
+    if args.duration is not None:
+        duration = args.duration
+    elif args.steps is not None:
+        duration = args.steps * cfg.dt_s
+    else:
+        duration = cfg.sim.steps * cfg.dt_s
+    if not (math.isfinite(duration) and duration > 0):
+        raise ConfigError(f"--duration must be a number of seconds > 0 with --driver, got {duration}")
+    cfg, emulation = prepare(cfg, args.driver, agents)
+    out = args.out or Path("runs") / time.strftime(f"sitl-{args.driver}-%Y%m%d-%H%M%S")
+    console = Console(stderr=False)
+    if not args.headless:
+        via = ", ".join(f"{a} {emulation.ips.get(a) or 'system ' + str(emulation.system_ids.get(a))}"
+                        for a in emulation.starts)
+        console.print(f"[bold]groundstation[/] dry run through the {args.driver} driver: {via} emulated on loopback; "
+                      f"{len(cfg.agents)} agents, {duration:g} s, seed {cfg.sim.seed}, realtime, "
+                      f"Zenoh {cfg.zenoh.mode} on {', '.join(cfg.zenoh.listen)}")
+    opts = FlyOptions(duration_s=duration, out_dir=out, summary_json=args.summary_json,
+                      headless=args.headless or not sys.stdout.isatty(), plots=not args.no_plots)
+    summary, code = run_fly(cfg, opts, console, emulation=emulation)
+    if summary:
+        print_summary(summary, console)
+        console.print(f"run folder: {out}")
+    return code
 
 
 def _run_fly(cfg: Config, args: argparse.Namespace) -> int:

@@ -201,12 +201,18 @@ def _say(console: Any, text: str) -> None:
         print(text, file=sys.stderr, flush=True)
 
 
-def run_fly(cfg: Config, opts: FlyOptions, console: Any = None) -> tuple[dict[str, Any], int]:
-    """Fly the config's vehicles; returns (summary, exit code: 0 ok, 1 a phase failed)."""
+def run_fly(cfg: Config, opts: FlyOptions, console: Any = None,
+            emulation: Any = None) -> tuple[dict[str, Any], int]:
+    """Fly the config's vehicles; returns (summary, exit code: 0 ok, 1 a phase failed).
+
+    emulation: a driver dry run's emulators (``groundstation --sitl --driver ...``,
+    :mod:`groundstation.app.emulated`): started with the SITL world, stopped last; ``summary.json`` adds
+    ``driver``, ``emulated`` (each emulated vehicle's height and whether it flies at the end) and
+    ``external_ranges`` (ranges an external range source published)."""
     cfg = cfg.replace(service=dataclasses.replace(cfg.service, mode="realtime"))
     fl = cfg.flight
     operator = opts.operator or fl.operator
-    stack = Stack(cfg, speed=1.0)
+    stack = Stack(cfg, speed=1.0, emulation=emulation)
     ctl: FlightControl | None = None
     keys: KeyReader | None = None
     phases: list[dict[str, Any]] = []
@@ -233,7 +239,8 @@ def run_fly(cfg: Config, opts: FlyOptions, console: Any = None) -> tuple[dict[st
                        stack.drv_bus, stack.runner, console,
                        {"final_state": final_state, "phases": done_phases, "end_reason": reason,
                         "encircle_s": encircle_s, "mode": "fly", "scored_ticks": list(window or ()),
-                        **({"operator": operator_report()} if operator else {}), **more},
+                        **({"operator": operator_report()} if operator else {}),
+                        **(emulation.report() if emulation is not None else {}), **more},
                        window, writer=writer)
 
     def operator_report() -> dict[str, Any]:

@@ -163,6 +163,9 @@ class Stack:
     role: ``all`` (both sides), ``service`` (the service alone: ``groundstation service``) or ``drivers``
         (the world and the links alone, connecting to a service elsewhere: ``groundstation sim``).
     sitl_only: build only the ``sitl://`` links (a dry run never contacts a vehicle).
+    emulation: a driver dry run's emulators (:class:`groundstation.app.emulated.Emulation`): the SITL world is
+        built even with no ``sitl://`` agent (it holds the targets), the emulators are started for it before the
+        links are made, its vehicles' true positions join the world's truth, and :meth:`close` stops them last.
     """
 
     cfg: Config
@@ -170,6 +173,7 @@ class Stack:
     record: bool = True
     role: str = "all"
     sitl_only: bool = False
+    emulation: Any = None
     keys: Keys = field(init=False)
     svc_bus: Bus | None = None
     drv_bus: Bus | None = None
@@ -229,14 +233,18 @@ class Stack:
         drv_side: Any = self.drv_bus  # the world's and the host's publications reach the recorder in-process
         if self.recorder is not None:
             drv_side = TapBus(self.drv_bus, self.recorder.on_local)
-        if cfg.agents_on("sitl"):
+        if cfg.agents_on("sitl") or self.emulation is not None:
             world = build_world(cfg)
+            if self.emulation is not None:
+                self.emulation.start(world, drv_side)  # the emulated vehicles answer before any link opens
             fleet = Fleet.from_config(cfg, drv_side, clock=lambda: world.t_s, resources={"sitl_world": world},
                                       schemes={"sitl"} if self.sitl_only else None)
             if self.recorder is not None:
                 self.recorder.local_agents.update(fleet.host.agent_ids)
                 self.recorder.run_clock = lambda: world.t_s
             self.runner = SimRunner(cfg, drv_side, world=world, fleet=fleet)
+            if self.emulation is not None:
+                self.runner.extra_truth = self.emulation.truth_agents
             self.runner.start(takeoff=takeoff)
             self.fleet = fleet
         else:
@@ -376,6 +384,8 @@ class Stack:
         """Close the links and both sessions; forget the stack."""
         if self.fleet is not None:
             self.fleet.close()
+        if self.emulation is not None:
+            self.emulation.close()
         if self.drv_bus is not None:
             self.drv_bus.close()
         if self.svc_bus is not None:

@@ -79,7 +79,9 @@ def build_summary(cfg: Config, recorder: Recorder, steps: int, wall_s: float, st
                   extra: dict[str, Any] | None = None, window: tuple[int, int] | None = None) -> dict[str, Any]:
     """The ``summary.json`` dict (field names fixed by the spine issue).
 
-    window: score only ticks ``k0 <= k < k1`` (a flight's encircle phase, without take-off and landing).
+    window: score only ticks ``k0 <= k < k1`` (a flight's encircle phase, without take-off and landing), settled
+        as a dry run's are but counted from ``k0``: a tick is settled from ``k0 + SETTLE_MIN_TICK`` on (the
+        encirclement's own start-up, as a dry run's first ticks are), away from jumps as always.
     """
     tables = recorder.target_table()
     per_target = {}
@@ -94,7 +96,12 @@ def build_summary(cfg: Config, recorder: Recorder, steps: int, wall_s: float, st
             tab = {c: v[keep] for c, v in tab.items()}
             ticks = ticks[keep]
             jumps = [j for j in jumps if window[0] <= j < window[1]]
-        per_target[t.id] = target_summary(ticks, tab["est_err_m"], tab["as_err_m"], jumps)
+        if window is not None:  # the encirclement's start is its tick 0 (see the docstring)
+            block = target_summary(ticks - window[0], tab["est_err_m"], tab["as_err_m"], [j - window[0] for j in jumps])
+            block["jumps"] = [int(j) for j in jumps]
+        else:
+            block = target_summary(ticks, tab["est_err_m"], tab["as_err_m"], jumps)
+        per_target[t.id] = block
     worst = worst_of(per_target) if per_target else {
         "jumps": [], "estimation_error_m": {}, "as_error_m": {}, "recovery_ticks": []}
     sim_s = steps * cfg.dt_s

@@ -1,0 +1,299 @@
+"""Dry runs through the real drivers: ``groundstation --sitl --driver tello|mavlink|px4``.
+
+:func:`prepare` rewrites a config so that its ``sitl://`` agents (all of them, or the ones named)
+are flown by a real driver over loopback UDP instead of the SITL link, and returns an
+:class:`Emulation` that starts the emulators answering for them:
+
+- ``tello``: the Tello driver (``drivers/tello.py``, djitellopy inside) against
+  :class:`~groundstation.sitl.tello_emulator.TelloEmulator`, each drone on its own loopback address
+  (127.0.0.2, 127.0.0.3, ...) on one free UDP command port; djitellopy's process-wide local ports are
+  two free ones (or the ones already bound in this process). Each agent's ``frame`` is its take-off
+  pose: origin at its initial position, heading north (``yaw_rad = pi/2``), ``enu``.
+- ``mavlink``: the pymavlink driver (``drivers/mavlink.py``) on one ``mavlink+udpin://127.0.0.1:<free
+  port>`` link against :class:`~groundstation.sitl.mavlink_emulator.MavlinkEmulator` (PX4-like, system
+  ids 1, 2, ...); each agent's ``frame`` is its local NED frame with home at its initial position.
+- ``px4``: the MAVSDK driver (``px4+mavsdk://``) against the same MAVLink emulator, once that driver is
+  registered (``drivers/registry.py``); until then :func:`prepare` refuses with a clear message.
+
+The world. The SITL world (:class:`~groundstation.sitl.world.SimWorld` of the rewritten config) keeps the
+targets (stepped by the SITL runner in real time) and the agents left on ``sitl://`` (a mixed team). The
+emulated vehicles are :class:`~groundstation.sitl.world.SimVehicle` objects the emulators step
+themselves on the wall clock; they are not in the world's vehicle table (the world would step them a
+second time), but :meth:`Emulation.truth_agents` adds their true positions to the world's ``truth``, so
+the run is scored on true positions exactly as a plain dry run.
+
+Ranges (what stands for a range sensor to the simulated target):
+
+- MAVLink: the emulator's DISTANCE_SENSOR to the agent's team target in the same world (its targets are
+  the world's), read by the driver (``range_target``) as a UWB module reporting through the autopilot
+  would be: whole centimetres, no noise or dropout (``--range-noise`` and ``--dropout`` do not apply).
+- Tello: a Tello has no range sensor and its SDK carries none. An **external range source** on the bus
+  (:class:`TelloRangeSource`) stands for a range module beside the drone (a UWB tag with its own radio,
+  as a real set-up would have): once per world tick it publishes ``<prefix>/agent/<id>/range/<target>``
+  with the horizontal distance from the emulated drone's true position to its team's target, stamped on
+  the host clock (the world's, the clock the driver stamps odometry on), with ``sim.range_noise_m`` and
+  ``sim.dropout_probability``, while the drone is flying. It never goes through the driver: the driver
+  is exactly what a real Tello flight runs.
+
+Speeds. The paper's scenario circles at about 2.6 m/s (radius 2 m, 0.131 rad per 0.1 s tick). The emulated
+Tellos are given rc 100 = 5 m/s (``mps_per_rc_unit = 0.05`` on both the driver and the emulator) and the
+SITL vehicles' speed limit (``sim.max_axis_speed_mps``), else they could not fly the scenario at all (the
+emulator's default, 1 m/s, is a plain Tello's normal-mode figure); their response lag stays the emulator's
+Tello-like 0.15 s.
+
+Everything is on loopback: the emulators refuse other addresses, and the links' URIs are 127.0.0.x.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from groundstation.config import AgentConfig, Config, ConfigError, LinkConfig
+from groundstation.core.frames import FrameParams
+
+log = logging.getLogger("groundstation.app.emulated")
+
+DRIVERS: tuple[str, ...] = ("sitl", "tello", "mavlink", "px4")
+"""What ``--driver`` takes: ``sitl`` (the SITL link, the default), or a real driver against emulators."""
+PX4_SCHEME = "px4+mavsdk"
+TELLO_MPS_PER_RC_UNIT = 0.05
+"""rc 100 = 5 m/s for the emulated Tellos (see the module docstring: the scenario needs about 2.6 m/s)."""
+TELLO_IP_BASE = 2
+"""The first emulated Tello answers from 127.0.0.<TELLO_IP_BASE>, the next from the address after it."""
+START_YAW_RAD = math.pi / 2
+"""Every emulated vehicle stands heading north (world yaw, counter-clockwise from east) [rad]."""
+
+
+def px4_available() -> bool:
+    """Whether the MAVSDK driver (scheme ``px4+mavsdk``) is registered or importable."""
+    from groundstation.drivers.registry import BUILTIN, known_schemes
+
+    return PX4_SCHEME in BUILTIN or PX4_SCHEME in known_schemes()
+
+
+def _free_udp_port(ip: str) -> int:
+    from groundstation.sitl.tello_emulator import free_udp_port
+
+    return free_udp_port(ip)
+
+
+@dataclass
+class TelloRangeSource:
+    """An external range source on the bus for emulated Tellos (see the module docstring).
+
+    agents: agent id -> its team's target id. position_of: agent id -> (x, y, z, flying) true [m, world].
+    Call :meth:`on_tick` once per world tick, from the world's thread.
+    """
+
+    bus: Any
+    world: Any
+    agents: dict[str, str]
+    position_of: Callable[[str], tuple[float, float, float, bool]]
+    range_noise_m: float = 0.0
+    dropout_probability: float = 0.0
+    seed: int = 0
+    published: int = 0
+    _seq: dict[str, int] = field(default_factory=dict)
+    _rng: np.random.Generator = field(init=False)
+
+    def __post_init__(self) -> None:
+        self._rng = np.random.default_rng([self.seed, 7_7_7])  # a stream of its own, not the world's
+
+    def on_tick(self) -> None:
+        t_s = float(self.world.t_s)
+        for aid, tid in self.agents.items():
+            x, y, _z, flying = self.position_of(aid)
+            tgt = self.world.targets.get(tid)
+            if not flying or tgt is None:
+                continue
+            d = math.hypot(x - float(tgt.position_m[0]), y - float(tgt.position_m[1]))
+            noise = float(self._rng.normal(0.0, self.range_noise_m)) if self.range_noise_m > 0 else 0.0
+            if self.dropout_probability > 0 and float(self._rng.random()) < self.dropout_probability:
+                continue
+            key = self.bus.keys.range(aid, tid)
+            seq = self._seq.get(key, 0)
+            self._seq[key] = seq + 1
+            try:
+                self.bus.publish("range", key, {"v": 1, "t": t_s, "seq": seq, "range_m": abs(d + noise),
+                                                "sigma_m": self.range_noise_m})
+                self.published += 1
+            except Exception:  # a lost reading, never a stopped world
+                log.exception("publishing the range of %s failed", aid)
+
+
+@dataclass
+class Emulation:
+    """The emulators of a driver dry run and what they need; :meth:`start` once the world exists.
+
+    driver: ``tello``, ``mavlink`` or ``px4``. agents: the emulated agents, in config order, with their start
+    positions [m, world] and their team's target. ports: what :func:`prepare` chose (loopback UDP ports).
+    """
+
+    driver: str
+    cfg: Config
+    starts: dict[str, tuple[float, float, float]]
+    targets: dict[str, str]
+    ports: dict[str, int]
+    ips: dict[str, str] = field(default_factory=dict)
+    system_ids: dict[str, int] = field(default_factory=dict)
+    emulator: Any = None
+    range_source: TelloRangeSource | None = None
+    vehicles: dict[str, Any] = field(default_factory=dict)
+    lock: threading.RLock = field(default_factory=threading.RLock)
+    _closed: bool = False
+
+    def start(self, world: Any, bus: Any) -> None:
+        """Start the emulators for ``world`` (the SITL world of the run: its targets, its clock), publishing
+        Tello ranges on ``bus``. Raises RuntimeError naming what could not start."""
+        from groundstation.sitl.world import SimVehicle, SimWorld
+
+        sim = self.cfg.sim
+        self.vehicles = {aid: SimVehicle(aid, np.array(p, dtype=float), yaw_rad=START_YAW_RAD,
+                                         response_lag_s=sim.response_lag_s, max_axis_speed_mps=sim.max_axis_speed_mps)
+                         for aid, p in self.starts.items()}
+        try:
+            if self.driver == "tello":
+                from groundstation.sitl.tello_emulator import TelloEmulator, TelloEmulatorOptions
+                from groundstation.wire.tello import RcScale
+
+                opts = TelloEmulatorOptions(command_port=self.ports["command"], state_port=self.ports["state"],
+                                            max_speed_mps=sim.max_axis_speed_mps,
+                                            rc_scale=RcScale(mps_per_unit=TELLO_MPS_PER_RC_UNIT))
+                emu = TelloEmulator({aid: (self.ips[aid], v) for aid, v in self.vehicles.items()}, opts)
+                emu.start()
+                self.emulator = emu
+                self.lock = emu.lock
+                self.range_source = TelloRangeSource(
+                    bus, world, dict(self.targets), self._position_flying, sim.range_noise_m,
+                    sim.dropout_probability, sim.seed)
+                world.tick_listeners.append(self.range_source.on_tick)
+            else:
+                from groundstation.sitl.mavlink_emulator import EmulatedVehicle, MavlinkEmulator
+
+                emu_world = SimWorld(dt_s=world.dt_s, vehicles=self.vehicles, targets={}, seed=sim.seed)
+                emu_world.targets = world.targets  # the same targets: DISTANCE_SENSOR ranges the run's target
+                specs = [EmulatedVehicle(aid, self.system_ids[aid], self.ports["link"],
+                                         native=FrameParams(origin_m=self.starts[aid], convention="ned"),
+                                         range_target=self.targets.get(aid))
+                         for aid in self.vehicles]
+                self.emulator = MavlinkEmulator(emu_world, specs).start()
+                self.lock = self.emulator.lock
+        except OSError as exc:
+            self.close()
+            raise RuntimeError(f"the {self.driver} emulator could not start on loopback: {exc}") from None
+
+    def _position_flying(self, aid: str) -> tuple[float, float, float, bool]:
+        with self.lock:
+            v = self.vehicles[aid]
+            return float(v.position_m[0]), float(v.position_m[1]), float(v.position_m[2]), bool(v.flying)
+
+    def truth_agents(self) -> dict[str, dict[str, float]]:
+        """The emulated vehicles' true positions [m, world], shaped as ``truth.agents``."""
+        out = {}
+        for aid in self.vehicles:
+            x, y, z, _ = self._position_flying(aid)
+            out[aid] = {"x": x, "y": y, "z": z}
+        return out
+
+    def report(self) -> dict[str, Any]:
+        """For ``summary.json``: the driver, and each emulated vehicle's height [m] and whether it flies now."""
+        per = {}
+        for aid in self.vehicles:
+            _x, _y, z, flying = self._position_flying(aid)
+            per[aid] = {"z_m": z, "flying": flying, "address": self.ips.get(aid) or f"system {self.system_ids[aid]}"}
+        return {"driver": self.driver, "emulated": per,
+                "external_ranges": self.range_source.published if self.range_source is not None else 0}
+
+    def close(self) -> None:
+        """Stop the emulators (after the vehicles have landed). Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        emu, self.emulator = self.emulator, None
+        if emu is None:
+            return
+        try:
+            if self.driver == "tello":
+                emu.close()
+            else:
+                emu.stop()
+        except Exception:
+            log.exception("stopping the %s emulator failed", self.driver)
+
+
+def prepare(cfg: Config, driver: str, agent_ids: list[str] | None = None) -> tuple[Config, Emulation]:
+    """The config flown through ``driver`` against emulators, and the :class:`Emulation` to start.
+
+    agent_ids: the ``sitl://`` agents to emulate (None: all of them); the others stay on ``sitl://`` (a
+    mixed team). Raises ConfigError: an unknown driver, an agent that is not a ``sitl://`` one, or a
+    driver not available (``px4`` before the MAVSDK driver exists, a missing extra)."""
+    if driver not in DRIVERS or driver == "sitl":
+        raise ConfigError(f"--driver {driver!r}: expected one of {', '.join(d for d in DRIVERS if d != 'sitl')}")
+    if driver == "px4" and not px4_available():
+        raise ConfigError("--driver px4: the MAVSDK driver (px4+mavsdk://, drivers/px4_mavsdk.py) is not available "
+                          "yet in this version; use --driver mavlink (the pymavlink driver against the same PX4-like "
+                          "emulator)")
+    sitl_ids = [a.id for a in cfg.agents_on("sitl")]
+    wanted = list(sitl_ids if agent_ids is None else agent_ids)
+    bad = [a for a in wanted if a not in sitl_ids]
+    if bad:
+        raise ConfigError(f"--driver-agents: {', '.join(map(repr, bad))} is not an agent of a sitl:// link "
+                          f"(these are: {', '.join(sitl_ids) or 'none'})")
+    if not wanted:
+        raise ConfigError("--driver-agents: no agent named")
+    team_of = {aid: t.id for t in cfg.targets if not t.virtual for aid in t.agents}
+    starts = {}
+    for aid in wanted:
+        a = cfg.agent(aid)
+        assert a is not None
+        starts[aid] = (float(a.initial_position_m[0]), float(a.initial_position_m[1]), 0.0)
+    targets = {aid: team_of[aid] for aid in wanted if aid in team_of}
+    link_id = f"{driver}-emulated"
+    while cfg.link(link_id) is not None:
+        link_id += "-"
+    if driver == "tello":
+        from groundstation.drivers.tello import bound_ports
+
+        bound = bound_ports()
+        local_port, state_port = bound if bound is not None else (_free_udp_port("127.0.0.1"),
+                                                                   _free_udp_port("127.0.0.1"))
+        ips = {aid: f"127.0.0.{TELLO_IP_BASE + i}" for i, aid in enumerate(wanted)}
+        command_port = _free_udp_port(ips[wanted[0]])
+        ports = {"command": command_port, "local_command": local_port, "state": state_port}
+        link = LinkConfig(link_id, f"tello://{ips[wanted[0]]}",
+                          {"command_port": command_port, "local_command_port": local_port, "state_port": state_port,
+                           "mps_per_rc_unit": TELLO_MPS_PER_RC_UNIT})
+
+        def agent(a: AgentConfig) -> AgentConfig:
+            return dataclasses.replace(a, link=link_id, vehicle={"ip": ips[a.id]},
+                                       frame=FrameParams(origin_m=starts[a.id], yaw_rad=START_YAW_RAD))
+        emu = Emulation(driver, cfg, starts, targets, ports, ips=ips)
+    else:
+        port = _free_udp_port("127.0.0.1")
+        sysids = {aid: i + 1 for i, aid in enumerate(wanted)}
+        scheme = "mavlink+udpin" if driver == "mavlink" else PX4_SCHEME
+        link = LinkConfig(link_id, f"{scheme}://127.0.0.1:{port}", {})
+
+        def agent(a: AgentConfig) -> AgentConfig:
+            veh: dict[str, Any] = {"system_id": sysids[a.id], "range_target": targets.get(a.id, "")}
+            if driver == "mavlink":
+                veh["position_source"] = "simulation"
+            return dataclasses.replace(a, link=link_id, vehicle=veh,
+                                       frame=FrameParams(origin_m=starts[a.id], convention="ned"))
+        emu = Emulation(driver, cfg, starts, targets, {"link": port}, system_ids=sysids)
+    agents = tuple(agent(a) if a.id in starts else a for a in cfg.agents)
+    new = cfg.replace(links=(*cfg.links, link), agents=agents,
+                      service=dataclasses.replace(cfg.service, mode="realtime"))
+    emu.cfg = new
+    from groundstation.drivers.registry import check_links
+
+    check_links(new)  # the driver's extra is installed, and the options are its own
+    return new, emu
