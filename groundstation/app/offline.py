@@ -17,7 +17,9 @@ import numpy as np
 
 from groundstation.config import Config
 from groundstation.core.controller import as_error
-from groundstation.core.encircle import BoostState, make_estimator, team_commands
+from groundstation.core.encircle import BoostState, team_commands
+from groundstation.core.estimator import PaperTpe
+from groundstation.core.estimators import make_estimator
 from groundstation.core.virtual_target import VirtualTarget
 from groundstation.sitl.build import build_world
 
@@ -36,16 +38,28 @@ class TargetTrace:
     """(steps, 2) true target position [m]."""
     estimate_m: np.ndarray | None = None
     """(steps, 2) the estimate of each tick [m] (what the controller was given)."""
+    covariance_m2: np.ndarray | None = None
+    """(steps, 2, 2) the estimate's reported covariance [m^2] (the estimator's own scaling)."""
+    ranges_m: np.ndarray | None = None
+    """(steps, N) the ranges measured at each tick [m] (NaN: dropped), whenever they were delivered."""
 
 
-def simulate(cfg: Config, steps: int | None = None, oracle: bool = False) -> dict[str, TargetTrace]:
+def simulate(cfg: Config, steps: int | None = None, oracle: bool = False, range_latency_s: float = 0.0,
+             latency_aware: bool = True) -> dict[str, TargetTrace]:
     """Run ``steps`` ticks (default ``sim.steps``) of the config's scenario; per-target traces.
 
     oracle: a study of the controller alone (not a real run): the controller is given the true
     target position and drift velocity (the displacement of the tick without its jump, per second)
     instead of the estimator's (which still runs, for its health; ``est_err_m`` is then 0).
+    range_latency_s: each range reaches the estimator this long after it was taken [s] (a camera's
+        latency): at the first tick at least that much later, with the agents' positions at the
+        range's time (as the service's time alignment gives them). latency_aware: the estimator is
+        told each range's measurement time (``range_t_s``; the paper's TPE has no time and ignores
+        it); False: the range is taken as of the tick it arrives at, as the service does today.
     """
     steps = cfg.sim.steps if steps is None else steps
+    if not (range_latency_s >= 0.0 and math.isfinite(range_latency_s)):
+        raise ValueError(f"range_latency_s must be a finite number >= 0, got {range_latency_s}")
     world = build_world(cfg)
     for v in world.vehicles.values():  # take-off, as the SITL driver does it
         v.armed, v.flying = True, True
@@ -64,6 +78,10 @@ def simulate(cfg: Config, steps: int | None = None, oracle: bool = False) -> dic
     agents_m = {t.id: np.full((steps, len(t.agents), 2), np.nan) for t in cfg.targets}
     target_m = {t.id: np.full((steps, 2), np.nan) for t in cfg.targets}
     estimate_m = {t.id: np.full((steps, 2), np.nan) for t in cfg.targets}
+    cov_m2 = {t.id: np.full((steps, 2, 2), np.nan) for t in cfg.targets}
+    ranges_m = {t.id: np.full((steps, len(t.agents)), np.nan) for t in cfg.targets}
+    # ranges taken but not yet delivered: (measurement time [s], positions (N, 2), ranges (N,))
+    pending: dict[str, list[tuple[float, np.ndarray, np.ndarray]]] = {t.id: [] for t in cfg.targets}
     lim = cfg.limits.max_axis_speed_mps
     for k in range(steps):
         t_s = world.t_s
@@ -79,9 +97,25 @@ def simulate(cfg: Config, steps: int | None = None, oracle: bool = False) -> dic
             else:
                 rng = np.array([(sensed[a][tid].range_m if sensed[a][tid].range_m is not None else np.nan)
                                 for a in members])
+            ranges_m[tid][k, : len(members)] = rng
+            if range_latency_s > 0.0:
+                pending[tid].append((t_s, pos.copy(), rng))
+                due = [m for m in pending[tid] if m[0] + range_latency_s <= t_s + 1e-9]
+                pending[tid] = [m for m in pending[tid] if m[0] + range_latency_s > t_s + 1e-9]
+                if due:
+                    at_pos = np.vstack([m[1] for m in due])
+                    rng = np.concatenate([m[2] for m in due])
+                    rng_t = np.concatenate([np.full(len(m[2]), m[0]) for m in due])
+                else:  # nothing arrived this tick: a tick without ranges
+                    at_pos, rng, rng_t = pos, np.full(len(members), np.nan), np.full(len(members), t_s)
+            else:
+                at_pos, rng_t = pos, None
             if int(np.count_nonzero(np.isfinite(rng))) >= 2 or tid not in ranged_s:
                 ranged_s[tid] = t_s  # as the service: service.ranges_lost_hold_s
-            est = estimator.update(pos, rng, t_s, cfg.sim.range_noise_m)  # as the service in lockstep
+            if rng_t is not None and latency_aware and not isinstance(estimator, PaperTpe):
+                est = estimator.update(at_pos, rng, t_s, cfg.sim.range_noise_m, range_t_s=rng_t)
+            else:
+                est = estimator.update(at_pos, rng, t_s, cfg.sim.range_noise_m)  # as the service in lockstep
             truth = world.targets[tid].position_m
             if oracle:
                 tp = world.targets[tid].params
@@ -94,6 +128,7 @@ def simulate(cfg: Config, steps: int | None = None, oracle: bool = False) -> dic
             agents_m[tid][k, : len(members)] = pos
             target_m[tid][k] = truth
             estimate_m[tid][k] = est.position_m
+            cov_m2[tid][k] = est.covariance
             tc = team_commands(k, pos, [float(world.vehicles[a].position_m[2]) for a in members], est.position_m,
                                est.health, boost[tid], cfg.controller, cfg.limits, cfg.dt_s,
                                [last_v.get(a) for a in members], est.velocity_mps)
@@ -109,7 +144,8 @@ def simulate(cfg: Config, steps: int | None = None, oracle: bool = False) -> dic
                                            max(-lim, min(lim, f.vz_mps))), float(yaw))
         world.advance()
     return {tid: TargetTrace(est_err[tid], as_err[tid], list(world.targets[tid].jump_ticks), health[tid],
-                             agents_m[tid], target_m[tid], estimate_m[tid]) for tid in teams}
+                             agents_m[tid], target_m[tid], estimate_m[tid], cov_m2[tid], ranges_m[tid])
+            for tid in teams}
 
 
 def lost(trace: TargetTrace, settled: np.ndarray, threshold_m: float = 5.0) -> bool:

@@ -80,9 +80,10 @@ class _Obs:
     positions_m: FloatArray  # (N, 2), only agents with a valid range
     ranges_m: FloatArray  # (N,)
     sigma_m: float
+    range_t_s: FloatArray | None = None  # (N,) each range's measurement time [s]; None: all at t_s
 
     def __post_init__(self) -> None:
-        self.t_arr = np.full(len(self.ranges_m), self.t_s)
+        self.t_arr = np.full(len(self.ranges_m), self.t_s) if self.range_t_s is None else self.range_t_s
         self.w_arr = np.full(len(self.ranges_m), 1.0 / self.sigma_m)
 
 
@@ -203,13 +204,28 @@ class WindowEstimator:
 
     # ------------------------------------------------------------------ update
     def update(self, positions_m: FloatArray, ranges_m: FloatArray, t_s: float | None = None,
-               sigma_m: float | None = None) -> Estimate:
-        """One tick of observations: positions (N, 2) [m], ranges (N,) [m] (NaN: missing), time [s]."""
+               sigma_m: float | None = None, range_t_s: FloatArray | None = None,
+               jump: bool | None = None) -> Estimate:
+        """One tick of observations: positions (N, 2) [m], ranges (N,) [m] (NaN: missing), time [s].
+
+        range_t_s: (N,) each range's measurement time [s] (a late range: older than ``t_s``), with
+            ``positions_m`` each agent's position at that time; the estimate is still of the target
+            at ``t_s`` (the window model carries it there with the drift velocity). None: every
+            range taken at ``t_s``. Times after ``t_s`` count as ``t_s``.
+        jump: None (the estimator's own innovation test decides), True (a caller's test found a
+            jump: start a new segment) or False (no jump: skip the test).
+        """
         p = self.params
         positions_m = np.asarray(positions_m, dtype=float).reshape(-1, 2)
         ranges_m = np.asarray(ranges_m, dtype=float).reshape(-1)
         t = float(t_s) if t_s is not None else (self.t_s + 1.0 if self.t_s is not None else 0.0)
         valid = np.isfinite(ranges_m) & np.all(np.isfinite(positions_m), axis=1)
+        times = None
+        if range_t_s is not None:
+            times = np.asarray(range_t_s, dtype=float).reshape(-1)
+            if times.shape != ranges_m.shape:
+                raise ValueError(f"range_t_s has {times.shape[0]} entries but ranges_m has {ranges_m.shape[0]}")
+            times = np.minimum(np.where(np.isfinite(times), times, t), t)
         self._tpe, tpe_est = tpe_update(self._tpe, positions_m, ranges_m, self._tpe_params)
         sig = max(p.sigma_m, float(sigma_m or 0.0))
         dt = 0.0 if self.t_s is None else t - self.t_s
@@ -225,19 +241,21 @@ class WindowEstimator:
                 self._obs.popleft()
                 self._stacked = None
             return self._estimate(t, EstimateHealth.NO_DATA, ())
-        ob = _Obs(t, positions_m[valid], ranges_m[valid], sig)
+        ob = _Obs(t, positions_m[valid], ranges_m[valid], sig, None if times is None else times[valid])
         # innovation test against the prediction of every live hypothesis (the best and, while
-        # ambiguous, its mirror image): a jump only when none of them explains the new ranges
-        if self._obs:
+        # ambiguous, its mirror image), each range at its own time: a jump only when none of
+        # them explains the new ranges
+        if self._obs and jump is not False:
             hyps = [s_pred] + ([self._mirror_m + self.v_mps * dt] if self._mirror_m is not None else [])
+            back_s = (ob.t_arr - t)[:, None]  # <= 0: how long before t each range was taken
             nis_min, res_max = math.inf, math.inf
             for h in hyps:
-                pred_d = np.sqrt(np.sum((h[None, :] - ob.positions_m) ** 2, axis=1))
+                pred_d = np.sqrt(np.sum((h[None, :] + back_s * self.v_mps[None, :] - ob.positions_m) ** 2, axis=1))
                 res = ob.ranges_m - pred_d
                 nis = float(np.sum(res * res)) / (sig * sig)
                 if nis < nis_min:
                     nis_min, res_max = nis, float(np.max(np.abs(res)))
-            if nis_min > p.jump_gate * len(ob.ranges_m) and res_max > p.jump_min_m:
+            if jump or (nis_min > p.jump_gate * len(ob.ranges_m) and res_max > p.jump_min_m):
                 self._obs.clear()
                 self._since_jump = 0
                 self.jumps_detected += 1
@@ -254,8 +272,9 @@ class WindowEstimator:
                 starts.append(self._mirror_m + self.v_mps * dt)
             if ob.positions_m.shape[0] >= 2:
                 i, j = self._widest_pair(ob.positions_m)
-                starts += circle_intersections(ob.positions_m[i], ob.ranges_m[i], ob.positions_m[j],
-                                               ob.ranges_m[j])
+                ahead = self.v_mps * (t - float(max(ob.t_arr[i], ob.t_arr[j])))  # late ranges: carried to t
+                starts += [c + ahead for c in circle_intersections(ob.positions_m[i], ob.ranges_m[i],
+                                                                   ob.positions_m[j], ob.ranges_m[j])]
             starts.append(tpe_est.position_m)
         fit_v = p.velocity and len(self._obs) >= 3
         v_prior = self.v_mps
