@@ -141,7 +141,7 @@ class ZenohSettings:
         return bool(self.tls.enabled or self.user or self.users_file or self.access_control.enabled)
 
 
-from groundstation.core.encircle import ESTIMATORS  # noqa: E402 - kept beside EstimatorConfig
+from groundstation.core.estimators import ESTIMATORS  # noqa: E402 - kept beside EstimatorConfig
 
 
 @dataclass(frozen=True)
@@ -152,7 +152,9 @@ class EstimatorConfig(TpeParams):
 
     kind: ``window`` (default: sliding-window range-only least squares with jump detection,
         ``groundstation/core/window_estimator.py``; the best measured, see docs/benchmarks.md) or
-        ``paper`` (the paper's RLS TPE, eqs. 6-8, for reproduction).
+        ``paper`` (the paper's RLS TPE, eqs. 6-8, for reproduction) or ``track`` (a coordinated-turn
+        EKF with memory and latency-aware ranges, the window estimator for re-acquisition,
+        ``groundstation/core/track_estimator.py``; its parameters are its defaults).
     """
 
     kind: str = "window"

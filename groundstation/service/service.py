@@ -70,12 +70,12 @@ from groundstation.bus import Bus
 from groundstation.config import Config, TargetConfig
 from groundstation.core import admission
 from groundstation.core.encircle import BoostState, team_commands
-from groundstation.core.encircle import make_estimator as core_make_estimator
-from groundstation.core.estimator import Estimate, PaperTpe
+from groundstation.core.estimator import Estimate
+from groundstation.core.estimators import AnyEstimator
+from groundstation.core.estimators import make_estimator as core_make_estimator
 from groundstation.core.plausibility import POSITION_REANCHORED, AgentGate, PlausibilityLimits, Verdict
 from groundstation.core.timealign import PoseHistory
 from groundstation.core.virtual_target import VirtualTarget
-from groundstation.core.window_estimator import WindowEstimator
 from groundstation.wire.auth import ReplayGuard
 from groundstation.wire.protocol import ProtocolError
 
@@ -137,7 +137,7 @@ class Team:
 
     target: TargetConfig
     members: list[str]
-    estimator: PaperTpe | WindowEstimator
+    estimator: AnyEstimator
     estimate: Estimate | None = None
     k: int = 0
     boost: BoostState = field(default_factory=BoostState)
@@ -159,7 +159,7 @@ class Team:
     resumes or they fly in it again); empty: the team flies."""
 
 
-def make_estimator(cfg: Config, target: TargetConfig) -> PaperTpe | WindowEstimator:
+def make_estimator(cfg: Config, target: TargetConfig) -> AnyEstimator:
     """The estimator ``estimator.kind`` names, for one target."""
     e = cfg.estimator
     return core_make_estimator(e.kind, e, e.window, target.initial_estimate_m)
