@@ -31,11 +31,27 @@ or a late, reordered rc from before the deadline would otherwise leave the drone
 velocity: the Tello SDK's rc has no sequence number), and sends ``land`` ``land_after_s`` later if no
 newer command came. A dead ground station (nothing sends) still ends in the Tello's own 15 s auto-land.
 
-Odometry: dead reckoning in the **take-off frame** (x forward, y left, z up at ``connect``; the
-agent's ``frame`` maps it to the world): the state's velocity rotated from the Tello's start-up
-heading, integrated between packets (trapezoid); z is the state's height ``h``; yaw is the state's
-yaw less the yaw at ``connect``. ``position_source = "dead_reckoning"``, ``position_sigma_m`` grows
-by ``drift_mps`` per second of flight. Mission pads and an external pose are not built yet.
+Odometry, in the **take-off frame** (x forward, y left, z up at ``connect``; the agent's ``frame`` maps it to
+the world), from the vehicle's ``position_source`` (vehicle option, default the link's):
+
+* ``dead_reckoning`` (default): the state's velocity rotated from the Tello's start-up heading, integrated
+  between packets (trapezoid); z is the state's height ``h``; yaw is the state's yaw less the yaw at
+  ``connect``. ``position_sigma_m`` grows by ``drift_mps`` per second of flight.
+* ``mission_pad`` (Tello EDU): the link sends ``mon`` and ``mdirection 0`` at ``connect``; a state whose
+  ``mid`` is one of the link's ``mission_pads`` (each pad's world pose in the config) is an absolute fix:
+  the pad-relative ``x y z`` and ``mpry`` yaw turned into the world (:func:`pad_fix_to_world`), then into the
+  take-off frame through the agent's frame (``LinkContext.resources["frames"]``); the fix re-anchors the
+  heading (the yaw at ``connect`` is replaced so that the state's yaw reads the pad's). Between pads: dead
+  reckoning from the last fix (``position_source = "dead_reckoning"``, sigma ``pad_sigma_m`` + drift).
+* ``external``: a motion-capture bridge publishes the agent's world-frame pose as an ``odom`` payload
+  (the bus contract's schema) on ``<prefix>/mocap/<agent>/odom`` (:func:`external_pose_key`); each sample
+  (stamped on arrival, signature-checked when the bus has a key) is pushed at once as odometry
+  (``position_source = "mocap"``) and re-anchors the heading at the next state. A pose older than
+  ``external_timeout_s``: dead reckoning from it until the next.
+
+Status: battery and temperature from the state; Wi-Fi SNR from a ``wifi?`` read polled every
+``wifi_poll_s`` by the link's own poll thread (never on the rc thread, skipped while a lifecycle command is
+waiting for its reply); link health (state age, rc sent) in ``detail``.
 """
 
 from __future__ import annotations
@@ -48,7 +64,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-from groundstation.core.frames import wrap_angle
+from groundstation.core.frames import VehicleFrame, wrap_angle
 from groundstation.drivers.base import (
     Authority,
     Capabilities,
@@ -68,10 +84,12 @@ from groundstation.drivers.base import (
 from groundstation.drivers.registry import register_link
 from groundstation.wire.tello import (
     RC_ZERO,
+    PadPose,
     RcCommand,
     RcScale,
     TelloProtocolError,
     TelloState,
+    pad_fix_to_world,
     parse_read_reply,
     parse_reply,
     parse_state,
@@ -99,6 +117,18 @@ STOP_REPEATS = 3
 while the vehicle holds in the air it goes on at the rc rate until the landing."""
 LANDED_HEIGHT_M = 0.05
 """At or below this height [m] a landing vehicle is on the ground."""
+AIRBORNE_MIN_M = 0.2
+"""After ``takeoff``'s ``ok``, both the state's ``h`` and ``tof`` must exceed this [m]: the drone is airborne."""
+POSITION_SOURCES = ("dead_reckoning", "mission_pad", "external")
+"""A Tello vehicle's ``position_source`` choices (see the module docstring)."""
+EXTERNAL_POSE_SEGMENT = "mocap"
+
+
+def external_pose_key(prefix: str, agent_id: str) -> str:
+    """The key an external pose source (a motion-capture bridge) publishes an agent's world-frame ``odom``
+    payload on: ``<prefix>/mocap/<agent>/odom`` (outside the v1 contract's ``agent/**``, so the service and
+    the recorder never take it for the agent's own odometry)."""
+    return f"{prefix}/{EXTERNAL_POSE_SEGMENT}/{agent_id}/odom"
 
 
 @dataclass(frozen=True)
@@ -111,7 +141,12 @@ class TelloLinkOptions:
     drone (0.01: rc 100 = 1 m/s). rad_s_per_rc_unit: yaw rate per rc unit [rad/s]. yaw_gain_per_s: heading
     controller gain [1/s]. climb_gain_per_s: the post-take-off climb's gain [1/s]. state_timeout_s: no state
     for longer -> link_ok false [s]. min_battery_pct, max_temp_c: pre-flight limits. drift_mps: dead
-    reckoning's sigma growth [m per s of flight]. position_source: ``dead_reckoning`` (only one built).
+    reckoning's sigma growth [m per s of flight]. position_source: the default of the link's vehicles
+    (``dead_reckoning``, ``mission_pad``, ``external``; a vehicle's own option overrides it).
+    mission_pads: the world pose of each mission pad in the room (:class:`PadPose`). pad_sigma_m: the 1-sigma
+    of a pad fix [m]. external_timeout_s: an external pose older than this is not used [s].
+    external_sigma_m: the 1-sigma of an external pose that carries no ``pos_sigma_m`` [m].
+    wifi_poll_s: how often ``wifi?`` (SNR) is read [s] (0: never).
     range_sigma_m: the 1-sigma of ranges read from ``rng_<target>`` state fields [m] (not a Tello's: the
     emulator's stand-in for a range sensor on the drone; a plain Tello sends none, and pushes no ranges).
     """
@@ -129,6 +164,11 @@ class TelloLinkOptions:
     max_temp_c: float = 90.0
     drift_mps: float = 0.02
     position_source: str = "dead_reckoning"
+    mission_pads: tuple[PadPose, ...] = ()
+    pad_sigma_m: float = 0.05
+    external_timeout_s: float = 0.3
+    external_sigma_m: float = 0.01
+    wifi_poll_s: float = 5.0
     range_sigma_m: float = 0.05
 
     def __post_init__(self) -> None:
@@ -143,8 +183,20 @@ class TelloLinkOptions:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v!r}")
-        if self.position_source != "dead_reckoning":
-            raise ValueError(f"position_source {self.position_source!r} is not built yet (only 'dead_reckoning')")
+        if self.position_source not in POSITION_SOURCES:
+            raise ValueError(f"position_source must be one of {', '.join(POSITION_SOURCES)}, "
+                             f"got {self.position_source!r}")
+        ids = [p.pad_id for p in self.mission_pads]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"mission_pads: a pad id twice in {ids}")
+        for name in ("pad_sigma_m", "external_sigma_m", "range_sigma_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be >= 0, got {v!r}")
+        if not (math.isfinite(self.external_timeout_s) and 0 < self.external_timeout_s <= 10):
+            raise ValueError(f"external_timeout_s must be in (0, 10], got {self.external_timeout_s!r}")
+        if not (math.isfinite(self.wifi_poll_s) and (self.wifi_poll_s == 0 or 1.0 <= self.wifi_poll_s <= 3600)):
+            raise ValueError(f"wifi_poll_s must be 0 (off) or in 1..3600, got {self.wifi_poll_s!r}")
 
     @property
     def rc_scale(self) -> RcScale:
@@ -153,9 +205,16 @@ class TelloLinkOptions:
 
 @dataclass(frozen=True)
 class TelloVehicleOptions:
-    """A Tello. ip: its address (default: the link URI's host)."""
+    """A Tello. ip: its address (default: the link URI's host). position_source: where its position comes
+    from (``dead_reckoning``, ``mission_pad``, ``external``; empty: the link's ``position_source``)."""
 
     ip: str = ""
+    position_source: str = ""
+
+    def __post_init__(self) -> None:
+        if self.position_source not in ("", *POSITION_SOURCES):
+            raise ValueError(f"position_source must be one of {', '.join(POSITION_SOURCES)} (or empty: the "
+                             f"link's), got {self.position_source!r}")
 
 
 class TelloVehicle(Vehicle):
@@ -164,12 +223,30 @@ class TelloVehicle(Vehicle):
     def __init__(self, link: TelloLink, agent_id: str, options: TelloVehicleOptions, limits: VehicleLimits) -> None:
         self.agent_id = agent_id
         self.limits = limits
-        self.capabilities = Capabilities(yaw_control=YawControl.RATE, altitude_hold=True,
-                                         position_source="dead_reckoning", velocity_frame="body")
         self._link = link
         self.ip = options.ip or link.host
         if not self.ip:
             raise DriverError(f"Tello {agent_id!r}: no address (tello://<ip> or vehicle.ip)")
+        self.position_source = options.position_source or link.options.position_source
+        if self.position_source == "mission_pad" and not link.options.mission_pads:
+            raise DriverError(f"Tello {agent_id!r}: position_source 'mission_pad' but the link has no mission_pads "
+                              f"(each pad's world pose: mission_pads = [{{pad_id = 1, position_m = [0, 0, 0], "
+                              f"yaw_rad = 0.0}}])")
+        self.capabilities = Capabilities(
+            yaw_control=YawControl.RATE, altitude_hold=True, velocity_frame="body",
+            position_source={"external": "mocap"}.get(self.position_source, self.position_source))
+        self._pads = {p.pad_id: p for p in link.options.mission_pads}
+        self._frame: VehicleFrame | None = None
+        self._fix_sigma_m = 0.0
+        self._ext: tuple[float, tuple[float, float, float], float] | None = None
+        """The last external pose: (arrival [host clock], native position [m], native yaw [rad])."""
+        self.pad_fixes = 0
+        """States that carried a fix on a configured pad (tests, benchmarks)."""
+        self.external_refused = 0
+        """External poses refused (not an odom payload, or unsigned with a bus key)."""
+        self._ask_lock = threading.Lock()
+        self._snr: float | None = None
+        self._snr_t: float | None = None
         self._tello: Any = None
         self._connected = False
         self._state: TelloState | None = None
@@ -209,13 +286,19 @@ class TelloVehicle(Vehicle):
         tello = self._tello
         if tello is None:
             raise DriverError(f"{self._name()}: link not open")
+        if not self._ask_lock.acquire(timeout=timeout_s):
+            raise DriverError(f"{self._name()}: {command!r} not sent: another command waited for its reply "
+                              f"for {timeout_s:.1f} s")
         try:
-            tello.get_own_udp_object()["responses"].clear()
-        except (KeyError, AttributeError):
-            pass
-        t = max(1, math.ceil(timeout_s))
-        res = _bounded(lambda: tello.send_command_with_return(command, timeout=t), timeout_s,
-                       f"{self._name()}: {command!r}")
+            try:
+                tello.get_own_udp_object()["responses"].clear()
+            except (KeyError, AttributeError):
+                pass
+            t = max(1, math.ceil(timeout_s))
+            res = _bounded(lambda: tello.send_command_with_return(command, timeout=t), timeout_s,
+                           f"{self._name()}: {command!r}")
+        finally:
+            self._ask_lock.release()
         if not isinstance(res, str) or res.startswith("Aborting command") or res == "response decode error":
             raise DriverError(f"{self._name()}: no reply to {command!r} within {timeout_s:.1f} s")
         return res
@@ -250,9 +333,15 @@ class TelloVehicle(Vehicle):
             raise DriverError(f"{self._name()}: link not open")
         t0 = time.monotonic()
         self._ask_ok("command", timeout_s)
+        if self.position_source == "mission_pad":
+            # pad detection is off until ``mon``; ``mdirection 0``: the downward camera (the state's x y z)
+            for c in ("mon", "mdirection 0"):
+                self._ask_ok(c, max(0.5, timeout_s - (time.monotonic() - t0)))
         with self._link.lock:
             self._state_obj = None
             self._state = None
+            self._ext = None
+            self._fix_sigma_m = 0.0
         while time.monotonic() - t0 < timeout_s:
             with self._link.lock:
                 if self._state is not None:
@@ -394,8 +483,13 @@ class TelloVehicle(Vehicle):
         ok = age <= self._link.options.state_timeout_s
         flying = landed in (LandedState.TAKING_OFF, LandedState.IN_AIR, LandedState.LANDING)
         detail = f"state {age:.2f} s old" if math.isfinite(age) else "no state"
+        with self._link.lock:
+            snr, snr_t = self._snr, self._snr_t
+        if snr is not None and snr_t is not None:
+            detail += f"; wifi SNR {snr:.0f} ({max(0.0, self._clock() - snr_t):.0f} s ago)"
         if st is not None:
             detail += f"; {st.temp_low_c:.0f}~{st.temp_high_c:.0f} C; h {st.height_m:.2f} m"
+        detail += f"; {self.position_source}; rc sent {self.rc_sent}"
         if not ok:
             detail = f"no state for {age:.1f} s; " + detail if math.isfinite(age) else detail
         return VehicleStatus(landed, flying, ok, "hold" if holding and landed is LandedState.IN_AIR else str(landed),
@@ -437,20 +531,37 @@ class TelloVehicle(Vehicle):
             return RC_ZERO
         return rc_from_world(cmd.vx_mps, cmd.vy_mps, cmd.vz_mps, rate, heading, o.rc_scale)
 
-    def _on_state(self, raw: dict[str, Any], t_s: float) -> tuple[Odometry, list[RangeReading]] | None:
-        """A new state dict from djitellopy, measured at ``t_s`` [host clock]: odometry and ranges to push."""
+    def _on_state(self, raw: dict[str, Any], t_s: float) -> tuple[Odometry | None, list[RangeReading]] | None:
+        """A new state dict from djitellopy, measured at ``t_s`` [host clock]: odometry (None while a fresh
+        external pose is the odometry) and ranges to push."""
         try:
             st = parse_state(";".join(f"{k}:{v}" for k, v in raw.items()) + ";")
             rngs = ranges_m(st)
         except TelloProtocolError as exc:
             log.warning("%s: bad state: %s", self._name(), exc)
             return None
+        o = self._link.options
         prev_t = self._state_t
         self._state, self._state_t = st, t_s
+        source = "dead_reckoning"
+        z = st.height_m
+        ext = self._ext
+        ext_fresh = ext is not None and t_s - ext[0] <= o.external_timeout_s
+        fix = self._pad_fix(st) if self.position_source == "mission_pad" else None
+        if fix is not None:
+            (px, py, z), yaw = fix
+            self._yaw0 = wrap_angle(st.yaw_rad - yaw)  # the pad's heading re-anchors the IMU's
+        elif ext_fresh and ext is not None:
+            self._yaw0 = wrap_angle(st.yaw_rad - ext[2])
         c, s = math.cos(-self._yaw0), math.sin(-self._yaw0)
         vf, vl, vu = st.velocity_mps
         v = (c * vf - s * vl, s * vf + c * vl, vu)
-        if prev_t is not None and self._landed is not LandedState.ON_GROUND:
+        if fix is not None:
+            self._pos = [px, py]
+            self._flight_s, self._fix_sigma_m = 0.0, o.pad_sigma_m
+            self.pad_fixes += 1
+            source = "mission_pad"
+        elif prev_t is not None and self._landed is not LandedState.ON_GROUND and not ext_fresh:
             dt = min(max(0.0, t_s - prev_t), 0.5)
             self._pos[0] += 0.5 * (v[0] + self._vel[0]) * dt
             self._pos[1] += 0.5 * (v[1] + self._vel[1]) * dt
@@ -459,11 +570,44 @@ class TelloVehicle(Vehicle):
         self._track_landing(st, t_s)
         if not self._connected:
             return None
-        od = Odometry(t_s=t_s, position_m=(self._pos[0], self._pos[1], st.height_m), yaw_rad=self._yaw_measured(),
-                      velocity_mps=v, position_sigma_m=self._link.options.drift_mps * self._flight_s,
-                      position_source="dead_reckoning")
         sigma = self._link.options.range_sigma_m
-        return od, [RangeReading(t_s, tid, r, sigma) for tid, r in rngs.items()]
+        rr = [RangeReading(t_s, tid, r, sigma) for tid, r in rngs.items()]
+        if ext_fresh:
+            return None, rr  # the external pose is the odometry, pushed as it arrives
+        od = Odometry(t_s=t_s, position_m=(self._pos[0], self._pos[1], z), yaw_rad=self._yaw_measured(),
+                      velocity_mps=v, position_sigma_m=self._fix_sigma_m + o.drift_mps * self._flight_s,
+                      position_source=source)
+        return od, rr
+
+    def _pad_fix(self, st: TelloState) -> tuple[tuple[float, float, float], float] | None:
+        """The state's mission-pad fix in the take-off frame: ((x, y, z) [m], yaw [rad]), or None (no pad seen,
+        or one not in the config)."""
+        mp = st.mission_pad
+        pad = self._pads.get(mp.pad_id) if mp is not None else None
+        if mp is None or pad is None or self._frame is None:
+            return None
+        p_w, yaw_w = pad_fix_to_world(mp, pad)
+        return self._frame.position_to_vehicle(p_w), self._frame.yaw_to_vehicle(yaw_w)
+
+    def _on_external(self, msg: dict[str, Any], t_s: float) -> Odometry | None:
+        """An external world-frame pose (an ``odom`` payload) arrived at ``t_s`` [host clock]: the odometry to
+        push (lock held), or None before ``connect``."""
+        f = self._frame
+        if f is None:
+            return None
+        p = f.position_to_vehicle((msg["x"], msg["y"], msg["z"]))
+        yaw = f.yaw_to_vehicle(msg["yaw"])
+        vel = f.velocity_to_vehicle((msg["vx"], msg["vy"], msg["vz"]))
+        sig = msg.get("pos_sigma_m")
+        self._ext = (t_s, p, yaw)
+        self._pos = [p[0], p[1]]
+        self._flight_s = 0.0
+        self._fix_sigma_m = float(sig) if sig is not None else self._link.options.external_sigma_m
+        self._vel = vel
+        if not self._connected:
+            return None
+        return Odometry(t_s=t_s, position_m=p, yaw_rad=yaw, velocity_mps=vel, position_sigma_m=self._fix_sigma_m,
+                        position_source="mocap")
 
     def _track_landing(self, st: TelloState, t_s: float) -> None:
         low = st.height_m <= LANDED_HEIGHT_M
@@ -556,6 +700,7 @@ class TelloLink(Link):
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._threads: list[threading.Thread] = []
+        self._subs: list[Any] = []
         self._open = False
 
     def add_vehicle(self, agent_id: str, options: Any, limits: VehicleLimits) -> TelloVehicle:
@@ -578,6 +723,21 @@ class TelloLink(Link):
         except ImportError as exc:
             raise DriverError(f"{self.uri}: djitellopy is not installed ({exc}); pip install -e '.[tello]'") from None
         o = self.options
+        frames = self.context.resources.get("frames") or {}
+        for aid, v in self.vehicles.items():
+            assert isinstance(v, TelloVehicle)
+            f = frames.get(aid)
+            v._frame = f if isinstance(f, VehicleFrame) else None
+            if v.position_source != "dead_reckoning" and v._frame is None:
+                raise DriverError(f"{self.uri}: {aid!r} (position_source {v.position_source!r}) needs its agent's "
+                                  f"frame to map a world pose into its take-off frame (LinkContext.resources"
+                                  f"['frames'], which Fleet.from_config fills)")
+        externals = [v for v in self.vehicles.values() if isinstance(v, TelloVehicle)
+                     and v.position_source == "external"]
+        bus = self.context.resources.get("bus")
+        if externals and bus is None:
+            raise DriverError(f"{self.uri}: position_source 'external' needs the bus (LinkContext.resources['bus'], "
+                              f"which Fleet.from_config fills)")
         want = (o.local_command_port, o.state_port)
         with _PORTS_LOCK:
             if _PORTS is None and dj.threads_initialized:
@@ -599,7 +759,12 @@ class TelloLink(Link):
                                   f"{o.local_command_port}: {exc}") from None
             _PORTS = want
         self._stop.clear()
-        for target, name in ((self._state_loop, "tello-state"), (self._rc_loop, "tello-rc")):
+        for v in externals:
+            self._subscribe_external(bus, v)
+        loops = [(self._state_loop, "tello-state"), (self._rc_loop, "tello-rc")]
+        if o.wifi_poll_s > 0:
+            loops.append((self._wifi_loop, "tello-wifi"))
+        for target, name in loops:
             th = threading.Thread(target=target, name=f"{name}-{self.host or 'link'}", daemon=True)
             th.start()
             self._threads.append(th)
@@ -613,6 +778,12 @@ class TelloLink(Link):
         for th in self._threads:
             th.join(2.0)
         self._threads.clear()
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except Exception:  # noqa: BLE001 - the session may be closed already
+                pass
+        self._subs.clear()
         try:
             from djitellopy import tello as dj
             for v in self.vehicles.values():
@@ -632,7 +803,7 @@ class TelloLink(Link):
     def _state_loop(self) -> None:
         sink = self.context.sink
         while not self._stop.wait(STATE_POLL_S):
-            pushes: list[tuple[str, tuple[Odometry, list[RangeReading]]]] = []
+            pushes: list[tuple[str, tuple[Odometry | None, list[RangeReading]]]] = []
             with self.lock:
                 now = self.context.clock()
                 for aid, v in self.vehicles.items():
@@ -658,10 +829,68 @@ class TelloLink(Link):
                 except Exception:
                     log.exception("%s: the telemetry sink raised", aid)
             for aid, (od, _) in pushes:
+                if od is None:
+                    continue
                 try:
                     sink.odometry(aid, od)
                 except Exception:
                     log.exception("%s: the telemetry sink raised", aid)
+
+    def _subscribe_external(self, bus: Any, v: TelloVehicle) -> None:
+        """Take ``v``'s external pose from ``<prefix>/mocap/<agent>/odom`` (the ``odom`` schema, world frame)."""
+        from groundstation.wire.protocol import ProtocolError, decode
+
+        key = external_pose_key(bus.keys.prefix, v.agent_id)
+        verifier = getattr(bus, "verifier", None)
+        sink = self.context.sink
+        warned: set[str] = set()
+
+        def on_sample(sample: Any) -> None:
+            t_s = self.context.clock()
+            data = sample.payload.to_bytes()
+            try:
+                if verifier is not None:  # with a bus key, only a signed pose steers a drone
+                    att = sample.attachment
+                    verifier.verify(key, data, att.to_bytes() if att is not None else None)
+                msg = decode("odom", data)
+            except ProtocolError as exc:
+                if exc.reason not in warned:
+                    warned.add(exc.reason)
+                    log.warning("%s: external pose on %s refused: %s (further ones counted, not logged)",
+                                v.agent_id, key, exc)
+                v.external_refused += 1
+                return
+            with self.lock:
+                od = v._on_external(msg, t_s)
+            if od is not None:
+                try:
+                    sink.odometry(v.agent_id, od)
+                except Exception:
+                    log.exception("%s: the telemetry sink raised", v.agent_id)
+
+        self._subs.append(bus.session.declare_subscriber(key, on_sample))
+        log.info("%s: external pose from %s", v.agent_id, key)
+
+    def _wifi_loop(self) -> None:
+        """Read each connected drone's Wi-Fi SNR (``wifi?``) every ``wifi_poll_s``, off the rc thread; a drone
+        whose command socket is busy (a lifecycle command waiting for its reply) is skipped this round."""
+        period = self.options.wifi_poll_s
+        while not self._stop.wait(period):
+            for v in list(self.vehicles.values()):
+                if self._stop.is_set():
+                    return
+                assert isinstance(v, TelloVehicle)
+                if not v._connected or not v._ask_lock.acquire(blocking=False):
+                    continue
+                v._ask_lock.release()
+                try:
+                    snr = parse_read_reply("wifi?", v._ask("wifi?", 1.0))
+                except (DriverError, TelloProtocolError) as exc:
+                    log.debug("%s: wifi? failed: %s", v.agent_id, exc)
+                    continue
+                if isinstance(snr, float):
+                    with self.lock:
+                        v._snr, v._snr_t = snr, self.context.clock()
 
     def _rc_loop(self) -> None:
         period = 1.0 / self.options.rc_rate_hz

@@ -52,12 +52,15 @@ from groundstation.core.frames import body_to_world
 from groundstation.sitl.world import SimVehicle
 from groundstation.wire.tello import (
     READ_COMMANDS,
+    MissionPad,
+    PadPose,
     RcScale,
     TelloProtocolError,
     body_from_rc,
     command_name,
     format_state,
     parse_rc,
+    world_to_pad_fix,
 )
 
 log = logging.getLogger("groundstation.sitl.tello_emulator")
@@ -104,6 +107,12 @@ class TelloEmulatorOptions:
     range_targets: tuple[tuple[str, float, float], ...] = ()
     """Not a Tello's: (target id, world x, world y [m]) of fixed targets whose horizontal distance each drone
     reports in its state string as ``rng_<id>:<cm>`` (standing for a range sensor riding on the drone)."""
+    mission_pads: tuple[PadPose, ...] = ()
+    """Mission pads lying in the world (Tello EDU): after ``mon``, a drone whose downward camera sees one (within
+    ``pad_detect_radius_m`` horizontally, ``pad_detect_heights_m`` above it) reports ``mid x y z mpry``
+    relative to it (:func:`groundstation.wire.tello.world_to_pad_fix`); else the ``mid:-1`` placeholders."""
+    pad_detect_radius_m: float = 0.4
+    pad_detect_heights_m: tuple[float, float] = (0.3, 1.2)
 
 
 @dataclass
@@ -139,6 +148,8 @@ class EmulatedTello:
         """Replies waiting for a condition (take-off done, landed, move done)."""
         self.move_until_s: float | None = None
         self.auto_landed = False
+        self.mission_pads_on = False
+        """``mon`` received (``moff`` clears it): pad detection is on."""
         self.received: list[str] = []
         """Every command received (after loss), newest last (tests read it)."""
         self.rng = random.Random(sum(ip.encode()))
@@ -232,7 +243,10 @@ class EmulatedTello:
                 self._reply("error Motor stop")
                 return
             self._move(name, text)
-        elif name in ("keepalive", "speed", "mon", "moff", "mdirection", "streamon", "streamoff", "port",
+        elif name in ("mon", "moff"):
+            self.mission_pads_on = name == "mon"
+            self._reply("ok")
+        elif name in ("keepalive", "speed", "mdirection", "streamon", "streamoff", "port",
                       "setfps", "setbitrate", "setresolution", "downvision", "wifi", "ap", "motoron", "motoroff"):
             self._reply("ok")
         elif name in READ_COMMANDS:
@@ -325,7 +339,23 @@ class EmulatedTello:
         return format_state(yaw_rad=self.yaw_tello_rad(), velocity_mps=(vf, vl, float(vw[2])),
                             height_m=h if v.flying else 0.0, tof_m=h + 0.1, baro_m=float(v.position_m[2]),
                             battery_pct=self.battery_pct, temp_low_c=85.0, temp_high_c=88.0,
-                            motor_time_s=self.motor_time_s, extra=self._range_fields())
+                            motor_time_s=self.motor_time_s, mission_pad=self.pad_seen(),
+                            extra=self._range_fields())
+
+    def pad_seen(self) -> MissionPad | None:
+        """The fix on the nearest configured pad the downward camera sees now (after ``mon``), or None."""
+        o = self.emu.options
+        if not self.mission_pads_on or not o.mission_pads:
+            return None
+        p = self.vehicle.position_m
+        pos = (float(p[0]), float(p[1]), float(p[2]))
+        lo, hi = o.pad_detect_heights_m
+        best: tuple[float, PadPose] | None = None
+        for pad in o.mission_pads:
+            d = math.hypot(pos[0] - pad.position_m[0], pos[1] - pad.position_m[1])
+            if d <= o.pad_detect_radius_m and lo <= pos[2] - pad.position_m[2] <= hi and (best is None or d < best[0]):
+                best = (d, pad)
+        return None if best is None else world_to_pad_fix(best[1], pos, float(self.vehicle.yaw_rad))
 
     def _range_fields(self) -> dict[str, str]:
         p = self.vehicle.position_m

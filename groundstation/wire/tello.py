@@ -42,7 +42,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Final
 
-from groundstation.core.frames import body_to_world, world_to_body
+from groundstation.core.frames import body_to_world, world_to_body, wrap_angle
 
 STANDARD_GRAVITY_MPS2: Final[float] = 9.80665
 RC_MAX: Final[int] = 100
@@ -279,6 +279,56 @@ def format_state(*, pitch_rad: float = 0.0, roll_rad: float = 0.0, yaw_rad: floa
     parts.extend(f"{k}:{v};" for k, v in (extra or {}).items())
     parts.append("\r\n")
     return "".join(parts).encode("ascii")
+
+
+# --------------------------------------------------------------------------- mission pads
+
+
+@dataclass(frozen=True)
+class PadPose:
+    """Where a Tello EDU mission pad lies in the world (from the config).
+
+    pad_id: the number printed on it (1..8). position_m: its centre (x, y, z) [m, world: x east, y north,
+    z up]. yaw_rad: the heading of the pad's +x axis [rad, counter-clockwise from world +x].
+
+    The pad's axes as this module reads the Tello's ``x y z`` (the SDK 2.0 guide draws them; pin the signs on
+    a real pad, ``docs/drivers/tello.md``): x towards the rocket's nose printed on the pad, y to its left,
+    z up (a drone 80 cm above the pad reports ``z:80``); ``mpry``'s yaw is the drone's heading from the
+    pad's +x axis, clockwise in degrees like the state's ``yaw``.
+    """
+
+    pad_id: int
+    position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    yaw_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.pad_id, bool) or not isinstance(self.pad_id, int) or not 1 <= self.pad_id <= 8:
+            raise ValueError(f"pad_id must be a mission pad number 1..8, got {self.pad_id!r}")
+        if len(self.position_m) != 3 or not all(math.isfinite(float(c)) for c in self.position_m):
+            raise ValueError(f"position_m must be 3 finite numbers [m], got {self.position_m!r}")
+        if not math.isfinite(self.yaw_rad):
+            raise ValueError(f"yaw_rad must be finite, got {self.yaw_rad!r}")
+
+
+def pad_fix_to_world(fix: MissionPad, pad: PadPose) -> tuple[tuple[float, float, float], float]:
+    """A mission-pad fix (the drone relative to ``pad``) -> the drone's world position [m] and world yaw
+    [rad, ccw from +x], with the pad's axes of :class:`PadPose`. Pure."""
+    if fix.pad_id != pad.pad_id:
+        raise TelloProtocolError(f"mission pad: a fix on pad {fix.pad_id} given with pad {pad.pad_id}'s pose")
+    x, y, z = fix.position_m
+    c, s = math.cos(pad.yaw_rad), math.sin(pad.yaw_rad)
+    px, py, pz = pad.position_m
+    yaw = wrap_angle(pad.yaw_rad - fix.attitude_rad[2])  # mpry yaw: clockwise from the pad's +x
+    return (px + c * x - s * y, py + s * x + c * y, pz + z), yaw
+
+
+def world_to_pad_fix(pad: PadPose, position_m: tuple[float, float, float], yaw_rad: float) -> MissionPad:
+    """The inverse of :func:`pad_fix_to_world`: what a drone at ``position_m`` [m, world] heading ``yaw_rad``
+    [rad, ccw] reports over ``pad`` (the emulator's side). Pure."""
+    dx, dy = position_m[0] - pad.position_m[0], position_m[1] - pad.position_m[1]
+    c, s = math.cos(pad.yaw_rad), math.sin(pad.yaw_rad)
+    return MissionPad(pad.pad_id, (c * dx + s * dy, -s * dx + c * dy, position_m[2] - pad.position_m[2]),
+                      (0.0, 0.0, -wrap_angle(yaw_rad - pad.yaw_rad)))
 
 
 # --------------------------------------------------------------------------- replies

@@ -69,8 +69,8 @@ def test_the_scheme_is_registered() -> None:
     assert link_class("tello://192.168.10.1") is TelloLink  # looked up only: nothing is sent anywhere
     with pytest.raises(ValueError, match="rc_rate_hz"):
         TelloLinkOptions(rc_rate_hz=5.0)
-    with pytest.raises(ValueError, match="not built yet"):
-        TelloLinkOptions(position_source="mission_pad")
+    with pytest.raises(ValueError, match="position_source must be one of"):
+        TelloLinkOptions(position_source="gnss")
 
 
 def test_four_drones_in_one_process_connect_take_off_fly_and_land(four: Rig) -> None:

@@ -10,6 +10,7 @@ from groundstation.core.frames import body_to_world, world_to_body
 from groundstation.wire.tello import (
     RC_ZERO,
     MissionPad,
+    PadPose,
     RcCommand,
     RcScale,
     TelloProtocolError,
@@ -18,6 +19,7 @@ from groundstation.wire.tello import (
     command_name,
     expect_ok,
     format_state,
+    pad_fix_to_world,
     parse_duration_s,
     parse_length_m,
     parse_rc,
@@ -29,6 +31,7 @@ from groundstation.wire.tello import (
     rc_from_body,
     rc_from_world,
     world_from_rc,
+    world_to_pad_fix,
 )
 
 SDK20 = (b"mid:-1;x:-100;y:-100;z:-100;mpry:0,0,0;pitch:2;roll:-3;yaw:90;vgx:7;vgy:-5;vgz:2;templ:85;"
@@ -228,3 +231,19 @@ def test_the_emulators_range_fields() -> None:
     assert ranges_m(parse_state(SDK20)) == {}
     with pytest.raises(TelloProtocolError, match="rng_t1"):
         ranges_m(parse_state(format_state(extra={"rng_t1": "-5"})))
+
+
+@pytest.mark.parametrize("pad_yaw_deg", [0.0, 90.0, -135.0])
+def test_mission_pad_fix_to_world_and_back_through_the_state_string(pad_yaw_deg: float) -> None:
+    pad = PadPose(3, (1.0, -2.0, 0.1), math.radians(pad_yaw_deg))
+    drone, yaw = (1.3, -1.8, 0.9), math.radians(30.0)
+    fix = world_to_pad_fix(pad, drone, yaw)
+    st = parse_state(format_state(height_m=0.8, mission_pad=fix))
+    assert st.mission_pad is not None and st.mission_pad.pad_id == 3
+    p, y = pad_fix_to_world(st.mission_pad, pad)
+    assert p == pytest.approx(drone, abs=0.01) and math.remainder(y - yaw, math.tau) == pytest.approx(0, abs=0.01)
+    # the pad's frame: 0.3 m along world x lies along the pad's own x only for an unrotated pad
+    if pad_yaw_deg == 0.0:
+        assert fix.position_m == pytest.approx((0.3, 0.2, 0.8))
+    with pytest.raises(TelloProtocolError, match="a fix on pad 3 given with pad 4's pose"):
+        pad_fix_to_world(st.mission_pad, PadPose(4))
