@@ -388,6 +388,90 @@ def _print_speed(results: list[SpeedResult], reps: int, console: Console) -> Non
             console.print(f"[red]failed[/]: {r.agents} agents: {escape(r.failure)}")
 
 
+# --------------------------------------------------------------------------- wire
+
+WIRE_SAMPLES: dict[str, dict[str, Any]] = {
+    "odom": {"v": 1, "t": 3.0, "seq": 30, "x": 4.237, "y": 3.649, "z": 1.0, "yaw": -2.351, "vx": 4.261, "vy": -2.077,
+             "vz": 0.0, "frame": "world", "tick": 30, "pos_sigma_m": 0.0, "pos_source": "simulation"},
+    "range": {"v": 1, "t": 3.0, "seq": 30, "range_m": 2.029, "sigma_m": 0.0, "tick": 30},
+    "vrange": {"v": 1, "t": 3.0, "seq": 30, "range_m": 3.514, "sigma_m": 0.0, "virtual": True, "tick": 30},
+    "status": {"v": 1, "t": 3.0, "seq": 6, "armed": True, "flying": True, "battery_pct": 100.0, "mode": "in_air",
+               "link_ok": True, "holding": False, "detail": "", "landed_state": "in_air", "authority": "ours",
+               "preflight": ""},
+    "cmd": {"v": 1, "t": 3.0, "seq": 30, "mode": "velocity", "vx": 5.0, "vy": -1.607, "vz": 0.0, "yaw": -0.705,
+            "ttl_s": 0.25, "tick": 30},
+    "estimate": {"v": 1, "t": 3.0, "seq": 30, "x": 5.615, "y": 2.701, "cov": [[1226.131, 33.861], [33.861, 0.992]],
+                 "min_info_eig": 0.001, "health": "unexcited", "agents": ["a1", "a2"], "team": ["a1", "a2"],
+                 "tick": 30, "estimator": "paper"},
+    "clock": {"v": 1, "t": 3.0, "seq": 30, "tick": 30, "dt_s": 0.1, "agents": [f"a{i}" for i in range(1, 65)],
+              "ranges": {f"a{i}": [f"t{(i + 1) // 2}"] for i in range(1, 65)}},
+    "tick_done": {"v": 1, "t": 3.0, "seq": 30, "tick": 30, "agents": [f"a{i}" for i in range(1, 65)]},
+    "truth": {"v": 1, "t": 3.0, "seq": 30, "tick": 30,
+              "targets": {f"t{i}": {"x": 2.595 + i, "y": 2.622} for i in range(1, 33)},
+              "agents": {f"a{i}": {"x": 3.729 + i, "y": 4.305, "z": 1.0} for i in range(1, 65)}, "jumped": []},
+    "target_truth": {"v": 1, "t": 3.0, "seq": 30, "tick": 30, "x": 2.595, "y": 2.622, "jumped": False,
+                     "virtual": True, "last_jump_tick": 24},
+    "event": {"v": 1, "t": 12.5, "seq": 3, "level": "info", "source": "service",
+              "text": "agent 'ext1' joined the team of target 'target'", "code": "agent_joined", "agent": "ext1",
+              "target": "target"},
+    "control": {"v": 1, "t": 9.9, "seq": 1, "id": "3b53e3ad", "action": "hold", "agents": ["a1"], "reason": "wind"},
+    "control_ack": {"v": 1, "t": 9.93, "seq": 0, "id": "3b53e3ad", "action": "hold", "source": "drivers", "ok": True,
+                    "agents": ["a1"], "detail": "hold: a1"},
+}
+"""One typical message per kind (clock, tick_done and truth as at 64 agents in 32 teams)."""
+
+
+@dataclass
+class WireResult:
+    kind: str
+    size_b: int
+    encode_us: float
+    decode_us: float
+
+
+def _per_call_us(fn: Any, budget_s: float) -> float:
+    """Best of 5 rounds of ``fn()`` [us per call], each round about ``budget_s / 5``."""
+    n = 1
+    while True:  # calibrate: a round of n calls takes at least 10 ms
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        dt = time.perf_counter() - t0
+        if dt >= 0.01:
+            break
+        n *= 4
+    n = max(1, int(n * (budget_s / 5) / dt))
+    best = math.inf
+    for _ in range(5):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / n)
+    return best * 1e6
+
+
+def bench_wire(console: Console, quick: bool = False) -> list[WireResult]:
+    """Encode (``protocol.encode``: validate + serialize) and decode (``protocol.decode``: parse + validate) of
+    one message per kind (:data:`WIRE_SAMPLES`), in this process, no bus: the cost per message of the contract."""
+    from groundstation.wire import protocol
+
+    budget = 0.05 if quick else 0.5
+    out: list[WireResult] = []
+    for kind, msg in WIRE_SAMPLES.items():
+        data = protocol.encode(kind, msg)
+        out.append(WireResult(kind, len(data), _per_call_us(lambda k=kind, m=msg: protocol.encode(k, m), budget),
+                              _per_call_us(lambda k=kind, d=data: protocol.decode(k, d), budget)))
+    t = Table(title="wire: per message, one process, no bus (best of 5 rounds)")
+    for col in ("kind", "bytes", "encode [us]", "decode [us]", "both [us]"):
+        t.add_column(escape(col), justify="left" if col == "kind" else "right")
+    for r in out:
+        t.add_row(r.kind, str(r.size_b), f"{r.encode_us:.2f}", f"{r.decode_us:.2f}", f"{r.encode_us + r.decode_us:.2f}")
+    console.print(t)
+    console.print("encode: protocol.encode (validate, then JSON); decode: protocol.decode (JSON, then validate); "
+                  "clock, tick_done and truth as at 64 agents.")
+    return out
+
+
 # --------------------------------------------------------------------------- latency
 
 
@@ -635,6 +719,8 @@ def run(which: Sequence[str], seeds: int = 50, quick: bool = False, speed_teams:
         + ([f"speed {speed_steps} ticks x {reps} run(s)"] if "speed" in chosen else [])
         + ([f"latency ~{lat_s:g} s per case"] if "latency" in chosen else [])))
     t0 = time.monotonic()
+    if "wire" in chosen:
+        out["wire"] = bench_wire(console, quick)
     if "accuracy" in chosen:
         for est in ("paper", "window"):  # the paper's TPE (its own figures) and the default estimator
             acc = bench_accuracy(n_seeds, console, err, estimator=est)
@@ -675,3 +761,20 @@ def main(args: argparse.Namespace) -> int:
         return 130
     return 0 if result["ok"] else 1
 
+
+
+def _cli(argv: Sequence[str] | None = None) -> int:
+    """``python -m groundstation.app.bench [wire|speed|accuracy|latency|all ...] [--quick] [--seeds N]``."""
+    p = argparse.ArgumentParser(prog="python -m groundstation.app.bench",
+                                description="The benchmarks of `groundstation bench`, and `wire` (per-message "
+                                            "encode/decode cost of the bus contract).")
+    p.add_argument("which", nargs="*", default=["all"],
+                   choices=["all", "accuracy", "speed", "latency", "wire"], metavar="WHICH",
+                   help="any of: all (accuracy, speed, latency), accuracy, speed, latency, wire")
+    p.add_argument("--seeds", type=int, default=50)
+    p.add_argument("--quick", action="store_true", help="fewer seeds and shorter runs (smoke test)")
+    return main(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(_cli())

@@ -1,13 +1,19 @@
 """The bus contract, version 1: key expressions and JSON payloads. Pure, no I/O.
 
-This module knows nothing of Zenoh: it builds key expressions, encodes message
-dicts to bytes and decodes/validates bytes to dicts. :mod:`groundstation.bus`
-is the only module that imports zenoh. ``docs/protocol.md`` is the human copy
-of this contract; keep the two in step.
+This module knows nothing of Zenoh: it builds key expressions, encodes messages to bytes and
+decodes/validates bytes to dicts. :mod:`groundstation.bus` is the only module that imports zenoh.
+The payloads are defined once, as the typed structs of :mod:`groundstation.wire.schema`; the
+validator below (msgspec, one pass) and the checks that say what is wrong (:data:`SCHEMAS`, built
+from the same structs) come from them, as does ``docs/protocol.schema.json``. ``docs/protocol.md``
+is the human copy of this contract; keep the two in step.
 
 Every payload is a UTF-8 JSON object with ``"v": 1``, a timestamp ``t``
 [s, the sender's clock] and a per-sender sequence number ``seq``. Units are SI,
 angles radians, positions in the common ``world`` frame (x east, y north, z up).
+
+Decoding takes msgspec's path (parse and check against the struct in one pass); a payload msgspec
+refuses goes through the contract's field checks (:func:`validate`), which name the field, the value
+and the rule, and which also have the last word: msgspec never rejects what they accept.
 """
 
 from __future__ import annotations
@@ -15,27 +21,44 @@ from __future__ import annotations
 import json
 import math
 import re
+import typing
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-SCHEMA_VERSION = 1
+import msgspec
+import msgspec.inspect as mi
+
+from groundstation.wire.schema import (
+    AUTHORITIES,
+    CONTROL_ACTIONS,
+    ID_PATTERN,
+    KIND_OF,
+    LANDED_STATES,
+    MAX_ABS_POSITION_M,
+    MAX_ABS_SPEED_MPS,
+    MAX_ID_LEN,
+    MAX_RANGE_M,
+    SCHEMA_VERSION,
+    STRUCTS,
+)
+
+__all__ = [
+    "AUTHORITIES", "CONTROL_ACTIONS", "EVENT_CODES", "ID_RE", "LANDED_STATES", "MAX_ABS_POSITION_M",
+    "MAX_ABS_SPEED_MPS", "MAX_ID_LEN", "MAX_PAYLOAD_BYTES", "MAX_RANGE_M", "SCHEMAS", "SCHEMA_VERSION", "STRUCTS",
+    "Keys", "ProtocolError", "check_id", "classify_kind_cached", "decode", "encode", "encode_message", "to_dict",
+    "validate",
+]
+
 MAX_PAYLOAD_BYTES = 16 * 1024
-MAX_ID_LEN = 64
-ID_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")  # always used with fullmatch
-# Coordinates beyond this are certainly garbage (an SI-unit swarm spans metres to kilometres).
-MAX_ABS_POSITION_M = 1.0e6
-MAX_ABS_SPEED_MPS = 1.0e3
-MAX_RANGE_M = 1.0e5
-LANDED_STATES = ("on_ground", "taking_off", "in_air", "landing", "unknown")
-"""A vehicle's landed state as it reports it (status ``landed_state``)."""
-AUTHORITIES = ("ours", "pilot", "none")
-"""Who controls the vehicle (status ``authority``): this ground station, a pilot (RC), or nobody."""
-CONTROL_ACTIONS = ("hold", "resume", "land", "emergency_stop", "takeoff", "start")
-"""An operator's requests (``control.action``). The driver hosts answer ``hold``, ``resume``, ``land`` and
-``emergency_stop`` (they act on vehicles); an operator-driven ``groundstation fly`` answers ``takeoff`` and
-``start`` (phases of the flight); the service answers ``resume`` and ``start`` when
-``service.on_agent_lost = "hold"`` (a team held for a lost agent flies again). docs/protocol.md."""
+ID_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")  # always used with fullmatch (schema.ID_PATTERN: the same rule)
+# Coordinates beyond MAX_ABS_POSITION_M are certainly garbage (an SI-unit swarm spans metres to kilometres).
+# LANDED_STATES: a vehicle's landed state as it reports it (status ``landed_state``).
+# AUTHORITIES: who controls the vehicle (status ``authority``): this ground station, a pilot (RC), or nobody.
+# CONTROL_ACTIONS: an operator's requests (``control.action``). The driver hosts answer ``hold``, ``resume``,
+# ``land`` and ``emergency_stop`` (they act on vehicles); an operator-driven ``groundstation fly`` answers
+# ``takeoff`` and ``start`` (phases of the flight); the service answers ``resume`` and ``start`` when
+# ``service.on_agent_lost = "hold"`` (a team held for a lost agent flies again). docs/protocol.md.
 
 
 class ProtocolError(ValueError):
@@ -249,8 +272,8 @@ def _id_list(max_len: int = 1024) -> Check:
     return check
 
 
-def _id_lists(max_items: int = 1024) -> Check:
-    lists = _id_list()
+def _id_lists(max_items: int = 1024, max_len: int = 1024) -> Check:
+    lists = _id_list(max_len)
 
     def check(name: str, value: Any) -> dict[str, list[str]]:
         if not isinstance(value, dict) or len(value) > max_items:
@@ -260,15 +283,8 @@ def _id_lists(max_items: int = 1024) -> Check:
     return check
 
 
-def _matrix2(name: str, value: Any) -> list[list[float]]:
-    if not (isinstance(value, list) and len(value) == 2 and all(isinstance(r, list) and len(r) == 2 for r in value)):
-        raise ProtocolError("bad_type", f"field {name!r} must be a 2x2 list of numbers")
-    num = _number(-1e12, 1e12)
-    return [[num(f"{name}[{i}][{j}]", value[i][j]) for j in range(2)] for i in range(2)]
-
-
-def _point_map(max_items: int = 1024, with_z: bool = False) -> Check:
-    pos = _number(-MAX_ABS_POSITION_M, MAX_ABS_POSITION_M)
+def _point_map(max_items: int = 1024, with_z: bool = False, pos: Check | None = None) -> Check:
+    pos = pos or _number(-MAX_ABS_POSITION_M, MAX_ABS_POSITION_M)
 
     def check(name: str, value: Any) -> dict[str, dict[str, float]]:
         if not isinstance(value, dict) or len(value) > max_items:
@@ -288,143 +304,91 @@ def _point_map(max_items: int = 1024, with_z: bool = False) -> Check:
     return check
 
 
-_POS = _number(-MAX_ABS_POSITION_M, MAX_ABS_POSITION_M)
-_SPEED = _number(-MAX_ABS_SPEED_MPS, MAX_ABS_SPEED_MPS)
-_ANGLE = _number(-100.0, 100.0)  # radians; any wrap is accepted, a huge value is garbage
-_TIME = _number(-1e12, 1e12)
-_SEQ = _integer(0, 2**63 - 1)
-_TICK = _integer(0, 2**53)
+def _matrix(rows: int, cols: int, entry: Check) -> Check:
+    def check(name: str, value: Any) -> list[list[float]]:
+        if not (isinstance(value, list) and len(value) == rows
+                and all(isinstance(r, list) and len(r) == cols for r in value)):
+            raise ProtocolError("bad_type", f"field {name!r} must be a {rows}x{cols} list of numbers")
+        return [[entry(f"{name}[{i}][{j}]", value[i][j]) for j in range(cols)] for i in range(rows)]
+
+    return check
+
+
+# ----------------------------------------------------------------------------- checks from the structs
+
+def _bare(t: Any) -> Any:
+    """A msgspec type without its Metadata wrapper (descriptions)."""
+    return t.type if isinstance(t, mi.Metadata) else t
+
+
+def _is_id(t: Any) -> bool:
+    t = _bare(t)
+    return isinstance(t, mi.StrType) and t.pattern == ID_PATTERN
+
+
+def _literal_values(hint: Any) -> list[tuple[Any, ...]]:
+    """The value tuples of every ``Literal`` in a type hint, in their written order (msgspec sorts them)."""
+    if typing.get_origin(hint) is typing.Literal:
+        return [typing.get_args(hint)]
+    return [vals for arg in typing.get_args(hint) for vals in _literal_values(arg)]
+
+
+def _check_for(t: Any, where: str, hint: Any = None) -> Check:
+    """The check of one field, from its msgspec type (``msgspec.inspect``): the same checks, with the same
+    messages, the contract's hand-written validator made. Raises TypeError for a shape it cannot check (a
+    struct field of a new shape needs a case here)."""
+    t = _bare(t)
+    if isinstance(t, mi.FloatType):
+        return _number(t.ge, t.le)
+    if isinstance(t, mi.IntType):
+        return _integer(t.ge, t.le)
+    if isinstance(t, mi.BoolType):
+        return _boolean
+    if isinstance(t, mi.StrType):
+        return _id if t.pattern == ID_PATTERN else _string(t.max_length)
+    if isinstance(t, mi.LiteralType):
+        written = [v for v in _literal_values(hint) if set(v) == set(t.values)]
+        return _choice(*(written[0] if written else t.values))
+    if isinstance(t, mi.UnionType):
+        inner = [x for x in t.types if not isinstance(x, mi.NoneType)]
+        if len(inner) == 1 and len(t.types) == 2:
+            return _optional(_check_for(inner[0], where, hint))
+    if isinstance(t, mi.ListType):
+        item = _bare(t.item_type)
+        if _is_id(item):
+            return _id_list(t.max_length)
+        if isinstance(item, mi.ListType) and t.min_length == t.max_length and item.min_length == item.max_length:
+            return _matrix(t.max_length, item.max_length, _check_for(item.item_type, where))
+    if isinstance(t, mi.DictType) and _is_id(t.key_type):
+        value = _bare(t.value_type)
+        if isinstance(value, mi.ListType) and _is_id(value.item_type):
+            return _id_lists(t.max_length, value.max_length)
+        if isinstance(value, mi.StructType):
+            axes = [f.name for f in value.fields]
+            first = _bare(value.fields[0].type)
+            return _point_map(t.max_length, axes == ["x", "y", "z"], _number(first.ge, first.le))
+    raise TypeError(f"{where}: no check for the field type {t!r}")
+
+
+def _schema_of(cls: type[msgspec.Struct]) -> dict[str, tuple[Check, bool]]:
+    info = mi.type_info(cls)
+    assert isinstance(info, mi.StructType)
+    hints = typing.get_type_hints(cls, include_extras=True)
+    out: dict[str, tuple[Check, bool]] = {}
+    for f in info.fields:
+        # v: the version is checked first (bad_version); what reaches the field check is an integer
+        check = _integer(0, 2**31) if f.name == "v" else _check_for(f.type, f"{cls.__name__}.{f.name}", hints[f.name])
+        out[f.name] = (check, f.required)
+    return out
+
 
 # name -> (check, required)
 Schema = Mapping[str, tuple[Check, bool]]
 
-_COMMON: dict[str, tuple[Check, bool]] = {"v": (_integer(0, 2**31), True), "t": (_TIME, True), "seq": (_SEQ, True)}
-
-SCHEMAS: dict[str, Schema] = {
-    "odom": {
-        **_COMMON,
-        "x": (_POS, True),
-        "y": (_POS, True),
-        "z": (_POS, True),
-        "yaw": (_ANGLE, True),
-        "vx": (_SPEED, True),
-        "vy": (_SPEED, True),
-        "vz": (_SPEED, True),
-        "frame": (_choice("world"), False),
-        "tick": (_TICK, False),
-        # position quality (optional, v1-compatible additions of contract v2)
-        "pos_sigma_m": (_optional(_number(0.0, MAX_RANGE_M)), False),
-        "pos_source": (_string(32), False),
-    },
-    "range": {
-        **_COMMON,
-        "range_m": (_number(0.0, MAX_RANGE_M), True),
-        "sigma_m": (_number(0.0, MAX_RANGE_M), True),
-        "tick": (_TICK, False),
-    },
-    # a range to a virtual target, computed by the service from the agent's odometry: t is the
-    # odometry sample's (the agent's clock), tick the virtual target's tick whose position was used
-    # (in lockstep: the odometry's tick); virtual is always true
-    "vrange": {
-        **_COMMON,
-        "range_m": (_number(0.0, MAX_RANGE_M), True),
-        "sigma_m": (_number(0.0, MAX_RANGE_M), True),
-        "virtual": (_boolean, True),
-        "tick": (_TICK, False),
-    },
-    "status": {
-        **_COMMON,
-        "armed": (_boolean, True),
-        "flying": (_boolean, True),
-        "battery_pct": (_optional(_number(0.0, 100.0)), False),
-        "mode": (_string(), True),
-        "link_ok": (_boolean, True),
-        "holding": (_boolean, False),
-        "target": (_optional(_id), False),
-        "detail": (_string(256), False),
-        # driver contract v2 (optional, v1-compatible additions)
-        "landed_state": (_choice(*LANDED_STATES), False),
-        "authority": (_choice(*AUTHORITIES), False),
-        "preflight": (_string(256), False),
-    },
-    "cmd": {
-        **_COMMON,
-        "mode": (_choice("velocity", "hold", "land"), True),
-        "vx": (_SPEED, True),
-        "vy": (_SPEED, True),
-        "vz": (_SPEED, True),
-        "yaw": (_optional(_ANGLE), True),
-        "ttl_s": (_number(1e-3, 10.0), True),
-        "tick": (_TICK, False),
-    },
-    "estimate": {
-        **_COMMON,
-        "x": (_POS, True),
-        "y": (_POS, True),
-        "cov": (_matrix2, True),
-        "min_info_eig": (_number(0.0, 1e12), True),
-        "health": (_choice("ok", "unexcited", "no_baseline", "no_data", "ambiguous"), True),
-        "agents": (_id_list(), True),
-        "team": (_id_list(), False),
-        "tick": (_TICK, False),
-        "estimator": (_string(), False),
-    },
-    "clock": {
-        **_COMMON,
-        "tick": (_TICK, True),
-        "dt_s": (_number(1e-6, 3600.0), True),
-        "agents": (_id_list(), True),
-        "ranges": (_id_lists(), False),
-    },
-    "tick_done": {**_COMMON, "tick": (_TICK, True), "agents": (_id_list(), False)},
-    "truth": {
-        **_COMMON,
-        "tick": (_TICK, True),
-        "targets": (_point_map(), True),
-        "agents": (_point_map(with_z=True), True),
-        "jumped": (_id_list(), True),
-    },
-    # a virtual target's true position s(tick), published by the service every step; jumped: the
-    # displacement of this tick includes a jump (the paper's k_m); last_jump_tick: the latest k_m <= tick
-    # (real-time steps can skip a tick, this still names its jump)
-    "target_truth": {
-        **_COMMON,
-        "tick": (_TICK, True),
-        "x": (_POS, True),
-        "y": (_POS, True),
-        "jumped": (_boolean, True),
-        "virtual": (_boolean, True),
-        "last_jump_tick": (_TICK, False),
-    },
-    # a human-readable event; code, agent, target: optional (added within v1) so that a program can act on it
-    # (the service's codes: EVENT_CODES)
-    "event": {
-        **_COMMON,
-        "level": (_choice("info", "warning", "error"), True),
-        "source": (_string(), True),
-        "text": (_string(512), True),
-        "tick": (_TICK, False),
-        "code": (_string(), False),
-        "agent": (_id, False),
-        "target": (_id, False),
-    },
-    "control": {
-        **_COMMON,
-        "id": (_string(), True),
-        "action": (_choice(*CONTROL_ACTIONS), True),
-        "agents": (_id_list(), False),
-        "reason": (_string(256), False),
-    },
-    "control_ack": {
-        **_COMMON,
-        "id": (_string(), True),
-        "action": (_choice(*CONTROL_ACTIONS), True),
-        "source": (_string(), True),
-        "ok": (_boolean, True),
-        "agents": (_id_list(), True),
-        "detail": (_string(512), True),
-    },
-}
+SCHEMAS: dict[str, Schema] = {kind: _schema_of(cls) for kind, cls in STRUCTS.items()}
+"""Per kind, field name -> (check, required), in the struct's order: built from the structs of
+:mod:`groundstation.wire.schema` (the one definition). :func:`validate` runs these checks to say what is wrong
+with a message msgspec refused (and, to be sure, to judge what msgspec refuses but they accept)."""
 
 
 EVENT_CODES: dict[str, str] = {
@@ -486,11 +450,9 @@ EVENT_CODES: dict[str, str] = {
 Receivers must accept codes they do not know (new ones may be added within v1)."""
 
 
-def validate(kind: str, msg: object) -> dict[str, Any]:
-    """Validate a decoded payload against ``SCHEMAS[kind]``; returns the cleaned dict (numbers as float).
-
-    Unknown extra fields are dropped (forward compatible within v1).
-    """
+def _validate_checks(kind: str, msg: object) -> dict[str, Any]:
+    """The field checks of :data:`SCHEMAS` (slow, precise): the cleaned dict, or ProtocolError naming
+    what is wrong and where."""
     schema = SCHEMAS.get(kind)
     if schema is None:
         raise ProtocolError("bad_key", f"no payload schema for {kind!r}")
@@ -509,14 +471,36 @@ def validate(kind: str, msg: object) -> dict[str, Any]:
     return out
 
 
+_to_builtins = msgspec.to_builtins
+_MSGSPEC_REFUSED = (msgspec.ValidationError, msgspec.DecodeError, TypeError, ValueError, OverflowError, RecursionError)
+
+
+def to_dict(msg: msgspec.Struct) -> dict[str, Any]:
+    """A payload struct as the dict receivers get (fields left UNSET are absent)."""
+    return _to_builtins(msg)
+
+
+def validate(kind: str, msg: object) -> dict[str, Any]:
+    """Validate a decoded payload (a dict, or a struct of :mod:`~groundstation.wire.schema`) against the
+    schema of ``kind``; returns the cleaned dict (numbers as float). Unknown extra fields are dropped
+    (forward compatible within v1)."""
+    cls = STRUCTS.get(kind)
+    if cls is not None:
+        if type(msg) is cls:
+            msg = _to_builtins(msg)  # constructing a struct checks nothing: check its values below
+        try:
+            return _to_builtins(msgspec.convert(msg, cls))
+        except _MSGSPEC_REFUSED:
+            pass  # say what is wrong, or accept what msgspec is stricter about (a float subclass, say)
+    return _validate_checks(kind, msg)
+
+
 def _reject_constant(token: str) -> float:
     raise ProtocolError("not_finite", f"JSON constant {token} is not allowed")
 
 
-def decode(kind: str, payload: bytes) -> dict[str, Any]:
-    """Bytes to a validated dict. Raises ProtocolError naming what is wrong."""
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise ProtocolError("too_large", f"payload is {len(payload)} bytes, limit {MAX_PAYLOAD_BYTES}")
+def _decode_checks(kind: str, payload: bytes) -> dict[str, Any]:
+    """The contract's own decoding: the standard library's JSON, then :func:`_validate_checks`."""
     try:
         text = payload.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -527,16 +511,80 @@ def decode(kind: str, payload: bytes) -> dict[str, Any]:
         raise
     except (ValueError, RecursionError) as exc:
         raise ProtocolError("not_json", f"payload is not JSON ({exc})") from None
-    return validate(kind, msg)
+    return _validate_checks(kind, msg)
 
 
-def encode(kind: str, msg: Mapping[str, Any]) -> bytes:
-    """A dict to bytes; validates first so that we never publish what we would reject."""
-    clean = validate(kind, dict(msg))
-    data = json.dumps(clean, separators=(",", ":"), allow_nan=False).encode("utf-8")
+_DECODERS: dict[str, msgspec.json.Decoder[Any]] = {kind: msgspec.json.Decoder(cls) for kind, cls in STRUCTS.items()}
+_ENCODER = msgspec.json.Encoder()
+_LONG_INT = re.compile(rb"[0-9]{4301}")
+"""A run of digits longer than Python's default int_max_str_digits (4300): the standard library refuses such
+an integer (not_json) where msgspec may skip it in an unknown field; such payloads take the checks' path."""
+_NESTING_CHECKED = 256
+"""Payloads with more opening brackets than this take the checks' path: nesting too deep for the standard
+library's parser is not_json, whatever msgspec makes of it."""
+
+
+def _unusual(payload: bytes) -> bool:
+    """A payload whose judgement is left to the contract's own decoding (msgspec might differ on it)."""
+    if not payload.isascii():  # msgspec lets bytes that are not UTF-8 pass in a field it skips
+        try:
+            payload.decode("utf-8")
+        except UnicodeDecodeError:
+            return True
+    n = len(payload)
+    if n > 4300 and _LONG_INT.search(payload) is not None:
+        return True
+    return n > _NESTING_CHECKED and payload.count(b"[") + payload.count(b"{") > _NESTING_CHECKED
+
+
+def decode_struct(kind: str, payload: bytes) -> msgspec.Struct | dict[str, Any]:
+    """Bytes to the payload's struct (validated), or to the cleaned dict when only the contract's own
+    checks accept it. Raises ProtocolError naming what is wrong."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError("too_large", f"payload is {len(payload)} bytes, limit {MAX_PAYLOAD_BYTES}")
+    dec = _DECODERS.get(kind)
+    if dec is not None and not _unusual(payload):
+        try:
+            return dec.decode(payload)
+        except _MSGSPEC_REFUSED:
+            pass
+    return _decode_checks(kind, payload)
+
+
+def decode(kind: str, payload: bytes) -> dict[str, Any]:
+    """Bytes to a validated dict. Raises ProtocolError naming what is wrong."""
+    out = decode_struct(kind, payload)
+    return out if type(out) is dict else _to_builtins(out)
+
+
+def encode_message(kind: str, msg: Mapping[str, Any] | msgspec.Struct) -> tuple[bytes, msgspec.Struct]:
+    """A message (a dict, or a struct of ``kind``) to its bytes and its validated struct; validates once, so that
+    we never publish what we would reject. Raises ProtocolError naming what is wrong."""
+    cls = STRUCTS.get(kind)
+    if cls is None:
+        raise ProtocolError("bad_key", f"no payload schema for {kind!r}")
+    try:
+        if type(msg) is cls:  # a struct's constructor checks no constraint: check it through its bytes
+            st = _DECODERS[kind].decode(_ENCODER.encode(msg))
+        else:
+            st = msgspec.convert(msg, cls)
+    except _MSGSPEC_REFUSED:
+        plain = _to_builtins(msg) if isinstance(msg, msgspec.Struct) else msg
+        st = msgspec.convert(_validate_checks(kind, dict(plain) if isinstance(plain, Mapping) else plain), cls)
+    data = _ENCODER.encode(st)
     if len(data) > MAX_PAYLOAD_BYTES:
         raise ProtocolError("too_large", f"{kind} payload is {len(data)} bytes, limit {MAX_PAYLOAD_BYTES}")
-    return data
+    return data, st
+
+
+def encode(kind: str, msg: Mapping[str, Any] | msgspec.Struct) -> bytes:
+    """A message to bytes; validates first so that we never publish what we would reject."""
+    return encode_message(kind, msg)[0]
+
+
+def kind_of(msg: msgspec.Struct) -> str:
+    """The payload kind of a struct of :mod:`groundstation.wire.schema`."""
+    return KIND_OF[type(msg)]
 
 
 _CLASSIFY_CACHE: dict[tuple[str, str], tuple[str, dict[str, str]]] = {}
