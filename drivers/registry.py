@@ -6,8 +6,8 @@ A driver module registers its link class with :func:`register_link`::
     class TelloLink(Link): ...
 
 :func:`make_link` looks the scheme of a URI up (``sitl://``, ``tello://192.168.10.1``,
-``mavlink+udpin://0.0.0.0:14540``) and builds the link with its typed options. The
-project's own drivers are imported on first use (:data:`BUILTIN`), so that, for instance,
+``mavlink+udpin://0.0.0.0:14540``, ``px4+mavsdk://udpin://127.0.0.1:14540``) and builds the link with its
+typed options. The project's own drivers are imported on first use (:data:`BUILTIN`), so that, for instance,
 a SITL-only run never imports djitellopy. Tests swap a registration with :func:`registered`.
 """
 
@@ -27,6 +27,7 @@ BUILTIN: dict[str, str] = {
     "sitl": "groundstation.drivers.sitl",
     "tello": "groundstation.drivers.tello",
     "mavlink+udpin": "groundstation.drivers.mavlink",
+    "px4+mavsdk": "groundstation.drivers.px4_mavsdk",
 }
 """Scheme -> the module of this project that registers it (imported when the scheme is first asked for)."""
 

@@ -30,7 +30,12 @@ What it reproduces of a real PX4 (``../shared/px4-sitl/README.md`` and issue 8, 
 - SET_POSITION_TARGET_LOCAL_NED velocity (and yaw) set-points in the vehicle's local NED frame
   (:class:`EmulatedVehicle` ``native``: its origin and rotation in the world) moving the world's
   :class:`~groundstation.sitl.world.SimVehicle`; position set-points are not emulated;
-- optional DISTANCE_SENSOR ranges [cm] to one target of the world.
+- optional DISTANCE_SENSOR ranges [cm] to one target of the world;
+- what MAVSDK asks of an autopilot (found by running ``mavsdk`` 4.1 against it): MAV_CMD_REQUEST_MESSAGE
+  (answered ACCEPTED, then the message: AUTOPILOT_VERSION with PX4's capabilities, among them
+  ``PARAM_ENCODE_BYTEWISE``, HOME_POSITION at the local origin, or any message it streams) and
+  MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES; SYS_STATUS sets the pre-arm-check bit once arming is
+  allowed (MAVSDK's ``health.is_armable``).
 
 Time: the emulator runs on the wall clock (``time.monotonic``) in one thread of its own, which steps
 the physics of its vehicles (not the world's targets) every :attr:`MavlinkEmulator.step_s`. The
@@ -70,6 +75,16 @@ FORCE_DISARM_MAGIC = 21196.0
 TAKEOFF_CLIMB_MPS = 1.5
 """PX4's MPC_TKO_SPEED default [m/s]."""
 RTL_SPEED_MPS = 2.0
+HOME_LAT_DEG, HOME_LON_DEG = 47.397742, 8.545594
+"""The geodetic home HOME_POSITION reports (PX4 SITL's default, Zurich); the local frame is what the emulator flies."""
+PX4_CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+                    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+                    | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+"""AUTOPILOT_VERSION.capabilities, as PX4 advertises them (INT32 parameters byte-wise in the float field)."""
 
 PROFILES: dict[str, dict[int, float]] = {
     # PX4's "onboard" MAVLink mode (the offboard/API link on 14540+i): LOCAL_POSITION_NED at about 30 Hz
@@ -263,6 +278,15 @@ class _Autopilot:
                 self.rates_hz[mid] = min(MAX_RATE_HZ, 1e6 / interval_us)
             self.next_send_s.pop(mid, None)
             self.ack(c, mavlink.MAV_RESULT_ACCEPTED)
+        elif c == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            mid = int(msg.param1)
+            reply = self.requested(mid, now_s)
+            self.ack(c, mavlink.MAV_RESULT_ACCEPTED if reply is not None else mavlink.MAV_RESULT_DENIED)
+            if reply is not None:
+                self.send(reply)
+        elif c == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self.ack(c, mavlink.MAV_RESULT_ACCEPTED)
+            self.send(self.autopilot_version())
         elif c == mavlink.MAV_CMD_DO_SET_MODE:
             self.ack(c, mavlink.MAV_RESULT_ACCEPTED)  # the MAVLink module, at once; the commander answers later
             main = {v: k for k, v in PX4_MAIN.items()}.get(int(msg.param2))
@@ -309,6 +333,22 @@ class _Autopilot:
             self.ack(c, mavlink.MAV_RESULT_ACCEPTED)
         else:
             self.ack(c, mavlink.MAV_RESULT_UNSUPPORTED)
+
+    def requested(self, mid: int, now_s: float) -> mavlink.MAVLink_message | None:
+        """The message MAV_CMD_REQUEST_MESSAGE asks for, or None when the emulator has none of that id."""
+        if mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return self.autopilot_version()
+        if mid == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
+            return self.mav.home_position_encode(round(HOME_LAT_DEG * 1e7), round(HOME_LON_DEG * 1e7),
+                                                 round(self.spec.home_amsl_m * 1000), 0.0, 0.0, 0.0,
+                                                 [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+                                                 int((now_s - self.emu.started_s) * 1e6))
+        return self.telemetry(mid, now_s)
+
+    def autopilot_version(self) -> mavlink.MAVLink_message:
+        zeros8 = [0] * 8
+        return self.mav.autopilot_version_encode(PX4_CAPABILITIES, 0x010F00FF, 0, 0, 0, zeros8, zeros8, zeros8,
+                                                 0, 0, 1000 + self.sysid)
 
     def switch_mode(self, command: int, main: str | None, sub: str | None) -> None:
         """The commander's answer to DO_SET_MODE (the second COMMAND_ACK)."""
@@ -416,7 +456,9 @@ class _Autopilot:
         if mid == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             return m.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, self.landed_state())
         if mid == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
-            sensors = 0xFFFF
+            sensors = 0xFFFF  # + the pre-arm check bit once arming is allowed (MAVSDK's health.is_armable)
+            if now_s - self.emu.started_s >= self.spec.ready_after_s:
+                sensors |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
             return m.sys_status_encode(sensors, sensors, sensors, 200, 16000, -1, int(s.battery_pct), 0, 0, 0, 0, 0, 0)
         if mid == mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR and self.spec.range_target is not None:
             tgt = self.emu.world.targets[self.spec.range_target]
