@@ -146,7 +146,7 @@ class TelloLinkOptions:
     mission_pads: the world pose of each mission pad in the room (:class:`PadPose`). pad_sigma_m: the 1-sigma
     of a pad fix [m]. external_timeout_s: an external pose older than this is not used [s].
     external_sigma_m: the 1-sigma of an external pose that carries no ``pos_sigma_m`` [m].
-    wifi_poll_s: how often ``wifi?`` (SNR) is read [s] (0: never).
+    wifi_poll_s: how often ``wifi?`` (SNR) is read [s] (0: never). min_wifi_snr: pre-flight minimum SNR (0: any).
     range_sigma_m: the 1-sigma of ranges read from ``rng_<target>`` state fields [m] (not a Tello's: the
     emulator's stand-in for a range sensor on the drone; a plain Tello sends none, and pushes no ranges).
     """
@@ -169,6 +169,7 @@ class TelloLinkOptions:
     external_timeout_s: float = 0.3
     external_sigma_m: float = 0.01
     wifi_poll_s: float = 5.0
+    min_wifi_snr: float = 0.0
     range_sigma_m: float = 0.05
 
     def __post_init__(self) -> None:
@@ -357,32 +358,58 @@ class TelloVehicle(Vehicle):
                           f"(is state port {self._link.options.state_port} free and reachable?)")
 
     def preflight(self, timeout_s: float) -> tuple[PreflightCheck, ...]:
+        """The checks, each by name: ``command`` (still in SDK mode), ``sdk`` (a version; 2.0+ for mission pads),
+        ``state`` (arriving), ``battery`` (at least ``min_battery_pct``), ``temperature`` (at most ``max_temp_c``),
+        ``wifi`` (the SNR; at least ``min_wifi_snr`` if set)."""
         self._require()
         o = self._link.options
         t0 = time.monotonic()
+
+        def left() -> float:
+            return max(0.5, timeout_s - (time.monotonic() - t0))
+
+        checks: list[PreflightCheck] = []
         try:
-            sdk = str(parse_read_reply("sdk?", self._ask("sdk?", timeout_s)))
+            self._ask_ok("command", left())
+            checks.append(PreflightCheck("command", True, "ok"))
+        except DriverError as exc:
+            checks.append(PreflightCheck("command", False, str(exc)))
+        try:
+            sdk = str(parse_read_reply("sdk?", self._ask("sdk?", left()))).strip()
         except (DriverError, TelloProtocolError) as exc:
-            sdk_check = PreflightCheck("sdk", False, str(exc))
+            checks.append(PreflightCheck("sdk", False, str(exc)))
         else:
-            sdk_check = PreflightCheck("sdk", sdk.strip().isdigit(), f"SDK {sdk}")
+            ok = sdk.isdigit()
+            detail = f"SDK {sdk}"
+            if ok and self.position_source == "mission_pad" and int(sdk) < 20:
+                ok, detail = False, f"SDK {sdk}: mission pads need SDK 2.0 or later (a Tello EDU)"
+            checks.append(PreflightCheck("sdk", ok, detail if sdk.isdigit() else f"not an SDK version: {sdk!r}"))
         with self._link.lock:
             st, age = self._state, self._state_age()
-        checks = [sdk_check,
-                  PreflightCheck("state", st is not None and age <= o.state_timeout_s,
-                                 f"last state {age:.2f} s ago" if math.isfinite(age) else "no state")]
+        checks.append(PreflightCheck("state", st is not None and age <= o.state_timeout_s,
+                                     f"last state {age:.2f} s ago" if math.isfinite(age) else "no state"))
         if st is not None:
             checks.append(PreflightCheck("battery", st.battery_pct >= o.min_battery_pct,
                                          f"{st.battery_pct:.0f} % (min {o.min_battery_pct:.0f} %)"))
             checks.append(PreflightCheck("temperature", st.temp_high_c <= o.max_temp_c,
                                          f"{st.temp_low_c:.0f}~{st.temp_high_c:.0f} C (max {o.max_temp_c:.0f} C)"))
-        left = max(0.5, timeout_s - (time.monotonic() - t0))
         try:
-            snr = parse_read_reply("wifi?", self._ask("wifi?", left))
-            checks.append(PreflightCheck("wifi", True, f"SNR {snr}"))
+            snr = parse_read_reply("wifi?", self._ask("wifi?", left()))
         except (DriverError, TelloProtocolError) as exc:
-            checks.append(PreflightCheck("wifi", True, f"not read: {exc}"))
+            checks.append(PreflightCheck("wifi", o.min_wifi_snr <= 0, f"not read: {exc}"))
+        else:
+            if isinstance(snr, float):
+                with self._link.lock:
+                    self._snr, self._snr_t = snr, self._clock()
+            ok = not isinstance(snr, float) or snr >= o.min_wifi_snr
+            checks.append(PreflightCheck("wifi", ok, f"SNR {snr}" + (f" (min {o.min_wifi_snr:g})"
+                                                                    if o.min_wifi_snr > 0 else "")))
         return tuple(checks)
+
+    @property
+    def wifi_snr(self) -> float | None:
+        """The last Wi-Fi SNR read (``wifi?``), or None."""
+        return self._snr
 
     def arm(self, timeout_s: float) -> None:
         self._require()  # a Tello arms on take-off
@@ -398,6 +425,7 @@ class TelloVehicle(Vehicle):
             self._yaw_sp = None
         try:
             self._ask_ok("takeoff", timeout_s)
+            self._confirm_airborne(min(2.0, max(0.3, timeout_s - (time.monotonic() - t0))))
         except DriverError:
             with self._link.lock:
                 self._landed = LandedState.UNKNOWN
@@ -423,6 +451,22 @@ class TelloVehicle(Vehicle):
             self._hold_since_s = self._clock()
             self._stop_sends = STOP_REPEATS
         raise DriverError(f"{self._name()}: took off but did not reach {altitude_m:.2f} m within {timeout_s:.1f} s")
+
+    def _confirm_airborne(self, within_s: float) -> None:
+        """After ``takeoff``'s ``ok``: a state with both ``h`` and ``tof`` above AIRBORNE_MIN_M within ``within_s``,
+        or DriverError (the drone is still on the ground; a land is sent in case its motors run)."""
+        t_end = time.monotonic() + within_s
+        st: TelloState | None = None
+        while time.monotonic() < t_end:
+            with self._link.lock:
+                st = self._state
+            if st is not None and st.height_m > AIRBORNE_MIN_M and st.tof_m > AIRBORNE_MIN_M:
+                return
+            time.sleep(0.02)
+        self._send("land")
+        seen = "no state" if st is None else f"h {st.height_m:.2f} m, tof {st.tof_m:.2f} m"
+        raise DriverError(f"{self._name()}: 'takeoff' answered ok but it is not airborne after {within_s:.1f} s "
+                          f"({seen}; both must exceed {AIRBORNE_MIN_M:g} m)")
 
     def land(self) -> None:
         self._require()

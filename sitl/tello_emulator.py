@@ -118,11 +118,14 @@ class TelloEmulatorOptions:
 @dataclass
 class Faults:
     """Faults injected on demand. loss: probability a datagram (either way) is dropped.
-    delay_s: added before every reply and state string [s]. silent: answers nothing, sends no state."""
+    delay_s: added before every reply and state string [s]. silent: answers nothing, sends no state.
+    grounded_takeoff: see below."""
 
     loss: float = 0.0
     delay_s: float = 0.0
     silent: bool = False
+    grounded_takeoff: bool = False
+    """``takeoff`` is answered ``ok`` but the drone stays on the ground (a motor that would not spin up)."""
 
 
 class EmulatedTello:
@@ -148,6 +151,8 @@ class EmulatedTello:
         """Replies waiting for a condition (take-off done, landed, move done)."""
         self.move_until_s: float | None = None
         self.auto_landed = False
+        self.wifi_snr = 90.0
+        """What ``wifi?`` answers (the SNR; tests change it)."""
         self.mission_pads_on = False
         """``mon`` received (``moff`` clears it): pad detection is on."""
         self.received: list[str] = []
@@ -162,9 +167,13 @@ class EmulatedTello:
     def address(self) -> tuple[str, int]:
         return self.ip, self.emu.options.command_port
 
-    def set_faults(self, loss: float | None = None, delay_s: float | None = None, silent: bool | None = None) -> None:
-        """Inject faults: loss probability [0..1], reply delay [s], silent (answers nothing)."""
+    def set_faults(self, loss: float | None = None, delay_s: float | None = None, silent: bool | None = None,
+                   grounded_takeoff: bool | None = None) -> None:
+        """Inject faults: loss probability [0..1], reply delay [s], silent (answers nothing), grounded_takeoff
+        (``takeoff`` answered ``ok``, no climb)."""
         with self.emu.lock:
+            if grounded_takeoff is not None:
+                self.faults.grounded_takeoff = grounded_takeoff
             if loss is not None:
                 self.faults.loss = loss
             if delay_s is not None:
@@ -222,6 +231,9 @@ class EmulatedTello:
                 return
             if self.battery_pct < 10:
                 self._reply("error No valid imu")  # the firmware refuses on a flat battery with an error
+                return
+            if self.faults.grounded_takeoff:
+                self._reply("ok")
                 return
             self._start_takeoff()
             self.pending.append((lambda: not self.vehicle.taking_off and self.vehicle.flying, b"ok"))
@@ -315,7 +327,7 @@ class EmulatedTello:
         if name == "speed?":
             return f"{self.emu.options.move_speed_mps * 100.0:.1f}"
         if name == "wifi?":
-            return "90"
+            return str(round(self.wifi_snr))
         if name == "sdk?":
             return self.emu.options.sdk
         if name == "sn?":
