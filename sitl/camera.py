@@ -345,3 +345,30 @@ class CameraView:
             return np.asarray(vehicle.position_m, float), float(vehicle.yaw_rad)  # type: ignore[attr-defined]
 
         return cls(pose, lambda: fixed, renderer)
+
+
+def chessboard_texture(cols: int, rows: int, px_per_square: int = 64, margin_squares: int = 1) -> Image:
+    """A chessboard of ``cols`` x ``rows`` *inner* corners ((cols+1) x (rows+1) squares, the top-left one black)
+    on white paper with a margin of ``margin_squares`` squares, as a grey texture."""
+    sq_x, sq_y = cols + 1, rows + 1
+    h = (sq_y + 2 * margin_squares) * px_per_square
+    w = (sq_x + 2 * margin_squares) * px_per_square
+    tex = np.full((h, w), PAPER_GREY, np.uint8)
+    for j in range(sq_y):
+        for i in range(sq_x):
+            if (i + j) % 2 == 0:
+                y0 = (j + margin_squares) * px_per_square
+                x0 = (i + margin_squares) * px_per_square
+                tex[y0:y0 + px_per_square, x0:x0 + px_per_square] = INK_GREY
+    return tex
+
+
+def board_quad(texture: Image, width_m: float, height_m: float, rotation: FloatArray, origin_m: FloatArray
+               ) -> TexturedQuad:
+    """A flat board ``width_m`` x ``height_m`` [m] showing ``texture``: its top-left corner at ``origin_m`` and its
+    x (right) and y (down the texture) axes the first two columns of ``rotation`` (world frame)."""
+    R = np.asarray(rotation, float)
+    o = np.asarray(origin_m, float)
+    x, y = R[:, 0] * width_m, R[:, 1] * height_m
+    corners = np.stack([o, o + x, o + x + y, o + y])
+    return TexturedQuad(corners, TexturedQuad.pyramid(texture))

@@ -233,20 +233,13 @@ class MarkerRanger:
             else:
                 flags.append("unrefined")
         obj = marker_corners_face(face.marker_length_m)
-        n_sol, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, c.reshape(4, 1, 2), K, dist,
-                                                        flags=cv2.SOLVEPNP_IPPE_SQUARE)
-        if not n_sol:
+        sols = solve_square(obj, c, K, dist)
+        if not sols:
             return Rejection(marker_id, "reprojection", "no pose", body.target_id)
-        errs = np.asarray(errs, dtype=float).ravel()
-        order = np.argsort(errs)
-        best = int(order[0])
-        if errs[best] > o.max_reprojection_px:
-            return Rejection(marker_id, "reprojection", f"{errs[best]:.2f} px RMS", body.target_id)
+        if sols[0][2] > o.max_reprojection_px:
+            return Rejection(marker_id, "reprojection", f"{sols[0][2]:.2f} px RMS", body.target_id)
         centre_f = face.centre_in_face_m()
-        centres = []
-        for k in order:
-            R, _ = cv2.Rodrigues(rvecs[k])
-            centres.append((R @ centre_f + np.asarray(tvecs[k]).ravel(), R, np.asarray(tvecs[k]).ravel()))
+        centres = [(R @ centre_f + t, R, t) for R, t, _ in sols]
         cen, R, t = centres[0]
         d_face = float(np.linalg.norm(t))
         cos_view = float(-np.dot(R[:, 2], t) / d_face)
@@ -264,8 +257,37 @@ class MarkerRanger:
             sigma = math.hypot(sigma, 0.5 * abs(other - range_m))
         if "blurred" in flags:
             sigma *= blur / o.blur_flag_px
-        return FaceRange(marker_id, body.target_id, range_m, slant, sigma, d_face, view, float(errs[best]), blur,
+        return FaceRange(marker_id, body.target_id, range_m, slant, sigma, d_face, view, sols[0][2], blur,
                          (float(cen[0]), float(cen[1]), float(cen[2])), tuple(flags))
+
+
+def solve_square(obj: FloatArray, corners: FloatArray, K: FloatArray, dist: FloatArray
+                 ) -> list[tuple[FloatArray, FloatArray, float]]:
+    """The poses of a square marker (face frame -> camera): ``(R, t, RMS reprojection error [px])``, best first.
+
+    ``SOLVEPNP_IPPE_SQUARE`` gives both solutions of the planar ambiguity in closed form (from the homography,
+    not the least-squares optimum); each is then refined with Levenberg-Marquardt (``solvePnPRefineLM``), which
+    lowers the reprojection error several times on clean corners. A solution that is not finite (IPPE degenerates
+    for a marker exactly centred on a principal axis, for instance) is replaced by ``SOLVEPNP_SQPNP``'s."""
+    img = corners.reshape(4, 1, 2).astype(np.float64)
+    out: list[tuple[FloatArray, FloatArray, float]] = []
+    n, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, img, K, dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    cands = [(np.asarray(rvecs[k], float).reshape(3, 1), np.asarray(tvecs[k], float).reshape(3, 1))
+             for k in range(n) if np.all(np.isfinite(rvecs[k])) and np.all(np.isfinite(tvecs[k]))]
+    if not cands:
+        ok, rv, tv = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_SQPNP)
+        if ok and np.all(np.isfinite(rv)) and np.all(np.isfinite(tv)):
+            cands = [(rv.reshape(3, 1), tv.reshape(3, 1))]
+    for rv, tv in cands:
+        rv, tv = cv2.solvePnPRefineLM(obj, img, K, dist, rv.copy(), tv.copy())
+        if not (np.all(np.isfinite(rv)) and np.all(np.isfinite(tv))) or float(tv[2, 0]) <= 0:
+            continue
+        proj, _ = cv2.projectPoints(obj, rv, tv, K, dist)
+        err = float(np.sqrt(np.mean(np.sum((proj.reshape(4, 2) - corners.reshape(4, 2)) ** 2, axis=1))))
+        R, _ = cv2.Rodrigues(rv)
+        out.append((R, tv.ravel(), err))
+    out.sort(key=lambda s: s[2])
+    return out
 
 
 def fuse_faces(faces: list[FaceRange], options: RangingOptions) -> tuple[list[TargetRange], list[Rejection]]:
