@@ -19,6 +19,9 @@ Firmware behaviour emulated (issue 7, part 4):
   it is flown at ``move_speed_mps`` and answered ``ok`` when done;
 * the 15 s auto-land: airborne with no command received for ``auto_land_s`` -> it lands by itself;
 * ``emergency`` cuts the motors at once (the vehicle drops to the ground), with no reply;
+* ``ap <ssid> <password>`` -> ``OK,drone will reboot in 3s``, then a reboot (deaf for ``reboot_s``, out of SDK
+  mode after); ``port <state> <video>`` -> ``ok`` on SDK 30 (state and video go to those ports from then on),
+  ``unknown command: port ...`` on SDK 20; ``mon``/``moff`` switch mission-pad detection (``mission_pads``);
 * on demand (:meth:`EmulatedTello.set_faults`): packet loss in both directions, a reply delay, and a
   drone that stops answering (no replies, no state; it keeps flying its last ``rc`` until auto-land).
 
@@ -87,7 +90,7 @@ class TelloEmulatorOptions:
     response_lag_s: first-order time constant of the velocity response [s].
     max_speed_mps: the airframe's speed limit per axis [m/s]. rc_scale: m/s and rad/s per rc unit.
     move_speed_mps: speed of ``forward 50``-style moves [m/s]. battery_pct: at power-on [%].
-    battery_drain_pct_s: while flying [%/s]. sdk: ``sdk?`` reply (``20`` or ``30``).
+    battery_drain_pct_s: while flying [%/s]. sdk: ``sdk?`` reply (``20`` or ``30``; ``port`` needs ``30``).
     """
 
     command_port: int = 8889
@@ -104,6 +107,10 @@ class TelloEmulatorOptions:
     battery_pct: float = 87.0
     battery_drain_pct_s: float = 0.12
     sdk: str = "20"
+    video_port: int = 11111
+    """Where a drone's video goes on its client's address until ``port`` changes it (11111 on a real Tello)."""
+    reboot_s: float = 3.0
+    """How long ``ap`` makes a drone reboot (deaf, no state) [s]."""
     range_targets: tuple[tuple[str, float, float], ...] = ()
     """Not a Tello's: (target id, world x, world y [m]) of fixed targets whose horizontal distance each drone
     reports in its state string as ``rng_<id>:<cm>`` (standing for a range sensor riding on the drone)."""
@@ -151,6 +158,15 @@ class EmulatedTello:
         """Replies waiting for a condition (take-off done, landed, move done)."""
         self.move_until_s: float | None = None
         self.auto_landed = False
+        self.sdk = emu.options.sdk
+        """What ``sdk?`` answers (``20``, ``30``); ``port`` needs 30."""
+        self.state_port = emu.options.state_port
+        """Where state strings go on the client's address (``port`` changes it)."""
+        self.video_port = emu.options.video_port
+        """Where video datagrams go on the client's address (``port`` changes it)."""
+        self.station: tuple[str, str] | None = None
+        """The (ssid, password) of the last ``ap``: station mode."""
+        self.rebooting_until_s: float | None = None
         self.wifi_snr = 90.0
         """What ``wifi?`` answers (the SNR; tests change it)."""
         self.mission_pads_on = False
@@ -201,6 +217,10 @@ class EmulatedTello:
         """One datagram from a client (the emulator's lock is held)."""
         if self.faults.silent or (self.faults.loss > 0 and self.rng.random() < self.faults.loss):
             return
+        if self.rebooting_until_s is not None:
+            if now_s < self.rebooting_until_s:
+                return  # rebooting: deaf
+            self._rebooted()
         try:
             text = data.decode("ascii").strip()
         except UnicodeDecodeError:
@@ -258,13 +278,55 @@ class EmulatedTello:
         elif name in ("mon", "moff"):
             self.mission_pads_on = name == "mon"
             self._reply("ok")
-        elif name in ("keepalive", "speed", "mdirection", "streamon", "streamoff", "port",
-                      "setfps", "setbitrate", "setresolution", "downvision", "wifi", "ap", "motoron", "motoroff"):
+        elif name == "ap":
+            self._ap(text, now_s)
+        elif name == "port":
+            self._port(text)
+        elif name in ("keepalive", "speed", "mdirection", "streamon", "streamoff",
+                      "setfps", "setbitrate", "setresolution", "downvision", "wifi", "motoron", "motoroff"):
             self._reply("ok")
         elif name in READ_COMMANDS:
             self._reply(self._read(name))
         else:
             self._reply(f"unknown command: {text}")
+
+    def _ap(self, text: str, now_s: float) -> None:
+        """``ap <ssid> <password>``: ``OK,drone will reboot in 3s``, then it reboots (silent for ``reboot_s``, out
+        of SDK mode after) into station mode. The emulator keeps its address: it stands for the one the router
+        gives. On the ground only (a flying Tello answers ``error``)."""
+        args = text.split()[1:]
+        if len(args) != 2:
+            self._reply("error")
+            return
+        if self.vehicle.flying:
+            self._reply("error")
+            return
+        self._reply("OK,drone will reboot in 3s")
+        self.station = (args[0], args[1])
+        self.rebooting_until_s = now_s + self.emu.options.reboot_s
+
+    def _port(self, text: str) -> None:
+        """``port <state> <video>`` (SDK 3.0): ``ok``, and state and video go to those ports from now on; an older
+        firmware does not know it."""
+        if int(self.sdk) < 30:
+            self._reply(f"unknown command: {text}")
+            return
+        try:
+            sp, vp = (int(a) for a in text.split()[1:])
+        except ValueError:
+            self._reply("error")
+            return
+        if not (1025 <= sp <= 65535 and 1025 <= vp <= 65535):
+            self._reply("error")
+            return
+        self.state_port, self.video_port = sp, vp
+        self._reply("ok")
+
+    def _rebooted(self) -> None:
+        self.rebooting_until_s = None
+        self.sdk_mode = False
+        self.client = None
+        self.mission_pads_on = False
 
     def _start_takeoff(self) -> None:
         o, v = self.emu.options, self.vehicle
@@ -329,7 +391,7 @@ class EmulatedTello:
         if name == "wifi?":
             return str(round(self.wifi_snr))
         if name == "sdk?":
-            return self.emu.options.sdk
+            return self.sdk
         if name == "sn?":
             return f"0TQZEMU{self.ip.rsplit('.', 1)[1]:0>6}"
         if name == "baro?":
@@ -504,8 +566,10 @@ class TelloEmulator:
                 if now >= next_state:
                     next_state = max(next_state + state_every, now - state_every)
                     for d in self.drones.values():
-                        if d.sdk_mode and d.client is not None:
-                            self.send(d, d.state_datagram(), (d.client[0], o.state_port))
+                        if d.rebooting_until_s is not None and now >= d.rebooting_until_s:
+                            d._rebooted()
+                        if d.sdk_mode and d.client is not None and d.rebooting_until_s is None:
+                            self.send(d, d.state_datagram(), (d.client[0], d.state_port))
                 self._flush(now)
 
     # ----------------------------------------------------------------- test helpers
