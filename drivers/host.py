@@ -40,6 +40,7 @@ from groundstation.drivers.base import (
     VehicleStatus,
     VelocityCommand,
 )
+from groundstation.profiling import PROFILE, perf_ns
 from groundstation.wire.auth import ReplayGuard
 from groundstation.wire.protocol import ProtocolError
 
@@ -635,6 +636,9 @@ class DriverHost:
 
     def tick(self, now_s: float | None = None) -> None:
         """Apply what every gate decides at ``now_s`` (default: the clock) and publish status when due."""
+        prof = PROFILE.on
+        if prof:
+            t0 = perf_ns()
         with self._lock:
             now = self.clock() if now_s is None else now_s
             for slot in self._slots.values():
@@ -642,6 +646,8 @@ class DriverHost:
                     self._act(slot, now)
             due = [s for s in self._slots.values() if now - s.last_status_s >= self.status_period_s]
         self._flush_events()
+        if prof:
+            PROFILE.add("apply", perf_ns() - t0)
         for slot in due:
             try:
                 st = slot.vehicle.status()

@@ -1,8 +1,9 @@
 """The Zenoh edge: the one module that imports ``zenoh``.
 
 A :class:`Bus` is one Zenoh session plus the contract of :mod:`groundstation.wire.protocol`:
-every publication is encoded (and so validated) by the protocol, every received
-sample is decoded and validated before a handler sees it. A rejected sample is
+every publication is encoded (and so validated, once) by the protocol, every received
+sample is decoded and validated before a handler sees it; a sample this session published
+itself is not validated again when its own subscribers get it (:meth:`Bus.publish` keeps it). A rejected sample is
 counted, logged once per (key, reason), and dropped; the handler is not called and
 nothing else is disturbed. A handler that raises is logged and counted, never
 propagated into Zenoh's threads.
@@ -36,16 +37,32 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import zenoh
 
 from groundstation.config import ConfigError, ZenohSettings
+from groundstation.profiling import PROFILE, TELEMETRY_KINDS, perf_ns
 from groundstation.wire.auth import Signer, Verifier
-from groundstation.wire.protocol import Keys, ProtocolError, classify_kind_cached, decode, encode
+from groundstation.wire.protocol import Keys, ProtocolError, classify_kind_cached, decode, encode_message, to_dict
 
 log = logging.getLogger("groundstation.bus")
 
 Handler = Callable[[str, dict[str, str], dict[str, Any]], None]
 """``handler(kind, ids, msg)``: ``kind`` as in :meth:`Keys.classify`, ``ids`` the ids in the key."""
+
+_MEMO_SIZE = 2048
+_published = threading.local()
+
+
+def published_clean(kind: str, msg: Any) -> dict[str, Any] | None:
+    """The validated dict of ``msg`` when it is the message this thread's last :meth:`Bus.publish` (on any bus)
+    sent, else None: an in-process observer of a publication (the recorder, through the launcher's ``TapBus``)
+    need not validate it a second time."""
+    last = getattr(_published, "last", None)
+    if last is None or last[0] is not msg or last[1] != kind:
+        return None
+    st = last[2]
+    return to_dict(st) if isinstance(st, msgspec.Struct) else dict(st)
 
 
 ZENOH_CONFIG_ENV = "ZENOH_CONFIG"
@@ -300,7 +317,9 @@ class Bus:
         self._lock = threading.Lock()
         self._logged: set[tuple[str, str]] = set()
         self.last_rejection: str | None = None
-        self._memo: dict[tuple[str, bytes], dict[str, Any]] = {}
+        self._memo: dict[tuple[str, bytes], Any] = {}
+        """(key, payload) -> its validated dict (or struct): samples decoded, and samples this bus published (a
+        session receives its own publications when it subscribes to their keys: validated once, on the way out)."""
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> Bus:
@@ -356,14 +375,28 @@ class Bus:
         """This session's signing id (None without a bus key)."""
         return self.signer.sid if self.signer is not None else None
 
-    def publish(self, kind: str, key: str, msg: dict[str, Any]) -> None:
-        """Encode ``msg`` as ``kind`` (validating it) and put it on ``key`` (signed with a bus key)."""
-        data = encode(kind, msg)
+    def publish(self, kind: str, key: str, msg: dict[str, Any] | msgspec.Struct) -> None:
+        """Encode ``msg`` (a dict, or a struct of :mod:`groundstation.wire.schema`) as ``kind``, validating it
+        once, and put it on ``key`` (signed with a bus key)."""
+        prof = PROFILE.on
+        if prof:
+            t0 = perf_ns()
+        data, st = encode_message(kind, msg)
+        _published.last = (msg, kind, st)
+        memo = self._memo
+        if len(memo) >= _MEMO_SIZE:
+            memo.clear()
+        memo[(key, data)] = st
+        if prof:
+            t1 = perf_ns()
+            PROFILE.add("publish" if kind in TELEMETRY_KINDS else "command", t1 - t0)
         if self.signer is not None:
             self._publisher(key).put(data, attachment=self.signer.attachment(key, data))
         else:
             self._publisher(key).put(data)
         self.stats.published += 1
+        if prof:
+            PROFILE.add("transport", perf_ns() - t1)
 
     def put_raw(self, key: str, data: bytes, attachment: bytes | None = None) -> None:
         """Put bytes without any validation or signing (tests use it to inject garbage)."""
@@ -387,9 +420,12 @@ class Bus:
         memo_key = (key, data)
         hit = self._memo.get(memo_key)
         if hit is not None:
-            return hit
-        msg = decode(kind, data)
-        if len(self._memo) >= 256:
+            if type(hit) is dict:
+                return hit
+            msg = to_dict(hit)  # a struct this bus published
+        else:
+            msg = decode(kind, data)
+        if len(self._memo) >= _MEMO_SIZE:
             self._memo.clear()
         self._memo[memo_key] = msg
         return msg
@@ -408,6 +444,9 @@ class Bus:
             raise ValueError(f"{self.name}: require_signed needs a bus made with a bus key")
 
         def on_sample(sample: zenoh.Sample) -> None:
+            prof = PROFILE.on
+            if prof:
+                t0 = perf_ns()
             key = str(sample.key_expr)
             try:
                 kind, ids = classify_kind_cached(self.keys, key)
@@ -433,11 +472,16 @@ class Bus:
             except ProtocolError as exc:
                 self.reject(key, exc.reason, str(exc))
                 return
+            if prof:
+                t1 = perf_ns()
+                PROFILE.add("decode", t1 - t0)
             try:
                 handler(kind, ids, msg)
             except Exception:  # a handler bug must not kill Zenoh's thread
                 self.stats.handler_errors += 1
                 log.exception("%s: handler for %s failed", self.name, key)
+            if prof:
+                PROFILE.add("apply" if kind in ("cmd", "control") else "ingest", perf_ns() - t1)
 
         self._entities.append(self.session.declare_subscriber(key_expr, on_sample))
 

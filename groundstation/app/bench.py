@@ -176,8 +176,9 @@ class _WorldFailure(logging.Filter):
         return True
 
 
-def _lockstep_run(cfg: Config, steps: int) -> tuple[dict[str, Any], str | None]:
-    """One headless lockstep run as fast as possible through run_sitl; (summary, failure or None)."""
+def _lockstep_run(cfg: Config, steps: int, on_tick: Any = None) -> tuple[dict[str, Any], str | None]:
+    """One headless lockstep run as fast as possible through run_sitl; (summary, failure or None).
+    ``on_tick(k)``: called by the world after each tick."""
     from groundstation.app.run import RunOptions, run_sitl, with_loopback_port
 
     cfg = with_loopback_port(cfg.replace(service=dataclasses.replace(cfg.service, mode="lockstep")))
@@ -188,7 +189,8 @@ def _lockstep_run(cfg: Config, steps: int) -> tuple[dict[str, Any], str | None]:
     try:
         # run_sitl's headless mode prints a status line every 5 s on stderr: keep our progress readable
         with contextlib.redirect_stderr(status):
-            summary = run_sitl(cfg, RunOptions(steps=steps, speed=math.inf, headless=True, plots=False))
+            summary = run_sitl(cfg, RunOptions(steps=steps, speed=math.inf, headless=True, plots=False,
+                                               on_tick=on_tick))
     except Exception as exc:  # noqa: BLE001 - a failed case is reported, the others go on
         return {}, f"{type(exc).__name__}: {exc}"
     finally:
@@ -335,6 +337,86 @@ class SpeedResult:
     @property
     def ticks_per_s(self) -> float:
         return self.steps / self.wall_s if self.walls_s and self.wall_s > 0 else math.nan
+
+
+@dataclass
+class StageProfile:
+    """Where the time of one lockstep tick goes (:mod:`groundstation.profiling`), for one team count."""
+
+    agents: int
+    ticks: int
+    wall_s: float
+    stages: dict[str, tuple[int, int]] = field(default_factory=dict)
+    """stage -> (nanoseconds, calls) over ``ticks`` ticks."""
+    failure: str | None = None
+
+
+PROFILE_WARMUP_TICKS = 5
+
+
+def profile_speed(teams: Sequence[int], steps: int, err: Console) -> list[StageProfile]:
+    """One more lockstep run per team count with the stage counters on, from tick ``PROFILE_WARMUP_TICKS`` to
+    the end of the run (the counters cost a few percent)."""
+    from groundstation.profiling import PROFILE
+
+    out: list[StageProfile] = []
+    with _Progress(err, "profile", len(teams)) as prog:
+        for n in teams:
+            marks: dict[str, float] = {}
+
+            def on_tick(k: int, last: int = steps - 1, marks: dict[str, float] = marks) -> None:
+                if k == PROFILE_WARMUP_TICKS - 1:
+                    marks["t0"] = time.perf_counter()
+                    PROFILE.start()
+                elif k == last and PROFILE.on:
+                    marks["stages"] = PROFILE.stop()  # type: ignore[assignment]
+                    marks["t1"] = time.perf_counter()
+
+            try:
+                _summary, failure = _lockstep_run(multi_team_scenario(n, 2), steps, on_tick=on_tick)
+            finally:
+                PROFILE.on = False
+            res = StageProfile(agents=2 * n, ticks=steps - PROFILE_WARMUP_TICKS, wall_s=math.nan, failure=failure)
+            if failure is None and "t1" in marks:
+                res.wall_s = marks["t1"] - marks["t0"]
+                res.stages = marks["stages"]  # type: ignore[assignment]
+            elif failure is None:
+                res.failure = "the run ended before the profile did"
+            out.append(res)
+            prog.advance(f"{2 * n} agents")
+    return out
+
+
+def print_profile(results: Sequence[StageProfile], console: Console) -> None:
+    """The table of :func:`profile_speed`: per stage, ms per tick, share of the tick, calls per tick, us per call."""
+    from groundstation.profiling import STAGES
+
+    for r in results:
+        if r.failure:
+            console.print(f"[red]profile failed[/]: {r.agents} agents: {escape(r.failure)}")
+            continue
+        tick_ms = 1000 * r.wall_s / r.ticks
+        t = Table(title=escape(f"profile: one lockstep tick, {r.agents} agents, {tick_ms:.2f} ms/tick "
+                               f"(mean of {r.ticks} ticks)"))
+        for col in ("stage", "ms/tick", "% of tick", "calls/tick", "us/call"):
+            t.add_column(escape(col), justify="left" if col == "stage" else "right")
+        total = 0.0
+        for stage in (*STAGES, *sorted(set(r.stages) - set(STAGES))):
+            ns, calls = r.stages.get(stage, (0, 0))
+            ms = ns / 1e6 / r.ticks
+            total += ms
+            t.add_row(stage, f"{ms:.3f}", f"{100 * ms / tick_ms:.1f}", f"{calls / r.ticks:.1f}",
+                      f"{ns / 1e3 / calls:.1f}" if calls else "-")
+        rest = tick_ms - total
+        t.add_row("rest", f"{rest:.3f}", f"{100 * rest / tick_ms:.1f}", "", "")
+        console.print(t)
+    console.print(escape("stages (groundstation/profiling.py): publish = telemetry built and encoded (host, world); "
+                         "transport = Zenoh put of every message (with the lock handover and the delivery to the "
+                         "session's own subscribers); decode = classify + verify + parse + validate on arrival; "
+                         "ingest = the service's telemetry handlers; estimate = estimator updates; control = the "
+                         "rest of the service's step; command = the service's outputs encoded; apply = the host's "
+                         "command handling and tick. rest = the world's physics, Zenoh's own threads and the waits "
+                         "between threads (negative: stages on different threads overlapped)."))
 
 
 def bench_speed(teams: Sequence[int], steps: int, reps: int, console: Console, err: Console) -> list[SpeedResult]:
@@ -702,7 +784,7 @@ def print_machine(console: Console) -> dict[str, str]:
 
 
 def run(which: Sequence[str], seeds: int = 50, quick: bool = False, speed_teams: Sequence[int] | None = None,
-        console: Console | None = None) -> dict[str, Any]:
+        console: Console | None = None, profile: bool = False) -> dict[str, Any]:
     """Run the named benchmarks and print their tables; returns the results (``ok``: all were measured)."""
     console = console or Console()
     if not console.is_terminal:
@@ -730,6 +812,11 @@ def run(which: Sequence[str], seeds: int = 50, quick: bool = False, speed_teams:
         sp = bench_speed(tuple(speed_teams or SPEED_TEAMS), speed_steps, reps, console, err)
         out["speed"] = sp
         out["ok"] &= speed_ok(sp)
+        if profile:
+            prof = profile_speed(tuple(speed_teams or SPEED_TEAMS), speed_steps, err)
+            print_profile(prof, console)
+            out["profile"] = prof
+            out["ok"] &= all(r.failure is None for r in prof)
     if "latency" in chosen:
         lat = bench_latency(LATENCY_CASES, lat_s, console, err)
         out["latency"] = lat
@@ -755,7 +842,7 @@ def main(args: argparse.Namespace) -> int:
         return 2
     try:
         result = run(which, seeds=seeds, quick=bool(getattr(args, "quick", False)),
-                     speed_teams=getattr(args, "speed_teams", None))
+                     speed_teams=getattr(args, "speed_teams", None), profile=bool(getattr(args, "profile", False)))
     except KeyboardInterrupt:
         print("groundstation bench: interrupted", file=sys.stderr)
         return 130
@@ -773,6 +860,11 @@ def _cli(argv: Sequence[str] | None = None) -> int:
                    help="any of: all (accuracy, speed, latency), accuracy, speed, latency, wire")
     p.add_argument("--seeds", type=int, default=50)
     p.add_argument("--quick", action="store_true", help="fewer seeds and shorter runs (smoke test)")
+    p.add_argument("--profile", action="store_true",
+                   help="speed: one more run per size with the stage counters on, and the table of where a tick's "
+                        "time goes (publish, decode, ingest, estimate, control, command, apply, rest)")
+    p.add_argument("--teams", type=lambda v: tuple(int(x) for x in v.split(",")), default=None, dest="speed_teams",
+                   help="speed: team counts, comma-separated (default 1,4,32: 2, 8 and 64 agents)")
     return main(p.parse_args(argv))
 
 

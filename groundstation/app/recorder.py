@@ -54,7 +54,7 @@ from typing import Any
 import numpy as np
 
 from groundstation.app.status import AgentStatus, StatusSnapshot, TargetStatus
-from groundstation.bus import Bus
+from groundstation.bus import Bus, published_clean
 from groundstation.core.controller import as_error
 from groundstation.wire.protocol import ProtocolError, classify_kind_cached, validate
 
@@ -187,7 +187,8 @@ class Recorder:
             return
         try:
             k, ids = classify_kind_cached(self.bus.keys, key)
-            self._on_msg(k, ids, validate(kind, dict(msg)), local=True)
+            clean = published_clean(kind, msg)  # validated once, as it was published
+            self._on_msg(k, ids, clean if clean is not None else validate(kind, msg), local=True)
         except ProtocolError:
             pass  # the bus refused to publish it too
         except Exception:  # never into the publisher

@@ -76,6 +76,7 @@ from groundstation.core.estimators import make_estimator as core_make_estimator
 from groundstation.core.plausibility import POSITION_REANCHORED, AgentGate, PlausibilityLimits, Verdict
 from groundstation.core.timealign import PoseHistory
 from groundstation.core.virtual_target import VirtualTarget
+from groundstation.profiling import PROFILE, perf_ns
 from groundstation.wire.auth import ReplayGuard
 from groundstation.wire.protocol import ProtocolError
 
@@ -564,6 +565,10 @@ class Service:
         keys = self.bus.keys
         step_s = step_s or cfg.dt_s
         out: list[tuple[str, str, dict[str, Any]]] = []
+        prof = PROFILE.on
+        if prof:
+            t_step = perf_ns()
+            est_ns = 0
         with self._lock:
             if self._t0 is None and tick is None:
                 self._t0 = now
@@ -653,7 +658,11 @@ class Service:
                 if int(np.count_nonzero(np.isfinite(rng))) >= 2 or team.ranged_s is None:
                     team.ranged_s = now  # (from the first step: a team that never ranged starts its clock)
                 if new_range or tick is not None or team.estimate is None:
+                    if prof:
+                        t_est = perf_ns()
                     team.estimate = team.estimator.update(pos_at_range, rng, now, sigma)
+                    if prof:
+                        est_ns += perf_ns() - t_est
                     # ids now: the indices refer to this step's list of active agents
                     team.estimate_agents = [active[i].id for i in team.estimate.agents_used]
                 est = team.estimate
@@ -710,6 +719,9 @@ class Service:
                         "ttl_s": cfg.service.cmd_ttl_s, **tick_field,
                     }))
                 team.k = k
+        if prof:
+            PROFILE.add("estimate", est_ns, len(self.teams))
+            PROFILE.add("control", perf_ns() - t_step - est_ns)
         commanded: list[str] = []
         for kind, key, msg in out:
             try:
