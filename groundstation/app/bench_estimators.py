@@ -37,18 +37,24 @@ import numpy as np
 from groundstation.app.offline import lost, simulate
 from groundstation.config import Config, paper_scenario
 from groundstation.core.metrics import recovery_ticks, settled_mask
+from groundstation.core.track_estimator import CHI2_95_2DOF, TrackParams, ct_predict
 
-CONDITIONS = ((0.0, 0.0), (0.0, 0.1), (0.05, 0.0), (0.05, 0.1))
+CONDITIONS: tuple[tuple[float, float, float], ...] = (
+    (0.0, 0.0, 0.0), (0.0, 0.1, 0.0), (0.0, 0.0, 0.1), (0.05, 0.0, 0.0), (0.05, 0.1, 0.0), (0.05, 0.0, 0.1))
+"""(range noise [m], dropout probability, range latency [s]) of each block of rows."""
 GAMMA1_SWEEP = (0.3, 0.45, 0.6, 0.75, 0.9)
 CRB_WINDOW_TICKS = 16
 P95_RADIUS = 2.45 / math.sqrt(2.0)
+JUMP_PRIOR_M2 = 100.0
+"""The position variance a jump adds in the posterior CRB [m^2]: an unknown displacement (10 m sd)."""
 
 
 CONTROLLERS = ("paper", "predictive", "both")
-"""``--controller``: the paper's eq. (10) (the table as it was), the predictive DASC, or both side by side."""
+"""``--controller``: the paper's eq. (10) (every estimator), the predictive DASC (window and track),
+or both side by side (window and track with eq. 10 and with the predictive DASC)."""
 
-Job = tuple[str, float, bool, float, float, int, int, bool]
-"""(estimator kind, gamma1, excitation boost on, noise [m], dropout, seed, ticks, predictive DASC)"""
+Job = tuple[str, float, bool, float, float, int, int, bool, float]
+"""(estimator kind, gamma1, excitation boost on, noise [m], dropout, seed, ticks, predictive DASC, latency [s])"""
 
 
 def _config(estimator: str, gamma1: float, boost: bool, noise_m: float, dropout: float, seed: int,
@@ -65,14 +71,23 @@ def _config(estimator: str, gamma1: float, boost: bool, noise_m: float, dropout:
     )
 
 
-def crb_rms_m(agents_m: np.ndarray, target_m: np.ndarray, k: int, sigma_m: float, window: int) -> float:
-    """RMS-error CRB [m] of the target position at tick ``k`` from ranges of ticks k-window+1..k."""
+def _unit_rows(agents_m: np.ndarray, target_m: np.ndarray, ranges_m: np.ndarray | None) -> np.ndarray:
+    """(n, 2) unit vectors from the agents to the target of the ranges that were measured."""
+    d = target_m[None, :] - agents_m
+    n = np.linalg.norm(d, axis=1)
+    ok = (n > 1e-9) & np.all(np.isfinite(agents_m), axis=1)
+    if ranges_m is not None:
+        ok &= np.isfinite(ranges_m[: len(ok)])
+    return d[ok] / n[ok][:, None]
+
+
+def crb_rms_m(agents_m: np.ndarray, target_m: np.ndarray, k: int, sigma_m: float, window: int,
+              ranges_m: np.ndarray | None = None) -> float:
+    """RMS-error CRB [m] of the target position at tick ``k`` from ranges of ticks k-window+1..k,
+    the target's motion known (the window estimator's bound); only the ranges measured (not dropped)."""
     info = np.zeros((2, 2))
     for j in range(max(0, k - window + 1), k + 1):
-        d = target_m[j][None, :] - agents_m[j]
-        n = np.linalg.norm(d, axis=1)
-        ok = n > 1e-9
-        u = d[ok] / n[ok][:, None]
+        u = _unit_rows(agents_m[j], target_m[j], None if ranges_m is None else ranges_m[j])
         info += u.T @ u
     info /= sigma_m * sigma_m
     if np.linalg.eigvalsh(info)[0] <= 1e-12:
@@ -80,10 +95,53 @@ def crb_rms_m(agents_m: np.ndarray, target_m: np.ndarray, k: int, sigma_m: float
     return float(math.sqrt(np.trace(np.linalg.inv(info))))
 
 
+def pcrb_rms_m(agents_m: np.ndarray, target_m: np.ndarray, ranges_m: np.ndarray | None, jumps: list[int],
+               sigma_m: float, dt_s: float, drift_m: float, turn_rad_per_tick: float, latency_ticks: int = 0,
+               params: TrackParams | None = None) -> np.ndarray:
+    """Posterior CRB (RMS position error [m], per tick) of the tracking estimator's model on the geometry flown.
+
+    The recursion of Tichavsky et al. (1998) for the coordinated-turn model with the filter's process noise
+    and priors, linearised along the true path: ``P(k+1|k) = F P F^T + Q`` (plus
+    :data:`JUMP_PRIOR_M2` on the position at a jump: an unknown displacement), then
+    ``J = P(k+1|k)^-1 + H^T H / sigma^2`` over the ranges measured at tick k+1. With ``latency_ticks`` the
+    estimate of tick k has the ranges up to k - latency_ticks, predicted on. A bound for any estimator
+    that knows the model (turning drift, jumps of unknown size) and the noise.
+    """
+    p = params or TrackParams()
+    steps = target_m.shape[0]
+    jset = set(int(j) for j in jumps)
+    w = turn_rad_per_tick / dt_s
+    P = np.diag([JUMP_PRIOR_M2, JUMP_PRIOR_M2, p.velocity_sigma0_mps ** 2, p.velocity_sigma0_mps ** 2,
+                 p.turn_sigma0_radps ** 2])
+    filt = np.empty((steps, 5, 5))
+    for k in range(steps):
+        u = _unit_rows(agents_m[k], target_m[k], None if ranges_m is None else ranges_m[k])
+        H = np.zeros((len(u), 5))
+        H[:, :2] = u
+        J = np.linalg.inv(P) + H.T @ H / (sigma_m * sigma_m)
+        P = np.linalg.inv(J)
+        filt[k] = P
+        a = turn_rad_per_tick * k
+        x = np.array([*target_m[k], drift_m * math.cos(a) / dt_s, drift_m * math.sin(a) / dt_s, w])
+        P = ct_predict(x, P, dt_s, p)[1]
+        if k in jset:
+            P[:2, :2] += JUMP_PRIOR_M2 * np.eye(2)
+    out = np.full(steps, math.inf)
+    for k in range(latency_ticks, steps):
+        P = filt[k - latency_ticks]
+        for j in range(k - latency_ticks, k):
+            a = turn_rad_per_tick * j
+            x = np.array([*target_m[j], drift_m * math.cos(a) / dt_s, drift_m * math.sin(a) / dt_s, w])
+            P = ct_predict(x, P, dt_s, p)[1]
+        out[k] = math.sqrt(float(P[0, 0] + P[1, 1]))
+    return out
+
+
 def run_one(job: Job) -> dict[str, Any]:
     """One seed of one setting; returns its raw figures."""
-    estimator, gamma1, boost, noise, dropout, seed, ticks, predictive = job
-    trace = simulate(_config(estimator, gamma1, boost, noise, dropout, seed, ticks, predictive))["target"]
+    estimator, gamma1, boost, noise, dropout, seed, ticks, predictive, latency = job
+    cfg = _config(estimator, gamma1, boost, noise, dropout, seed, ticks, predictive)
+    trace = simulate(cfg, range_latency_s=latency)["target"]
     t = np.arange(ticks)
     settled = settled_mask(t, trace.jumps)
     out: dict[str, Any] = {
@@ -92,10 +150,21 @@ def run_one(job: Job) -> dict[str, Any]:
         "as": trace.as_err_m[settled].tolist(),
         "recovery": recovery_ticks(t, trace.est_err_m, trace.as_err_m, trace.jumps),
         "crb": [],
+        "pcrb": [],
+        "nees": [],
     }
+    if trace.estimate_m is not None and trace.covariance_m2 is not None:
+        err = (trace.target_m - trace.estimate_m)[settled]
+        out["nees"] = [float(e @ np.linalg.solve(c, e)) if np.linalg.det(c) > 0 else math.inf
+                       for e, c in zip(err, trace.covariance_m2[settled], strict=True)]
     if noise > 0:
         idx = np.flatnonzero(settled)[:: max(1, int(settled.sum()) // 50)]  # a sample of settled ticks
-        out["crb"] = [crb_rms_m(trace.agents_m, trace.target_m, int(k), noise, CRB_WINDOW_TICKS) for k in idx]
+        out["crb"] = [crb_rms_m(trace.agents_m, trace.target_m, int(k), noise, CRB_WINDOW_TICKS, trace.ranges_m)
+                      for k in idx]
+        tp = cfg.targets[0].motion
+        pc = pcrb_rms_m(trace.agents_m, trace.target_m, trace.ranges_m, trace.jumps, noise, cfg.dt_s, tp.drift_m,
+                        tp.drift_rad_per_tick, round(latency / cfg.dt_s))
+        out["pcrb"] = pc[settled].tolist()
     return out
 
 
@@ -105,6 +174,8 @@ def _aggregate(results: list[dict[str, Any]]) -> dict[str, Any]:
     rec = [x for r in results for x in r["recovery"]]
     got = [x for x in rec if x is not None]
     crb = [x for r in results for x in r["crb"] if math.isfinite(x)]
+    pcrb = np.array([x for r in results for x in r["pcrb"] if math.isfinite(x)])
+    nees = np.array([x for r in results for x in r["nees"]])
     return {
         "seeds": len(results),
         "lost_rate": float(np.mean([r["lost"] for r in results])) if results else math.nan,
@@ -114,6 +185,8 @@ def _aggregate(results: list[dict[str, Any]]) -> dict[str, Any]:
         "recovery_p90": float(np.percentile(got, 90)) if got else math.nan,
         "never_recovered": (len(rec) - len(got)) / len(rec) if rec else math.nan,
         "crb_rms_m": float(np.median(crb)) if crb else None,
+        "pcrb_p95_m": float(np.percentile(pcrb, 95)) * P95_RADIUS if pcrb.size else None,
+        "in95": float(np.mean(nees < CHI2_95_2DOF)) if nees.size else None,
     }
 
 
@@ -128,53 +201,59 @@ def _map(jobs: list[Job], workers: int, label: str) -> list[dict[str, Any]]:
     return out
 
 
-def run(seeds: int = 100, ticks: int = 1000, workers: int | None = None, controller: str = "paper") -> dict[str, Any]:
+def run(seeds: int = 100, ticks: int = 1000, workers: int | None = None, controller: str = "paper",
+        conditions: tuple[tuple[float, float, float], ...] = CONDITIONS) -> dict[str, Any]:
     """The whole benchmark; returns ``{"best_gamma1": g, "rows": [...]}``.
 
-    controller: ``paper`` (eq. 10: every setup, the gamma1 sweep), ``predictive`` (the window
-    estimator with the predictive DASC only: the paper's TPE has no velocity, so the predictive
-    controller is eq. 10 for it) or ``both`` (the window estimator with eq. 10 and with the
-    predictive DASC, per condition); the last two skip the sweep.
+    controller: ``paper`` (eq. 10 with every estimator: the paper's TPE as published, at the best
+    gamma1 of a sweep, with the excitation boost; the window and the track estimators), ``predictive``
+    (the window and track estimators with the predictive DASC only: the paper's TPE has no velocity, so
+    the predictive controller is eq. 10 for it) or ``both`` (the window and track estimators with eq. 10
+    and with the predictive DASC, per condition); the last two skip the sweep.
     """
     if controller not in CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r} (one of {list(CONTROLLERS)})")
     workers = workers or max(1, min(4, os.cpu_count() or 1))
     if controller != "paper":
-        window_setups = ([("window + excitation boost", False)] if controller == "both" else []) + [
-            ("window + excitation boost + predictive DASC", True)]
-        rows = []
-        for noise, drop in CONDITIONS:
-            for name, pred in window_setups:
-                res = _aggregate(_map([("window", 0.3, True, noise, drop, s, ticks, pred) for s in range(seeds)],
-                                      workers, f"{name}, noise {noise} m, dropout {drop}"))
-                rows.append({"estimator": name, "noise_m": noise, "dropout": drop, **res})
-        return {"best_gamma1": None, "sweep": [], "rows": rows, "seeds": seeds, "ticks": ticks}
+        setups: list[tuple[str, str, float, bool, bool]] = []
+        for kind in ("window", "track"):
+            if controller == "both":
+                setups.append((f"{kind} + excitation boost", kind, 0.3, True, False))
+            setups.append((f"{kind} + excitation boost + predictive DASC", kind, 0.3, True, True))
+        return {"best_gamma1": None, "sweep": [], "rows": _rows(setups, conditions, seeds, ticks, workers),
+                "seeds": seeds, "ticks": ticks}
     sweep_seeds = max(4, seeds // 4)
     scores = []
     for g in GAMMA1_SWEEP:
-        res = _aggregate(_map([("paper", g, False, 0.0, 0.0, s, ticks, False) for s in range(sweep_seeds)], workers,
-                              f"gamma1 sweep {g}"))
+        res = _aggregate(_map([("paper", g, False, 0.0, 0.0, s, ticks, False, 0.0) for s in range(sweep_seeds)],
+                              workers, f"gamma1 sweep {g}"))
         scores.append((res["lost_rate"], res["est_p95_m"], g))
     best_g = min(scores)[2]
-    setups: list[tuple[str, str, float, bool]] = [("paper, gamma1 0.3 (as published)", "paper", 0.3, False)]
+    setups = [("paper, gamma1 0.3 (as published)", "paper", 0.3, False, False)]
     if best_g != 0.3:
-        setups.append((f"paper, gamma1 {best_g} (best of sweep)", "paper", best_g, False))
-    setups += [("paper, gamma1 0.3 + excitation boost", "paper", 0.3, True),
-               ("window + excitation boost", "window", 0.3, True)]
-    rows = []
-    for noise, drop in CONDITIONS:
-        for name, kind, g, boost in setups:
-            res = _aggregate(_map([(kind, g, boost, noise, drop, s, ticks, False) for s in range(seeds)], workers,
-                                  f"{name}, noise {noise} m, dropout {drop}"))
-            rows.append({"estimator": name, "noise_m": noise, "dropout": drop, **res})
+        setups.append((f"paper, gamma1 {best_g} (best of sweep)", "paper", best_g, False, False))
+    setups += [("paper, gamma1 0.3 + excitation boost", "paper", 0.3, True, False),
+               ("window + excitation boost", "window", 0.3, True, False),
+               ("track + excitation boost", "track", 0.3, True, False)]
     return {"best_gamma1": best_g, "sweep": [{"gamma1": g, "lost_rate": lr, "est_p95_m": p} for lr, p, g in scores],
-            "rows": rows, "seeds": seeds, "ticks": ticks}
+            "rows": _rows(setups, conditions, seeds, ticks, workers), "seeds": seeds, "ticks": ticks}
+
+
+def _rows(setups: list[tuple[str, str, float, bool, bool]], conditions: tuple[tuple[float, float, float], ...],
+          seeds: int, ticks: int, workers: int) -> list[dict[str, Any]]:
+    rows = []
+    for noise, drop, lat in conditions:
+        for name, kind, g, boost, pred in setups:
+            res = _aggregate(_map([(kind, g, boost, noise, drop, s, ticks, pred, lat) for s in range(seeds)], workers,
+                                  f"{name}, noise {noise} m, dropout {drop}, latency {lat} s"))
+            rows.append({"estimator": name, "noise_m": noise, "dropout": drop, "latency_s": lat, **res})
+    return rows
 
 
 def print_table(result: dict[str, Any], console: Any = None) -> None:
     from rich.console import Console
 
-    console = console or Console(width=max(160, Console().width))
+    console = console or Console(width=max(190, Console().width))
     if result["sweep"]:
         _print_sweep(result, console)
     _print_rows(result, console)
@@ -195,18 +274,24 @@ def _print_rows(result: dict[str, Any], console: Any) -> None:
     from rich.table import Table
 
     t = Table(title=f"estimators, paper scenario, {result['seeds']} seeds x {result['ticks']} ticks")
-    for c in ("estimator", "noise [m]", "dropout", "lost rate", "p95 |e_hat| [m]", "p95 |e_s| [m]",
-              "recovery median", "recovery p90", "never recovered", "CRB rms [m]", "CRB p95 [m]"):
+    for c in ("estimator", "noise [m]", "dropout", "latency [s]", "lost rate", "p95 |e_hat| [m]", "p95 |e_s| [m]",
+              "recovery median", "recovery p90", "never recovered", "in 95% ellipse", "CRB16 p95 [m]",
+              "PCRB p95 [m]"):
         t.add_column(c, justify="right")
     for r in result["rows"]:
-        crb = r["crb_rms_m"]
-        t.add_row(r["estimator"], f"{r['noise_m']}", f"{r['dropout']:.0%}", f"{r['lost_rate']:.2f}",
-                  f"{r['est_p95_m']:.3f}", f"{r['as_p95_m']:.3f}", f"{r['recovery_median']:.1f}",
-                  f"{r['recovery_p90']:.1f}", f"{r['never_recovered']:.1%}",
-                  "—" if crb is None else f"{crb:.3f}", "—" if crb is None else f"{crb * P95_RADIUS:.3f}")
+        crb, pcrb, in95 = r["crb_rms_m"], r["pcrb_p95_m"], r["in95"]
+        t.add_row(r["estimator"], f"{r['noise_m']}", f"{r['dropout']:.0%}", f"{r.get('latency_s', 0.0)}",
+                  f"{r['lost_rate']:.2f}", f"{r['est_p95_m']:.4f}", f"{r['as_p95_m']:.4f}",
+                  f"{r['recovery_median']:.1f}", f"{r['recovery_p90']:.1f}", f"{r['never_recovered']:.1%}",
+                  "—" if in95 is None else f"{in95:.1%}",
+                  "—" if crb is None else f"{crb * P95_RADIUS:.3f}", "—" if pcrb is None else f"{pcrb:.3f}")
     console.print(t)
-    console.print("goals: lost rate 0; p95 |e_hat| <= 0.03 m (noise 0) and <= 0.06 m (noise 0.05 m); "
-                  "median recovery <= 5 ticks. The paper reports |e_hat| <= 0.12 m noise-free.")
+    console.print("goals (issue 11): lost rate 0; noise-free p95 |e_hat| <= 0.005 m and |e_s| <= 0.01 m; with 0.05 m "
+                  "noise p95 |e_hat| <= 0.06 m; with 10 % dropouts or 0.1 s latency within 1.5x of the on-time "
+                  "figure; median recovery <= 4 ticks. 'in 95% ellipse': settled errors inside the reported "
+                  "covariance's 95 % ellipse (the paper TPE's covariance is the RLS's own scaling, not a "
+                  "covariance). CRB16: the 16-tick window with the motion known (x 2.45/sqrt 2); PCRB: the "
+                  "posterior CRB of the track model (turning drift, jumps), p95 radius over settled ticks.")
 
 
 def main(seeds: int, ticks: int, controller: str = "paper") -> int:

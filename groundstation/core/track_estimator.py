@@ -81,6 +81,23 @@ class TrackParams:
     iterations: Gauss-Newton iterations of each update.
     excitation_threshold_m2: smallest information eigenvalue [1/m^2] below which the estimate is
         ``unexcited``.
+    drift_test_ticks, drift_test_z: the slow test for a jump the gate missed (one across the
+        baseline moves the ranges only to second order, and shows only as the baseline turns): when
+        the normalised innovations of the last ``drift_test_ticks`` updates sum beyond the chi-square
+        quantile of ``drift_test_z`` standard normal deviates (3.72: 1e-4), the filter rewinds to its
+        checkpoint before them, adds ``small_jump_sigma_m`` squared to the position variance there (a
+        jump then) and filters them again.
+    small_jump_sigma_m: that jump's standard deviation per axis [m].
+    small_jump_velocity_sigma_mps, small_jump_turn_sigma_radps: added (squared) to the velocity's and
+        the turn rate's variance there too: before the test fired, the filter had partly explained the
+        jump by them.
+    max_turn_radps: the turn rate is clamped to +- this [rad/s].
+    jump_memory: how many past jumps (the displacement from the prediction to the re-acquired
+        position) the filter remembers for its jump prior.
+    jump_prior_min: past jumps needed before the prior is used to tell mirror images apart.
+    mirror_odds: while the window estimator is ambiguous, the mirror image the jump prior favours by
+        at least these odds is reported (``ok``, with the covariance of the two-point mixture);
+        else the window's midpoint (``ambiguous``).
     """
 
     accel_psd_m2ps3: float = 1e-4
@@ -92,10 +109,19 @@ class TrackParams:
     window_cov_scale: float = 4.0
     window_bias_m: float = 0.02
     velocity_sigma0_mps: float = 0.1
-    turn_sigma0_radps: float = 0.3
+    turn_sigma0_radps: float = 0.1
     history_s: float = 1.0
     iterations: int = 3
     excitation_threshold_m2: float = 1.0
+    drift_test_ticks: int = 8
+    drift_test_z: float = 3.72
+    small_jump_sigma_m: float = 0.5
+    small_jump_velocity_sigma_mps: float = 0.0
+    small_jump_turn_sigma_radps: float = 0.0
+    max_turn_radps: float = math.inf
+    jump_memory: int = 50
+    jump_prior_min: int = 3
+    mirror_odds: float = 20.0
 
 
 def ct_transition(x: FloatArray, tau_s: float) -> tuple[FloatArray, FloatArray]:
@@ -187,6 +213,8 @@ class _Group:
     X: FloatArray  # (n, 2) agent positions at t_s [m]
     d: FloatArray  # (n,) ranges [m]
     r_var: FloatArray  # (n,) range variances [m^2]
+    jump_var_m2: float = 0.0  # position variance added before this update (a jump found later) [m^2]
+    nis: float = 0.0  # its normalised innovation squared (set when filtered)
 
 
 class TrackEstimator:
@@ -207,11 +235,14 @@ class TrackEstimator:
         self.t_x: float | None = None
         self._drift_known = False  # the velocity and turn rate in x have been filtered
         self._ok_run = 0
+        self._jumps: deque[FloatArray] = deque(maxlen=max(1, params.jump_memory))  # past jump vectors [m]
         self._groups: deque[_Group] = deque()
         self._ckpt: deque[tuple[float, FloatArray, FloatArray]] = deque()  # state before each group
         self.t_s: float | None = None
         self.jumps_detected = 0
         self.late_dropped = 0
+        self.small_jumps = 0
+        """Jumps found by the slow test (the filter rewound and took them into account)."""
         """Ranges older than ``history_s`` behind the filter (not filtered)."""
         self.last: Estimate | None = None
         self.last_jump = False
@@ -226,10 +257,16 @@ class TrackEstimator:
         p = self.params
         assert self.t_x is not None
         x, P = ct_predict(self.x, self.P, g.t_s - self.t_x, p)
+        if g.jump_var_m2 > 0.0:
+            P[:2, :2] += g.jump_var_m2 * np.eye(2)
+            P[2:4, 2:4] += p.small_jump_velocity_sigma_mps ** 2 * np.eye(2)
+            P[4, 4] += p.small_jump_turn_sigma_radps ** 2
         nu, _S, nis = range_innovation(x, P, g.X, g.d, g.r_var)
+        g.nis = nis
         if nis > p.soft_gate * len(g.d):  # a small jump the gate did not catch
             P[:2, :2] += float(np.max(nu * nu)) * np.eye(2)
         self.x, self.P = range_update(x, P, g.X, g.d, g.r_var, p.iterations)
+        self.x[4] = min(max(float(self.x[4]), -p.max_turn_radps), p.max_turn_radps)
         self.t_x = g.t_s
 
     def _add_group(self, g: _Group) -> None:
@@ -244,21 +281,42 @@ class TrackEstimator:
             if not later or self._ckpt[later[0]][0] > g.t_s:
                 self.late_dropped += len(g.d)  # older than the checkpoints: not filtered
                 return
-            i = later[0]
-            self.t_x, x, P = self._ckpt[i]
-            self.x, self.P = x.copy(), P.copy()
-            replay = [g, *list(self._groups)[i:]]
-            for _ in range(len(self._groups) - i):
-                self._groups.pop()
-                self._ckpt.pop()
-            for r in replay:
-                self._ckpt.append((self.t_x, self.x.copy(), self.P.copy()))
-                self._groups.append(r)
-                self._filter_group(r)
+            self._replay_from(later[0], g)
         newest = self._groups[-1].t_s
         while self._groups and self._groups[0].t_s < newest - self.params.history_s:
             self._groups.popleft()
             self._ckpt.popleft()
+        self._slow_jump_test()
+
+    def _replay_from(self, i: int, first: _Group | None = None) -> None:
+        """Rewind to the checkpoint before group ``i`` and filter ``first`` (if any) and groups i.. again."""
+        self.t_x, x, P = self._ckpt[i]
+        self.x, self.P = x.copy(), P.copy()
+        replay = ([first] if first is not None else []) + list(self._groups)[i:]
+        for _ in range(len(self._groups) - i):
+            self._groups.pop()
+            self._ckpt.pop()
+        for r in replay:
+            self._ckpt.append((self.t_x, self.x.copy(), self.P.copy()))
+            self._groups.append(r)
+            self._filter_group(r)
+
+    def _slow_jump_test(self) -> None:
+        """A jump the gate missed: the innovations of the last updates, summed, beyond their chi-square."""
+        p = self.params
+        m = p.drift_test_ticks
+        if m <= 0 or len(self._groups) < m:
+            return
+        recent = list(self._groups)[-m:]
+        if any(g.jump_var_m2 > 0.0 for g in recent):
+            return
+        n = sum(len(g.d) for g in recent)
+        c = 2.0 / (9.0 * n)
+        if sum(g.nis for g in recent) > n * (1.0 - c + p.drift_test_z * math.sqrt(c)) ** 3:  # Wilson-Hilferty
+            i = len(self._groups) - m
+            self._groups[i].jump_var_m2 = p.small_jump_sigma_m ** 2
+            self.small_jumps += 1
+            self._replay_from(i)
 
     def _jump_test(self, groups: list[_Group]) -> bool:
         """The EKF's innovation test of the new ranges (each at its time) against the state."""
@@ -281,6 +339,8 @@ class TrackEstimator:
         else:
             x = np.array([0.0, 0.0, *self.window.v_mps, 0.0])
             P = np.diag([1.0, 1.0, p.velocity_sigma0_mps ** 2, p.velocity_sigma0_mps ** 2, p.turn_sigma0_radps ** 2])
+        if self._drift_known:
+            self._jumps.append(self.window.s_m - x[:2])  # the jump, as re-acquired
         x[:2] = self.window.s_m
         P[:2, :] = 0.0
         P[:, :2] = 0.0
@@ -345,9 +405,39 @@ class TrackEstimator:
                 self._handover(w, t)
         self.t_s = t
         if not self.tracking:
-            self.last = w
-            return w
+            self.last = self._pick_mirror(w, t) if w.health is EstimateHealth.AMBIGUOUS else w
+            return self.last
         return self._estimate(t, valid, bool(groups))
+
+    def _pick_mirror(self, w: Estimate, t: float) -> Estimate:
+        """Ambiguous after a jump: the mirror image the remembered jumps make far likelier, if any.
+
+        Each candidate c is scored by the density of its jump ``c - s_pred`` (``s_pred``: the filter's
+        prediction without the jump) under a Gaussian fitted to the past jumps; the reported covariance
+        is the two-point mixture's about the chosen one (the other keeps its probability)."""
+        p = self.params
+        other = self.window.mirror_m
+        if other is None or not self._drift_known or len(self._jumps) < p.jump_prior_min or self.t_x is None:
+            return w
+        s_pred = ct_predict(self.x, self.P, t - self.t_x, p)[0][:2]
+        past = np.array(self._jumps)
+        mean = past.mean(axis=0)
+        C = np.cov(past.T) + np.asarray(w.covariance, dtype=float) + 0.05 ** 2 * np.eye(2)
+        cands = [self.window.s_m, other]
+        m2 = [float((c - s_pred - mean) @ np.linalg.solve(C, c - s_pred - mean)) for c in cands]
+        log_odds = 0.5 * (m2[1] - m2[0])  # log of p(first) / p(second)
+        if abs(log_odds) < math.log(p.mirror_odds):
+            return w
+        best, alt = (cands[0], cands[1]) if log_odds > 0 else (cands[1], cands[0])
+        p_alt = 1.0 / (1.0 + math.exp(min(abs(log_odds), 700.0)))
+        d = alt - best
+        cov = np.asarray(w.covariance, dtype=float) + p_alt * np.outer(d, d)
+        eig, info = eig_pinv_2x2(cov)
+        del eig
+        inv_eig = np.linalg.eigvalsh(info)
+        return Estimate(position_m=best.copy(), covariance=cov, information=info,
+                        min_information_eig=float(max(inv_eig[0], 0.0)), health=EstimateHealth.OK,
+                        pairs_used=w.pairs_used, agents_used=w.agents_used, velocity_mps=w.velocity_mps)
 
     def _estimate(self, t: float, valid: NDArray[np.bool_], fresh: bool) -> Estimate:
         assert self.t_x is not None

@@ -130,6 +130,11 @@ class WindowEstimator:
     def position_m(self) -> FloatArray:
         return self.s_m
 
+    @property
+    def mirror_m(self) -> FloatArray | None:
+        """While ambiguous, the other (mirror-image) solution [m, world xy]; else None."""
+        return None if self._mirror_m is None else self._mirror_m.copy()
+
     # ------------------------------------------------------------------ model
     def _stack(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """The window as arrays: positions (M, 2), ranges (M,), times (M,), weights 1/sigma (M,)."""
