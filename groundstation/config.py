@@ -118,6 +118,10 @@ class ZenohSettings:
     access_control: :class:`AccessControlSettings` (applied by ``groundstation router``).
     allow_insecure_network: listening on an address beyond loopback without mutual TLS or a
         ``users_file`` is refused unless this is true.
+    batch: a driver host publishes its vehicles' telemetry as one batch per tick
+        (``<prefix>/batch/<host>/telemetry``) and gets their commands as one batch per tick from the
+        service (``<prefix>/batch/<host>/cmd``) instead of one message per vehicle and kind; the service
+        takes both forms and answers in the form it was sent (docs/protocol.md, Batches).
     """
 
     mode: str = "peer"
@@ -134,6 +138,7 @@ class ZenohSettings:
     users_file: str = ""
     access_control: AccessControlSettings = field(default_factory=AccessControlSettings)
     allow_insecure_network: bool = False
+    batch: bool = False
 
     @property
     def secured(self) -> bool:
