@@ -372,3 +372,26 @@ def board_quad(texture: Image, width_m: float, height_m: float, rotation: FloatA
     x, y = R[:, 0] * width_m, R[:, 1] * height_m
     corners = np.stack([o, o + x, o + x + y, o + y])
     return TexturedQuad(corners, TexturedQuad.pyramid(texture))
+
+
+def board_views(renderer: Renderer, texture: Image, width_m: float, height_m: float, count: int, seed: int = 0,
+                distance_m: tuple[float, float] = (0.6, 1.1), tilt_deg: tuple[float, float] = (10.0, 40.0),
+                spread: float = 0.7) -> list[tuple[str, Image]]:
+    """``count`` frames of a flat board (a calibration set): the board's centre at a random point of the middle
+    ``spread`` of the image, ``distance_m`` away along the optical axis, tilted by ``tilt_deg`` about a random
+    axis. The camera is the renderer's, at the world origin looking along +z (world = camera frame)."""
+    rng = np.random.default_rng(seed)
+    K = renderer.intrinsics
+    out = []
+    lo, hi = (1 - spread) / 2, (1 + spread) / 2
+    for k in range(count):
+        z = rng.uniform(*distance_m)
+        u, v = rng.uniform(lo, hi) * K.width_px, rng.uniform(lo, hi) * K.height_px
+        c = np.array([(u - K.cx_px) / K.fx_px * z, (v - K.cy_px) / K.fy_px * z, z])
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        R, _ = cv2.Rodrigues(axis * math.radians(rng.uniform(*tilt_deg)))
+        origin = c - R[:, 0] * width_m / 2 - R[:, 1] * height_m / 2
+        quad = board_quad(texture, width_m, height_m, R, origin)
+        out.append((f"view{k:03d}", renderer.render_pose(np.eye(3), np.zeros(3), (), [quad])))
+    return out
