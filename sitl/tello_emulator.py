@@ -37,6 +37,7 @@ Use it only on loopback: :class:`TelloEmulator` refuses a non-loopback address.
 
 from __future__ import annotations
 
+import fractions
 import heapq
 import ipaddress
 import itertools
@@ -67,6 +68,15 @@ from groundstation.wire.tello import (
 )
 
 log = logging.getLogger("groundstation.sitl.tello_emulator")
+
+VIDEO_SIZE: tuple[int, int] = (720, 960)
+"""A Tello's video frame: (height, width) [pixels]."""
+VIDEO_FPS_CHOICES: tuple[int, ...] = (5, 15, 30)
+VIDEO_DATAGRAM_BYTES = 1460
+"""A Tello cuts its H.264 stream into UDP datagrams of this size (the last of a frame shorter)."""
+FrameSource = Callable[[float], "np.ndarray | None"]
+"""``(now_s) -> BGR uint8 image of VIDEO_SIZE + (3,)``, or None for no frame now; ``now_s`` is the emulator's
+clock (``time.monotonic()``). Called on the drone's video thread, never on its command thread."""
 
 MOVE_AXES: dict[str, tuple[float, float, float]] = {
     "forward": (1.0, 0.0, 0.0), "back": (-1.0, 0.0, 0.0), "left": (0.0, 1.0, 0.0), "right": (0.0, -1.0, 0.0),
@@ -111,6 +121,14 @@ class TelloEmulatorOptions:
     """Where a drone's video goes on its client's address until ``port`` changes it (11111 on a real Tello)."""
     reboot_s: float = 3.0
     """How long ``ap`` makes a drone reboot (deaf, no state) [s]."""
+    video_fps: int = 30
+    """Video frames per second after ``streamon`` (a Tello's choices: 5, 15, 30; ``setfps`` changes it)."""
+    video_bitrate_bps: int = 2_000_000
+    """The H.264 encoder's target bit rate [bit/s]."""
+
+    def __post_init__(self) -> None:
+        if self.video_fps not in VIDEO_FPS_CHOICES:
+            raise ValueError(f"video_fps must be one of {VIDEO_FPS_CHOICES} (a Tello's), got {self.video_fps!r}")
     range_targets: tuple[tuple[str, float, float], ...] = ()
     """Not a Tello's: (target id, world x, world y [m]) of fixed targets whose horizontal distance each drone
     reports in its state string as ``rng_<id>:<cm>`` (standing for a range sensor riding on the drone)."""
@@ -167,6 +185,13 @@ class EmulatedTello:
         self.station: tuple[str, str] | None = None
         """The (ssid, password) of the last ``ap``: station mode."""
         self.rebooting_until_s: float | None = None
+        self.frame_source: FrameSource | None = None
+        """Video frames for ``streamon`` (see :data:`FrameSource`), or None: no video."""
+        self.video_fps = emu.options.video_fps
+        """Frames per second of the stream (``setfps low|middle|high``: 5, 15, 30)."""
+        self._video: VideoStream | None = None
+        self.video_frames_sent = 0
+        """Frames encoded and sent (tests, benchmarks)."""
         self.wifi_snr = 90.0
         """What ``wifi?`` answers (the SNR; tests change it)."""
         self.mission_pads_on = False
@@ -282,8 +307,21 @@ class EmulatedTello:
             self._ap(text, now_s)
         elif name == "port":
             self._port(text)
-        elif name in ("keepalive", "speed", "mdirection", "streamon", "streamoff",
-                      "setfps", "setbitrate", "setresolution", "downvision", "wifi", "motoron", "motoroff"):
+        elif name in ("streamon", "streamoff"):
+            self._reply("ok")
+            if name == "streamon":
+                self._start_video()
+            else:
+                self._stop_video()
+        elif name == "setfps":
+            fps = {"low": 5, "middle": 15, "high": 30}.get(text.split()[1] if len(text.split()) == 2 else "")
+            if fps is None:
+                self._reply("error")
+            else:
+                self.video_fps = fps
+                self._reply("ok")
+        elif name in ("keepalive", "speed", "mdirection",
+                      "setbitrate", "setresolution", "downvision", "wifi", "motoron", "motoroff"):
             self._reply("ok")
         elif name in READ_COMMANDS:
             self._reply(self._read(name))
@@ -322,7 +360,28 @@ class EmulatedTello:
         self.state_port, self.video_port = sp, vp
         self._reply("ok")
 
+    # ----------------------------------------------------------------- video
+    def _start_video(self) -> None:
+        """``streamon``: start the video thread (if this drone has a frame source and no stream runs)."""
+        if self.frame_source is None or self.client is None:
+            return
+        if self._video is not None and self._video.is_alive():
+            return
+        self._video = VideoStream(self)
+        self._video.start()
+
+    def _stop_video(self) -> None:
+        if self._video is not None:
+            self._video.stop()
+            self._video = None
+
+    def video_destination(self) -> tuple[str, int] | None:
+        """Where video goes now: the video port on the address the commands came from (None: no client)."""
+        with self.emu.lock:
+            return None if self.client is None else (self.client[0], self.video_port)
+
     def _rebooted(self) -> None:
+        self._stop_video()
         self.rebooting_until_s = None
         self.sdk_mode = False
         self.client = None
@@ -458,10 +517,76 @@ class EmulatedTello:
             self._reply(p[1].decode())
 
     def close(self) -> None:
+        self._stop_video()
         try:
             self.sock.close()
         except OSError:
             pass
+
+
+class VideoStream(threading.Thread):
+    """One drone's video after ``streamon``: frames from its :data:`FrameSource` at its ``video_fps``, encoded with
+    PyAV (libx264, ultrafast, zero latency, a key frame every second, SPS/PPS in band: a decoder may join at any
+    key frame), cut into :data:`VIDEO_DATAGRAM_BYTES` datagrams and sent from the drone's address to its
+    :meth:`EmulatedTello.video_destination`. Its own thread: encoding never runs on the command thread."""
+
+    def __init__(self, drone: EmulatedTello) -> None:
+        super().__init__(name=f"tello-emu-video-{drone.name}", daemon=True)
+        self.drone = drone
+        self._stop_ev = threading.Event()
+        self.error: str | None = None
+
+    def stop(self) -> None:
+        self._stop_ev.set()
+
+    def run(self) -> None:
+        import av  # the tello extra's; only a stream needs it
+
+        d = self.drone
+        src = d.frame_source
+        if src is None:
+            return
+        h, w = VIDEO_SIZE
+        fps = d.video_fps
+        enc = av.CodecContext.create("libx264", "w")
+        enc.width, enc.height, enc.pix_fmt = w, h, "yuv420p"
+        enc.framerate = fps
+        enc.time_base = fractions.Fraction(1, fps)
+        enc.bit_rate = d.emu.options.video_bitrate_bps
+        enc.gop_size = fps
+        enc.options = {"preset": "ultrafast", "tune": "zerolatency"}
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind((d.ip, 0))
+        n = 0
+        next_t = time.monotonic()
+        try:
+            while not self._stop_ev.is_set():
+                next_t += 1.0 / fps
+                now = time.monotonic()
+                img = src(now)
+                dest = d.video_destination()
+                if img is not None and dest is not None:
+                    if img.shape != (h, w, 3) or img.dtype != np.uint8:
+                        self.error = f"frame source gave {img.dtype} {img.shape}, not uint8 {(h, w, 3)}"
+                        log.error("%s: video stopped: %s", d.name, self.error)
+                        return
+                    frame = av.VideoFrame.from_ndarray(img, format="bgr24").reformat(format="yuv420p")
+                    frame.pts = n
+                    n += 1
+                    for pkt in enc.encode(frame):
+                        data = bytes(pkt)
+                        for i in range(0, len(data), VIDEO_DATAGRAM_BYTES):
+                            try:
+                                sock.sendto(data[i:i + VIDEO_DATAGRAM_BYTES], dest)
+                            except OSError as exc:
+                                log.debug("%s: video datagram not sent: %s", d.name, exc)
+                    d.video_frames_sent += 1
+                if self._stop_ev.wait(max(0.0, next_t - time.monotonic())):
+                    break
+                if time.monotonic() - next_t > 1.0:
+                    next_t = time.monotonic()  # far behind (a loaded machine): skip, do not burst
+        finally:
+            sock.close()
 
 
 def _loopback(ip: str) -> str:
@@ -484,8 +609,13 @@ class TelloEmulator:
     """
 
     def __init__(self, drones: dict[str, tuple[str, SimVehicle]],
-                 options: TelloEmulatorOptions | None = None) -> None:
+                 options: TelloEmulatorOptions | None = None,
+                 frame_sources: dict[str, FrameSource] | None = None) -> None:
         self.options = options or TelloEmulatorOptions()
+        self._frame_sources = dict(frame_sources or {})
+        unknown = set(self._frame_sources) - set(drones)
+        if unknown:
+            raise ValueError(f"frame_sources for drones that do not exist: {sorted(unknown)}")
         self.lock = threading.RLock()
         self._drones_spec = {name: (_loopback(ip), veh) for name, (ip, veh) in drones.items()}
         self.drones: dict[str, EmulatedTello] = {}
@@ -507,6 +637,7 @@ class TelloEmulator:
             veh.max_axis_speed_mps = self.options.max_speed_mps
             veh.response_lag_s = self.options.response_lag_s
             self.drones[name] = EmulatedTello(self, name, ip, veh)
+            self.drones[name].frame_source = self._frame_sources.get(name)
         for d in self.drones.values():
             th = threading.Thread(target=self._receive, args=(d,), name=f"tello-emu-rx-{d.name}", daemon=True)
             th.start()

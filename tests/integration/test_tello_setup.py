@@ -62,6 +62,7 @@ def test_station_mode_and_ports_on_sdk_30_each_reply_confirmed(emu: TelloEmulato
         cmd.sendto(b"command", (IP, emu.options.command_port))
         data, src = st.recvfrom(2048)
         assert src[0] == IP and b"bat:" in data
+        assert d.video_destination() == ("127.0.0.1", video_port)  # streamon would send there
 
 
 def test_ports_on_sdk_20_are_refused_before_anything_is_set(emu: TelloEmulator,
