@@ -39,12 +39,14 @@ from groundstation.config import Config, paper_scenario
 from groundstation.core.metrics import recovery_ticks, settled_mask
 from groundstation.core.track_estimator import CHI2_95_2DOF, TrackParams, ct_predict
 
-CONDITIONS: tuple[tuple[float, float, float], ...] = (
-    (0.0, 0.0, 0.0), (0.0, 0.1, 0.0), (0.0, 0.0, 0.1), (0.05, 0.0, 0.0), (0.05, 0.1, 0.0), (0.05, 0.0, 0.1))
-"""(range noise [m], dropout probability, range latency [s]) of each block of rows."""
+Condition = tuple[float, float, float, bool]
+CONDITIONS: tuple[Condition, ...] = (
+    (0.0, 0.0, 0.0, True), (0.0, 0.1, 0.0, True), (0.0, 0.0, 0.1, True), (0.0, 0.0, 0.1, False),
+    (0.05, 0.0, 0.0, True), (0.05, 0.1, 0.0, True), (0.05, 0.0, 0.1, True))
+"""(range noise [m], dropout probability, range latency [s], latency-aware) of each block of rows; not
+latency-aware: each late range is taken as of the tick it arrives at (what the service does today)."""
 GAMMA1_SWEEP = (0.3, 0.45, 0.6, 0.75, 0.9)
 CRB_WINDOW_TICKS = 16
-P95_RADIUS = 2.45 / math.sqrt(2.0)
 JUMP_PRIOR_M2 = 100.0
 """The position variance a jump adds in the posterior CRB [m^2]: an unknown displacement (10 m sd)."""
 
@@ -53,8 +55,9 @@ CONTROLLERS = ("paper", "predictive", "both")
 """``--controller``: the paper's eq. (10) (every estimator), the predictive DASC (window and track),
 or both side by side (window and track with eq. 10 and with the predictive DASC)."""
 
-Job = tuple[str, float, bool, float, float, int, int, bool, float]
-"""(estimator kind, gamma1, excitation boost on, noise [m], dropout, seed, ticks, predictive DASC, latency [s])"""
+Job = tuple[str, float, bool, float, float, int, int, bool, float, bool]
+"""(estimator kind, gamma1, excitation boost on, noise [m], dropout, seed, ticks, predictive DASC, latency [s],
+latency-aware)"""
 
 
 def _config(estimator: str, gamma1: float, boost: bool, noise_m: float, dropout: float, seed: int,
@@ -100,14 +103,16 @@ def pcrb_rms_m(agents_m: np.ndarray, target_m: np.ndarray, ranges_m: np.ndarray 
                params: TrackParams | None = None) -> np.ndarray:
     """Posterior CRB (RMS position error [m], per tick) of the tracking estimator's model on the geometry flown.
 
-    The recursion of Tichavsky et al. (1998) for the coordinated-turn model with the filter's process noise
-    and priors, linearised along the true path: ``P(k+1|k) = F P F^T + Q`` (plus
+    The recursion of Tichavsky et al. (1998) for the coordinated-turn model linearised along the true path,
+    with the filter's priors on the velocity and turn rate and, by default, no process noise (the paper's
+    drift is deterministic: a bound for the target as simulated, which the filter's small process noise
+    only loosens): ``P(k+1|k) = F P F^T + Q`` (plus
     :data:`JUMP_PRIOR_M2` on the position at a jump: an unknown displacement), then
     ``J = P(k+1|k)^-1 + H^T H / sigma^2`` over the ranges measured at tick k+1. With ``latency_ticks`` the
     estimate of tick k has the ranges up to k - latency_ticks, predicted on. A bound for any estimator
     that knows the model (turning drift, jumps of unknown size) and the noise.
     """
-    p = params or TrackParams()
+    p = params or dataclasses.replace(TrackParams(), accel_psd_m2ps3=0.0, turn_psd_rad2ps3=0.0)
     steps = target_m.shape[0]
     jset = set(int(j) for j in jumps)
     w = turn_rad_per_tick / dt_s
@@ -139,9 +144,9 @@ def pcrb_rms_m(agents_m: np.ndarray, target_m: np.ndarray, ranges_m: np.ndarray 
 
 def run_one(job: Job) -> dict[str, Any]:
     """One seed of one setting; returns its raw figures."""
-    estimator, gamma1, boost, noise, dropout, seed, ticks, predictive, latency = job
+    estimator, gamma1, boost, noise, dropout, seed, ticks, predictive, latency, aware = job
     cfg = _config(estimator, gamma1, boost, noise, dropout, seed, ticks, predictive)
-    trace = simulate(cfg, range_latency_s=latency)["target"]
+    trace = simulate(cfg, range_latency_s=latency, latency_aware=aware)["target"]
     t = np.arange(ticks)
     settled = settled_mask(t, trace.jumps)
     out: dict[str, Any] = {
@@ -168,6 +173,24 @@ def run_one(job: Job) -> dict[str, Any]:
     return out
 
 
+def p95_of_bound_m(rms_m: np.ndarray) -> float:
+    """The 95th percentile of |e| pooled over ticks [m] when tick k's error is a 2-D isotropic Gaussian
+    of RMS ``rms_m[k]`` (P(|e| > q) = exp(-q^2 / rms^2)): solves mean_k exp(-q^2 / rms_k^2) = 0.05.
+    For a constant RMS r it is r sqrt(ln 20) = 1.73 r."""
+    r = np.asarray(rms_m, dtype=float)
+    r = r[np.isfinite(r) & (r > 0)]
+    if not r.size:
+        return math.nan
+    lo, hi = 0.0, float(r.max()) * 3.0
+    for _ in range(60):
+        q = 0.5 * (lo + hi)
+        if float(np.mean(np.exp(-(q * q) / (r * r)))) > 0.05:
+            lo = q
+        else:
+            hi = q
+    return 0.5 * (lo + hi)
+
+
 def _aggregate(results: list[dict[str, Any]]) -> dict[str, Any]:
     est = np.concatenate([np.array(r["est"]) for r in results]) if results else np.zeros(0)
     as_ = np.concatenate([np.array(r["as"]) for r in results]) if results else np.zeros(0)
@@ -185,7 +208,8 @@ def _aggregate(results: list[dict[str, Any]]) -> dict[str, Any]:
         "recovery_p90": float(np.percentile(got, 90)) if got else math.nan,
         "never_recovered": (len(rec) - len(got)) / len(rec) if rec else math.nan,
         "crb_rms_m": float(np.median(crb)) if crb else None,
-        "pcrb_p95_m": float(np.percentile(pcrb, 95)) * P95_RADIUS if pcrb.size else None,
+        "crb_p95_m": p95_of_bound_m(np.array(crb)) if crb else None,
+        "pcrb_p95_m": p95_of_bound_m(pcrb) if pcrb.size else None,
         "in95": float(np.mean(nees < CHI2_95_2DOF)) if nees.size else None,
     }
 
@@ -202,7 +226,7 @@ def _map(jobs: list[Job], workers: int, label: str) -> list[dict[str, Any]]:
 
 
 def run(seeds: int = 100, ticks: int = 1000, workers: int | None = None, controller: str = "paper",
-        conditions: tuple[tuple[float, float, float], ...] = CONDITIONS) -> dict[str, Any]:
+        conditions: tuple[Condition, ...] = CONDITIONS) -> dict[str, Any]:
     """The whole benchmark; returns ``{"best_gamma1": g, "rows": [...]}``.
 
     controller: ``paper`` (eq. 10 with every estimator: the paper's TPE as published, at the best
@@ -218,14 +242,14 @@ def run(seeds: int = 100, ticks: int = 1000, workers: int | None = None, control
         setups: list[tuple[str, str, float, bool, bool]] = []
         for kind in ("window", "track"):
             if controller == "both":
-                setups.append((f"{kind} + excitation boost", kind, 0.3, True, False))
-            setups.append((f"{kind} + excitation boost + predictive DASC", kind, 0.3, True, True))
+                setups.append((f"{kind}, eq. 10", kind, 0.3, True, False))
+            setups.append((f"{kind}, predictive", kind, 0.3, True, True))
         return {"best_gamma1": None, "sweep": [], "rows": _rows(setups, conditions, seeds, ticks, workers),
                 "seeds": seeds, "ticks": ticks}
     sweep_seeds = max(4, seeds // 4)
     scores = []
     for g in GAMMA1_SWEEP:
-        res = _aggregate(_map([("paper", g, False, 0.0, 0.0, s, ticks, False, 0.0) for s in range(sweep_seeds)],
+        res = _aggregate(_map([("paper", g, False, 0.0, 0.0, s, ticks, False, 0.0, True) for s in range(sweep_seeds)],
                               workers, f"gamma1 sweep {g}"))
         scores.append((res["lost_rate"], res["est_p95_m"], g))
     best_g = min(scores)[2]
@@ -233,20 +257,22 @@ def run(seeds: int = 100, ticks: int = 1000, workers: int | None = None, control
     if best_g != 0.3:
         setups.append((f"paper, gamma1 {best_g} (best of sweep)", "paper", best_g, False, False))
     setups += [("paper, gamma1 0.3 + excitation boost", "paper", 0.3, True, False),
-               ("window + excitation boost", "window", 0.3, True, False),
-               ("track + excitation boost", "track", 0.3, True, False)]
+               ("window, eq. 10", "window", 0.3, True, False),
+               ("track, eq. 10", "track", 0.3, True, False)]
     return {"best_gamma1": best_g, "sweep": [{"gamma1": g, "lost_rate": lr, "est_p95_m": p} for lr, p, g in scores],
             "rows": _rows(setups, conditions, seeds, ticks, workers), "seeds": seeds, "ticks": ticks}
 
 
-def _rows(setups: list[tuple[str, str, float, bool, bool]], conditions: tuple[tuple[float, float, float], ...],
+def _rows(setups: list[tuple[str, str, float, bool, bool]], conditions: tuple[Condition, ...],
           seeds: int, ticks: int, workers: int) -> list[dict[str, Any]]:
     rows = []
-    for noise, drop, lat in conditions:
+    for noise, drop, lat, aware in conditions:
         for name, kind, g, boost, pred in setups:
-            res = _aggregate(_map([(kind, g, boost, noise, drop, s, ticks, pred, lat) for s in range(seeds)], workers,
-                                  f"{name}, noise {noise} m, dropout {drop}, latency {lat} s"))
-            rows.append({"estimator": name, "noise_m": noise, "dropout": drop, "latency_s": lat, **res})
+            res = _aggregate(_map([(kind, g, boost, noise, drop, s, ticks, pred, lat, aware) for s in range(seeds)],
+                                  workers, f"{name}, noise {noise} m, dropout {drop}, latency {lat} s"
+                                  f"{'' if aware else ' (not latency-aware)'}"))
+            rows.append({"estimator": name, "noise_m": noise, "dropout": drop, "latency_s": lat,
+                         "latency_aware": aware, **res})
     return rows
 
 
@@ -273,25 +299,28 @@ def _print_sweep(result: dict[str, Any], console: Any) -> None:
 def _print_rows(result: dict[str, Any], console: Any) -> None:
     from rich.table import Table
 
-    t = Table(title=f"estimators, paper scenario, {result['seeds']} seeds x {result['ticks']} ticks")
+    t = Table(title=f"estimators, paper scenario, {result['seeds']} seeds x {result['ticks']} ticks (window and "
+                    "track: with the excitation boost)")
     for c in ("estimator", "noise [m]", "dropout", "latency [s]", "lost rate", "p95 |e_hat| [m]", "p95 |e_s| [m]",
               "recovery median", "recovery p90", "never recovered", "in 95% ellipse", "CRB16 p95 [m]",
               "PCRB p95 [m]"):
         t.add_column(c, justify="right")
     for r in result["rows"]:
-        crb, pcrb, in95 = r["crb_rms_m"], r["pcrb_p95_m"], r["in95"]
-        t.add_row(r["estimator"], f"{r['noise_m']}", f"{r['dropout']:.0%}", f"{r.get('latency_s', 0.0)}",
+        crb, pcrb, in95 = r["crb_p95_m"], r["pcrb_p95_m"], r["in95"]
+        lat = f"{r.get('latency_s', 0.0)}" + ("" if r.get("latency_aware", True) else " late-as-now")
+        t.add_row(r["estimator"], f"{r['noise_m']}", f"{r['dropout']:.0%}", lat,
                   f"{r['lost_rate']:.2f}", f"{r['est_p95_m']:.4f}", f"{r['as_p95_m']:.4f}",
                   f"{r['recovery_median']:.1f}", f"{r['recovery_p90']:.1f}", f"{r['never_recovered']:.1%}",
                   "—" if in95 is None else f"{in95:.1%}",
-                  "—" if crb is None else f"{crb * P95_RADIUS:.3f}", "—" if pcrb is None else f"{pcrb:.3f}")
+                  "—" if crb is None else f"{crb:.3f}", "—" if pcrb is None else f"{pcrb:.3f}")
     console.print(t)
     console.print("goals (issue 11): lost rate 0; noise-free p95 |e_hat| <= 0.005 m and |e_s| <= 0.01 m; with 0.05 m "
                   "noise p95 |e_hat| <= 0.06 m; with 10 % dropouts or 0.1 s latency within 1.5x of the on-time "
                   "figure; median recovery <= 4 ticks. 'in 95% ellipse': settled errors inside the reported "
                   "covariance's 95 % ellipse (the paper TPE's covariance is the RLS's own scaling, not a "
-                  "covariance). CRB16: the 16-tick window with the motion known (x 2.45/sqrt 2); PCRB: the "
-                  "posterior CRB of the track model (turning drift, jumps), p95 radius over settled ticks.")
+                  "covariance). CRB16: the 16-tick window with the motion known; PCRB: the posterior CRB of the "
+                  "track model (turning drift, jumps of unknown size); both as the p95 of |e| they imply over "
+                  "the settled ticks. 'late-as-now': 0.1 s late ranges taken as of their arrival.")
 
 
 def main(seeds: int, ticks: int, controller: str = "paper") -> int:
