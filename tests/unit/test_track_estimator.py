@@ -181,3 +181,38 @@ def test_closed_loop_latency_noise_free() -> None:
     nees, p95 = _nees(0.0, seeds=1, ticks=400, latency_s=0.1)
     assert p95 < 0.005
     assert float(np.mean(nees < CHI2_95_2DOF)) > 0.95  # noise-free: the covariance (the 0.01 m floor) covers it
+
+
+def test_window_estimator_uses_late_ranges_at_their_time() -> None:
+    """The window estimator given each range's time: a straight drift seen one tick late is exact now."""
+    est = WindowEstimator(WindowParams())
+    errs = []
+    for k in range(1, 120):
+        s_now, s_then = np.array([0.02 * k, 0.01 * k]), np.array([0.02 * (k - 1), 0.01 * (k - 1)])
+        x = formation(s_then, k - 1)
+        e = est.update(x, ranges(x, s_then), k * DT, range_t_s=[(k - 1) * DT] * 2)
+        errs.append(float(np.linalg.norm(e.position_m - s_now)))
+    assert max(errs[60:]) < 1e-3
+    with pytest.raises(ValueError, match="range_t_s"):
+        est.update(x, ranges(x, s_then), 200 * DT, range_t_s=[0.0])
+
+
+def test_bench_bounds() -> None:
+    from groundstation.app.bench_estimators import crb_rms_m, p95_of_bound_m, pcrb_rms_m
+
+    assert p95_of_bound_m(np.full(10, 0.02)) == pytest.approx(0.02 * math.sqrt(math.log(20.0)), rel=1e-6)
+    # a formation turning about a target on the paper's drift: the bound falls as the drift is learnt,
+    # a jump sends it back up, and dropped ranges raise it
+    ticks = 200
+    target = np.array([paper_drift(k) for k in range(ticks)])
+    agents = np.array([formation(target[k], k) for k in range(ticks)])
+    rng = np.ones((ticks, 2))
+    pc = pcrb_rms_m(agents, target, rng, [100], 0.05, DT, 0.02, 0.01)
+    assert pc[99] < pc[30] < pc[5]
+    assert pc[101] > 3 * pc[99]
+    dropped = rng.copy()
+    dropped[::2, 0] = np.nan
+    assert pcrb_rms_m(agents, target, dropped, [100], 0.05, DT, 0.02, 0.01)[99] > pc[99]
+    assert crb_rms_m(agents, target, 99, 0.05, 16, dropped) > crb_rms_m(agents, target, 99, 0.05, 16, rng)
+    # late by one tick: the bound of now is the bound of the tick before, predicted on (not smaller)
+    assert pcrb_rms_m(agents, target, rng, [100], 0.05, DT, 0.02, 0.01, latency_ticks=1)[99] >= pc[98] - 1e-12
