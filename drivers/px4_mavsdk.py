@@ -633,14 +633,22 @@ class Px4MavsdkVehicle(Vehicle):
         end = time.monotonic() + timeout_s
         self._link.run(self._action.set_takeoff_altitude(float(altitude_m)), min(2.0, timeout_s / 4),
                        f"{self._name()}: set_takeoff_altitude")
+        t_cmd = time.monotonic()
         self._link.run(self._action.takeoff(), max(0.3, end - time.monotonic()), f"{self._name()}: takeoff")
+        seen_takeoff = [False]
 
-        def climbed() -> bool:  # in the air at the altitude (PX4 then loiters)
-            return self._landed is LandedState.IN_AIR and -self._z_ned >= altitude_m - 0.1 and self.mode != "auto.land"
+        def climbed() -> bool:  # in the air at the altitude, or PX4 says its take-off is done (loiter after takeoff)
+            if self.mode == "auto.takeoff":
+                seen_takeoff[0] = True
+            if self._landed is not LandedState.IN_AIR or self.mode == "auto.land":
+                return False
+            up = -self._z_ned
+            return up >= altitude_m - 0.1 or (up >= 0.5 * altitude_m and self.mode == "auto.loiter"
+                                              and (seen_takeoff[0] or time.monotonic() - t_cmd > 3.0))
 
         if not self._wait(climbed, max(0.0, end - time.monotonic())):
             raise DriverError(f"{self._name()}: take-off did not finish within {timeout_s:.1f} s "
-                              f"(mode {self.mode}, {self._landed})")
+                              f"(mode {self.mode}, {self._landed}, {-self._z_ned:.2f} m up of {altitude_m:.2f} m)")
         self._enter_offboard(end)
         with self._link.lock:
             self._hold_since_s = self._link.context.clock()  # the watchdog lands it if no command ever comes

@@ -201,8 +201,10 @@ def px4_dir(tmp: Path) -> Path:
     return tmp / "px4-sitl"
 
 
-def run_in_namespace(tmp_path: Path, client_src: str, instance: int) -> subprocess.CompletedProcess[str]:
-    """PX4 SITL instance ``instance`` and ``client_src`` (Python) in one loopback-only namespace; the result."""
+def run_in_namespace(tmp_path: Path, client_src: str, instance: int, params: str = ""
+                     ) -> subprocess.CompletedProcess[str]:
+    """PX4 SITL instance ``instance`` (``params``: ``PX4_PARAM_<NAME>=<value>`` words) and ``client_src`` (Python) in
+    one loopback-only namespace; the result."""
     if shutil.which("unshare") is None or shutil.which("ip") is None:
         pytest.skip("needs unshare and ip (a loopback-only network namespace)")
     probe = subprocess.run(["unshare", "-n", "true"], capture_output=True, text=True)
@@ -213,7 +215,8 @@ def run_in_namespace(tmp_path: Path, client_src: str, instance: int) -> subproce
     client.write_text(client_src)
     work = tmp_path / f"w{instance}"
     script = (f"ip link set lo up\n"
-              f"PX4_PARAM_SDLOG_BACKEND=0 {d / 'run.sh'} {instance} {work} > {tmp_path / 'px4.log'} 2>&1 & p0=$!\n"
+              f"PX4_PARAM_SDLOG_BACKEND=0 {params} {d / 'run.sh'} {instance} {work} > {tmp_path / 'px4.log'} 2>&1 "
+              f"& p0=$!\n"
               f"sleep 2\n"
               f"timeout 150 {sys.executable} {client}; rc=$?\n"
               f"kill -INT $p0; wait $p0\n"
@@ -230,8 +233,13 @@ def test_the_driver_flies_a_real_px4_and_never_silently_retakes_offboard(tmp_pat
 
 def test_the_mavsdk_driver_holds_and_lands_a_real_px4_while_mavsdk_resends(tmp_path: Path) -> None:
     pytest.importorskip("mavsdk")
-    res = run_in_namespace(tmp_path, MAVSDK_CLIENT, 1)
+    # the offboard-loss action Hold (5): RTL (the default without RC) may land at once this close to home,
+    # leaving nothing to resume
+    res = run_in_namespace(tmp_path, MAVSDK_CLIENT, 1, "PX4_PARAM_COM_OBL_RC_ACT=5")
     out = re.sub(r"\x1b\[[0-9;]*m", "", res.stdout)
     assert res.returncode == 0, f"{out[-4000:]}\n{res.stderr[-3000:]}"
     assert "PX4 SITL MAVSDK OK" in out
-    print(out)  # the figures (pytest -s shows them)
+    px4_log = (tmp_path / "px4.log").read_text(errors="replace")
+    # PX4's own log: one activation during the stop, and one more each time it took OFFBOARD back when MAVSDK's
+    # re-sending resumed with the process and then lost it again when the driver stopped that stream
+    print(out, "PX4 failsafe activations:", px4_log.count("Failsafe activated"))  # the figures (pytest -s)
