@@ -395,3 +395,38 @@ def board_views(renderer: Renderer, texture: Image, width_m: float, height_m: fl
         quad = board_quad(texture, width_m, height_m, R, origin)
         out.append((f"view{k:03d}", renderer.render_pose(np.eye(3), np.zeros(3), (), [quad])))
     return out
+
+
+CODE_BITS = 20
+CODE_CELL_PX = 16
+"""A frame's sequence code: :data:`CODE_BITS` black/white cells of :data:`CODE_CELL_PX` in the top-left corner
+(benchmarks and tests read it back after H.264 to pair each decoded frame with its capture time)."""
+
+
+def write_frame_code(img: Image, n: int) -> Image:
+    """Paint frame number ``n`` (mod 2**CODE_BITS) as a row of cells in the top-left corner of a BGR frame, in
+    place, between a white and a black reference cell; returns ``img``."""
+    c = CODE_CELL_PX
+    img[0:c, 0:c] = 255
+    img[0:c, c:2 * c] = 0
+    for b in range(CODE_BITS):
+        x = (b + 2) * c
+        img[0:c, x:x + c] = 255 if (n >> b) & 1 else 0
+    return img
+
+
+def read_frame_code(img: Image) -> int | None:
+    """The frame number :func:`write_frame_code` painted, or None when the reference cells are not there."""
+    c = CODE_CELL_PX
+    g = img if img.ndim == 2 else img.mean(axis=2)
+    m = slice(c // 4, 3 * c // 4)
+    white, black = float(g[m, m].mean()), float(g[m, c + c // 4:c + 3 * c // 4].mean())
+    if white - black < 100:
+        return None
+    mid = (white + black) / 2
+    n = 0
+    for b in range(CODE_BITS):
+        x = (b + 2) * c
+        if float(g[m, x + c // 4:x + 3 * c // 4].mean()) > mid:
+            n |= 1 << b
+    return n
