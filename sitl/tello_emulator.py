@@ -198,6 +198,10 @@ class EmulatedTello:
         """``mon`` received (``moff`` clears it): pad detection is on."""
         self.received: list[str] = []
         """Every command received (after loss), newest last (tests read it)."""
+        self.received_t: list[float] = []
+        """When each of :attr:`received` arrived [s, time.monotonic()] (benchmarks)."""
+        self.state_sent_t: list[float] = []
+        """When each state string was handed to the socket [s, time.monotonic()] (benchmarks)."""
         self.rng = random.Random(sum(ip.encode()))
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -256,6 +260,7 @@ class EmulatedTello:
         if not self.sdk_mode and name != "command":
             return
         self.received.append(text)
+        self.received_t.append(now_s)
         self.client = addr
         self.last_rx_s = now_s
         v = self.vehicle
@@ -677,8 +682,9 @@ class TelloEmulator:
                 continue
             except OSError:
                 return
+            t_rx = time.monotonic()
             with self.lock:
-                d.handle(data, addr, time.monotonic())
+                d.handle(data, addr, t_rx)
                 self._flush(time.monotonic())
 
     def _run(self) -> None:
@@ -701,6 +707,7 @@ class TelloEmulator:
                             d._rebooted()
                         if d.sdk_mode and d.client is not None and d.rebooting_until_s is None:
                             self.send(d, d.state_datagram(), (d.client[0], d.state_port))
+                            d.state_sent_t.append(time.monotonic())
                 self._flush(now)
 
     # ----------------------------------------------------------------- test helpers
