@@ -147,6 +147,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--driver-agents", metavar="IDS",
                    help="with --driver: only these comma-separated agents go through that driver; the others stay "
                         "on the SITL link (a mixed team; default: every agent)")
+    p.add_argument("--mocap", action="store_true",
+                   help="with --driver tello: a motion-capture bridge publishes each emulated drone's true pose on "
+                        "<prefix>/mocap/<agent>/odom at 50 Hz and the driver flies on it (vehicle.position_source = "
+                        "'external') instead of dead reckoning")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     f = sub.add_parser("fly", help="fly the config's vehicles (default: SITL links, real time)",
                        description="Fly the vehicles the config's [[links]] and [[agents]] name: connect, pre-flight, "
@@ -462,8 +466,9 @@ def _main(argv: list[str] | None = None) -> int:
             return _run_service(cfg)
         if args.command == "sim":
             return _run_sim(cfg, args)
-        if args.command is None and (args.driver != "sitl" or args.driver_agents) and not args.sitl:
-            parser.error("--driver and --driver-agents go with --sitl (a dry run: groundstation --sitl --driver tello)")
+        if args.command is None and (args.driver != "sitl" or args.driver_agents or args.mocap) and not args.sitl:
+            parser.error("--driver, --driver-agents and --mocap go with --sitl (a dry run: groundstation --sitl "
+                         "--driver tello)")
         if args.command == "fly" or (not args.sitl and args.config is not None):
             return _run_fly(cfg, args)
         if not args.sitl:
@@ -486,7 +491,7 @@ def _run_dry(cfg: Config, args: argparse.Namespace) -> int:
               "(fly real vehicles with `groundstation fly --config FILE`)", file=sys.stderr)
         return 2
     cfg = resolve_dry_run_endpoint(cfg)
-    if args.driver != "sitl" or args.driver_agents:
+    if args.driver != "sitl" or args.driver_agents or args.mocap:
         return _run_driver_dry(cfg, args)
     out = args.out or default_run_dir()
     opts = RunOptions(steps=cfg.sim.steps, speed=args.speed or 1.0, out_dir=out, summary_json=args.summary_json,
@@ -514,7 +519,7 @@ def _run_driver_dry(cfg: Config, args: argparse.Namespace) -> int:
     from groundstation.app.liveview import print_summary
 
     if args.driver == "sitl":
-        raise ConfigError("--driver-agents needs a real driver: --driver tello, mavlink or px4")
+        raise ConfigError("--driver-agents and --mocap need a real driver: --driver tello, mavlink or px4")
     if args.mode == "lockstep" or (args.speed is not None and args.speed != 1.0):
         raise ConfigError(f"--driver {args.driver} runs in real time at speed 1 (the emulated vehicles fly on the wall "
                           "clock): drop --mode lockstep and --speed")
@@ -527,15 +532,15 @@ def _run_driver_dry(cfg: Config, args: argparse.Namespace) -> int:
         duration = cfg.sim.steps * cfg.dt_s
     if not (math.isfinite(duration) and duration > 0):
         raise ConfigError(f"--duration must be a number of seconds > 0 with --driver, got {duration}")
-    cfg, emulation = prepare(cfg, args.driver, agents)
+    cfg, emulation = prepare(cfg, args.driver, agents, mocap=args.mocap)
     out = args.out or Path("runs") / time.strftime(f"sitl-{args.driver}-%Y%m%d-%H%M%S")
     console = Console(stderr=False)
-    if not args.headless:
-        via = ", ".join(f"{a} {emulation.ips.get(a) or 'system ' + str(emulation.system_ids.get(a))}"
-                        for a in emulation.starts)
-        console.print(f"[bold]groundstation[/] dry run through the {args.driver} driver: {via} emulated on loopback; "
-                      f"{len(cfg.agents)} agents, {duration:g} s, seed {cfg.sim.seed}, realtime, "
-                      f"Zenoh {cfg.zenoh.mode} on {', '.join(cfg.zenoh.listen)}")
+    # (headless too: it says what answers on loopback)
+    via = ", ".join(f"{a} {emulation.ips.get(a) or 'system ' + str(emulation.system_ids.get(a))}"
+                    for a in emulation.starts)
+    console.print(f"[bold]groundstation[/] dry run through the {args.driver} driver: {via} emulated on loopback; "
+                  f"{len(cfg.agents)} agents, {duration:g} s, seed {cfg.sim.seed}, realtime, "
+                  f"Zenoh {cfg.zenoh.mode} on {', '.join(cfg.zenoh.listen)}")
     opts = FlyOptions(duration_s=duration, out_dir=out, summary_json=args.summary_json,
                       headless=args.headless or not sys.stdout.isatty(), plots=not args.no_plots)
     summary, code = run_fly(cfg, opts, console, emulation=emulation)

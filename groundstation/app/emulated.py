@@ -50,6 +50,7 @@ import dataclasses
 import logging
 import math
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -73,10 +74,14 @@ START_YAW_RAD = math.pi / 2
 
 
 def px4_available() -> bool:
-    """Whether the MAVSDK driver (scheme ``px4+mavsdk``) is registered or importable."""
-    from groundstation.drivers.registry import BUILTIN, known_schemes
+    """Whether the MAVSDK driver (scheme ``px4+mavsdk``) is registered and its module loads (mavsdk installed)."""
+    from groundstation.drivers.registry import link_class
 
-    return PX4_SCHEME in BUILTIN or PX4_SCHEME in known_schemes()
+    try:
+        link_class(f"{PX4_SCHEME}://udpin://127.0.0.1:14540")
+    except ConfigError:
+        return False
+    return True
 
 
 def _free_udp_port(ip: str) -> int:
@@ -129,6 +134,49 @@ class TelloRangeSource:
                 log.exception("publishing the range of %s failed", aid)
 
 
+class MocapBridge:
+    """A motion-capture bridge for emulated Tellos (``--mocap``): every ``period_s`` it publishes each drone's
+    true world pose and velocity, the ``odom`` payload, on ``<prefix>/mocap/<agent>/odom``, stamped on the host
+    clock (the world's), which the Tello driver flies on (``position_source = "external"``)."""
+
+    def __init__(self, bus: Any, world: Any, emulation: Emulation, period_s: float = 0.02,
+                 sigma_m: float = 0.002) -> None:
+        from groundstation.drivers.tello import external_pose_key
+
+        self.bus, self.world, self.emulation = bus, world, emulation
+        self.period_s, self.sigma_m = period_s, sigma_m
+        self.keys = {aid: external_pose_key(bus.keys.prefix, aid) for aid in emulation.starts}
+        self.published = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="mocap-bridge", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(1.0)
+
+    def _run(self) -> None:
+        seq = 0
+        while not self._stop.wait(self.period_s):
+            t_s = float(self.world.t_s)
+            for aid, key in self.keys.items():
+                with self.emulation.lock:
+                    v = self.emulation.vehicles[aid]
+                    p, vel, yaw = v.position_m.copy(), v.velocity_mps.copy(), float(v.yaw_rad)
+                try:
+                    self.bus.publish("odom", key, {"v": 1, "t": t_s, "seq": seq, "x": float(p[0]), "y": float(p[1]),
+                                                   "z": float(p[2]), "yaw": yaw, "vx": float(vel[0]),
+                                                   "vy": float(vel[1]), "vz": float(vel[2]),
+                                                   "pos_sigma_m": self.sigma_m, "pos_source": "mocap"})
+                    self.published += 1
+                except Exception:  # a lost pose: the driver dead-reckons until the next
+                    log.exception("publishing the mocap pose of %s failed", aid)
+            seq += 1
+
+
 @dataclass
 class Emulation:
     """The emulators of a driver dry run and what they need; :meth:`start` once the world exists.
@@ -144,8 +192,14 @@ class Emulation:
     ports: dict[str, int]
     ips: dict[str, str] = field(default_factory=dict)
     system_ids: dict[str, int] = field(default_factory=dict)
+    position_source: str = "dead_reckoning"
+    """Emulated Tellos: ``dead_reckoning`` (a plain Tello's) or ``mocap`` (a :class:`MocapBridge` publishes the
+    true poses and the driver flies on them, ``position_source = "external"``)."""
+    emulator_options: dict[str, Any] = field(default_factory=dict)
+    """Overrides of the Tello emulator's options (``TelloEmulatorOptions`` fields; experiments and tests)."""
     emulator: Any = None
     range_source: TelloRangeSource | None = None
+    mocap: MocapBridge | None = None
     vehicles: dict[str, Any] = field(default_factory=dict)
     lock: threading.RLock = field(default_factory=threading.RLock)
     _closed: bool = False
@@ -166,7 +220,8 @@ class Emulation:
 
                 opts = TelloEmulatorOptions(command_port=self.ports["command"], state_port=self.ports["state"],
                                             max_speed_mps=sim.max_axis_speed_mps,
-                                            rc_scale=RcScale(mps_per_unit=TELLO_MPS_PER_RC_UNIT))
+                                            rc_scale=RcScale(mps_per_unit=TELLO_MPS_PER_RC_UNIT),
+                                            **self.emulator_options)
                 emu = TelloEmulator({aid: (self.ips[aid], v) for aid, v in self.vehicles.items()}, opts)
                 emu.start()
                 self.emulator = emu
@@ -175,6 +230,9 @@ class Emulation:
                     bus, world, dict(self.targets), self._position_flying, sim.range_noise_m,
                     sim.dropout_probability, sim.seed)
                 world.tick_listeners.append(self.range_source.on_tick)
+                if self.position_source == "mocap":
+                    self.mocap = MocapBridge(bus, world, self)
+                    self.mocap.start()
             else:
                 from groundstation.sitl.mavlink_emulator import EmulatedVehicle, MavlinkEmulator
 
@@ -203,20 +261,37 @@ class Emulation:
             out[aid] = {"x": x, "y": y, "z": z}
         return out
 
+    def wait_touchdown(self, timeout_s: float = 2.0) -> bool:
+        """Wait (at most ``timeout_s``) until no emulated vehicle flies: a driver may call a vehicle landed a few
+        centimetres up (the Tello driver: 5 cm), while the emulator still lets it descend. True when all are down."""
+        end = time.monotonic() + timeout_s
+        while True:
+            with self.lock:
+                if not any(v.flying for v in self.vehicles.values()):
+                    return True
+            if time.monotonic() >= end:
+                return False
+            time.sleep(0.02)
+
     def report(self) -> dict[str, Any]:
         """For ``summary.json``: the driver, and each emulated vehicle's height [m] and whether it flies now."""
         per = {}
         for aid in self.vehicles:
             _x, _y, z, flying = self._position_flying(aid)
             per[aid] = {"z_m": z, "flying": flying, "address": self.ips.get(aid) or f"system {self.system_ids[aid]}"}
-        return {"driver": self.driver, "emulated": per,
-                "external_ranges": self.range_source.published if self.range_source is not None else 0}
+        out: dict[str, Any] = {"driver": self.driver, "emulated": per,
+                               "external_ranges": self.range_source.published if self.range_source is not None else 0}
+        if self.mocap is not None:
+            out["mocap_poses"] = self.mocap.published
+        return out
 
     def close(self) -> None:
         """Stop the emulators (after the vehicles have landed). Idempotent."""
         if self._closed:
             return
         self._closed = True
+        if self.mocap is not None:
+            self.mocap.stop()
         emu, self.emulator = self.emulator, None
         if emu is None:
             return
@@ -229,11 +304,13 @@ class Emulation:
             log.exception("stopping the %s emulator failed", self.driver)
 
 
-def prepare(cfg: Config, driver: str, agent_ids: list[str] | None = None) -> tuple[Config, Emulation]:
+def prepare(cfg: Config, driver: str, agent_ids: list[str] | None = None,
+            mocap: bool = False) -> tuple[Config, Emulation]:
     """The config flown through ``driver`` against emulators, and the :class:`Emulation` to start.
 
     agent_ids: the ``sitl://`` agents to emulate (None: all of them); the others stay on ``sitl://`` (a
-    mixed team). Raises ConfigError: an unknown driver, an agent that is not a ``sitl://`` one, or a
+    mixed team). mocap: emulated Tellos fly on a motion-capture bridge's poses instead of dead reckoning.
+    Raises ConfigError: an unknown driver, an agent that is not a ``sitl://`` one, or a
     driver not available (``px4`` before the MAVSDK driver exists, a missing extra)."""
     if driver not in DRIVERS or driver == "sitl":
         raise ConfigError(f"--driver {driver!r}: expected one of {', '.join(d for d in DRIVERS if d != 'sitl')}")
@@ -249,6 +326,8 @@ def prepare(cfg: Config, driver: str, agent_ids: list[str] | None = None) -> tup
                           f"(these are: {', '.join(sitl_ids) or 'none'})")
     if not wanted:
         raise ConfigError("--driver-agents: no agent named")
+    if mocap and driver != "tello":
+        raise ConfigError(f"--mocap: only for --driver tello (a {driver} vehicle reports its own position)")
     team_of = {aid: t.id for t in cfg.targets if not t.virtual for aid in t.agents}
     starts = {}
     for aid in wanted:
@@ -273,9 +352,11 @@ def prepare(cfg: Config, driver: str, agent_ids: list[str] | None = None) -> tup
                            "mps_per_rc_unit": TELLO_MPS_PER_RC_UNIT})
 
         def agent(a: AgentConfig) -> AgentConfig:
-            return dataclasses.replace(a, link=link_id, vehicle={"ip": ips[a.id]},
+            veh = {"ip": ips[a.id], **({"position_source": "external"} if mocap else {})}
+            return dataclasses.replace(a, link=link_id, vehicle=veh,
                                        frame=FrameParams(origin_m=starts[a.id], yaw_rad=START_YAW_RAD))
-        emu = Emulation(driver, cfg, starts, targets, ports, ips=ips)
+        emu = Emulation(driver, cfg, starts, targets, ports, ips=ips,
+                        position_source="mocap" if mocap else "dead_reckoning")
     else:
         port = _free_udp_port("127.0.0.1")
         sysids = {aid: i + 1 for i, aid in enumerate(wanted)}

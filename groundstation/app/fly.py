@@ -417,6 +417,8 @@ def run_fly(cfg: Config, opts: FlyOptions, console: Any = None,
             except KeyboardInterrupt:
                 landed, states = False, None
             final_state = states if landed else host.final_states()
+            if emulation is not None and landed and not EMERGENCY.is_set():
+                emulation.wait_touchdown(2.0)  # the emulated vehicles' last centimetres, before the summary
             _say(console, "final state: " + ", ".join(f"{a} {s}" for a, s in final_state.items()))
     finally:
         try:

@@ -17,8 +17,11 @@ EXE = [sys.executable, "-m", "groundstation"]
 def test_help_lists_the_dry_run_flags() -> None:
     out = subprocess.run([*EXE, "--help"], capture_output=True, text=True, timeout=60, check=True).stdout
     for flag in ("--sitl", "--config", "--steps", "--seed", "--speed", "--out", "--summary-json", "--headless",
-                 "--estimator", "--range-noise"):
+                 "--estimator", "--range-noise", "--driver", "--driver-agents", "--mocap"):
         assert flag in out
+    for driver in ("sitl", "tello", "mavlink", "px4"):  # --driver explains each choice
+        assert driver in out.split("--driver {", 1)[1]
+    assert "groundstation --sitl --driver tello" in out
 
 
 def test_bad_config_names_the_key(tmp_path: Path) -> None:
