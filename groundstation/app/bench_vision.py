@@ -90,6 +90,39 @@ def pipeline_speed(n_frames: int, threads: int = 1) -> dict[str, float]:
             "ranged_share": ranged / n_frames}
 
 
+def accuracy(seed: int = 0, noise_sigma: float = 2.0, blur_sigma_px: float = 0.6) -> list[dict[str, float]]:
+    """Range error of the default cube by distance, from views all around it (every 15 deg), the target up to 20 deg
+    off the image centre and the camera up to 0.3 m above or below it, with noise and blur: per distance the
+    share of views with a range, the mean and max |error| [m], the RMS of error / reported sigma."""
+    layout = default_layout()
+    body = layout.bodies[0]
+    ranger = MarkerRanger(layout, tello_nominal())
+    r = Renderer(dictionary=layout.dictionary, effects=ImageEffects(noise_sigma=noise_sigma,
+                                                                   blur_sigma_px=blur_sigma_px), seed=seed)
+    rng = np.random.default_rng(seed)
+    rows = []
+    for d in (0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0):
+        errs, z, n = [], [], 0
+        for around in range(0, 360, 15):
+            a = math.radians(around + float(rng.uniform(-5, 5)))
+            scale = min(1.0, (d - 0.3) / 1.2)  # near the cube it fills the view: keep it in
+            bearing = math.radians(float(rng.uniform(-20, 20)) * scale)
+            dz = float(rng.uniform(-0.3, 0.3)) * scale
+            cam = (-d * math.cos(a), -d * math.sin(a), body.centre_height_m + dz)
+            img = r.render(cam, a - bearing, [BodyPose(body, (0.0, 0.0, body.centre_height_m))])
+            tr = ranger.process(img, 0.0).range_to(body.target_id)
+            n += 1
+            if tr is not None:
+                errs.append(tr.range_m - d)
+                z.append((tr.range_m - d) / tr.sigma_m)
+        rows.append({"distance_m": d, "views": n, "ranged_share": len(errs) / n,
+                     "mean_abs_err_m": statistics.fmean(abs(e) for e in errs) if errs else math.nan,
+                     "max_abs_err_m": max((abs(e) for e in errs), default=math.nan),
+                     "budget_m": 0.02 * d + 0.02,
+                     "z_rms": math.sqrt(statistics.fmean(x * x for x in z)) if z else math.nan})
+    return rows
+
+
 def worker_latency(rate_hz: float, seconds: float) -> dict[str, float]:
     """Submission-to-result latency of the worker fed at ``rate_hz`` for ``seconds``."""
     layout = default_layout()
@@ -258,11 +291,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fps", type=int, default=15, choices=(5, 15, 30), help="emulator path: video fps (default 15)")
     p.add_argument("--seconds", type=float, default=6.0, help="emulator path / worker: duration [s] (default 6)")
     p.add_argument("--skip-emulator", action="store_true", help="leave out the emulator path")
+    p.add_argument("--skip-accuracy", action="store_true", help="leave out the accuracy table")
     a = p.parse_args(argv)
     s = pipeline_speed(a.frames, a.threads)
     print(f"pipeline, 960x720, {a.threads} OpenCV thread(s), {s['frames']} frames ({s['ranged_share']:.0%} with a "
           f"range): {s['mean_ms']:.2f} ms/frame mean, p50 {s['p50_ms']:.2f}, p95 {s['p95_ms']:.2f} ms; "
           f"{s['fps']:.0f} frames/s (detection alone {s['detect_ms']:.2f} ms)")
+    if not a.skip_accuracy:
+        print("accuracy (default cube, 0.20 m DICT_4X4_50 markers, nominal Tello camera, noise 2, blur 0.6 px; "
+              "24 views all around per distance):")
+        print(f"  {'dist m':>6} {'ranged':>6} {'mean |err|':>10} {'max |err|':>9} {'2%+2cm':>7} {'err/sigma rms':>13}")
+        for row in accuracy():
+            print(f"  {row['distance_m']:6.1f} {row['ranged_share']:6.0%} {row['mean_abs_err_m']:9.4f}m "
+                  f"{row['max_abs_err_m']:8.4f}m {row['budget_m']:6.3f}m {row['z_rms']:13.2f}")
     wl = worker_latency(a.rate, min(a.seconds, 4.0))
     print(f"worker at {a.rate:.0f} Hz: submitted {wl['submitted']}, processed {wl['processed']}, dropped "
           f"{wl['dropped']}; submission -> range p50 {wl['p50_ms']:.1f} ms, p95 {wl['p95_ms']:.1f} ms, "

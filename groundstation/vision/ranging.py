@@ -6,23 +6,26 @@ For each detected marker of a known face (:mod:`groundstation.vision.markers`):
    corner within ``edge_margin_px`` of the image border is rejected (``cut_by_edge``: part of it may be
    outside the frame, and its corners are not trustworthy); one smaller than ``min_side_px`` is rejected
    (``too_small``).
-2. **corners** refined on the marker's edges (:mod:`groundstation.vision.edges`), which also measures the
-   edge blur and contrast: blur above ``blur_reject_px`` or contrast below ``min_contrast`` rejects it
-   (``blurred``, ``low_contrast``); blur above ``blur_flag_px`` keeps it with the flag ``blurred`` and a
-   larger sigma.
+2. **corners** refined on the marker's edges (:mod:`groundstation.vision.edges`); a quad whose sides are not
+   dark-inside, light-outside straight edges is rejected (``bad_edges``: a contour inside the black border,
+   a pose a cell off). The same profiles measure the edge blur and contrast: blur above ``blur_reject_px``
+   or contrast below ``min_contrast`` rejects it (``blurred``, ``low_contrast``); blur above
+   ``blur_flag_px`` keeps it with the flag ``blurred`` and a larger sigma.
 3. **pose**: ``cv2.solvePnPGeneric`` with ``SOLVEPNP_IPPE_SQUARE`` (both solutions of the planar
-   ambiguity); an RMS reprojection error of the better one above ``max_reprojection_px`` rejects it
-   (``reprojection``); a viewing angle (face normal to the line of sight) above ``max_view_angle_rad``
-   rejects it (``grazing``). The face pose carries the target's centre into the camera frame; when the
-   two solutions put the centre at different ranges, the better one is used and half the difference is
-   added to the sigma.
+   ambiguity), each refined by ``solvePnPRefineLM`` (:func:`solve_square`); an RMS reprojection error of the
+   better one above ``max_reprojection_px`` rejects it (``reprojection``); a viewing angle (face normal to
+   the line of sight) above ``max_view_angle_rad`` rejects it (``grazing``). The face pose carries the
+   target's centre into the camera frame; when the two solutions put the centre at different ranges, the
+   better one is used and half the difference is added to the sigma.
 4. **range**: the horizontal range (docs/protocol.md: ``range_m`` is the world-xy distance): the centre's
    camera-frame vector less its component along the camera's up axis (a level camera unless
    ``camera_pitch_rad``; the vehicle's own tilt is not known here and is neglected: a 5 deg tilt with the
    target 0.5 m above or below the camera errs by 4 cm). The slant range is kept as well.
-5. **uncertainty** (1 sigma, metres): ``sigma = sqrt(floor^2 + (k d^2 / (f L cos(theta)))^2)``, ``d`` the
-   distance to the face, ``f`` the focal length [px], ``L`` the marker side, ``theta`` the viewing angle,
-   ``k = corner_sigma_px`` (the corner noise), times ``blur_px / blur_flag_px`` when flagged blurred.
+5. **uncertainty** (1 sigma, metres): ``sigma = sqrt(floor^2 + (rel d)^2 + (k d^2 / (f L cos(theta)))^2)``,
+   ``d`` the distance to the face, ``f`` the focal length [px], ``L`` the marker side, ``theta`` the viewing
+   angle, ``k = corner_sigma_px`` (the corner noise), ``rel = relative_sigma`` (calibration and print scale),
+   times ``blur_px / blur_flag_px`` when flagged blurred; plus half the range difference of the two pose
+   solutions.
 6. **faces fused** per target: the inverse-variance mean of the faces' ranges, after dropping a face
    whose range is more than ``consistency_sigma`` of their combined sigmas (and ``consistency_min_m``)
    from the median (``inconsistent``); with two faces that disagree, the one seen more squarely is kept
@@ -47,8 +50,8 @@ from groundstation.vision.markers import MarkerLayout, dictionary_info, marker_c
 
 FloatArray = NDArray[np.float64]
 
-REASONS = ("unknown_id", "cut_by_edge", "too_small", "blurred", "low_contrast", "reprojection", "grazing",
-           "inconsistent", "jump")
+REASONS = ("unknown_id", "cut_by_edge", "too_small", "blurred", "low_contrast", "bad_edges", "reprojection",
+           "grazing", "inconsistent", "jump")
 """Why a detection or a range was rejected."""
 
 
@@ -65,6 +68,8 @@ class RangingOptions:
     max_view_angle_rad: float = math.radians(75.0)
     corner_sigma_px: float = 0.15
     sigma_floor_m: float = 0.01
+    relative_sigma: float = 0.003
+    """The range error in proportion to the range (a focal length or a printed marker size off by 0.3 %)."""
     consistency_sigma: float = 4.0
     consistency_min_m: float = 0.05
     camera_pitch_rad: float = 0.0
@@ -143,11 +148,21 @@ class FrameResult:
         return next((r for r in self.ranges if r.target_id == target_id), None)
 
 
+MIN_MARKER_DISTANCE_RATE = 0.05
+"""``DetectorParameters.minMarkerDistanceRate`` (OpenCV's default 0.125; see :func:`make_detector`)."""
+
+
 def make_detector(dictionary: str) -> cv2.aruco.ArucoDetector:
-    """An ArUco detector for an OpenCV predefined dictionary, with contour corner refinement."""
+    """An ArUco detector for an OpenCV predefined dictionary (corners are refined later, on the edges)."""
     dictionary_info(dictionary)  # a clear error for an unknown name
     params = cv2.aruco.DetectorParameters()
-    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE  # edges.refine_corners does better
+    # OpenCV drops a candidate closer than 0.125 of its perimeter to another one, which on a cube face removes
+    # the marker itself in favour of the face's outline one quiet zone (1.2 cells) outside it (then rejected
+    # for its white border): the marker was lost in 1 view in 8 around 2 m. At 0.02 the contour just inside
+    # the black border got through instead at 4 m (a pose one cell off; refine_corners refuses it: bad_edges);
+    # 0.05 keeps every marker of the accuracy sweep (bench_vision) and no inner contour.
+    params.minMarkerDistanceRate = MIN_MARKER_DISTANCE_RATE
     return cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)), params)
 
 
@@ -156,7 +171,7 @@ def marker_sigma_m(face_distance_m: float, view_angle_rad: float, focal_px: floa
     """The 1-sigma range error of one marker [m] (module docstring, point 5), before blur inflation."""
     c = max(math.cos(view_angle_rad), 0.05)
     k = options.corner_sigma_px * face_distance_m ** 2 / (focal_px * marker_length_m * c)
-    return math.hypot(options.sigma_floor_m, k)
+    return math.sqrt(options.sigma_floor_m ** 2 + (options.relative_sigma * face_distance_m) ** 2 + k * k)
 
 
 def up_in_camera(camera_pitch_rad: float) -> FloatArray:
@@ -226,12 +241,14 @@ class MarkerRanger:
                 return Rejection(marker_id, "blurred", f"edge blur {blur:.2f} px", body.target_id)
             if blur > o.blur_flag_px:
                 flags.append("blurred")
-            if fit.ok:
-                c = fit.corners_px
-                if fit.undistorted:
-                    dist = np.zeros(5)
-            else:
-                flags.append("unrefined")
+            if not fit.ok:
+                # the quad's edges are not the marker's (dark inside, light outside, straight): a contour
+                # inside the black border or across a neighbour, whose pose would be wrong by a cell or more
+                return Rejection(marker_id, "bad_edges", "the quad's sides are not the marker's outer edges",
+                                 body.target_id)
+            c = fit.corners_px
+            if fit.undistorted:
+                dist = np.zeros(5)
         obj = marker_corners_face(face.marker_length_m)
         sols = solve_square(obj, c, K, dist)
         if not sols:
