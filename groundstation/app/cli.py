@@ -43,6 +43,8 @@ EPILOG = """examples:
   groundstation service --config my.toml                the service alone (agents attach over Zenoh)
   groundstation sim --config my.toml                    the SITL world alone, against that service
   groundstation router --config router.toml             a Zenoh router with TLS, passwords, access control
+  groundstation tello setup --ip 192.168.10.1 --ssid lab --password ...   a Tello EDU joins the lab's router
+  groundstation calibrate --images calib/ --out cam.json   camera intrinsics for vision ranging (docs/ranging.md)
 
 Zenoh: peer mode, no router; the service listens on zenoh.listen (default tcp/127.0.0.1:7447),
 everything else connects there; multicast and gossip scouting are off. See docs/protocol.md.
@@ -236,6 +238,11 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     k.add_argument("file", type=Path, metavar="FILE", help="where to write the key (must not exist)")
     k.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    from groundstation.app import calibrate, tello_setup
+
+    for tool in (tello_setup.add_parser(sub), calibrate.add_parser(sub)):
+        if not any(a.dest == "log_level" for a in tool._actions):
+            tool.set_defaults(log_level="WARNING")
     return p
 
 
@@ -413,6 +420,14 @@ def _main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=getattr(logging, args.log_level),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
+        if args.command == "tello":
+            from groundstation.app import tello_setup
+
+            return tello_setup.main(args)
+        if args.command == "calibrate":
+            from groundstation.app import calibrate
+
+            return calibrate.main(args)
         if args.command == "keygen":
             from groundstation.wire.auth import write_key_file
 
