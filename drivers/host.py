@@ -20,6 +20,7 @@ expires or the service goes away, land after ``land_after_s``; and publishes sta
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 import time
 from collections import Counter
@@ -42,7 +43,14 @@ from groundstation.drivers.base import (
 )
 from groundstation.profiling import PROFILE, perf_ns
 from groundstation.wire.auth import ReplayGuard
-from groundstation.wire.protocol import ProtocolError
+from groundstation.wire.protocol import (
+    MAX_BATCH_BYTES,
+    MAX_BATCH_ITEMS,
+    ProtocolError,
+    batch_item_size,
+    encode_message,
+    prepare_batch,
+)
 
 log = logging.getLogger("groundstation.drivers")
 
@@ -118,6 +126,20 @@ class DriverHost:
         self._ev_lock = threading.Lock()
         self._ev_outbox: list[dict[str, Any]] = []
         self._ev_seq = 0
+        settings = getattr(bus, "settings", None)
+        self.batch_telemetry = bool(getattr(settings, "batch", False))
+        """Publish the vehicles' telemetry as batches (``<prefix>/batch/<host_id>/telemetry``: one per tick, flushed by
+        :meth:`take_published_ranges` and :meth:`tick`) and take commands from ``<prefix>/batch/<host_id>/cmd``
+        too (``zenoh.batch``; docs/protocol.md, Batches). Set before :meth:`start`."""
+        self.batch_agents: set[str] | None = None
+        """With :attr:`batch_telemetry`: only these agents' telemetry is batched (None: all); the others' goes
+        out one message at a time, as without batching."""
+        self.host_id = f"h{secrets.token_hex(6)}"
+        """This host's id in batch keys (random per host)."""
+        self._pending: list[tuple[str, str, bytes, Any]] = []
+        self._pending_bytes = 0
+        self._batch_seq = 0
+        self.batches_published = 0
 
     # ------------------------------------------------------------------ setup
     def add(self, vehicle: Vehicle, frame: VehicleFrame = IDENTITY) -> None:
@@ -152,6 +174,9 @@ class DriverHost:
         for aid in self._slots:
             self.bus.declare_token(keys.alive_agent(aid))
             self.bus.subscribe(keys.cmd(aid), self._on_cmd, require_signed=self.require_signed)
+        if self.batch_telemetry:  # the service answers a batching host with command batches
+            self.bus.subscribe(keys.batch_cmd(self.host_id), self._on_cmd, kinds=frozenset({"cmd"}),
+                               require_signed=self.require_signed)
         self.bus.watch_presence(keys.alive_service(), self._on_service_presence)
         self.bus.subscribe(keys.control(), self._on_control, require_signed=self.require_signed)
 
@@ -412,6 +437,9 @@ class DriverHost:
                 msg["tick"] = odom.tick
             self._publish(slot, "odom", self.bus.keys.odom(agent_id), msg)
 
+    def _batched(self, agent_id: str) -> bool:
+        return self.batch_telemetry and (self.batch_agents is None or agent_id in self.batch_agents)
+
     def ranges(self, agent_id: str, readings: list[RangeReading]) -> None:
         slot = self._slots.get(agent_id)
         if slot is None:
@@ -433,9 +461,38 @@ class DriverHost:
 
     def take_published_ranges(self) -> dict[str, list[str]]:
         """Per agent, the targets a range was published to since the last call (the lockstep clock names them)."""
+        self.flush_telemetry()  # the clock that names them is published next
         with self._pub_lock:
             out, self._published_ranges = self._published_ranges, {}
         return {aid: out.get(aid, []) for aid in self._slots}
+
+    def flush_telemetry(self) -> int:
+        """Publish the telemetry batched since the last flush (as one batch, or several beyond
+        ``MAX_BATCH_BYTES``); returns the number of batches published. Any thread."""
+        with self._pub_lock:
+            pending, self._pending, self._pending_bytes = self._pending, [], 0
+            if not pending:
+                return 0
+            chunks: list[list[tuple[str, str, bytes, Any]]] = [[]]
+            size = 0
+            for item in pending:
+                n = batch_item_size(item[0], item[2])
+                if chunks[-1] and (size + n > MAX_BATCH_BYTES - 256 or len(chunks[-1]) >= MAX_BATCH_ITEMS):
+                    chunks.append([])
+                    size = 0
+                chunks[-1].append(item)
+                size += n
+            seqs = list(range(self._batch_seq, self._batch_seq + len(chunks)))
+            self._batch_seq += len(chunks)
+        key = self.bus.keys.batch_telemetry(self.host_id)
+        now = self.clock()
+        for seq, chunk in zip(seqs, chunks, strict=True):
+            try:
+                self.bus.publish("telemetry_batch", key, prepare_batch("telemetry_batch", now, seq, chunk))
+                self.batches_published += 1
+            except Exception as exc:  # noqa: BLE001 - a failed batch must not stop the host
+                log.warning("not publishing a telemetry batch of %d messages: %s", len(chunk), exc)
+        return len(chunks)
 
     def _publish_status(self, slot: _Slot, st: VehicleStatus, now_s: float) -> None:
         slot.last_status = st
@@ -473,7 +530,18 @@ class DriverHost:
             self._publish(slot, "status", self.bus.keys.status(slot.vehicle.agent_id), msg)
 
     def _publish(self, slot: _Slot, kind: str, key: str, msg: dict[str, Any]) -> bool:
+        """Publish (or, batching, validate and queue for the next batch) one message; False when refused.
+        Called with ``_pub_lock`` held."""
         try:
+            if self._batched(slot.vehicle.agent_id):
+                prof = PROFILE.on
+                if prof:
+                    t0 = perf_ns()
+                data, st = encode_message(kind, msg)  # validated once, here: the batch carries these bytes
+                self._pending.append((key[len(self.bus.keys.prefix) + 1:], kind, data, st))
+                if prof:
+                    PROFILE.add("publish", perf_ns() - t0)
+                return True
             self.bus.publish(kind, key, msg)
             return True
         except Exception as exc:  # noqa: BLE001 - bad driver data must not stop the others
@@ -655,6 +723,8 @@ class DriverHost:
                 self._note_error(slot, f"{slot.vehicle.agent_id}: status failed: {exc}")
                 continue
             self._publish_status(slot, st, now)
+        if self._pending:  # batching: what the vehicles pushed since the last flush, and the statuses
+            self.flush_telemetry()
 
     def stall(self, seconds: float) -> None:
         """Test hook: block this host (its loop and its command handling) for ``seconds`` of wall time."""

@@ -43,7 +43,19 @@ import zenoh
 from groundstation.config import ConfigError, ZenohSettings
 from groundstation.profiling import PROFILE, TELEMETRY_KINDS, perf_ns
 from groundstation.wire.auth import Signer, Verifier
-from groundstation.wire.protocol import Keys, ProtocolError, classify_kind_cached, decode, encode_message, to_dict
+from groundstation.wire.protocol import (
+    BATCH_KINDS,
+    BatchEntry,
+    EncodedBatch,
+    Keys,
+    ProtocolError,
+    classify_kind_cached,
+    clean_of,
+    decode,
+    decode_batch,
+    encode_message,
+    to_dict,
+)
 
 log = logging.getLogger("groundstation.bus")
 
@@ -61,8 +73,7 @@ def published_clean(kind: str, msg: Any) -> dict[str, Any] | None:
     last = getattr(_published, "last", None)
     if last is None or last[0] is not msg or last[1] != kind:
         return None
-    st = last[2]
-    return to_dict(st) if isinstance(st, msgspec.Struct) else dict(st)
+    return clean_of(last[2])
 
 
 ZENOH_CONFIG_ENV = "ZENOH_CONFIG"
@@ -277,7 +288,7 @@ def loopback_pair(port: int | None = None) -> tuple[ZenohSettings, ZenohSettings
     """Settings for a listening session and one that connects to it, on 127.0.0.1."""
     port = port or free_loopback_port()
     ep = f"tcp/127.0.0.1:{port}"
-    return ZenohSettings(listen=(ep,)), ZenohSettings(connect=(ep,))
+    return ZenohSettings(listen=(ep,)), ZenohSettings(listen=(), connect=(ep,))  # (not the default 7447 too)
 
 
 @dataclass
@@ -430,6 +441,49 @@ class Bus:
         self._memo[memo_key] = msg
         return msg
 
+    def _decode_batch(self, kind: str, key: str, data: bytes) -> list[BatchEntry]:
+        """:func:`decode_batch`'s items, with the memo of :meth:`_decode` (a batch this bus published is not
+        validated again)."""
+        memo_key = (key, data)
+        hit = self._memo.get(memo_key)
+        if isinstance(hit, list):
+            return hit
+        entries = hit.entries() if isinstance(hit, EncodedBatch) else decode_batch(kind, data)[1]
+        if len(self._memo) >= _MEMO_SIZE:
+            self._memo.clear()
+        self._memo[memo_key] = entries
+        return entries
+
+    def _deliver_batch(self, kind: str, key: str, ids: dict[str, str], payload: bytes, handler: Handler,
+                       kinds: frozenset[str] | None, t0: int | None) -> None:
+        """Each item of a batch to ``handler`` as if it had come alone on its own key (``ids`` with the batch's
+        ``host``, and ``sid`` when signed); a bad item is rejected under its own key, the others stand."""
+        try:
+            entries = self._decode_batch(kind, key, payload)
+        except ProtocolError as exc:
+            self.stats.received += 1
+            self.reject(key, exc.reason, str(exc))
+            return
+        self.stats.received += len(entries)
+        extra = {k: ids[k] for k in ("host", "sid") if k in ids}
+        if t0 is not None:
+            t1 = perf_ns()
+            PROFILE.add("decode", t1 - t0, len(entries))
+        for e in entries:
+            if e.error is not None:
+                self.reject(f"{self.keys.prefix}/{e.key}", e.error.reason,
+                            f"{e.error} (an item of the batch on {key})")
+                continue
+            if kinds is not None and e.kind not in kinds:
+                continue
+            try:
+                handler(e.kind, {**e.ids, **extra}, e.msg)  # type: ignore[arg-type]
+            except Exception:  # a handler bug must not kill Zenoh's thread
+                self.stats.handler_errors += 1
+                log.exception("%s: handler for %s (in the batch on %s) failed", self.name, e.key, key)
+        if t0 is not None:
+            PROFILE.add("apply" if kind == "cmd_batch" else "ingest", perf_ns() - t1, len(entries))
+
     def subscribe(self, key_expr: str, handler: Handler, kinds: frozenset[str] | None = None,
                   require_signed: bool = False) -> None:
         """Deliver every valid sample under ``key_expr`` to ``handler(kind, ids, msg)``.
@@ -438,6 +492,9 @@ class Bus:
         keys outside the contract are still rejected. Handlers must not mutate ``msg``.
         require_signed: accept only samples signed with this bus's key (the bus must have one);
         the handler gets the signer's session id as ``ids["sid"]``.
+        Batches (``<p>/batch/<host>/telemetry``, ``<p>/batch/<host>/cmd``; docs/protocol.md): each item is
+        handed over as the message it carries, with the kind and ids of its own key plus ``ids["host"]``;
+        ``kinds`` then filters the items.
         """
         verifier = self.verifier
         if require_signed and verifier is None:
@@ -454,9 +511,11 @@ class Bus:
                 self.stats.received += 1
                 self.reject(key, exc.reason, str(exc))
                 return
-            if kinds is not None and kind not in kinds:
+            batch = kind in BATCH_KINDS
+            if kinds is not None and not (BATCH_KINDS[kind] & kinds if batch else kind in kinds):
                 return
-            self.stats.received += 1
+            if not batch:
+                self.stats.received += 1
             payload = sample.payload.to_bytes()
             if require_signed:
                 assert verifier is not None
@@ -464,9 +523,14 @@ class Bus:
                 try:
                     sid = verifier.verify(key, payload, att.to_bytes() if att is not None else None)
                 except ProtocolError as exc:
+                    if batch:
+                        self.stats.received += 1
                     self.reject(key, exc.reason, str(exc))
                     return
                 ids = {**ids, "sid": sid}
+            if batch:
+                self._deliver_batch(kind, key, ids, payload, handler, kinds, t0 if prof else None)
+                return
             try:
                 msg = self._decode(kind, key, payload)
             except ProtocolError as exc:

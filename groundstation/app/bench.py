@@ -354,7 +354,12 @@ class StageProfile:
 PROFILE_WARMUP_TICKS = 5
 
 
-def profile_speed(teams: Sequence[int], steps: int, err: Console) -> list[StageProfile]:
+def _speed_cfg(n: int, batch: bool) -> Config:
+    cfg = multi_team_scenario(n, 2)
+    return cfg.replace(zenoh=dataclasses.replace(cfg.zenoh, batch=True)) if batch else cfg
+
+
+def profile_speed(teams: Sequence[int], steps: int, err: Console, batch: bool = False) -> list[StageProfile]:
     """One more lockstep run per team count with the stage counters on, from tick ``PROFILE_WARMUP_TICKS`` to
     the end of the run (the counters cost a few percent)."""
     from groundstation.profiling import PROFILE
@@ -373,7 +378,7 @@ def profile_speed(teams: Sequence[int], steps: int, err: Console) -> list[StageP
                     marks["t1"] = time.perf_counter()
 
             try:
-                _summary, failure = _lockstep_run(multi_team_scenario(n, 2), steps, on_tick=on_tick)
+                _summary, failure = _lockstep_run(_speed_cfg(n, batch), steps, on_tick=on_tick)
             finally:
                 PROFILE.on = False
             res = StageProfile(agents=2 * n, ticks=steps - PROFILE_WARMUP_TICKS, wall_s=math.nan, failure=failure)
@@ -419,14 +424,15 @@ def print_profile(results: Sequence[StageProfile], console: Console) -> None:
                          "between threads (negative: stages on different threads overlapped)."))
 
 
-def bench_speed(teams: Sequence[int], steps: int, reps: int, console: Console, err: Console) -> list[SpeedResult]:
-    """Lockstep speed per team count (median of ``reps`` runs)."""
+def bench_speed(teams: Sequence[int], steps: int, reps: int, console: Console, err: Console,
+                batch: bool = False) -> list[SpeedResult]:
+    """Lockstep speed per team count (median of ``reps`` runs); ``batch``: with ``zenoh.batch`` on."""
     results: list[SpeedResult] = []
     with _Progress(err, "speed", len(teams) * reps) as prog:
         for n in teams:
             r = SpeedResult(teams=n, agents=2 * n, steps=steps)
             results.append(r)
-            cfg = multi_team_scenario(n, 2)
+            cfg = _speed_cfg(n, batch)
             for i in range(reps):
                 summary, failure = _lockstep_run(cfg, steps)
                 if failure:
@@ -437,7 +443,7 @@ def bench_speed(teams: Sequence[int], steps: int, reps: int, console: Console, e
                 r.walls_s.append(float(summary["wall_s"]))
                 r.timeouts += int(summary.get("lockstep_timeouts", 0) or 0)
                 prog.advance(f"{r.agents} agents, run {i + 1}: {steps / summary['wall_s']:.0f} ticks/s")
-    _print_speed(results, reps, console)
+    _print_speed(results, reps, console, batch)
     return results
 
 
@@ -446,8 +452,9 @@ def speed_ok(results: Sequence[SpeedResult]) -> bool:
     return all(r.failure is None for r in results)
 
 
-def _print_speed(results: list[SpeedResult], reps: int, console: Console) -> None:
-    t = Table(title=f"speed: lockstep, speed=max, headless, no plots, median of {reps} run(s)")
+def _print_speed(results: list[SpeedResult], reps: int, console: Console, batch: bool = False) -> None:
+    t = Table(title=f"speed: lockstep, speed=max, headless, no plots, median of {reps} run(s)"
+                    + (", zenoh.batch = true" if batch else ""))
     for col in ("agents", "teams", "ticks", "wall [s]", "ticks/s", "ms/tick", "300 ticks [s]",
                 "runs [s]", "timeouts", "goal"):
         t.add_column(escape(col), justify="left" if col == "goal" else "right")
@@ -784,7 +791,7 @@ def print_machine(console: Console) -> dict[str, str]:
 
 
 def run(which: Sequence[str], seeds: int = 50, quick: bool = False, speed_teams: Sequence[int] | None = None,
-        console: Console | None = None, profile: bool = False) -> dict[str, Any]:
+        console: Console | None = None, profile: bool = False, batch: bool = False) -> dict[str, Any]:
     """Run the named benchmarks and print their tables; returns the results (``ok``: all were measured)."""
     console = console or Console()
     if not console.is_terminal:
@@ -809,11 +816,11 @@ def run(which: Sequence[str], seeds: int = 50, quick: bool = False, speed_teams:
             out[f"accuracy_{est}"] = acc
             out["ok"] &= len(acc.failed) == 0
     if "speed" in chosen:
-        sp = bench_speed(tuple(speed_teams or SPEED_TEAMS), speed_steps, reps, console, err)
+        sp = bench_speed(tuple(speed_teams or SPEED_TEAMS), speed_steps, reps, console, err, batch)
         out["speed"] = sp
         out["ok"] &= speed_ok(sp)
         if profile:
-            prof = profile_speed(tuple(speed_teams or SPEED_TEAMS), speed_steps, err)
+            prof = profile_speed(tuple(speed_teams or SPEED_TEAMS), speed_steps, err, batch)
             print_profile(prof, console)
             out["profile"] = prof
             out["ok"] &= all(r.failure is None for r in prof)
@@ -842,7 +849,8 @@ def main(args: argparse.Namespace) -> int:
         return 2
     try:
         result = run(which, seeds=seeds, quick=bool(getattr(args, "quick", False)),
-                     speed_teams=getattr(args, "speed_teams", None), profile=bool(getattr(args, "profile", False)))
+                     speed_teams=getattr(args, "speed_teams", None), profile=bool(getattr(args, "profile", False)),
+                     batch=bool(getattr(args, "batch", False)))
     except KeyboardInterrupt:
         print("groundstation bench: interrupted", file=sys.stderr)
         return 130
@@ -863,6 +871,8 @@ def _cli(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--profile", action="store_true",
                    help="speed: one more run per size with the stage counters on, and the table of where a tick's "
                         "time goes (publish, decode, ingest, estimate, control, command, apply, rest)")
+    p.add_argument("--batch", action="store_true",
+                   help="speed: with zenoh.batch = true (telemetry and commands in one batch per host per tick)")
     p.add_argument("--teams", type=lambda v: tuple(int(x) for x in v.split(",")), default=None, dest="speed_teams",
                    help="speed: team counts, comma-separated (default 1,4,32: 2, 8 and 64 agents)")
     return main(p.parse_args(argv))

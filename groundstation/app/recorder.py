@@ -56,7 +56,7 @@ import numpy as np
 from groundstation.app.status import AgentStatus, StatusSnapshot, TargetStatus
 from groundstation.bus import Bus, published_clean
 from groundstation.core.controller import as_error
-from groundstation.wire.protocol import ProtocolError, classify_kind_cached, validate
+from groundstation.wire.protocol import BATCH_KINDS, ProtocolError, batch_item_kind, classify_kind_cached, validate
 
 log = logging.getLogger("groundstation.recorder")
 
@@ -165,10 +165,11 @@ class Recorder:
                 pass  # the bus still validates these (and counts what it rejects); their content comes in-process
 
             for key in (keys.truth(), keys.all_estimates(), f"{keys.prefix}/agent/*/cmd", keys.all_vranges(),
-                        keys.all_target_truths()):
+                        keys.all_target_truths(), keys.all_batch_cmd()):
                 self.bus.subscribe(key, ignored)
             self.bus.subscribe(f"{keys.prefix}/agent/*/range/*", outside)
             self.bus.subscribe(f"{keys.prefix}/agent/*/odom", outside)
+            self.bus.subscribe(keys.all_batch_telemetry(), outside, kinds=frozenset({"odom", "range"}))
             self.bus.subscribe(keys.event(), other_events)
             return
         self.bus.subscribe(keys.truth(), self._on_msg)
@@ -179,10 +180,25 @@ class Recorder:
         self.bus.subscribe(keys.all_target_truths(), self._on_msg)
         self.bus.subscribe(f"{keys.prefix}/agent/*/odom", self._on_msg)
         self.bus.subscribe(keys.event(), self._on_msg)
+        # batches (docs/protocol.md): their items as if they had come alone
+        self.bus.subscribe(keys.all_batch_telemetry(), self._on_msg, kinds=frozenset({"odom", "range"}))
+        self.bus.subscribe(keys.all_batch_cmd(), self._on_msg)
 
     def on_local(self, kind: str, key: str, msg: dict[str, Any]) -> None:
         """A message this process's own service, world or host just published (as a receiver would see it).
         Never raises."""
+        if kind in BATCH_KINDS:  # each item as the message it carries
+            try:
+                clean = published_clean(kind, msg)
+                for item in (clean if clean is not None else validate(kind, msg))["items"]:
+                    item_kind, ids = batch_item_kind(kind, item["key"])
+                    if item_kind in ("cmd", "range", "odom"):
+                        self._on_msg(item_kind, ids, item["msg"], local=True)
+            except ProtocolError:
+                pass  # the bus refused to publish it too
+            except Exception:  # never into the publisher
+                log.exception("recording a local %s failed", kind)
+            return
         if kind not in ("truth", "estimate", "cmd", "range", "vrange", "target_truth", "odom", "event"):
             return
         try:

@@ -204,6 +204,9 @@ class Service:
         self._odom_cond = threading.Condition(self._lock)
         self._odom_since_step: set[str] = set()
         self._seq: dict[str, int] = {}
+        self._cmd_host: dict[str, str] = {}
+        """Agent -> the driver host whose telemetry batch brought its latest odometry: its commands go in that
+        host's command batch (docs/protocol.md, Batches); an agent not here gets them one at a time."""
         self._last_velocity: dict[str, tuple[float, float, float]] = {}
         """Each agent's last commanded velocity [m/s, world], for ``limits.max_accel_mps2``."""
         self.stop_event = threading.Event()
@@ -233,6 +236,7 @@ class Service:
         keys = self.bus.keys
         self.bus.declare_token(keys.alive_service())
         self.bus.subscribe(keys.all_agents(), self._on_agent_msg, kinds=frozenset({"odom", "range", "status"}))
+        self.bus.subscribe(keys.all_batch_telemetry(), self._on_agent_msg, kinds=frozenset({"odom", "range", "status"}))
         self.bus.watch_presence(keys.all_alive_agents(), self._on_presence)
         if self.cfg.service.mode == "lockstep":
             self.bus.subscribe(keys.clock(), self._on_clock)
@@ -370,6 +374,11 @@ class Service:
             tr.ever_seen = True
             ref_s, clock_tick, tick_s = self._reference()
             if kind == "odom":
+                host = ids.get("host")  # answer in the form it was sent: a batch's agents get a command batch
+                if host is None:
+                    self._cmd_host.pop(aid, None)
+                elif self._cmd_host.get(aid) != host:
+                    self._cmd_host[aid] = host
                 self._odom_since_step.add(aid)  # (rejected or not: the real-time round does not wait for it)
                 v = tr.gate.odom(msg["t"], msg["x"], msg["y"], ref_s, msg.get("tick"), clock_tick, tick_s)
                 if v.reason not in ("tick_ahead", "tick_behind"):
@@ -723,13 +732,28 @@ class Service:
             PROFILE.add("estimate", est_ns, len(self.teams))
             PROFILE.add("control", perf_ns() - t_step - est_ns)
         commanded: list[str] = []
+        batches: dict[str, list[tuple[str, str, dict[str, Any]]]] = {}
+        skip = len(keys.prefix) + 1
         for kind, key, msg in out:
+            aid = key.split("/")[-2] if kind == "cmd" else ""
+            host = self._cmd_host.get(aid) if kind == "cmd" else None
+            if host is not None:
+                batches.setdefault(host, []).append((aid, key[skip:], msg))
+                continue
             try:
                 self.bus.publish(kind, key, msg)
                 if kind == "cmd":
-                    commanded.append(key.split("/")[-2])
+                    commanded.append(aid)
             except Exception:
                 log.exception("could not publish %s on %s", kind, key)
+        for host, items in batches.items():
+            bkey = keys.batch_cmd(host)
+            try:
+                self.bus.publish("cmd_batch", bkey, {"v": 1, "t": now, "seq": self._seq_for(bkey),
+                                                     "items": [{"key": k, "msg": m} for _a, k, m in items]})
+                commanded.extend(a for a, _k, _m in items)
+            except Exception:
+                log.exception("could not publish the command batch on %s", bkey)
         self.flush_events()
         self.ticks_done += 1
         return commanded

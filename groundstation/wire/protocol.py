@@ -22,9 +22,9 @@ import json
 import math
 import re
 import typing
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import msgspec
 import msgspec.inspect as mi
@@ -37,6 +37,7 @@ from groundstation.wire.schema import (
     LANDED_STATES,
     MAX_ABS_POSITION_M,
     MAX_ABS_SPEED_MPS,
+    MAX_BATCH_ITEMS,
     MAX_ID_LEN,
     MAX_RANGE_M,
     SCHEMA_VERSION,
@@ -44,9 +45,37 @@ from groundstation.wire.schema import (
 )
 
 __all__ = [
-    "AUTHORITIES", "CONTROL_ACTIONS", "EVENT_CODES", "ID_RE", "LANDED_STATES", "MAX_ABS_POSITION_M",
-    "MAX_ABS_SPEED_MPS", "MAX_ID_LEN", "MAX_PAYLOAD_BYTES", "MAX_RANGE_M", "SCHEMAS", "SCHEMA_VERSION", "STRUCTS",
-    "Keys", "ProtocolError", "check_id", "classify_kind_cached", "decode", "encode", "encode_message", "to_dict",
+    "AUTHORITIES",
+    "BATCH_KINDS",
+    "CONTROL_ACTIONS",
+    "EVENT_CODES",
+    "ID_RE",
+    "LANDED_STATES",
+    "MAX_ABS_POSITION_M",
+    "MAX_ABS_SPEED_MPS",
+    "MAX_BATCH_BYTES",
+    "MAX_ID_LEN",
+    "MAX_PAYLOAD_BYTES",
+    "MAX_RANGE_M",
+    "SCHEMAS",
+    "SCHEMA_VERSION",
+    "STRUCTS",
+    "BatchEntry",
+    "EncodedBatch",
+    "Keys",
+    "ProtocolError",
+    "batch_item_kind",
+    "batch_item_size",
+    "check_id",
+    "classify_kind_cached",
+    "clean_of",
+    "decode",
+    "decode_batch",
+    "encode",
+    "encode_batch",
+    "encode_message",
+    "prepare_batch",
+    "to_dict",
     "validate",
 ]
 
@@ -131,7 +160,21 @@ class Keys:
         """A driver host's answer to an operator's request."""
         return f"{self.prefix}/control/ack"
 
+    def batch_telemetry(self, host: str) -> str:
+        """A driver host's telemetry of one tick, as one batch (docs/protocol.md, Batches)."""
+        return f"{self.prefix}/batch/{host}/telemetry"
+
+    def batch_cmd(self, host: str) -> str:
+        """The service's commands of one step to one driver host's agents, as one batch."""
+        return f"{self.prefix}/batch/{host}/cmd"
+
     # wildcards
+    def all_batch_telemetry(self) -> str:
+        return f"{self.prefix}/batch/*/telemetry"
+
+    def all_batch_cmd(self) -> str:
+        return f"{self.prefix}/batch/*/cmd"
+
     def all_agents(self) -> str:
         return f"{self.prefix}/agent/**"
 
@@ -151,7 +194,8 @@ class Keys:
         """Split a concrete key into (kind, ids). Raises ProtocolError for keys outside the contract.
 
         kinds: odom, range, vrange, status, cmd, estimate, target_truth, clock, tick_done, truth,
-        event, control, control_ack, alive_agent, alive_service, alive_sim.
+        event, control, control_ack, telemetry_batch, cmd_batch (ids: ``host``), alive_agent, alive_service,
+        alive_sim.
         """
         pre = self.prefix + "/"
         if not key.startswith(pre):
@@ -180,6 +224,9 @@ class Keys:
         if len(parts) == 3 and parts[0] == "target" and parts[2] in ("estimate", "truth"):
             check_id(parts[1], "target id in key " + repr(key))
             return ("estimate" if parts[2] == "estimate" else "target_truth"), {"target": parts[1]}
+        if len(parts) == 3 and parts[0] == "batch" and parts[2] in ("telemetry", "cmd"):
+            check_id(parts[1], "host id in key " + repr(key))
+            return ("telemetry_batch" if parts[2] == "telemetry" else "cmd_batch"), {"host": parts[1]}
         if len(parts) == 3 and parts[:2] == ["alive", "agent"]:
             check_id(parts[2], "agent id in key " + repr(key))
             return "alive_agent", {"agent": parts[2]}
@@ -370,14 +417,19 @@ def _check_for(t: Any, where: str, hint: Any = None) -> Check:
     raise TypeError(f"{where}: no check for the field type {t!r}")
 
 
-def _schema_of(cls: type[msgspec.Struct]) -> dict[str, tuple[Check, bool]]:
+def _schema_of(kind: str, cls: type[msgspec.Struct]) -> dict[str, tuple[Check, bool]]:
     info = mi.type_info(cls)
     assert isinstance(info, mi.StructType)
     hints = typing.get_type_hints(cls, include_extras=True)
     out: dict[str, tuple[Check, bool]] = {}
     for f in info.fields:
         # v: the version is checked first (bad_version); what reaches the field check is an integer
-        check = _integer(0, 2**31) if f.name == "v" else _check_for(f.type, f"{cls.__name__}.{f.name}", hints[f.name])
+        if f.name == "v":
+            check = _integer(0, 2**31)
+        elif kind in BATCH_KINDS and f.name == "items":
+            check = _batch_items(kind, _bare(f.type).max_length)
+        else:
+            check = _check_for(f.type, f"{cls.__name__}.{f.name}", hints[f.name])
         out[f.name] = (check, f.required)
     return out
 
@@ -385,7 +437,45 @@ def _schema_of(cls: type[msgspec.Struct]) -> dict[str, tuple[Check, bool]]:
 # name -> (check, required)
 Schema = Mapping[str, tuple[Check, bool]]
 
-SCHEMAS: dict[str, Schema] = {kind: _schema_of(cls) for kind, cls in STRUCTS.items()}
+BATCH_KINDS: dict[str, frozenset[str]] = {"telemetry_batch": frozenset({"odom", "range", "status"}),
+                                          "cmd_batch": frozenset({"cmd"})}
+"""Batch kind -> the kinds its items may be (docs/protocol.md, Batches)."""
+MAX_BATCH_BYTES = 1024 * 1024
+"""The size limit of a batch payload (each of its messages keeps the 16 KiB limit of a v1 payload)."""
+_ITEM_KEYS = Keys("p")
+
+
+def batch_item_kind(batch_kind: str, key: str) -> tuple[str, dict[str, str]]:
+    """The kind and ids of a batch item's ``key`` (under the prefix: ``agent/a1/odom``); ProtocolError
+    (``bad_key``, ``bad_id``) when it is not a key of the contract or not a kind this batch may carry."""
+    if not isinstance(key, str) or key.startswith("/"):
+        raise ProtocolError("bad_key", f"item key {key!r} is not a key under the prefix")
+    kind, ids = classify_kind_cached(_ITEM_KEYS, "p/" + key)
+    if kind not in BATCH_KINDS[batch_kind]:
+        raise ProtocolError("bad_key", f"a {batch_kind} carries {', '.join(sorted(BATCH_KINDS[batch_kind]))} "
+                                       f"messages, not {kind} (item key {key!r})")
+    return kind, ids
+
+
+def _batch_items(batch_kind: str, max_len: int) -> Check:
+    def check(name: str, value: Any) -> list[dict[str, Any]]:
+        if not isinstance(value, list) or len(value) > max_len:
+            raise ProtocolError("bad_type", f"field {name!r} must be a list of at most {max_len} items")
+        out = []
+        for i, item in enumerate(value):
+            if not isinstance(item, dict) or "key" not in item or "msg" not in item:
+                raise ProtocolError("bad_type", f"field {name!r}[{i}] must be an object with key and msg")
+            try:
+                kind, _ids = batch_item_kind(batch_kind, item["key"])
+                out.append({"key": item["key"], "msg": _validate_checks(kind, item["msg"])})
+            except ProtocolError as exc:
+                raise ProtocolError(exc.reason, f"field {name!r}[{i}] ({item['key']!r}): {exc.detail}") from None
+        return out
+
+    return check
+
+
+SCHEMAS: dict[str, Schema] = {kind: _schema_of(kind, cls) for kind, cls in STRUCTS.items()}
 """Per kind, field name -> (check, required), in the struct's order: built from the structs of
 :mod:`groundstation.wire.schema` (the one definition). :func:`validate` runs these checks to say what is wrong
 with a message msgspec refused (and, to be sure, to judge what msgspec refuses but they accept)."""
@@ -485,7 +575,7 @@ def validate(kind: str, msg: object) -> dict[str, Any]:
     schema of ``kind``; returns the cleaned dict (numbers as float). Unknown extra fields are dropped
     (forward compatible within v1)."""
     cls = STRUCTS.get(kind)
-    if cls is not None:
+    if cls is not None and kind not in BATCH_KINDS:
         if type(msg) is cls:
             msg = _to_builtins(msg)  # constructing a struct checks nothing: check its values below
         try:
@@ -540,6 +630,8 @@ def _unusual(payload: bytes) -> bool:
 def decode_struct(kind: str, payload: bytes) -> msgspec.Struct | dict[str, Any]:
     """Bytes to the payload's struct (validated), or to the cleaned dict when only the contract's own
     checks accept it. Raises ProtocolError naming what is wrong."""
+    if kind in BATCH_KINDS:
+        return decode(kind, payload)
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise ProtocolError("too_large", f"payload is {len(payload)} bytes, limit {MAX_PAYLOAD_BYTES}")
     dec = _DECODERS.get(kind)
@@ -552,7 +644,13 @@ def decode_struct(kind: str, payload: bytes) -> msgspec.Struct | dict[str, Any]:
 
 
 def decode(kind: str, payload: bytes) -> dict[str, Any]:
-    """Bytes to a validated dict. Raises ProtocolError naming what is wrong."""
+    """Bytes to a validated dict. Raises ProtocolError naming what is wrong (for a batch: its first bad item)."""
+    if kind in BATCH_KINDS:
+        head, entries = decode_batch(kind, payload)
+        for e in entries:
+            if e.error is not None:
+                raise e.error
+        return {**head, "items": [{"key": e.key, "msg": e.msg} for e in entries]}
     out = decode_struct(kind, payload)
     return out if type(out) is dict else _to_builtins(out)
 
@@ -563,6 +661,10 @@ def encode_message(kind: str, msg: Mapping[str, Any] | msgspec.Struct) -> tuple[
     cls = STRUCTS.get(kind)
     if cls is None:
         raise ProtocolError("bad_key", f"no payload schema for {kind!r}")
+    if kind in BATCH_KINDS:
+        if isinstance(msg, EncodedBatch) and msg.kind == kind:
+            return msg.data, msg  # validated item by item by prepare_batch's caller
+        return _encode_batch_message(kind, msg)
     try:
         if type(msg) is cls:  # a struct's constructor checks no constraint: check it through its bytes
             st = _DECODERS[kind].decode(_ENCODER.encode(msg))
@@ -580,6 +682,172 @@ def encode_message(kind: str, msg: Mapping[str, Any] | msgspec.Struct) -> tuple[
 def encode(kind: str, msg: Mapping[str, Any] | msgspec.Struct) -> bytes:
     """A message to bytes; validates first so that we never publish what we would reject."""
     return encode_message(kind, msg)[0]
+
+
+# ----------------------------------------------------------------------------- batches
+
+
+class BatchEntry(NamedTuple):
+    """One item of a received batch: its key under the prefix, kind and ids, and the validated message, or the
+    ProtocolError that rejects it (then ``msg`` is None)."""
+
+    key: str
+    kind: str
+    ids: dict[str, str]
+    msg: dict[str, Any] | None
+    error: ProtocolError | None
+
+
+@dataclass(frozen=True)
+class EncodedBatch:
+    """What :func:`encode_batch` validated: the envelope's ``t`` and ``seq`` and each item as (key, kind, struct)."""
+
+    kind: str
+    t: float
+    seq: int
+    items: list[tuple[str, str, msgspec.Struct]]
+    data: bytes = b""
+    """The batch's bytes, as published."""
+
+    def as_dict(self) -> dict[str, Any]:
+        """The batch as its receivers decode it."""
+        return {"v": SCHEMA_VERSION, "t": self.t, "seq": self.seq,
+                "items": [{"key": k, "msg": _to_builtins(st)} for k, _kind, st in self.items]}
+
+    def entries(self) -> list[BatchEntry]:
+        """The items as a receiver's :func:`decode_batch` gives them."""
+        return [BatchEntry(k, kind, batch_item_kind(self.kind, k)[1], _to_builtins(st), None)
+                for k, kind, st in self.items]
+
+
+def encode_batch(kind: str, t: float, seq: int,
+                 items: Sequence[tuple[str, str, Mapping[str, Any] | msgspec.Struct]]) -> tuple[bytes, EncodedBatch]:
+    """A batch of ``kind`` (``telemetry_batch``, ``cmd_batch``) from ``items`` = (key under the prefix, kind,
+    message): each message validated once, as it would be alone, and written into the batch as its own bytes.
+    Raises ProtocolError naming the item."""
+    if len(items) > MAX_BATCH_ITEMS:
+        raise ProtocolError("out_of_range", f"a {kind} carries at most {MAX_BATCH_ITEMS} items, not {len(items)}")
+    done: list[tuple[str, str, bytes, msgspec.Struct]] = []
+    for i, (key, item_kind, msg) in enumerate(items):
+        try:
+            k, _ids = batch_item_kind(kind, key)
+            if k != item_kind:
+                raise ProtocolError("bad_key", f"item key {key!r} is a key of {k}, not of {item_kind}")
+            data, st = encode_message(item_kind, msg)
+        except ProtocolError as exc:
+            raise ProtocolError(exc.reason, f"field 'items'[{i}] ({key!r}): {exc.detail}") from None
+        done.append((key, item_kind, data, st))
+    batch = prepare_batch(kind, t, seq, done)
+    return batch.data, batch
+
+
+def batch_item_size(key: str, data: bytes) -> int:
+    """The bytes an item of ``key`` and encoded message ``data`` takes in a batch (with its comma)."""
+    return len(key) + len(data) + 19
+
+
+def prepare_batch(kind: str, t: float, seq: int,
+                  items: Sequence[tuple[str, str, bytes, msgspec.Struct]]) -> EncodedBatch:
+    """A batch from items already validated one by one (key under the prefix, kind, the bytes and struct
+    :func:`encode_message` gave): only the envelope is checked here. Publish it with ``Bus.publish(kind, key,
+    batch)``. Raises ProtocolError (``too_large`` beyond :data:`MAX_BATCH_BYTES`)."""
+    schema = SCHEMAS[kind]
+    t = schema["t"][0]("t", t)
+    seq = schema["seq"][0]("seq", seq)
+    if len(items) > MAX_BATCH_ITEMS:
+        raise ProtocolError("out_of_range", f"a {kind} carries at most {MAX_BATCH_ITEMS} items, not {len(items)}")
+    data = (b'{"v":1,"t":' + _ENCODER.encode(t) + b',"seq":' + _ENCODER.encode(seq) + b',"items":['
+            + b",".join([b'{"key":' + _ENCODER.encode(k) + b',"msg":' + d + b"}" for k, _kind, d, _st in items])
+            + b"]}")
+    if len(data) > MAX_BATCH_BYTES:
+        raise ProtocolError("too_large", f"{kind} payload is {len(data)} bytes, limit {MAX_BATCH_BYTES}")
+    return EncodedBatch(kind, t, seq, [(k, kind_, st) for k, kind_, _d, st in items], data)
+
+
+def _encode_batch_message(kind: str, msg: Any) -> tuple[bytes, Any]:
+    """:func:`encode_message` of a batch given as its dict (``{"v", "t", "seq", "items": [{"key", "msg"}]}``)."""
+    if isinstance(msg, msgspec.Struct) or not isinstance(msg, Mapping):
+        raise ProtocolError("not_object", f"a {kind} is published as a dict, got {type(msg).__name__}")
+    head = {n: msg[n] for n in ("v", "t", "seq") if n in msg}
+    _validate_checks(kind, {**head, "items": []})  # version, t, seq
+    items = msg.get("items")
+    if not isinstance(items, list) or not all(isinstance(i, Mapping) and "key" in i and "msg" in i for i in items):
+        raise ProtocolError("bad_type", "field 'items' must be a list of objects with key and msg")
+    entries = []
+    for i, item in enumerate(items):
+        try:
+            item_kind = batch_item_kind(kind, item["key"])[0]
+        except ProtocolError as exc:
+            raise ProtocolError(exc.reason, f"field 'items'[{i}] ({item['key']!r}): {exc.detail}") from None
+        entries.append((item["key"], item_kind, item["msg"]))
+    return encode_batch(kind, msg["t"], msg["seq"], entries)
+
+
+def _unusual_batch(payload: bytes) -> bool:
+    if not payload.isascii():
+        try:
+            payload.decode("utf-8")
+        except UnicodeDecodeError:
+            return True
+    return len(payload) > 4300 and _LONG_INT.search(payload) is not None
+
+
+def decode_batch(kind: str, payload: bytes) -> tuple[dict[str, Any], list[BatchEntry]]:
+    """A batch's bytes to its envelope (``v``, ``t``, ``seq``) and its items, each judged as it would be alone
+    (a bad item is an entry with its error; the others stand). Raises ProtocolError when the batch itself is
+    bad: too large, not UTF-8 or JSON, no version, no ``items`` list."""
+    if len(payload) > MAX_BATCH_BYTES:
+        raise ProtocolError("too_large", f"payload is {len(payload)} bytes, limit {MAX_BATCH_BYTES}")
+    env: Any = None
+    if not _unusual_batch(payload):
+        try:
+            env = _DECODERS[kind].decode(payload)
+        except _MSGSPEC_REFUSED:
+            env = None
+    entries: list[BatchEntry] = []
+    if env is not None:
+        for it in env.items:
+            try:
+                item_kind, ids = batch_item_kind(kind, it.key)
+                entries.append(BatchEntry(it.key, item_kind, ids, decode(item_kind, bytes(it.msg)), None))
+            except ProtocolError as exc:
+                entries.append(BatchEntry(it.key, "", {}, None, exc))
+        return {"v": SCHEMA_VERSION, "t": env.t, "seq": env.seq}, entries
+    try:  # the checks' path: the standard library's JSON, the envelope, then each item
+        obj = json.loads(payload.decode("utf-8"), parse_constant=_reject_constant)
+    except UnicodeDecodeError as exc:
+        raise ProtocolError("not_utf8", f"payload is not UTF-8 ({exc.reason} at byte {exc.start})") from None
+    except ProtocolError:
+        raise
+    except (ValueError, RecursionError) as exc:
+        raise ProtocolError("not_json", f"payload is not JSON ({exc})") from None
+    if not isinstance(obj, dict):
+        raise ProtocolError("not_object", f"payload must be a JSON object, got {type(obj).__name__}")
+    items = obj.get("items")
+    head = _validate_checks(kind, {**obj, "items": []})  # version, t, seq
+    if "items" not in obj:
+        raise ProtocolError("missing_field", "field 'items' is missing")
+    if not isinstance(items, list) or len(items) > MAX_BATCH_ITEMS:
+        raise ProtocolError("bad_type", f"field 'items' must be a list of at most {MAX_BATCH_ITEMS} items")
+    for i, item in enumerate(items):
+        key = item.get("key") if isinstance(item, dict) else None
+        try:
+            if not isinstance(item, dict) or "key" not in item or "msg" not in item:
+                raise ProtocolError("bad_type", f"field 'items'[{i}] must be an object with key and msg")
+            item_kind, ids = batch_item_kind(kind, key)  # type: ignore[arg-type]
+            entries.append(BatchEntry(key, item_kind, ids, _validate_checks(item_kind, item["msg"]), None))
+        except ProtocolError as exc:
+            entries.append(BatchEntry(key if isinstance(key, str) else f"items[{i}]", "", {}, None, exc))
+    return {n: head[n] for n in ("v", "t", "seq")}, entries
+
+
+def clean_of(validated: Any) -> dict[str, Any]:
+    """The dict receivers get, from what :func:`encode_message` validated (a struct, a dict, an EncodedBatch)."""
+    if isinstance(validated, msgspec.Struct):
+        return _to_builtins(validated)
+    if isinstance(validated, EncodedBatch):
+        return validated.as_dict()
+    return dict(validated)
 
 
 def kind_of(msg: msgspec.Struct) -> str:

@@ -233,6 +233,32 @@ class ControlAck(_Base, kw_only=True):
     detail: Str512
 
 
+MAX_BATCH_ITEMS = 8192
+
+
+class BatchItem(msgspec.Struct):
+    """One message of a batch: the key it would have alone, under the prefix (``agent/a1/odom``), and the
+    v1 message itself, exactly as it would be published alone (checked against the schema of its kind)."""
+
+    key: Annotated[str, Meta(max_length=256, description="the key under the prefix, e.g. agent/a1/odom")]
+    msg: Annotated[msgspec.Raw, Meta(description="a v1 message of the kind the key names")]
+
+
+BatchItems = Annotated[list[BatchItem], Meta(max_length=MAX_BATCH_ITEMS)]
+
+
+class TelemetryBatch(_Base, kw_only=True):
+    """``<p>/batch/<host>/telemetry``: a driver host's odometry, ranges and status of one tick, as items."""
+
+    items: BatchItems
+
+
+class CmdBatch(_Base, kw_only=True):
+    """``<p>/batch/<host>/cmd``: the service's commands of one step to the agents of one driver host."""
+
+    items: BatchItems
+
+
 STRUCTS: dict[str, type[msgspec.Struct]] = {
     "odom": Odom,
     "range": Range,
@@ -247,6 +273,8 @@ STRUCTS: dict[str, type[msgspec.Struct]] = {
     "event": Event,
     "control": Control,
     "control_ack": ControlAck,
+    "telemetry_batch": TelemetryBatch,
+    "cmd_batch": CmdBatch,
 }
 """Payload kind (as :meth:`groundstation.wire.protocol.Keys.classify` names it) -> its struct."""
 

@@ -28,7 +28,9 @@ from hypothesis import strategies as st
 
 from groundstation.wire import tello
 from groundstation.wire.protocol import (
+    BATCH_KINDS,
     ID_RE,
+    MAX_BATCH_BYTES,
     MAX_PAYLOAD_BYTES,
     SCHEMAS,
     Keys,
@@ -75,6 +77,11 @@ FULL: dict[str, dict[str, Any]] = {
     "control_ack": {**COMMON, "id": "op-1", "action": "hold", "source": "drivers", "ok": True, "agents": ["a1"],
                     "detail": "held"},
 }
+FULL["telemetry_batch"] = {**COMMON, "items": [{"key": "agent/a1/odom", "msg": FULL["odom"]},
+                                              {"key": "agent/a1/range/target", "msg": FULL["range"]},
+                                              {"key": "agent/a2/status", "msg": FULL["status"]}]}
+FULL["cmd_batch"] = {**COMMON, "items": [{"key": "agent/a1/cmd", "msg": FULL["cmd"]},
+                                        {"key": "agent/a2/cmd", "msg": {**FULL["cmd"], "mode": "hold", "yaw": None}}]}
 """A valid message of each kind with its optional fields (a kind added to SCHEMAS needs one here)."""
 
 
@@ -229,6 +236,8 @@ def test_near_valid_payloads_are_accepted_cleanly_or_rejected_with_a_reason(kind
 @fuzz(40)
 @given(st.sampled_from(KINDS), st.integers(MAX_PAYLOAD_BYTES + 1, MAX_PAYLOAD_BYTES + 64))
 def test_oversized_payloads_are_too_large(kind: str, size: int) -> None:
+    if kind in BATCH_KINDS:  # a batch's own limit (each of its messages keeps the 16 KiB one)
+        size += MAX_BATCH_BYTES - MAX_PAYLOAD_BYTES
     assert decode_or_reason(kind, b" " * size) == "too_large"
 
 

@@ -61,6 +61,9 @@ SAMPLES: dict[str, dict[str, Any]] = {
     "control_ack": {**COMMON, "id": "3b53e3ad", "action": "hold", "source": "drivers", "ok": True,
                     "agents": ["a1"], "detail": "hold: a1"},
 }
+SAMPLES["telemetry_batch"] = {**COMMON, "items": [{"key": "agent/a1/odom", "msg": SAMPLES["odom"]},
+                                                 {"key": "agent/a1/range/target", "msg": SAMPLES["range"]}]}
+SAMPLES["cmd_batch"] = {**COMMON, "items": [{"key": "agent/a1/cmd", "msg": SAMPLES["cmd"]}]}
 
 KINDS = sorted(SCHEMAS)
 
@@ -460,6 +463,8 @@ def key_cases(k: Keys) -> list[tuple[str, str, dict[str, str]]]:
         (k.alive_agent("a1"), "alive_agent", {"agent": "a1"}),
         (k.alive_service(), "alive_service", {}),
         (k.alive_sim(), "alive_sim", {}),
+        (k.batch_telemetry("h1"), "telemetry_batch", {"host": "h1"}),
+        (k.batch_cmd("h-2"), "cmd_batch", {"host": "h-2"}),
     ]
 
 
@@ -467,7 +472,7 @@ def key_cases(k: Keys) -> list[tuple[str, str, dict[str, str]]]:
 def test_classify_maps_every_key_kind(prefix: str) -> None:
     k = Keys(prefix)
     cases = key_cases(k)
-    assert len({kind for _, kind, _ in cases}) == 14
+    assert len({kind for _, kind, _ in cases}) == 16
     for key, kind, ids in cases:
         assert key.startswith(prefix + "/")
         assert k.classify(key) == (kind, ids)
@@ -510,6 +515,9 @@ def test_key_layout_is_the_documented_one() -> None:
         "gs/alive/other",
         "gs/service",
         "gs/sim/truth/x",
+        "gs/batch/h1",
+        "gs/batch/h1/odom",
+        "gs/batch/h1/cmd/x",
         "gs/agent/a/b/odom",
         "/gs/clock",
     ],

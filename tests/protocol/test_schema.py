@@ -52,9 +52,9 @@ def test_the_committed_json_schema_is_the_structs() -> None:
         "docs/protocol.schema.json drifted from groundstation/wire/schema.py: run "
         "`python -m groundstation.wire.schema docs/protocol.schema.json`")
     doc = json.loads(DOC_SCHEMA.read_text(encoding="utf-8"))
-    assert set(doc["kinds"]) == set(schema.STRUCTS) == set(legacy.SCHEMAS)
-    for kind, cls in schema.STRUCTS.items():
-        d = doc["$defs"][cls.__name__]
+    assert set(doc["kinds"]) == set(schema.STRUCTS) == set(legacy.SCHEMAS) | set(protocol.BATCH_KINDS)
+    for kind in legacy.SCHEMAS:
+        d = doc["$defs"][schema.STRUCTS[kind].__name__]
         required = [n for n, (_c, req) in legacy.SCHEMAS[kind].items() if req]
         assert sorted(d["required"]) == sorted(required), kind
         assert list(d["properties"]) == sorted(legacy.SCHEMAS[kind]), kind

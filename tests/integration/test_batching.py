@@ -1,0 +1,132 @@
+"""Batches (issue 10, part 2; docs/protocol.md, Batches): a driver host may publish its vehicles' telemetry as
+one batch per tick and the service answers it with one command batch per host per tick, beside single v1
+messages. Lockstep runs over loopback Zenoh (service, SITL world, driver host and recorder as in a dry run):
+all single, all batched, and mixed (some agents batched, the others single, in one run) give the same commands,
+bit for bit, and the service answers each agent in the form it was sent."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import threading
+import time
+from typing import Any
+
+import pytest
+
+from groundstation.app.launcher import Stack
+from groundstation.app.run import with_loopback_port
+from groundstation.bus import Bus, loopback_pair
+from groundstation.config import multi_team_scenario
+from groundstation.wire.protocol import Keys
+
+STEPS = 40
+
+
+def lockstep_run(batch: bool, batch_agents: set[str] | None = None) -> dict[str, Any]:
+    """A 4-agent (2 teams) lockstep run; what the host received (agent, tick, mode, velocity, yaw), the
+    service's view of who sent batches, and the batch counters."""
+    cfg = multi_team_scenario(2, 2)
+    cfg = with_loopback_port(cfg.replace(service=dataclasses.replace(cfg.service, mode="lockstep"),
+                                         zenoh=dataclasses.replace(cfg.zenoh, batch=batch)))
+    stack = Stack(cfg, speed=math.inf, sitl_only=True)
+    got: list[tuple[Any, ...]] = []
+    seen_batches: dict[str, int] = {"telemetry": 0, "cmd": 0}
+    lock = threading.Lock()
+    try:
+        stack.open(takeoff=True)
+        host, runner, service = stack.host, stack.runner, stack.service
+        assert runner is not None and service is not None and stack.drv_bus is not None
+        host.batch_agents = batch_agents
+        inner = host.on_command
+
+        def on_command(aid: str, cmd: Any) -> None:
+            with lock:
+                got.append((aid, cmd.tick, cmd.mode, cmd.vx_mps, cmd.vy_mps, cmd.vz_mps, cmd.yaw_rad))
+            if inner is not None:
+                inner(aid, cmd)
+
+        host.on_command = on_command
+
+        def count(kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+            with lock:
+                seen_batches["telemetry" if kind in ("odom", "range", "status") else "cmd"] += 1
+
+        stack.drv_bus.subscribe(stack.keys.all_batch_cmd(), count)
+        stack.svc_bus.subscribe(stack.keys.all_batch_telemetry(), count)  # type: ignore[union-attr]
+        svc = stack.start_service()
+        done = threading.Event()
+        stack.start_world(STEPS, math.inf, on_done=done.set)
+        assert done.wait(120), "the lockstep run did not finish"
+        assert svc.is_alive()
+        time.sleep(0.2)
+        return {"commands": sorted(c for c in got if c[1] is not None), "timeouts": runner.timeouts,
+                "cmd_host": dict(service._cmd_host), "host_id": host.host_id,
+                "batches_published": host.batches_published, "seen": dict(seen_batches),
+                "rejected": stack.svc_bus.stats.rejected + stack.drv_bus.stats.rejected}  # type: ignore[union-attr]
+    finally:
+        stack.close("test ended")
+
+
+@pytest.fixture(scope="module")
+def single() -> dict[str, Any]:
+    return lockstep_run(batch=False)
+
+
+def test_single_messages_only(single: dict[str, Any]) -> None:
+    assert single["timeouts"] == 0 and single["rejected"] == 0
+    assert single["batches_published"] == 0 and single["cmd_host"] == {}
+    assert single["seen"] == {"telemetry": 0, "cmd": 0}
+    ticks = {c[1] for c in single["commands"]}
+    assert len(ticks) >= STEPS - 1 and {c[0] for c in single["commands"]} == {"t0a0", "t0a1", "t1a0", "t1a1"}
+
+
+def test_batched_gives_the_same_commands(single: dict[str, Any]) -> None:
+    res = lockstep_run(batch=True)
+    assert res["timeouts"] == 0 and res["rejected"] == 0
+    assert res["batches_published"] >= STEPS  # one telemetry batch per tick (and the statuses)
+    assert res["cmd_host"] == {a: res["host_id"] for a in ("t0a0", "t0a1", "t1a0", "t1a1")}
+    assert res["seen"]["cmd"] >= 4 * (STEPS - 1)  # the commands came in batches
+    assert res["commands"] == single["commands"]
+
+
+def test_batched_and_single_mixed_in_one_run_give_the_same_commands(single: dict[str, Any]) -> None:
+    res = lockstep_run(batch=True, batch_agents={"t0a0", "t1a1"})
+    assert res["timeouts"] == 0 and res["rejected"] == 0
+    assert res["cmd_host"] == {"t0a0": res["host_id"], "t1a1": res["host_id"]}  # t0a1 and t1a0 spoke single
+    assert res["seen"]["cmd"] >= 2 * (STEPS - 1)
+    assert res["commands"] == single["commands"]
+
+
+def test_a_bad_item_is_rejected_alone() -> None:
+    """A batch with one item that breaks the contract: that item is rejected under its own key (counted, logged),
+    the others reach the handler as if they had come alone."""
+    a, b = loopback_pair()
+    keys = Keys()
+    got: list[tuple[str, dict[str, str], dict[str, Any]]] = []
+    with Bus(a, keys, name="svc") as svc, Bus(b, keys, name="drv") as drv:
+        svc.subscribe(keys.all_batch_telemetry(), lambda kind, ids, msg: got.append((kind, ids, msg)),
+                      kinds=frozenset({"odom", "range"}))
+        time.sleep(0.3)
+        odom = {"v": 1, "t": 1.0, "seq": 0, "x": 1.0, "y": 2.0, "z": 1.0, "yaw": 0.0, "vx": 0.0, "vy": 0.0,
+                "vz": 0.0}
+        items = [{"key": "agent/a1/odom", "msg": odom},
+                 {"key": "agent/a1/range/target", "msg": {"v": 1, "t": 1.0, "seq": 0, "range_m": -1.0,
+                                                          "sigma_m": 0.0}},
+                 {"key": "agent/a2/status", "msg": {"v": 1, "t": 1.0, "seq": 0, "armed": True, "flying": True,
+                                                    "mode": "in_air", "link_ok": True}},
+                 {"key": "agent/a2/cmd", "msg": {"v": 1}},
+                 {"key": "agent/a3/odom", "msg": {**odom, "x": 5.0}}]
+        payload = json.dumps({"v": 1, "t": 1.0, "seq": 0, "items": items}).encode()
+        drv.put_raw(keys.batch_telemetry("h1"), payload)
+        deadline = time.monotonic() + 5
+        while len(got) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.1)
+        assert [(k, ids) for k, ids, _m in got] == [("odom", {"agent": "a1", "host": "h1"}),
+                                                   ("odom", {"agent": "a3", "host": "h1"})]
+        assert got[1][2]["x"] == 5.0
+        assert svc.stats.rejected_by_reason == {"out_of_range": 1, "bad_key": 1}
+        assert svc.stats.received == 5
+        assert svc.last_rejection is not None
