@@ -114,3 +114,20 @@ def test_dictionary_sizes() -> None:
     assert dictionary_info("DICT_6X6_1000") == (6, 1000)
     assert dictionary_info("DICT_APRILTAG_36h11") == (6, 587)
     assert default_layout().bodies[0].faces[0].marker_length_m == 0.20
+
+
+def test_the_ranging_table_is_validated_naming_the_key() -> None:
+    from groundstation.vision.settings import ranging_from_dict
+
+    s = ranging_from_dict({"bodies": [CUBE], "video_fps": 30, "max_view_angle_deg": 60, "intrinsics": "cam.json",
+                           "video_latency_s": 0.2}, base_dir="/etc/gs")
+    assert s.video_fps == 30 and s.options.max_view_angle_rad == pytest.approx(math.radians(60))
+    assert s.intrinsics == "/etc/gs/cam.json" and s.video_latency_s == 0.2
+    assert ranging_from_dict({"bodies": [CUBE]}).intrinsics == "nominal"
+    for bad, msg in (({"video_fps": 24}, r"ranging.video_fps: must be one of the Tello's 5, 15, 30"),
+                     ({"max_view_angle_deg": 120}, r"ranging.max_view_angle_deg: must be a number in \[1, 90\]"),
+                     ({"blur_flag_px": 3.0}, r"ranging.blur_reject_px: must be >= blur_flag_px"),
+                     ({"intrinsics": 3}, r"ranging.intrinsics: must be"),
+                     ({"fps": 15}, r"ranging.fps: unknown key")):
+        with pytest.raises(MarkerConfigError, match=msg):
+            ranging_from_dict({"bodies": [CUBE], **bad})
