@@ -8,7 +8,7 @@ naming the key (``ranging.max_view_angle_deg: ...``). Keys (all optional but ``b
     dictionary = "DICT_4X4_50"
     intrinsics = "nominal"            # or the path of a `groundstation calibrate` file
     video_fps = 15                    # the Tello's setfps choices: 5, 15, 30
-    video_latency_s = 0.08            # capture -> frame decoded on the ground [s], subtracted from stamps
+    video_latency_s = 0.087           # capture -> frame decoded [s], subtracted from stamps (default 1/fps + 0.02)
     camera_pitch_rad = 0.0            # the camera's pitch below the vehicle's horizontal
     max_view_angle_deg = 75.0
     max_reprojection_px = 1.5
@@ -32,9 +32,16 @@ from groundstation.vision.markers import MarkerConfigError, MarkerLayout, layout
 from groundstation.vision.ranging import RangeGate, RangingOptions
 
 VIDEO_FPS_CHOICES = (5, 15, 30)
-DEFAULT_VIDEO_LATENCY_S = 0.08
-"""Capture to decoded frame on the ground, measured in the emulator path at 15 fps (bench_vision: 82 ms p50);
-a real Tello's is larger (its encoder and Wi-Fi): measure yours (docs/ranging.md)."""
+DECODE_LATENCY_S = 0.02
+"""Capture to decoded frame beyond one frame interval, in the emulator path (bench_vision, p50: 214 ms at 5 fps,
+84 ms at 15, 62 ms at 30: the decoder hands a frame over when the next one's start arrives, so the lag is one
+frame interval plus encoding, transport and decoding). A real Tello adds its own encoder and Wi-Fi: measure
+yours (docs/ranging.md)."""
+
+
+def default_video_latency_s(video_fps: int) -> float:
+    """The capture-to-decode lag assumed when ``video_latency_s`` is not given [s]: ``1 / fps + 0.02``."""
+    return 1.0 / video_fps + DECODE_LATENCY_S
 
 _OPTION_KEYS = {
     "max_view_angle_deg": (1.0, 90.0), "max_reprojection_px": (0.05, 20.0), "edge_margin_px": (0.0, 100.0),
@@ -52,7 +59,7 @@ class RangingSettings:
     layout: MarkerLayout
     intrinsics: str = "nominal"
     video_fps: int = 15
-    video_latency_s: float = DEFAULT_VIDEO_LATENCY_S
+    video_latency_s: float = 1.0 / 15 + DECODE_LATENCY_S
     options: RangingOptions = field(default_factory=RangingOptions)
     gate_max_rate_mps: float = 3.0
 
@@ -100,7 +107,7 @@ def ranging_from_dict(d: Any, where: str = "ranging", base_dir: str | Path | Non
         camera_pitch_rad=vals["camera_pitch_rad"] if vals["camera_pitch_rad"] is not None else 0.0)
     return RangingSettings(layout, intr, int(fps),
                            vals["video_latency_s"] if vals["video_latency_s"] is not None
-                           else DEFAULT_VIDEO_LATENCY_S, options,
+                           else default_video_latency_s(int(fps)), options,
                            vals["gate_max_rate_mps"] if vals["gate_max_rate_mps"] is not None else 3.0)
 
 

@@ -131,3 +131,10 @@ def test_the_ranging_table_is_validated_naming_the_key() -> None:
                      ({"fps": 15}, r"ranging.fps: unknown key")):
         with pytest.raises(MarkerConfigError, match=msg):
             ranging_from_dict({"bodies": [CUBE], **bad})
+
+
+def test_the_default_video_latency_is_one_frame_plus_decoding() -> None:
+    from groundstation.vision.settings import ranging_from_dict
+
+    assert ranging_from_dict({"bodies": [CUBE], "video_fps": 5}).video_latency_s == pytest.approx(0.22)
+    assert ranging_from_dict({"bodies": [CUBE], "video_fps": 30}).video_latency_s == pytest.approx(1 / 30 + 0.02)
