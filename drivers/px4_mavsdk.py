@@ -964,6 +964,10 @@ class Px4MavsdkLink(Link):
         if loop is not None and self._thread is not None and self._thread.is_alive():
             with contextlib.suppress(Exception):
                 asyncio.run_coroutine_threadsafe(self._shutdown(), loop).result(5.0)
+            if self._executor is not None:  # blocking MAVSDK calls still running finish before MAVSDK goes
+                self._executor.shutdown(wait=True, cancel_futures=True)
+            with contextlib.suppress(Exception):
+                asyncio.run_coroutine_threadsafe(self._destroy(), loop).result(5.0)
             loop.call_soon_threadsafe(loop.stop)
             self._thread.join(5.0)
         self.is_open = False
@@ -983,6 +987,10 @@ class Px4MavsdkLink(Link):
         for v in self._by_sysid.values():
             with contextlib.suppress(Exception):
                 await v._release_stream()
+
+    async def _destroy(self) -> None:
+        """After the executor has drained: drop the plugins, then MAVSDK itself (nothing calls into them now)."""
+        for v in self._by_sysid.values():
             v._system = v._telemetry = v._action = v._param = None
             v._tasks = []
         if self._mavsdk is not None:
