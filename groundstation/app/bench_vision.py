@@ -38,6 +38,7 @@ from groundstation.sitl.camera import BodyPose, CameraView, ImageEffects, Render
 from groundstation.vision.camera_model import tello_nominal
 from groundstation.vision.markers import MarkerLayout, default_layout
 from groundstation.vision.ranging import FrameResult, MarkerRanger
+from groundstation.vision.settings import default_video_latency_s
 from groundstation.vision.sources import TelloVideoSource
 from groundstation.vision.worker import RangingWorker
 
@@ -154,19 +155,21 @@ class _Drone:
     vport: int
     captured: dict[int, float] = field(default_factory=dict)
     results: list[tuple[int | None, float, float, FrameResult]] = field(default_factory=list)
-    """(frame number, arrival stamp, result time, result)."""
+    """(frame number, the source's stamp (arrival less the compensation), result time, result)."""
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
 def emulator_path(drones: int = 2, fps: int = 15, seconds: float = 5.0, first_ip: int = 40,
-                  distances_m: tuple[float, ...] = (2.0, 3.0, 4.0, 2.5, 3.5, 1.5), warmup_s: float = 1.5
-                  ) -> dict[str, Any]:
+                  distances_m: tuple[float, ...] = (2.0, 3.0, 4.0, 2.5, 3.5, 1.5), warmup_s: float = 1.5,
+                  latency_s: float | None = None) -> dict[str, Any]:
     """Emulated Tellos stream their SITL camera views (H.264, UDP, loopback) to djitellopy's decoders, and each
     drone's frames are ranged by its own worker. Returns the figures (see the module docstring) per drone and
     pooled; lags and errors leave out the first ``warmup_s`` after a drone's first decoded frame (djitellopy's
     ``av.open`` probes about a second of stream before it decodes, and then delivers the backlog at once:
     ``startup_s`` is capture of the first frame sent to the arrival of the first decoded one). Drone ``i``
-    answers on 127.0.0.``first_ip + i`` and sees the default cube ``distances_m[i]`` ahead."""
+    answers on 127.0.0.``first_ip + i`` and sees the default cube ``distances_m[i]`` ahead. The sources stamp
+    frames with ``latency_s`` subtracted (default: the config's default for ``fps``, 1/fps + 0.02 s);
+    ``stamp_err`` is the stamp minus the true capture time (what the compensation leaves)."""
     import djitellopy.tello as dj
 
     dj.Tello.LOGGER.setLevel(logging.WARNING)
@@ -176,6 +179,7 @@ def emulator_path(drones: int = 2, fps: int = 15, seconds: float = 5.0, first_ip
     layout = default_layout()
     body = layout.bodies[0]
     K = tello_nominal()
+    comp = default_video_latency_s(fps) if latency_s is None else latency_s
     if not dj.threads_initialized:
         dj.Tello.CONTROL_UDP_PORT, dj.Tello.STATE_UDP_PORT = free_udp_port(), free_udp_port()
     state_port = dj.Tello.STATE_UDP_PORT
@@ -233,7 +237,7 @@ def emulator_path(drones: int = 2, fps: int = 15, seconds: float = 5.0, first_ip
                 return res
 
             w = RangingWorker(proc, lambda _r: None, name=f"ranging-{d.name}").start()
-            w.feed_from(TelloVideoSource(reader, name=d.name))
+            w.feed_from(TelloVideoSource(reader, latency_s=comp, name=d.name))
             workers.append(w)
         time.sleep(seconds)
     finally:
@@ -252,16 +256,18 @@ def emulator_path(drones: int = 2, fps: int = 15, seconds: float = 5.0, first_ip
         for e in emus:
             e.close()
     per: list[dict[str, Any]] = []
-    pooled_lag, pooled_rng, pooled_err = [], [], []
+    pooled_lag, pooled_rng, pooled_err, pooled_stamp = [], [], [], []
     for d, w, e in zip(ds, workers, emus, strict=True):
-        lag, to_rng, err = [], [], []
-        first = min((t_seen for _, t_seen, _, _ in d.results), default=math.inf)
+        lag, to_rng, err, stamp_err = [], [], [], []
+        first = min((t_s + comp for _, t_s, _, _ in d.results), default=math.inf)
         startup = first - min(d.captured.values(), default=math.nan)
-        for n, t_seen, t_done, res in d.results:
+        for n, t_s, t_done, res in d.results:
+            t_seen = t_s + comp
             if n is None or n not in d.captured or t_seen < first + warmup_s:
                 continue  # djitellopy's av.open probes the stream first: the first frames come late, at once
             cap = d.captured[n]
             lag.append(t_seen - cap)
+            stamp_err.append(t_s - cap)
             to_rng.append(t_done - cap)
             tr = res.range_to(body.target_id)
             if tr is not None:
@@ -271,14 +277,19 @@ def emulator_path(drones: int = 2, fps: int = 15, seconds: float = 5.0, first_ip
                     "arrived": w.stats.processed + w.stats.dropped, "ranged": len(err),
                     "dropped": w.stats.dropped, "lag_p50_ms": _pct(lag, 50) * 1e3, "lag_p95_ms": _pct(lag, 95) * 1e3,
                     "range_p50_ms": _pct(to_rng, 50) * 1e3, "range_p95_ms": _pct(to_rng, 95) * 1e3,
+                    "stamp_err_p50_ms": _pct(stamp_err, 50) * 1e3,
+                    "stamp_err_p95_abs_ms": _pct([abs(x) for x in stamp_err], 95) * 1e3,
                     "err_max_m": max((abs(x) for x in err), default=math.nan),
                     "err_mean_m": statistics.fmean(err) if err else math.nan})
         pooled_lag += lag
         pooled_rng += to_rng
         pooled_err += err
+        pooled_stamp += stamp_err
     return {"drones": drones, "fps": fps, "seconds": seconds, "per_drone": per,
             "lag_p50_ms": _pct(pooled_lag, 50) * 1e3, "lag_p95_ms": _pct(pooled_lag, 95) * 1e3,
             "range_p50_ms": _pct(pooled_rng, 50) * 1e3, "range_p95_ms": _pct(pooled_rng, 95) * 1e3,
+            "latency_s": comp, "stamp_err_p50_ms": _pct(pooled_stamp, 50) * 1e3,
+            "stamp_err_p95_abs_ms": _pct([abs(x) for x in pooled_stamp], 95) * 1e3,
             "err_max_m": max((abs(x) for x in pooled_err), default=math.nan)}
 
 
@@ -323,6 +334,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  pooled: capture -> arrival p50 {e['lag_p50_ms']:.0f} ms, p95 {e['lag_p95_ms']:.0f} ms; capture -> "
               f"range p50 {e['range_p50_ms']:.0f} ms, p95 {e['range_p95_ms']:.0f} ms; |range error| max "
               f"{e['err_max_m']:.3f} m")
+        print(f"  stamps less {e['latency_s'] * 1e3:.0f} ms (1/fps + 20 ms): stamp - capture p50 "
+              f"{e['stamp_err_p50_ms']:+.0f} ms, |.| p95 {e['stamp_err_p95_abs_ms']:.0f} ms")
     return 0
 
 

@@ -1,6 +1,7 @@
 """End to end on loopback (issue 13 part 5): emulated Tellos stream their SITL camera view (sitl/camera.py) as
 H.264 over UDP (the emulator's frame-source hook), djitellopy's own reader decodes it (PyAV), TelloVideoSource
-turns its RGB into BGR, and each drone's RangingWorker ranges the target cube. Two drones at once, each on its
+turns its RGB into BGR, and each drone's RangingWorker ranges the target cube; the stamps, less the default video
+latency, fall on the frames' capture times. Two drones at once, each on its
 own address and video port, each seeing the cube at its own distance."""
 
 from __future__ import annotations
@@ -24,3 +25,5 @@ def test_two_emulated_tellos_video_is_decoded_and_ranged() -> None:
         # the lag is real and bounded: capture -> arrival in TelloVideoSource
         assert 0.0 < d["lag_p50_ms"] < 1000.0, d
         assert d["range_p50_ms"] >= d["lag_p50_ms"], d
+        # the default compensation (one frame interval + 20 ms) puts the stamps on the capture times
+        assert abs(d["stamp_err_p50_ms"]) < 30.0, d
