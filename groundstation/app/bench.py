@@ -11,6 +11,11 @@ at the end of its run.
 - speed: lockstep ticks per second of :func:`~groundstation.app.run.run_sitl` for 2,
   8 and 64 agents (1, 4 and 32 two-agent teams); the goal is 300 ticks in under
   1 s with 2 agents;
+- wire (``python -m groundstation.app.bench wire``): the per-message cost of the contract, encode and decode
+  of each kind, in this process without a bus;
+- ``speed --profile``: one more lockstep run per size with the stage counters of
+  :mod:`groundstation.profiling` on, and a table of where a tick's time goes; ``speed --batch``: with
+  ``zenoh.batch`` (docs/protocol.md, Batches);
 - latency: in real time, from the instant the world starts publishing the
   tick-k telemetry (just before its first odometry, see
   :attr:`groundstation.drivers.sitl_runner.SimRunner.on_published`) to the arrival, on the world's own
@@ -507,7 +512,14 @@ WIRE_SAMPLES: dict[str, dict[str, Any]] = {
     "control_ack": {"v": 1, "t": 9.93, "seq": 0, "id": "3b53e3ad", "action": "hold", "source": "drivers", "ok": True,
                     "agents": ["a1"], "detail": "hold: a1"},
 }
-"""One typical message per kind (clock, tick_done and truth as at 64 agents in 32 teams)."""
+WIRE_SAMPLES["telemetry_batch"] = {"v": 1, "t": 3.0, "seq": 30, "items": [
+    item for i in range(1, 65) for item in (
+        {"key": f"agent/a{i}/odom", "msg": {**WIRE_SAMPLES["odom"], "x": 4.237 + i}},
+        {"key": f"agent/a{i}/range/t{(i + 1) // 2}", "msg": WIRE_SAMPLES["range"]})]}
+WIRE_SAMPLES["cmd_batch"] = {"v": 1, "t": 3.0, "seq": 30, "items": [
+    {"key": f"agent/a{i}/cmd", "msg": {**WIRE_SAMPLES["cmd"], "vx": 5.0 - 0.1 * i}} for i in range(1, 65)]}
+"""One typical message per kind (clock, tick_done and truth as at 64 agents in 32 teams; the batches: 64 agents'
+odometry and ranges, 64 commands)."""
 
 
 @dataclass
@@ -557,7 +569,8 @@ def bench_wire(console: Console, quick: bool = False) -> list[WireResult]:
         t.add_row(r.kind, str(r.size_b), f"{r.encode_us:.2f}", f"{r.decode_us:.2f}", f"{r.encode_us + r.decode_us:.2f}")
     console.print(t)
     console.print("encode: protocol.encode (validate, then JSON); decode: protocol.decode (JSON, then validate); "
-                  "clock, tick_done and truth as at 64 agents.")
+                  "clock, tick_done and truth as at 64 agents; telemetry_batch: 64 odom + 64 range, cmd_batch: 64 "
+                  "cmd (each item validated as alone).")
     return out
 
 
@@ -802,6 +815,7 @@ def run(which: Sequence[str], seeds: int = 50, quick: bool = False, speed_teams:
     n_seeds = max(1, min(seeds, 5) if quick else seeds)
     speed_steps, reps, lat_s = (60, 1, 2.0) if quick else (SPEED_STEPS, SPEED_REPS, LATENCY_S)
     flags = (f" --seeds {seeds}" if seeds != 50 else "") + (" --quick" if quick else "")
+    flags += (" --profile" if profile else "") + (" --batch" if batch else "")
     console.print(escape(f"command: groundstation bench {' '.join(which)}{flags}"))
     console.print("settings: " + "; ".join(
         ([f"accuracy {n_seeds} seeds x {ACCURACY_STEPS} ticks"] if "accuracy" in chosen else [])

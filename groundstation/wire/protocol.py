@@ -448,13 +448,21 @@ _ITEM_KEYS = Keys("p")
 def batch_item_kind(batch_kind: str, key: str) -> tuple[str, dict[str, str]]:
     """The kind and ids of a batch item's ``key`` (under the prefix: ``agent/a1/odom``); ProtocolError
     (``bad_key``, ``bad_id``) when it is not a key of the contract or not a kind this batch may carry."""
+    hit = _ITEM_CACHE.get((batch_kind, key)) if isinstance(key, str) else None
+    if hit is not None:
+        return hit
     if not isinstance(key, str) or key.startswith("/"):
         raise ProtocolError("bad_key", f"item key {key!r} is not a key under the prefix")
     kind, ids = classify_kind_cached(_ITEM_KEYS, "p/" + key)
     if kind not in BATCH_KINDS[batch_kind]:
         raise ProtocolError("bad_key", f"a {batch_kind} carries {', '.join(sorted(BATCH_KINDS[batch_kind]))} "
                                        f"messages, not {kind} (item key {key!r})")
+    if len(_ITEM_CACHE) < 65_536:
+        _ITEM_CACHE[(batch_kind, key)] = (kind, ids)
     return kind, ids
+
+
+_ITEM_CACHE: dict[tuple[str, str], tuple[str, dict[str, str]]] = {}
 
 
 def _batch_items(batch_kind: str, max_len: int) -> Check:
@@ -463,8 +471,8 @@ def _batch_items(batch_kind: str, max_len: int) -> Check:
             raise ProtocolError("bad_type", f"field {name!r} must be a list of at most {max_len} items")
         out = []
         for i, item in enumerate(value):
-            if not isinstance(item, dict) or "key" not in item or "msg" not in item:
-                raise ProtocolError("bad_type", f"field {name!r}[{i}] must be an object with key and msg")
+            if not isinstance(item, dict) or item.keys() != {"key", "msg"}:
+                raise ProtocolError("bad_type", f"field {name!r}[{i}] must be an object of key and msg")
             try:
                 kind, _ids = batch_item_kind(batch_kind, item["key"])
                 out.append({"key": item["key"], "msg": _validate_checks(kind, item["msg"])})
@@ -771,8 +779,8 @@ def _encode_batch_message(kind: str, msg: Any) -> tuple[bytes, Any]:
     head = {n: msg[n] for n in ("v", "t", "seq") if n in msg}
     _validate_checks(kind, {**head, "items": []})  # version, t, seq
     items = msg.get("items")
-    if not isinstance(items, list) or not all(isinstance(i, Mapping) and "key" in i and "msg" in i for i in items):
-        raise ProtocolError("bad_type", "field 'items' must be a list of objects with key and msg")
+    if not isinstance(items, list) or not all(isinstance(i, Mapping) and i.keys() == {"key", "msg"} for i in items):
+        raise ProtocolError("bad_type", "field 'items' must be a list of objects of key and msg")
     entries = []
     for i, item in enumerate(items):
         try:
@@ -783,13 +791,14 @@ def _encode_batch_message(kind: str, msg: Any) -> tuple[bytes, Any]:
     return encode_batch(kind, msg["t"], msg["seq"], entries)
 
 
-def _unusual_batch(payload: bytes) -> bool:
-    if not payload.isascii():
-        try:
-            payload.decode("utf-8")
-        except UnicodeDecodeError:
-            return True
-    return len(payload) > 4300 and _LONG_INT.search(payload) is not None
+def _not_utf8(payload: bytes) -> bool:
+    if payload.isascii():
+        return False
+    try:
+        payload.decode("utf-8")
+    except UnicodeDecodeError:
+        return True
+    return False
 
 
 def decode_batch(kind: str, payload: bytes) -> tuple[dict[str, Any], list[BatchEntry]]:
@@ -799,10 +808,16 @@ def decode_batch(kind: str, payload: bytes) -> tuple[dict[str, Any], list[BatchE
     if len(payload) > MAX_BATCH_BYTES:
         raise ProtocolError("too_large", f"payload is {len(payload)} bytes, limit {MAX_BATCH_BYTES}")
     env: Any = None
-    if not _unusual_batch(payload):
+    if not _not_utf8(payload):
         try:
             env = _DECODERS[kind].decode(payload)
         except _MSGSPEC_REFUSED:
+            env = None
+    if env is not None and len(payload) > 4300:
+        # an integer of more digits than the standard library reads (not_json) may only hide outside the items
+        # (each item is judged by decode, with that check): look for one when there is room for it
+        outside = len(payload) - sum(len(it.msg) + len(it.key) + 16 for it in env.items)
+        if outside > 4300 and _LONG_INT.search(payload) is not None:
             env = None
     entries: list[BatchEntry] = []
     if env is not None:
@@ -832,8 +847,8 @@ def decode_batch(kind: str, payload: bytes) -> tuple[dict[str, Any], list[BatchE
     for i, item in enumerate(items):
         key = item.get("key") if isinstance(item, dict) else None
         try:
-            if not isinstance(item, dict) or "key" not in item or "msg" not in item:
-                raise ProtocolError("bad_type", f"field 'items'[{i}] must be an object with key and msg")
+            if not isinstance(item, dict) or item.keys() != {"key", "msg"}:
+                raise ProtocolError("bad_type", f"field 'items'[{i}] must be an object of key and msg")
             item_kind, ids = batch_item_kind(kind, key)  # type: ignore[arg-type]
             entries.append(BatchEntry(key, item_kind, ids, _validate_checks(item_kind, item["msg"]), None))
         except ProtocolError as exc:

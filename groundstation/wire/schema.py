@@ -236,9 +236,10 @@ class ControlAck(_Base, kw_only=True):
 MAX_BATCH_ITEMS = 8192
 
 
-class BatchItem(msgspec.Struct):
+class BatchItem(msgspec.Struct, forbid_unknown_fields=True):
     """One message of a batch: the key it would have alone, under the prefix (``agent/a1/odom``), and the
-    v1 message itself, exactly as it would be published alone (checked against the schema of its kind)."""
+    v1 message itself, exactly as it would be published alone (checked against the schema of its kind).
+    An item has no other fields (an item with one is rejected, ``bad_type``)."""
 
     key: Annotated[str, Meta(max_length=256, description="the key under the prefix, e.g. agent/a1/odom")]
     msg: Annotated[msgspec.Raw, Meta(description="a v1 message of the kind the key names")]

@@ -110,8 +110,12 @@ def test_a_bad_envelope_rejects_the_batch(payload: bytes, reason: str) -> None:
 
 
 def test_items_that_are_not_items() -> None:
-    _head, entries = decode_batch("telemetry_batch", b'{"v":1,"t":1.0,"seq":0,"items":[1,{"key":"agent/a1/odom"}]}')
-    assert [e.error.reason for e in entries if e.error is not None] == ["bad_type", "bad_type"]
+    odom = FULL["odom"]
+    _head, entries = decode_batch("telemetry_batch", json.dumps({"v": 1, "t": 1.0, "seq": 0, "items": [
+        1, {"key": "agent/a1/odom"}, {"key": "agent/a1/odom", "msg": odom, "x": 1},
+        {"key": "agent/a2/odom", "msg": odom}]}).encode())
+    assert [e.error.reason if e.error else None for e in entries] == ["bad_type", "bad_type", "bad_type", None]
+    assert entries[3].ids == {"agent": "a2"}
 
 
 def test_encode_batch_validates_each_item_once_and_round_trips() -> None:
