@@ -156,3 +156,21 @@ def test_the_calibrate_command_writes_the_file_and_refuses_a_bad_folder(
     args = parser.parse_args(["calibrate", "--images", str(tmp_path / "nothing"), "--out", str(out2)])
     assert calibrate_cli.main(args) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_the_calibrate_command_on_a_live_source(tmp_path: Path, chessboard_set: list[tuple[str, np.ndarray]],
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """--source: any VideoCapture source (here a video file standing for a camera), one view per --every-s."""
+    clip = tmp_path / "cam.avi"
+    vw = cv2.VideoWriter(str(clip), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (960, 720))
+    for _, img in chessboard_set:
+        vw.write(img)
+    vw.release()
+    parser = argparse.ArgumentParser()
+    calibrate_cli.add_parser(parser.add_subparsers(dest="command"))
+    out = tmp_path / "live.json"
+    args = parser.parse_args(["calibrate", "--source", str(clip), "--cols", "9", "--rows", "6", "--square-m", "0.04",
+                              "--every-s", "0", "--views", "12", "--out", str(out)])
+    assert calibrate_cli.main(args) == 0, capsys.readouterr().err
+    assert read_intrinsics(out).fx_px == pytest.approx(TRUE.fx_px, rel=0.01)
+    assert "frame00001: found (1 views)" in capsys.readouterr().err

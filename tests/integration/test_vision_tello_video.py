@@ -27,3 +27,53 @@ def test_two_emulated_tellos_video_is_decoded_and_ranged() -> None:
         assert d["range_p50_ms"] >= d["lag_p50_ms"], d
         # the default compensation (one frame interval + 20 ms) puts the stamps on the capture times
         assert abs(d["stamp_err_p50_ms"]) < 30.0, d
+
+
+@pytest.mark.slow
+def test_tello_video_source_gives_bgr() -> None:
+    """djitellopy decodes to RGB; TelloVideoSource must hand OpenCV BGR: a pure blue patch stays blue."""
+    import time
+
+    import djitellopy.tello as dj
+    import numpy as np
+
+    from groundstation.sitl.tello_emulator import TelloEmulator, TelloEmulatorOptions, free_udp_port
+    from groundstation.sitl.world import SimVehicle
+    from groundstation.vision.sources import TelloVideoSource
+
+    def blue(now_s: float) -> np.ndarray:
+        img = np.full((720, 960, 3), 128, np.uint8)
+        img[200:400, 300:600] = (255, 0, 0)  # BGR: blue
+        return img
+
+    if not dj.threads_initialized:
+        dj.Tello.CONTROL_UDP_PORT, dj.Tello.STATE_UDP_PORT = free_udp_port(), free_udp_port()
+    ip, port, vport = "127.0.0.70", free_udp_port(), free_udp_port()
+    emu = TelloEmulator({"c": (ip, SimVehicle("c", np.zeros(3)))},
+                        TelloEmulatorOptions(command_port=port, state_port=dj.Tello.STATE_UDP_PORT, video_port=vport,
+                                             video_fps=15), frame_sources={"c": blue})
+    emu.start()
+    t = dj.Tello(ip, vs_udp=vport)
+    t.address = (ip, port)
+    t.VS_UDP_IP = "127.0.0.1"
+    reader = None
+    try:
+        t.send_control_command("command")
+        t.streamon()
+        reader = t.get_frame_read()
+        src = TelloVideoSource(reader, latency_s=0.1)
+        before = time.monotonic()
+        item = src.read(timeout_s=10.0)
+        assert item is not None
+        img, stamp = item
+        assert img.shape == (720, 960, 3)
+        b, g, r = (float(img[250:350, 350:550, k].mean()) for k in range(3))
+        assert b > 200 and g < 40 and r < 40, (b, g, r)
+        assert before - 0.1 <= stamp <= time.monotonic() - 0.1
+        t.streamoff()
+    finally:
+        if reader is not None:
+            reader.stop()
+        dj.drones.pop(ip, None)
+        t.address = (f"retired-{id(t)}", 0)
+        emu.close()
