@@ -179,15 +179,37 @@ def draw_quad(img: Image, intr: CameraIntrinsics, R_wc: FloatArray, p_wc: FloatA
     return True
 
 
-def apply_effects(grey: Image, effects: ImageEffects, rng: np.random.Generator) -> Image:
-    """Exposure, blur and noise on a grey frame (a new array)."""
-    out: NDArray[np.float32] | Image = grey
+class NoiseBank:
+    """Gaussian noise for a frame size, drawn once: a few frames' worth with a margin, rounded to grey levels, from
+    which each frame takes a window at a random offset (drawing 0.7 M normal numbers per frame costs more than
+    rendering the frame). Seeded through the generator it is given; one bank per noise sigma."""
+
+    FRAMES = 4
+    MARGIN = 64
+
+    def __init__(self, shape: tuple[int, int], sigma: float, rng: np.random.Generator) -> None:
+        h, w = shape
+        self.shape = shape
+        self.sigma = sigma
+        self.rng = rng
+        n01 = rng.standard_normal((self.FRAMES, h + self.MARGIN, w + self.MARGIN), dtype=np.float32)
+        self.bank = np.rint(n01 * np.float32(sigma)).astype(np.int16)
+
+    def draw(self) -> NDArray[np.int16]:
+        h, w = self.shape
+        k = int(self.rng.integers(self.FRAMES))
+        dy, dx = (int(v) for v in self.rng.integers(self.MARGIN, size=2))
+        return self.bank[k, dy:dy + h, dx:dx + w]
+
+
+def apply_effects(grey: Image, effects: ImageEffects, rng: np.random.Generator, noise: NoiseBank | None = None
+                  ) -> Image:
+    """Exposure (gain then gamma, through a lookup table), Gaussian and motion blur, then Gaussian noise, on a grey
+    frame; a new array. ``noise``: a bank to take the noise from (else it is drawn from ``rng``)."""
+    out: Image = grey
     if effects.gain != 1.0 or effects.gamma != 1.0:
-        f = grey.astype(np.float32) * (effects.gain / 255.0)
-        np.clip(f, 0.0, 1.0, out=f)
-        if effects.gamma != 1.0:
-            f = np.power(f, effects.gamma, dtype=np.float32)
-        out = f * 255.0
+        levels = np.clip(np.arange(256, dtype=np.float64) * (effects.gain / 255.0), 0.0, 1.0) ** effects.gamma
+        out = cv2.LUT(grey, np.clip(np.rint(levels * 255.0), 0, 255).astype(np.uint8))
     if effects.blur_sigma_px > 0:
         out = cv2.GaussianBlur(out, (0, 0), effects.blur_sigma_px)
     if effects.motion_blur_px >= 1.0:
@@ -199,11 +221,13 @@ def apply_effects(grey: Image, effects: ImageEffects, rng: np.random.Generator) 
                  cv2.LINE_AA)
         out = cv2.filter2D(out, -1, k / k.sum())
     if effects.noise_sigma > 0:
-        f = np.asarray(out, dtype=np.float32)
-        out = f + rng.standard_normal(f.shape, dtype=np.float32) * np.float32(effects.noise_sigma)
-    if out is grey:
-        return grey.copy()
-    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+        if noise is not None and noise.shape == out.shape[:2] and noise.sigma == effects.noise_sigma:
+            n = noise.draw()
+        else:
+            n01 = rng.standard_normal(out.shape[:2], dtype=np.float32)
+            n = np.rint(n01 * np.float32(effects.noise_sigma)).astype(np.int16)
+        out = cv2.add(out, n, dtype=cv2.CV_8U)  # saturating
+    return grey.copy() if out is grey else out
 
 
 class FaceTextures:
@@ -254,6 +278,7 @@ class Renderer:
         self._textures = FaceTextures()
         self._bg = background(self.intrinsics, self.camera_pitch_rad)
         self._rng = np.random.default_rng(self.seed)
+        self._noise: NoiseBank | None = None
 
     def quads(self, p_wc: FloatArray, bodies: Sequence[BodyPose]) -> list[tuple[float, TexturedQuad]]:
         """The faces turned towards a camera at ``p_wc`` as (depth of their centre [m], quad), far first."""
@@ -286,7 +311,10 @@ class Renderer:
             draw_quad(img, self.intrinsics, R_wc, p_wc, q)
         for q in extra:
             draw_quad(img, self.intrinsics, R_wc, p_wc, q)
-        grey = apply_effects(img, self.effects if effects is None else effects, self._rng)
+        fx = self.effects if effects is None else effects
+        if fx.noise_sigma > 0 and (self._noise is None or self._noise.sigma != fx.noise_sigma):
+            self._noise = NoiseBank(img.shape[:2], fx.noise_sigma, self._rng)
+        grey = apply_effects(img, fx, self._rng, self._noise)
         return cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
 
 
