@@ -635,6 +635,8 @@ def _latency_run(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str | Non
         assert stack.svc_bus is not None and stack.drv_bus is not None and stack.runner is not None
         stack.svc_bus.subscribe(f"{keys.prefix}/agent/*/odom", probe.on_odom_at_service)
         stack.drv_bus.subscribe(f"{keys.prefix}/agent/*/cmd", probe.on_cmd)
+        stack.svc_bus.subscribe(keys.all_batch_telemetry(), probe.on_odom_at_service, kinds=frozenset({"odom"}))
+        stack.drv_bus.subscribe(keys.all_batch_cmd(), probe.on_cmd)
         stack.runner.on_published = probe.on_published
         svc_thread = stack.start_service()
         sim_thread = stack.start_world(steps, 1.0)
@@ -662,6 +664,7 @@ def _world_process(cfg: Config, steps: int, conn: Any) -> None:
         stack.open(takeoff=True)
         assert stack.drv_bus is not None and stack.runner is not None
         stack.drv_bus.subscribe(f"{stack.keys.prefix}/agent/*/cmd", probe.on_cmd)
+        stack.drv_bus.subscribe(stack.keys.all_batch_cmd(), probe.on_cmd)
         stack.runner.on_published = probe.on_published
         conn.send("started")
         conn.recv()  # the service has seen the agents
@@ -695,6 +698,7 @@ def _latency_run_split(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str
     assert service is not None and svc_bus is not None
     try:
         svc_bus.subscribe(f"{keys.prefix}/agent/*/odom", probe.on_odom_at_service)
+        svc_bus.subscribe(keys.all_batch_telemetry(), probe.on_odom_at_service, kinds=frozenset({"odom"}))
         proc = ctx.Process(target=_world_process, args=(cfg, steps, child), daemon=True)
         proc.start()
         try:
@@ -723,8 +727,10 @@ def _latency_run_split(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str
     return probe, service.ticks_done, failure
 
 
-def _latency_case(case: LatencyCase, duration_s: float) -> LatencyResult:
+def _latency_case(case: LatencyCase, duration_s: float, batch: bool = False) -> LatencyResult:
     cfg = multi_team_scenario(case.teams, 2) if case.teams > 1 else paper_scenario()
+    if batch:
+        cfg = cfg.replace(zenoh=dataclasses.replace(cfg.zenoh, batch=True))
     steps = max(LATENCY_WARMUP_TICKS + 10, round(duration_s / case.dt_s))
     cfg = cfg.replace(dt_s=case.dt_s, service=dataclasses.replace(cfg.service, mode="realtime", rate_hz=case.rate_hz),
                       sim=dataclasses.replace(cfg.sim, steps=steps))
@@ -751,11 +757,11 @@ def _latency_case(case: LatencyCase, duration_s: float) -> LatencyResult:
 
 
 def bench_latency(cases: Sequence[LatencyCase], duration_s: float, console: Console,
-                  err: Console) -> list[LatencyResult]:
+                  err: Console, batch: bool = False) -> list[LatencyResult]:
     results = []
     with _Progress(err, "latency", len(cases)) as prog:
         for case in cases:
-            r = _latency_case(case, duration_s)
+            r = _latency_case(case, duration_s, batch)
             results.append(r)
             prog.advance(f"{case.agents} agents at {case.rate_hz:g} Hz: p99 {_fmt(r.q(99), 2)} ms")
     _print_latency(results, duration_s, console)
@@ -839,7 +845,7 @@ def run(which: Sequence[str], seeds: int = 50, quick: bool = False, speed_teams:
             out["profile"] = prof
             out["ok"] &= all(r.failure is None for r in prof)
     if "latency" in chosen:
-        lat = bench_latency(LATENCY_CASES, lat_s, console, err)
+        lat = bench_latency(LATENCY_CASES, lat_s, console, err, batch)
         out["latency"] = lat
         out["ok"] &= all(r.failure is None for r in lat)
     try:
@@ -886,7 +892,7 @@ def _cli(argv: Sequence[str] | None = None) -> int:
                    help="speed: one more run per size with the stage counters on, and the table of where a tick's "
                         "time goes (publish, decode, ingest, estimate, control, command, apply, rest)")
     p.add_argument("--batch", action="store_true",
-                   help="speed: with zenoh.batch = true (telemetry and commands in one batch per host per tick)")
+                   help="speed, latency: with zenoh.batch = true (a telemetry and a command batch per host per tick)")
     p.add_argument("--teams", type=lambda v: tuple(int(x) for x in v.split(",")), default=None, dest="speed_teams",
                    help="speed: team counts, comma-separated (default 1,4,32: 2, 8 and 64 agents)")
     return main(p.parse_args(argv))

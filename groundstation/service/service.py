@@ -731,21 +731,23 @@ class Service:
         if prof:
             PROFILE.add("estimate", est_ns, len(self.teams))
             PROFILE.add("control", perf_ns() - t_step - est_ns)
+        # the commands first (the vehicles wait for them; estimates and truths are for observers): each host's
+        # command batch, then the single ones, then the rest in the order computed
         commanded: list[str] = []
         batches: dict[str, list[tuple[str, str, dict[str, Any]]]] = {}
+        singles: list[tuple[str, str, dict[str, Any]]] = []
+        rest: list[tuple[str, str, dict[str, Any]]] = []
         skip = len(keys.prefix) + 1
         for kind, key, msg in out:
-            aid = key.split("/")[-2] if kind == "cmd" else ""
-            host = self._cmd_host.get(aid) if kind == "cmd" else None
-            if host is not None:
-                batches.setdefault(host, []).append((aid, key[skip:], msg))
+            if kind != "cmd":
+                rest.append((kind, key, msg))
                 continue
-            try:
-                self.bus.publish(kind, key, msg)
-                if kind == "cmd":
-                    commanded.append(aid)
-            except Exception:
-                log.exception("could not publish %s on %s", kind, key)
+            aid = key.split("/")[-2]
+            host = self._cmd_host.get(aid)
+            if host is None:
+                singles.append((aid, key, msg))
+            else:
+                batches.setdefault(host, []).append((aid, key[skip:], msg))
         for host, items in batches.items():
             bkey = keys.batch_cmd(host)
             try:
@@ -754,6 +756,17 @@ class Service:
                 commanded.extend(a for a, _k, _m in items)
             except Exception:
                 log.exception("could not publish the command batch on %s", bkey)
+        for aid, key, msg in singles:
+            try:
+                self.bus.publish("cmd", key, msg)
+                commanded.append(aid)
+            except Exception:
+                log.exception("could not publish cmd on %s", key)
+        for kind, key, msg in rest:
+            try:
+                self.bus.publish(kind, key, msg)
+            except Exception:
+                log.exception("could not publish %s on %s", kind, key)
         self.flush_events()
         self.ticks_done += 1
         return commanded
