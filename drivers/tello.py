@@ -10,11 +10,12 @@ Nothing above this module sees djitellopy. What it does and how this driver wrap
   other local ports gets a ``DriverError`` (they cannot change within a process). Several links and
   several vehicles per link share the sockets.
 * djitellopy polls replies with 100 ms sleeps, retries a silent drone 3 x 7 s and returns an
-  ``Aborting command`` string instead of raising. This driver sends lifecycle commands itself through
-  djitellopy's socket with ``send_command_with_return`` in a worker thread bounded by the call's
-  ``timeout_s``, clears the drone's reply queue first (a late reply would otherwise answer the next
-  command), parses replies with :mod:`groundstation.wire.tello` and raises ``DriverError`` naming
-  the drone.
+  ``Aborting command`` string instead of raising. This driver sends lifecycle commands itself on
+  djitellopy's socket and looks at the reply queue djitellopy's receiver fills every 5 ms, up to the
+  call's ``timeout_s`` (an acknowledged command costs a round trip plus at most 5 ms, not 100 ms); it
+  clears the drone's reply queue first (a late reply would otherwise answer the next command), spaces
+  commands to one drone ``command_gap_s`` after the last reply, parses replies with
+  :mod:`groundstation.wire.tello` and raises ``DriverError`` naming the drone.
 * the state string: djitellopy's receiver replaces ``drones[ip]['state']`` with a new dict on every
   packet; the link's state thread polls it every 5 ms, so a packet is stamped on the host clock
   (``LinkContext.clock``) within about 5 ms of its arrival, re-parsed with the wire module (SI units).
@@ -60,9 +61,8 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any
 
 from groundstation.core.frames import VehicleFrame, wrap_angle
 from groundstation.drivers.base import (
@@ -89,6 +89,7 @@ from groundstation.wire.tello import (
     RcScale,
     TelloProtocolError,
     TelloState,
+    body_from_rc,
     pad_fix_to_world,
     parse_read_reply,
     parse_reply,
@@ -99,7 +100,6 @@ from groundstation.wire.tello import (
 )
 
 log = logging.getLogger("groundstation.drivers.tello")
-T = TypeVar("T")
 
 _PORTS_LOCK = threading.Lock()
 _PORTS: tuple[int, int] | None = None
@@ -112,6 +112,10 @@ def bound_ports() -> tuple[int, int] | None:
 
 STATE_POLL_S = 0.005
 """How often the state thread looks for a new state packet [s] (the stamping error bound)."""
+ASK_POLL_S = 0.005
+"""How often an acknowledged command looks for its reply [s]."""
+HEIGHT_BLEND = 0.3
+"""The share of the gap between the height estimate and the state's ``h`` closed at each state."""
 STOP_REPEATS = 3
 """``rc 0 0 0 0`` is sent at least this many times, 50 ms apart, at a deadline or a hold (against packet loss);
 while the vehicle holds in the air it goes on at the rc rate until the landing."""
@@ -147,6 +151,9 @@ class TelloLinkOptions:
     of a pad fix [m]. external_timeout_s: an external pose older than this is not used [s].
     external_sigma_m: the 1-sigma of an external pose that carries no ``pos_sigma_m`` [m].
     wifi_poll_s: how often ``wifi?`` (SNR) is read [s] (0: never). min_wifi_snr: pre-flight minimum SNR (0: any).
+    command_gap_s: the least time between a reply and the next acknowledged command to the same drone [s].
+    response_lag_s: the drone's first-order velocity response to rc [s] (the velocity estimate's model).
+    velocity_resolution_mps: the state's velocity step (whole dm/s: 0.1) [m/s]; 0: take it as it is.
     range_sigma_m: the 1-sigma of ranges read from ``rng_<target>`` state fields [m] (not a Tello's: the
     emulator's stand-in for a range sensor on the drone; a plain Tello sends none, and pushes no ranges).
     """
@@ -170,6 +177,9 @@ class TelloLinkOptions:
     external_sigma_m: float = 0.01
     wifi_poll_s: float = 5.0
     min_wifi_snr: float = 0.0
+    command_gap_s: float = 0.1
+    response_lag_s: float = 0.15
+    velocity_resolution_mps: float = 0.1
     range_sigma_m: float = 0.05
 
     def __post_init__(self) -> None:
@@ -194,6 +204,12 @@ class TelloLinkOptions:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be >= 0, got {v!r}")
+        if not (math.isfinite(self.response_lag_s) and 0 <= self.response_lag_s <= 5.0):
+            raise ValueError(f"response_lag_s must be in 0..5, got {self.response_lag_s!r}")
+        if not (math.isfinite(self.velocity_resolution_mps) and 0 <= self.velocity_resolution_mps <= 1.0):
+            raise ValueError(f"velocity_resolution_mps must be in 0..1, got {self.velocity_resolution_mps!r}")
+        if not (math.isfinite(self.command_gap_s) and 0 <= self.command_gap_s <= 1.0):
+            raise ValueError(f"command_gap_s must be in 0..1, got {self.command_gap_s!r}")
         if not (math.isfinite(self.external_timeout_s) and 0 < self.external_timeout_s <= 10):
             raise ValueError(f"external_timeout_s must be in (0, 10], got {self.external_timeout_s!r}")
         if not (math.isfinite(self.wifi_poll_s) and (self.wifi_poll_s == 0 or 1.0 <= self.wifi_poll_s <= 3600)):
@@ -246,6 +262,10 @@ class TelloVehicle(Vehicle):
         self.external_refused = 0
         """External poses refused (not an odom payload, or unsigned with a bus key)."""
         self._ask_lock = threading.Lock()
+        self._last_reply_s = -math.inf
+        self._v_su: tuple[float, float, float] | None = None
+        """The velocity estimate [m/s, the Tello's start-up frame] (:meth:`_velocity_estimate`)."""
+        self._z: float | None = None
         self._snr: float | None = None
         self._snr_t: float | None = None
         self._tello: Any = None
@@ -283,26 +303,41 @@ class TelloVehicle(Vehicle):
         return self._tello
 
     def _ask(self, command: str, timeout_s: float) -> str:
-        """Send a command, wait for its reply at most ``timeout_s``; the reply text. Raises DriverError."""
+        """Send a command, wait for its reply at most ``timeout_s``; the reply text. Raises DriverError.
+
+        Not djitellopy's ``send_command_with_return`` (it sleeps 100 ms between looks at the reply queue, so an
+        acknowledged command costs at least 100 ms): the command goes out on djitellopy's socket and the reply
+        queue its receiver thread fills is looked at every ``ASK_POLL_S``. Commands to one drone are spaced
+        ``command_gap_s`` after the last reply (djitellopy's rule: a Tello drops commands sent too close)."""
         tello = self._tello
         if tello is None:
             raise DriverError(f"{self._name()}: link not open")
+        t0 = time.monotonic()
         if not self._ask_lock.acquire(timeout=timeout_s):
             raise DriverError(f"{self._name()}: {command!r} not sent: another command waited for its reply "
                               f"for {timeout_s:.1f} s")
         try:
+            gap = self._link.options.command_gap_s - (time.monotonic() - self._last_reply_s)
+            if gap > 0:
+                time.sleep(gap)
             try:
-                tello.get_own_udp_object()["responses"].clear()
+                responses = tello.get_own_udp_object()["responses"]
             except (KeyError, AttributeError):
-                pass
-            t = max(1, math.ceil(timeout_s))
-            res = _bounded(lambda: tello.send_command_with_return(command, timeout=t), timeout_s,
-                           f"{self._name()}: {command!r}")
+                raise DriverError(f"{self._name()}: not registered with djitellopy (link closed?)") from None
+            responses.clear()  # a late reply would otherwise answer this command
+            self._send(command)
+            while not responses:
+                if time.monotonic() - t0 > timeout_s:
+                    raise DriverError(f"{self._name()}: no reply to {command!r} within {timeout_s:.1f} s")
+                time.sleep(ASK_POLL_S)
+            raw = responses.pop(0)
+            self._last_reply_s = time.monotonic()
         finally:
             self._ask_lock.release()
-        if not isinstance(res, str) or res.startswith("Aborting command") or res == "response decode error":
-            raise DriverError(f"{self._name()}: no reply to {command!r} within {timeout_s:.1f} s")
-        return res
+        try:
+            return bytes(raw).decode("ascii").strip()
+        except UnicodeDecodeError:
+            raise DriverError(f"{self._name()}: the reply to {command!r} is not text: {bytes(raw)[:16]!r}") from None
 
     def _ask_ok(self, command: str, timeout_s: float) -> None:
         reply = self._ask(command, timeout_s)
@@ -349,6 +384,7 @@ class TelloVehicle(Vehicle):
                     st = self._state
                     self._yaw0 = st.yaw_rad
                     self._pos = [0.0, 0.0]
+                    self._v_su, self._z = None, None
                     self._flight_s = 0.0
                     self._landed = LandedState.IN_AIR if st.height_m > LANDED_HEIGHT_M else LandedState.ON_GROUND
                     self._connected = True
@@ -597,16 +633,21 @@ class TelloVehicle(Vehicle):
             self._yaw0 = wrap_angle(st.yaw_rad - yaw)  # the pad's heading re-anchors the IMU's
         elif ext_fresh and ext is not None:
             self._yaw0 = wrap_angle(st.yaw_rad - ext[2])
+        airborne = self._landed is not LandedState.ON_GROUND and st.height_m > LANDED_HEIGHT_M
+        dt = 0.0 if prev_t is None else min(max(0.0, t_s - prev_t), 0.5)
+        vf, vl, vu = self._velocity_estimate(st, dt if airborne else 0.0)
         c, s = math.cos(-self._yaw0), math.sin(-self._yaw0)
-        vf, vl, vu = st.velocity_mps
         v = (c * vf - s * vl, s * vf + c * vl, vu)
+        if fix is None:
+            z = self._height_estimate(st.height_m, vu, dt if airborne else 0.0)
+        else:
+            self._z = z
         if fix is not None:
             self._pos = [px, py]
             self._flight_s, self._fix_sigma_m = 0.0, o.pad_sigma_m
             self.pad_fixes += 1
             source = "mission_pad"
         elif prev_t is not None and self._landed is not LandedState.ON_GROUND and not ext_fresh:
-            dt = min(max(0.0, t_s - prev_t), 0.5)
             self._pos[0] += 0.5 * (v[0] + self._vel[0]) * dt
             self._pos[1] += 0.5 * (v[1] + self._vel[1]) * dt
             self._flight_s += dt
@@ -622,6 +663,41 @@ class TelloVehicle(Vehicle):
                       velocity_mps=v, position_sigma_m=self._fix_sigma_m + o.drift_mps * self._flight_s,
                       position_source=source)
         return od, rr
+
+    def _velocity_estimate(self, st: TelloState, dt_s: float) -> tuple[float, float, float]:
+        """The velocity [m/s, the Tello's start-up frame] from the state's, which comes in whole dm/s per axis.
+
+        The rc in force, through a first-order lag of ``response_lag_s``, predicts it from the last estimate;
+        the prediction is kept within half a resolution step (``velocity_resolution_mps`` / 2) of each measured
+        axis: the estimate closest to the model that the measurement allows. ``dt_s`` 0 (on the ground, the
+        first state) or ``velocity_resolution_mps`` 0: the measurement as it is."""
+        o = self._link.options
+        meas = st.velocity_mps
+        q = 0.5 * o.velocity_resolution_mps
+        prev = self._v_su
+        if dt_s <= 0 or q <= 0 or prev is None:
+            self._v_su = meas
+            return meas
+        f, left, up, _ = body_from_rc(self.last_rc, o.rc_scale)
+        c, s = math.cos(st.yaw_rad), math.sin(st.yaw_rad)
+        cmd = (c * f - s * left, s * f + c * left, up)
+        a = 1.0 - math.exp(-dt_s / o.response_lag_s) if o.response_lag_s > 0 else 1.0
+        est = tuple(min(max(p + a * (cm - p), m - q), m + q) for p, cm, m in zip(prev, cmd, meas, strict=True))
+        self._v_su = (est[0], est[1], est[2])
+        return self._v_su
+
+    def _height_estimate(self, h_m: float, vz_mps: float, dt_s: float) -> float:
+        """Height [m]: the state's ``h`` (whole cm, stamped on arrival) blended with the velocity estimate
+        (a complementary filter: the velocity carries it between states, ``HEIGHT_BLEND`` of the gap to ``h``
+        closes at each); ``h`` itself on the ground."""
+        z = self._z
+        if dt_s <= 0 or z is None or self._link.options.velocity_resolution_mps <= 0:
+            self._z = h_m
+            return h_m
+        z += 0.5 * (vz_mps + self._vel[2]) * dt_s
+        z += HEIGHT_BLEND * (h_m - z)
+        self._z = z
+        return z
 
     def _pad_fix(self, st: TelloState) -> tuple[tuple[float, float, float], float] | None:
         """The state's mission-pad fix in the take-off frame: ((x, y, z) [m], yaw [rad]), or None (no pad seen,
@@ -707,27 +783,6 @@ class TelloVehicle(Vehicle):
             self._land_resend_s = time.monotonic() + 1.0  # not descending: the land was lost, send it again
             extra = "land"
         return rc, extra, nxt
-
-
-def _bounded(fn: Callable[[], T], timeout_s: float, what: str) -> T:
-    """``fn()`` in a worker thread; its result, or DriverError if it does not return within ``timeout_s``."""
-    out: list[Any] = []
-    err: list[BaseException] = []
-
-    def run() -> None:
-        try:
-            out.append(fn())
-        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
-            err.append(exc)
-
-    th = threading.Thread(target=run, name="tello-call", daemon=True)
-    th.start()
-    th.join(timeout_s)
-    if th.is_alive():
-        raise DriverError(f"{what}: no reply within {timeout_s:.1f} s")
-    if err:
-        raise DriverError(f"{what}: {err[0]}") from None
-    return out[0]
 
 
 class TelloLink(Link):

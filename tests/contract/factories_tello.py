@@ -53,11 +53,13 @@ def process_ports() -> tuple[int, int]:
     return _PORTS[0], _PORTS[1]
 
 
-EMULATOR_TAKEOFF_S = 0.8
-"""The emulated ``takeoff`` climb [s] (a real Tello's is about 4 s): the suite's waits stay short, and a take-off
-ends well within the suite's ``land_after_s`` (3 s), which its take-off watchdog test needs."""
-EMULATOR_TAKEOFF_HEIGHT_M = 1.3
-"""Where the emulated ``takeoff`` climbs to [m] (a real Tello: about 0.8 m); the driver climbs the rest with rc."""
+EMULATOR_TAKEOFF_S = 0.4
+"""The emulated ``takeoff`` climb [s] (a real Tello's is about 4 s; the emulator's ``takeoff_s`` option): the
+suite's waits stay short (almost every check takes off first), and a take-off ends well within the suite's
+``land_after_s`` (3 s), which its take-off watchdog test needs."""
+EMULATOR_TAKEOFF_HEIGHT_M = 1.4
+"""Where the emulated ``takeoff`` climbs to [m] (a real Tello: about 0.8 m); the driver climbs the rest with rc
+(0.1 m to the suite's 1.5 m, 1.1 m to its 2.5 m): a short climb, still through the driver's rc climb."""
 
 
 @dataclass
