@@ -264,9 +264,27 @@ class BodyPose:
     yaw_rad: float = 0.0
 
 
+DISTORTION_MARGIN_PX = 96
+"""A camera with lens distortion is rendered as a pinhole this much larger on every side, then remapped."""
+
+
+def distortion_maps(intr: CameraIntrinsics, margin_px: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """``cv2.remap`` maps from a pinhole render (the same fx, fy; the principal point moved by ``margin_px``) to
+    the distorted image: for each distorted pixel, where its ray lands in the pinhole image."""
+    h, w = intr.height_px, intr.width_px
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
+    und = cv2.undistortPoints(pts, intr.matrix, intr.dist_array, P=intr.matrix).reshape(h, w, 2)
+    return (und[..., 0] + margin_px).astype(np.float32), (und[..., 1] + margin_px).astype(np.float32)
+
+
 @dataclass
 class Renderer:
-    """Renders frames of marker bodies for one camera model. Not thread-safe (its texture cache and noise)."""
+    """Renders frames of marker bodies for one camera model. Not thread-safe (its texture cache and noise).
+
+    A camera with distortion coefficients is rendered as the undistorted pinhole (with a margin) and remapped
+    through the distortion (:func:`distortion_maps`), so straight edges come out curved as through the lens.
+    """
 
     intrinsics: CameraIntrinsics = field(default_factory=tello_nominal)
     dictionary: str = "DICT_4X4_50"
@@ -276,7 +294,15 @@ class Renderer:
 
     def __post_init__(self) -> None:
         self._textures = FaceTextures()
-        self._bg = background(self.intrinsics, self.camera_pitch_rad)
+        k = self.intrinsics
+        self._maps: tuple[NDArray[np.float32], NDArray[np.float32]] | None = None
+        self._pinhole = k
+        if any(k.dist):
+            m = DISTORTION_MARGIN_PX
+            self._pinhole = CameraIntrinsics(k.fx_px, k.fy_px, k.cx_px + m, k.cy_px + m, k.width_px + 2 * m,
+                                             k.height_px + 2 * m, source="pinhole canvas")
+            self._maps = distortion_maps(k, m)
+        self._bg = background(self._pinhole, self.camera_pitch_rad)
         self._rng = np.random.default_rng(self.seed)
         self._noise: NoiseBank | None = None
 
@@ -308,9 +334,11 @@ class Renderer:
         """A BGR frame from a camera of any orientation (``R_wc`` columns: camera x, y, z in the world)."""
         img = self._bg.copy()
         for _, q in self.quads(p_wc, bodies):
-            draw_quad(img, self.intrinsics, R_wc, p_wc, q)
+            draw_quad(img, self._pinhole, R_wc, p_wc, q)
         for q in extra:
-            draw_quad(img, self.intrinsics, R_wc, p_wc, q)
+            draw_quad(img, self._pinhole, R_wc, p_wc, q)
+        if self._maps is not None:
+            img = cv2.remap(img, self._maps[0], self._maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         fx = self.effects if effects is None else effects
         if fx.noise_sigma > 0 and (self._noise is None or self._noise.sigma != fx.noise_sigma):
             self._noise = NoiseBank(img.shape[:2], fx.noise_sigma, self._rng)

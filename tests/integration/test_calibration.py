@@ -174,3 +174,20 @@ def test_the_calibrate_command_on_a_live_source(tmp_path: Path, chessboard_set: 
     assert calibrate_cli.main(args) == 0, capsys.readouterr().err
     assert read_intrinsics(out).fx_px == pytest.approx(TRUE.fx_px, rel=0.01)
     assert "frame00001: found (1 views)" in capsys.readouterr().err
+
+
+def test_calibration_recovers_lens_distortion() -> None:
+    """A barrel lens rendered through its distortion; ChArUco (found even when partly out of the picture, so the
+    views reach the corners where the distortion is) recovers k1 and k2."""
+    lens = CameraIntrinsics(700.0, 702.0, 476.0, 365.0, 960, 720, (-0.2, 0.06, 0.0, 0.0, 0.0))
+    pat = CharucoPattern(7, 5, 0.04, 0.03, "DICT_4X4_50")
+    tex = pat.board().generateImage((7 * 80 + 160, 5 * 80 + 160), marginSize=80, borderBits=1)
+    tex = np.where(tex > 127, 240, 20).astype(np.uint8)
+    r = Renderer(intrinsics=lens, effects=ImageEffects(noise_sigma=1.0), seed=9)
+    imgs = board_views(r, tex, 9 * 0.04, 7 * 0.04, 16, seed=21, distance_m=(0.45, 0.7), spread=0.9)
+    views = find_views(imgs, pat)
+    res = calibrate(views, pat)
+    k = res.intrinsics
+    assert k.fx_px == pytest.approx(lens.fx_px, rel=0.01) and k.fy_px == pytest.approx(lens.fy_px, rel=0.01)
+    assert k.dist[0] == pytest.approx(-0.2, abs=0.03) and k.dist[1] == pytest.approx(0.06, abs=0.05)
+    assert res.rms_px < 0.5

@@ -178,3 +178,24 @@ def test_the_gate_rejects_a_jump_until_it_persists() -> None:
     assert not g.check("t", 0.5, 4.0, 0.02)
     assert g.check("t", 0.6, 4.0, 0.02)  # three agreeing frames: the new value is the track
     assert g.check("t", 5.0, 1.0, 0.02)  # after a long gap nothing is known: accepted
+
+
+def test_lens_distortion_is_rendered_and_ranged_through() -> None:
+    """A barrel lens (rendered through its distortion): ranged within the bound with its distortion known, and
+    visibly wrong off-centre when the distortion is ignored."""
+    from groundstation.vision.camera_model import CameraIntrinsics
+
+    lens = CameraIntrinsics(700.0, 700.0, 480.0, 360.0, 960, 720, (-0.3, 0.1, 0.0, 0.0, 0.0))
+    r = Renderer(intrinsics=lens, effects=ImageEffects(noise_sigma=2.0))
+    knows = MarkerRanger(LAYOUT, lens)
+    ignores = MarkerRanger(LAYOUT, CameraIntrinsics(700.0, 700.0, 480.0, 360.0, 960, 720))
+    worst_ignored = 0.0
+    for d, bearing in ((1.5, 0.0), (1.5, 20.0), (3.0, 25.0), (5.0, 20.0)):
+        cam, yaw, truth = view(d, 0.0, bearing)
+        img = r.render(cam, yaw, [BodyPose(BODY, CENTRE)])
+        tr = knows.process(img, 0.0).range_to("target")
+        assert tr is not None and abs(tr.range_m - truth) <= 0.02 * truth + 0.02, (d, bearing, tr)
+        naive = ignores.process(img, 0.0).range_to("target")
+        if naive is not None:
+            worst_ignored = max(worst_ignored, abs(naive.range_m - truth) / (0.02 * truth + 0.02))
+    assert worst_ignored > 1.0  # the distortion matters: ignoring it breaks the bound off-centre
