@@ -6,7 +6,7 @@ Every source gives ``(frame, t_capture_s)`` from :meth:`FrameSource.read`: ``fra
 agent's odometry: docs/protocol.md), less the source's known ``latency_s`` (the time from exposure to the
 frame reaching us; for Tello video measured in the emulator path, docs/ranging.md). ``read`` returns
 None at the end of a finite source; it blocks until the next frame of a live one (``timeout_s`` at most,
-then None with ``ended`` False).
+then None with ``ended`` False; a ``VideoCapture`` blocks in OpenCV's own grab, with the backend's timeout).
 """
 
 from __future__ import annotations
