@@ -12,8 +12,9 @@ are flown by a real driver over loopback UDP instead of the SITL link, and retur
 - ``mavlink``: the pymavlink driver (``drivers/mavlink.py``) on one ``mavlink+udpin://127.0.0.1:<free
   port>`` link against :class:`~groundstation.sitl.mavlink_emulator.MavlinkEmulator` (PX4-like, system
   ids 1, 2, ...); each agent's ``frame`` is its local NED frame with home at its initial position.
-- ``px4``: the MAVSDK driver (``px4+mavsdk://``) against the same MAVLink emulator, once that driver is
-  registered (``drivers/registry.py``); until then :func:`prepare` refuses with a clear message.
+- ``px4``: the MAVSDK driver (``drivers/px4_mavsdk.py``) on one ``px4+mavsdk://udpin://127.0.0.1:<free port>``
+  link against the same MAVLink emulator; where it cannot load (no ``px4`` extra), :func:`prepare` refuses
+  with a clear message.
 
 The world. The SITL world (:class:`~groundstation.sitl.world.SimWorld` of the rewritten config) keeps the
 targets (stepped by the SITL runner in real time) and the agents left on ``sitl://`` (a mixed team). The
@@ -31,9 +32,9 @@ Ranges (what stands for a range sensor to the simulated target):
   (:class:`TelloRangeSource`) stands for a range module beside the drone (a UWB tag with its own radio,
   as a real set-up would have): once per world tick it publishes ``<prefix>/agent/<id>/range/<target>``
   with the horizontal distance from the emulated drone's true position to its team's target, stamped on
-  the host clock (the world's, the clock the driver stamps odometry on), with ``sim.range_noise_m`` and
-  ``sim.dropout_probability``, while the drone is flying. It never goes through the driver: the driver
-  is exactly what a real Tello flight runs.
+  the host clock (the world's, the clock the driver stamps odometry on) and with the world's tick, with
+  ``sim.range_noise_m`` and ``sim.dropout_probability``, while the drone is flying. It never goes through
+  the driver: the driver is exactly what a real Tello flight runs.
 
 Speeds. The paper's scenario circles at about 2.6 m/s (radius 2 m, 0.131 rad per 0.1 s tick). The emulated
 Tellos are given rc 100 = 5 m/s (``mps_per_rc_unit = 0.05`` on both the driver and the emulator) and the
@@ -73,15 +74,21 @@ START_YAW_RAD = math.pi / 2
 """Every emulated vehicle stands heading north (world yaw, counter-clockwise from east) [rad]."""
 
 
-def px4_available() -> bool:
-    """Whether the MAVSDK driver (scheme ``px4+mavsdk``) is registered and its module loads (mavsdk installed)."""
+def px4_unavailable() -> str | None:
+    """Why the MAVSDK driver (scheme ``px4+mavsdk``) cannot fly here (not registered, or its module or ``mavsdk``
+    does not load), or None when it can."""
     from groundstation.drivers.registry import link_class
 
     try:
         link_class(f"{PX4_SCHEME}://udpin://127.0.0.1:14540")
-    except ConfigError:
-        return False
-    return True
+    except ConfigError as exc:
+        return str(exc)
+    return None
+
+
+def px4_available() -> bool:
+    """Whether the MAVSDK driver (scheme ``px4+mavsdk``) is registered and loads (the ``px4`` extra installed)."""
+    return px4_unavailable() is None
 
 
 def _free_udp_port(ip: str) -> int:
@@ -128,7 +135,7 @@ class TelloRangeSource:
             self._seq[key] = seq + 1
             try:
                 self.bus.publish("range", key, {"v": 1, "t": t_s, "seq": seq, "range_m": abs(d + noise),
-                                                "sigma_m": self.range_noise_m})
+                                                "sigma_m": self.range_noise_m, "tick": int(self.world.tick)})
                 self.published += 1
             except Exception:  # a lost reading, never a stopped world
                 log.exception("publishing the range of %s failed", aid)
@@ -314,9 +321,10 @@ def prepare(cfg: Config, driver: str, agent_ids: list[str] | None = None,
     driver not available (``px4`` before the MAVSDK driver exists, a missing extra)."""
     if driver not in DRIVERS or driver == "sitl":
         raise ConfigError(f"--driver {driver!r}: expected one of {', '.join(d for d in DRIVERS if d != 'sitl')}")
-    if driver == "px4" and not px4_available():
-        raise ConfigError("--driver px4: the MAVSDK driver (px4+mavsdk://, drivers/px4_mavsdk.py) is not available "
-                          "yet in this version; use --driver mavlink (the pymavlink driver against the same PX4-like "
+    why = px4_unavailable() if driver == "px4" else None
+    if why is not None:
+        raise ConfigError(f"--driver px4: the MAVSDK driver (px4+mavsdk://, drivers/px4_mavsdk.py) is not available "
+                          f"here ({why}); use --driver mavlink (the pymavlink driver against the same PX4-like "
                           "emulator)")
     sitl_ids = [a.id for a in cfg.agents_on("sitl")]
     wanted = list(sitl_ids if agent_ids is None else agent_ids)
@@ -360,13 +368,13 @@ def prepare(cfg: Config, driver: str, agent_ids: list[str] | None = None,
     else:
         port = _free_udp_port("127.0.0.1")
         sysids = {aid: i + 1 for i, aid in enumerate(wanted)}
-        scheme = "mavlink+udpin" if driver == "mavlink" else PX4_SCHEME
-        link = LinkConfig(link_id, f"{scheme}://127.0.0.1:{port}", {})
+        # the pymavlink driver's URI names the port it binds; the MAVSDK driver's carries MAVSDK's connection URL
+        uri = f"mavlink+udpin://127.0.0.1:{port}" if driver == "mavlink" else f"{PX4_SCHEME}://udpin://127.0.0.1:{port}"
+        link = LinkConfig(link_id, uri, {})
 
         def agent(a: AgentConfig) -> AgentConfig:
-            veh: dict[str, Any] = {"system_id": sysids[a.id], "range_target": targets.get(a.id, "")}
-            if driver == "mavlink":
-                veh["position_source"] = "simulation"
+            veh: dict[str, Any] = {"system_id": sysids[a.id], "range_target": targets.get(a.id, ""),
+                                   "position_source": "simulation"}
             return dataclasses.replace(a, link=link_id, vehicle=veh,
                                        frame=FrameParams(origin_m=starts[a.id], convention="ned"))
         emu = Emulation(driver, cfg, starts, targets, {"link": port}, system_ids=sysids)

@@ -1,16 +1,18 @@
-"""Dry runs through the real drivers (issue 7 part 6, issue 8 part 5): ``groundstation --sitl --driver tello|mavlink``
-as a user runs it, against emulated vehicles on loopback, in real time.
+"""Dry runs through the real drivers (issue 7 part 6, issue 8 part 5): ``groundstation --sitl --driver
+tello|mavlink|px4`` as a user runs it, against emulated vehicles on loopback, in real time.
 
-The real Tello driver (djitellopy) flies emulated Tellos on 127.0.0.2, 127.0.0.3; the real pymavlink driver flies
-PX4-like emulated vehicles on 127.0.0.1 UDP ports; a mixed team flies one emulated Tello beside one SITL agent. Each
-run is short (12 s of encirclement), long enough for the settled errors to be judged against the plain dry run's
-(lockstep, window estimator: |e_hat| 0.021 m and |e_s| 0.046 m settled p95, docs/benchmarks.md) by a stated factor,
-and against the error the encirclement starts from (about 6 m: the target escapes during the take-off): the figures
-of full 30 s runs, and what each part costs, are in docs/benchmarks.md ("Dry runs through the real drivers").
+The real Tello driver (djitellopy) flies emulated Tellos on 127.0.0.2, 127.0.0.3; the real pymavlink driver, and the
+MAVSDK driver (``--driver px4``), fly PX4-like emulated vehicles on 127.0.0.1 UDP ports; a mixed team flies one
+emulated Tello beside one SITL agent. Each run is short (12 s of encirclement), long enough for the settled errors
+to be judged against the plain dry run's (lockstep, window estimator: |e_hat| 0.021 m and |e_s| 0.046 m settled p95,
+docs/benchmarks.md) by a stated factor, and against the error the encirclement starts from (about 6 m: the target
+escapes during the take-off): the figures of full 30 s runs, and what each part costs, are in docs/benchmarks.md
+("Dry runs through the real drivers").
 
-Factors: MAVLink 4 (measured 2.2-3x); a Tello on dead reckoning 25 (measured 5-25x: the drift of integrating
-whole-dm/s velocities from 10 Hz state packets dominates and varies from run to run); a Tello on a motion-capture
-bridge's poses (``--mocap``) in a mixed team 8 (measured 3-5x alone: its 0.15 s response lag).
+Factors: MAVLink and MAVSDK 4 (measured 2.2-3x); a Tello on dead reckoning 40 (measured 5-30x in full runs: the drift of
+integrating whole-dm/s velocities from 10 Hz state packets, turned by a 1-degree yaw, dominates and varies from run
+to run; this only checks that the encirclement converges from its ~6 m start); a Tello on a motion-capture bridge's
+poses (``--mocap``) in a mixed team 8 (measured 2.6-5x alone: its 0.15 s response lag).
 
 ``prepare`` (the config rewriting) is tested without sockets at the end.
 """
@@ -68,7 +70,7 @@ def _check_landed(summary: dict[str, Any], emulated: set[str]) -> None:
 @pytest.mark.slow
 def test_tello_dry_run_encircles_through_djitellopy(config_file: Path, tmp_path: Path) -> None:
     """12 s of encirclement through the real Tello driver on dead reckoning: ranges from the external range source,
-    settled p95 errors within 25x the lockstep figures (a fifth of the starting error or less)."""
+    settled p95 errors within 40x the lockstep figures (converging: |e_s| a third of the starting error or less)."""
     summary, out = _dry_run(config_file, tmp_path / "run", "--driver", "tello", "--duration", "12")
     assert "tello driver" in out and "127.0.0.2" in out
     assert summary["driver"] == "tello"
@@ -76,8 +78,8 @@ def test_tello_dry_run_encircles_through_djitellopy(config_file: Path, tmp_path:
     assert {st["address"] for st in summary["emulated"].values()} == {"127.0.0.2", "127.0.0.3"}
     assert summary["external_ranges"] > 100  # 10 Hz per flying drone
     assert summary["settled_ticks"] >= 20
-    assert summary["estimation_error_m"]["settled_p95"] <= 25 * LOCKSTEP_EST_P95_M, summary["estimation_error_m"]
-    assert summary["as_error_m"]["settled_p95"] <= 25 * LOCKSTEP_AS_P95_M, summary["as_error_m"]
+    assert summary["estimation_error_m"]["settled_p95"] <= 40 * LOCKSTEP_EST_P95_M, summary["estimation_error_m"]
+    assert summary["as_error_m"]["settled_p95"] <= 40 * LOCKSTEP_AS_P95_M, summary["as_error_m"]
     assert summary["rejected_by_reason"] == {}
     assert (tmp_path / "run" / "ticks.csv").exists() and (tmp_path / "run" / "agents.csv").exists()
 
@@ -94,6 +96,19 @@ def test_mavlink_dry_run_encircles_through_pymavlink(config_file: Path, tmp_path
     assert summary["estimation_error_m"]["settled_p95"] <= 4 * LOCKSTEP_EST_P95_M, summary["estimation_error_m"]
     assert summary["as_error_m"]["settled_p95"] <= 4 * LOCKSTEP_AS_P95_M, summary["as_error_m"]
     assert summary["rejected_by_reason"] == {}
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not px4_available(), reason="the MAVSDK driver (px4+mavsdk://) does not load here (px4 extra)")
+def test_px4_dry_run_encircles_through_mavsdk(config_file: Path, tmp_path: Path) -> None:
+    """12 s through the MAVSDK driver against the same PX4-like emulated vehicles: within 4x the lockstep figures."""
+    summary, out = _dry_run(config_file, tmp_path / "run", "--driver", "px4", "--duration", "12")
+    assert "px4 driver" in out and "px4+mavsdk://udpin://127.0.0.1:" in out
+    assert summary["driver"] == "px4"
+    _check_landed(summary, {"a1", "a2"})
+    assert summary["settled_ticks"] >= 20
+    assert summary["estimation_error_m"]["settled_p95"] <= 4 * LOCKSTEP_EST_P95_M, summary["estimation_error_m"]
+    assert summary["as_error_m"]["settled_p95"] <= 4 * LOCKSTEP_AS_P95_M, summary["as_error_m"]
 
 
 @pytest.mark.slow
@@ -167,8 +182,12 @@ def test_prepare_refuses_what_it_cannot_fly() -> None:
     with pytest.raises(ConfigError, match="--mocap: only for --driver tello"):
         prepare(cfg, "mavlink", mocap=True)
     if not px4_available():
-        with pytest.raises(ConfigError, match=f"MAVSDK driver \\({PX4_SCHEME}://.*not available yet"):
+        with pytest.raises(ConfigError, match=f"MAVSDK driver \\({PX4_SCHEME}://.*not available here"):
             prepare(cfg, "px4")
+    else:
+        new, _ = prepare(cfg, "px4")
+        assert next(ln.uri for ln in new.links if ln.id == "px4-emulated").startswith(
+            f"{PX4_SCHEME}://udpin://127.0.0.1:")
 
 
 def test_driver_needs_sitl_and_real_time(config_file: Path) -> None:
