@@ -453,7 +453,7 @@ class Px4MavsdkVehicle(Vehicle):
             if st in (_Offboard.ACTIVE, _Offboard.ENTERING) and gap_s > STREAM_GAP_FRACTION * self._of_loss_t_s:
                 self._lose(f"our set-point loop stalled for {gap_s:.2f} s (COM_OF_LOSS_T {self._of_loss_t_s:.2f} s)")
                 st = self._state
-            if st == _Offboard.LOST:
+            if st in (_Offboard.LOST, _Offboard.IDLE):  # lost to us, or stopped (a failed entry, a kill switch)
                 release, self._release = self._release, False
                 if release and self._sent is not None and self._sent[:3] != (0.0, 0.0, 0.0):
                     setpoint = (0.0, 0.0, 0.0, self._sent[3])  # whatever PX4 does next, never the stale velocity

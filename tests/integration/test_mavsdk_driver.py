@@ -339,3 +339,20 @@ def test_a_second_vehicle_with_the_same_system_id_fails_preflight(rig: Rig) -> N
         assert not pre["unique system id"].ok and "two vehicles share it" in pre["unique system id"].detail
     finally:
         twin.stop()
+
+
+def test_emergency_stop_kills_the_motors_and_stops_the_stream(rig: Rig) -> None:
+    v = rig.vehicles[0]
+    rig.up(v)
+    sim = rig.world.vehicles["v0"]
+    v.command(VelocityCommand(0.5, 0.0, 0.0, None, time.monotonic() + 5.0))
+    time.sleep(0.2)
+    v.emergency_stop()  # MAVSDK's action.kill: a forced disarm
+    assert wait(lambda: not sim.armed, 1.0)
+    time.sleep(0.1)
+    n = rig.setpoints()
+    time.sleep(0.3)
+    assert rig.setpoints() == n  # MAVSDK's stream was stopped too
+    v.command(VelocityCommand(0.5, 0.0, 0.0, None, time.monotonic() + 5.0))
+    time.sleep(0.2)
+    assert rig.setpoints() == n
