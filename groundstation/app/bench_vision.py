@@ -34,6 +34,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from groundstation.core.timealign import PoseHistory
 from groundstation.sitl.camera import BodyPose, CameraView, ImageEffects, Renderer, read_frame_code, write_frame_code
 from groundstation.vision.camera_model import tello_nominal
 from groundstation.vision.markers import MarkerLayout, default_layout
@@ -161,7 +162,7 @@ class _Drone:
 
 def emulator_path(drones: int = 2, fps: int = 15, seconds: float = 5.0, first_ip: int = 40,
                   distances_m: tuple[float, ...] = (2.0, 3.0, 4.0, 2.5, 3.5, 1.5), warmup_s: float = 1.5,
-                  latency_s: float | None = None) -> dict[str, Any]:
+                  latency_s: float | None = None, speed_mps: float = 0.0) -> dict[str, Any]:
     """Emulated Tellos stream their SITL camera views (H.264, UDP, loopback) to djitellopy's decoders, and each
     drone's frames are ranged by its own worker. Returns the figures (see the module docstring) per drone and
     pooled; lags and errors leave out the first ``warmup_s`` after a drone's first decoded frame (djitellopy's
@@ -169,7 +170,12 @@ def emulator_path(drones: int = 2, fps: int = 15, seconds: float = 5.0, first_ip
     ``startup_s`` is capture of the first frame sent to the arrival of the first decoded one). Drone ``i``
     answers on 127.0.0.``first_ip + i`` and sees the default cube ``distances_m[i]`` ahead. The sources stamp
     frames with ``latency_s`` subtracted (default: the config's default for ``fps``, 1/fps + 0.02 s);
-    ``stamp_err`` is the stamp minus the true capture time (what the compensation leaves)."""
+    ``stamp_err`` is the stamp minus the true capture time (what the compensation leaves).
+
+    ``speed_mps``: from the end of the warm-up each drone backs away from the cube at this speed; its odometry
+    (the true position every 50 ms) goes into a :class:`~groundstation.core.timealign.PoseHistory`, as in the
+    service, and each range is scored against the distance at its stamp (``paired_err``: what the estimator
+    sees) and at its arrival (``arrival_err``: a range stamped when it arrived)."""
     import djitellopy.tello as dj
 
     dj.Tello.LOGGER.setLevel(logging.WARNING)
@@ -189,6 +195,11 @@ def emulator_path(drones: int = 2, fps: int = 15, seconds: float = 5.0, first_ip
     vehicles = {d.name: SimVehicle(d.name, np.array([-d.distance_m, 0.0, body.centre_height_m]), yaw_rad=0.0)
                 for d in ds}
 
+    t_move = [math.inf]
+
+    def dist_at(d: _Drone, t_s: float) -> float:
+        return d.distance_m + speed_mps * max(0.0, t_s - t_move[0])
+
     def source_of(d: _Drone) -> Any:
         view = CameraView.of_vehicle(vehicles[d.name], [BodyPose(body, (0.0, 0.0, body.centre_height_m))],
                                      Renderer(dictionary=layout.dictionary))
@@ -197,6 +208,8 @@ def emulator_path(drones: int = 2, fps: int = 15, seconds: float = 5.0, first_ip
         def src(now_s: float) -> np.ndarray:
             n = counter[0]
             counter[0] += 1
+            if speed_mps:
+                vehicles[d.name].position_m = np.array([-dist_at(d, now_s), 0.0, body.centre_height_m])
             img = write_frame_code(view.frame(now_s), n)
             with d.lock:
                 d.captured[n] = now_s
@@ -239,6 +252,7 @@ def emulator_path(drones: int = 2, fps: int = 15, seconds: float = 5.0, first_ip
             w = RangingWorker(proc, lambda _r: None, name=f"ranging-{d.name}").start()
             w.feed_from(TelloVideoSource(reader, latency_s=comp, name=d.name))
             workers.append(w)
+        t_move[0] = time.monotonic() + warmup_s
         time.sleep(seconds)
     finally:
         for w in workers:
@@ -258,7 +272,11 @@ def emulator_path(drones: int = 2, fps: int = 15, seconds: float = 5.0, first_ip
     per: list[dict[str, Any]] = []
     pooled_lag, pooled_rng, pooled_err, pooled_stamp = [], [], [], []
     for d, w, e in zip(ds, workers, emus, strict=True):
-        lag, to_rng, err, stamp_err = [], [], [], []
+        lag, to_rng, err, stamp_err, paired, arrival = [], [], [], [], [], []
+        hist = PoseHistory(maxlen=100_000)
+        t0 = min(d.captured.values(), default=0.0)
+        for t in np.arange(t0, time.monotonic() + 0.5, 0.05):  # odometry at 20 Hz
+            hist.add(float(t), -dist_at(d, float(t)), 0.0)
         first = min((t_s + comp for _, t_s, _, _ in d.results), default=math.inf)
         startup = first - min(d.captured.values(), default=math.nan)
         for n, t_s, t_done, res in d.results:
@@ -271,7 +289,11 @@ def emulator_path(drones: int = 2, fps: int = 15, seconds: float = 5.0, first_ip
             to_rng.append(t_done - cap)
             tr = res.range_to(body.target_id)
             if tr is not None:
-                err.append(tr.range_m - d.distance_m)
+                err.append(tr.range_m - dist_at(d, cap))
+                for t_pair, out in ((t_s, paired), (t_seen, arrival)):
+                    at = hist.at(t_pair)
+                    if at is not None:
+                        out.append(abs(tr.range_m - math.hypot(*at)))
         sent = e.drones[d.name].video_frames_sent
         per.append({"drone": d.name, "distance_m": d.distance_m, "sent": sent, "startup_s": startup,
                     "arrived": w.stats.processed + w.stats.dropped, "ranged": len(err),
@@ -280,7 +302,8 @@ def emulator_path(drones: int = 2, fps: int = 15, seconds: float = 5.0, first_ip
                     "stamp_err_p50_ms": _pct(stamp_err, 50) * 1e3,
                     "stamp_err_p95_abs_ms": _pct([abs(x) for x in stamp_err], 95) * 1e3,
                     "err_max_m": max((abs(x) for x in err), default=math.nan),
-                    "err_mean_m": statistics.fmean(err) if err else math.nan})
+                    "err_mean_m": statistics.fmean(err) if err else math.nan,
+                    "paired_err_p50_m": _pct(paired, 50), "arrival_err_p50_m": _pct(arrival, 50)})
         pooled_lag += lag
         pooled_rng += to_rng
         pooled_err += err
@@ -302,6 +325,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fps", type=int, default=15, choices=(5, 15, 30), help="emulator path: video fps (default 15)")
     p.add_argument("--seconds", type=float, default=6.0, help="emulator path / worker: duration [s] (default 6)")
     p.add_argument("--skip-emulator", action="store_true", help="leave out the emulator path")
+    p.add_argument("--speed", type=float, default=0.6,
+                   help="emulator path: the drones back away from the cube at this speed [m/s] (default 0.6)")
     p.add_argument("--skip-accuracy", action="store_true", help="leave out the accuracy table")
     a = p.parse_args(argv)
     s = pipeline_speed(a.frames, a.threads)
@@ -320,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{wl['dropped']}; submission -> range p50 {wl['p50_ms']:.1f} ms, p95 {wl['p95_ms']:.1f} ms, "
           f"max {wl['max_ms']:.1f} ms")
     if not a.skip_emulator:
-        e = emulator_path(a.drones, a.fps, a.seconds)
+        e = emulator_path(a.drones, a.fps, a.seconds, speed_mps=a.speed)
         print(f"emulator path: {a.drones} Tello(s) at {a.fps} fps for {a.seconds:.0f} s (H.264 over UDP, "
               "djitellopy decode, ranging)")
         print(f"  {'drone':6} {'dist m':>6} {'start s':>7} {'sent':>5} {'arrived':>7} {'ranged':>6} {'lag p50':>8} "
@@ -336,6 +361,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{e['err_max_m']:.3f} m")
         print(f"  stamps less {e['latency_s'] * 1e3:.0f} ms (1/fps + 20 ms): stamp - capture p50 "
               f"{e['stamp_err_p50_ms']:+.0f} ms, |.| p95 {e['stamp_err_p95_abs_ms']:.0f} ms")
+        for r in e["per_drone"]:
+            print(f"  {r['drone']} backing away at {a.speed} m/s: |range - distance at the stamp| p50 "
+                  f"{r['paired_err_p50_m'] * 100:.1f} cm (odometry interpolated, as the service pairs it); at the "
+                  f"arrival {r['arrival_err_p50_m'] * 100:.1f} cm")
     return 0
 
 
