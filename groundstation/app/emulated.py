@@ -334,6 +334,11 @@ def prepare(cfg: Config, driver: str, agent_ids: list[str] | None = None,
                           f"(these are: {', '.join(sitl_ids) or 'none'})")
     if not wanted:
         raise ConfigError("--driver-agents: no agent named")
+    if driver == "tello" and len(wanted) > 255 - TELLO_IP_BASE:
+        raise ConfigError(f"--driver tello: {len(wanted)} agents, but emulated Tellos answer from 127.0.0.2 .. "
+                          f"127.0.0.254 ({255 - TELLO_IP_BASE} at most)")
+    if driver != "tello" and len(wanted) > 254:
+        raise ConfigError(f"--driver {driver}: {len(wanted)} agents, but MAVLink has 254 system ids")
     if mocap and driver != "tello":
         raise ConfigError(f"--mocap: only for --driver tello (a {driver} vehicle reports its own position)")
     team_of = {aid: t.id for t in cfg.targets if not t.virtual for aid in t.agents}
