@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from groundstation.vision.ranging import FrameResult, MarkerRanger, RangeGate
+from groundstation.vision.ranging import FrameResult, MarkerRanger, RangeGate, TargetRange
 from groundstation.vision.sources import FrameSource
 
 log = logging.getLogger("groundstation.vision.worker")
@@ -190,3 +190,18 @@ class RangingWorker:
                 with self._cond:
                     self._busy = False
                     self._cond.notify_all()
+
+
+def start_ranging(source: FrameSource, ranger: MarkerRanger, on_range: Callable[[float, TargetRange], None],
+                  gate: RangeGate | None = None, name: str = "ranging") -> RangingWorker:
+    """A worker reading ``source``, ranging every newest frame with ``ranger`` (then ``gate``), and calling
+    ``on_range(t_capture_s, range)`` for each target's range (on the worker's thread): what a driver needs to
+    push camera ranges stamped with their capture time. Stop it with :meth:`RangingWorker.stop`."""
+
+    def deliver(result: FrameResult) -> None:
+        for r in result.ranges:
+            on_range(result.t_capture_s, r)
+
+    w = RangingWorker(pipeline(ranger, gate), deliver, name=name).start()
+    w.feed_from(source)
+    return w

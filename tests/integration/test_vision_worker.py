@@ -159,3 +159,31 @@ def test_a_camera_view_of_the_sitl_world_is_a_frame_source() -> None:
     truth = float(np.hypot(*(veh.position_m[:2] - tpos)))
     tr = MarkerRanger(LAYOUT, K).process(img, 0.0).range_to("target")
     assert tr is not None and abs(tr.range_m - truth) <= 0.02 * truth + 0.02
+
+
+def test_start_ranging_delivers_each_range_with_its_capture_time(tmp_path: Path,
+                                                                 frames: list[tuple[float, np.ndarray]]) -> None:
+    from groundstation.vision.worker import start_ranging
+
+    for i, (_, img) in enumerate(frames[:4]):
+        cv2.imwrite(str(tmp_path / f"f{i}.png"), img)
+    got: list[tuple[float, float]] = []
+    done = threading.Event()
+
+    def on_range(t: float, r: object) -> None:
+        got.append((t, r.range_m))  # type: ignore[attr-defined]
+        if len(got) >= 1 and t == pytest.approx(0.3):
+            done.set()
+
+    class Paced(ImageFolderSource):
+        def read(self, timeout_s: float = 1.0) -> tuple[np.ndarray, float] | None:
+            time.sleep(0.05)  # a live source's pace
+            return super().read(timeout_s)
+
+    w = start_ranging(Paced(tmp_path, fps=10.0), MarkerRanger(LAYOUT, K), on_range, RangeGate())
+    assert done.wait(10.0)
+    w.stop()
+    ts = [t for t, _ in got]
+    assert ts == sorted(ts) and ts[-1] == pytest.approx(0.3) and len(ts) >= 2  # (a loaded machine may drop one)
+    for t, rng in got:
+        assert rng == pytest.approx(frames[round(t * 10)][0], abs=0.05), t
