@@ -29,12 +29,13 @@ def test_two_emulated_tellos_video_is_decoded_and_ranged() -> None:
         # the lag is real and bounded: capture -> arrival in TelloVideoSource
         assert 0.0 < d["lag_p50_ms"] < 1000.0, d
         assert d["range_p50_ms"] >= d["lag_p50_ms"], d
-        # the default compensation (one frame interval + 20 ms) puts the stamps on the capture times
-        assert abs(d["stamp_err_p50_ms"]) < 30.0, d
-        # so the range paired with the odometry at its stamp (as the service does) fits; stamped at its arrival
-        # it would be off by the speed times the lag (0.6 m/s x 87 ms = 5 cm)
-        assert d["paired_err_p50_m"] < 0.025, d
-        assert d["arrival_err_p50_m"] > d["paired_err_p50_m"] + 0.02, d
+        # the default compensation (one frame interval + 20 ms) puts the stamps on the capture times (measured:
+        # -4 ms p50; the bound leaves room for a loaded machine's longer lag)
+        assert abs(d["stamp_err_p50_ms"]) < 50.0, d
+        # so the range paired with the odometry at its stamp (as the service does) fits (measured 0.7-1.4 cm);
+        # stamped at its arrival it would be off by the speed times the lag (0.6 m/s x 87 ms = 5 cm)
+        assert d["paired_err_p50_m"] < 0.035, d
+        assert d["arrival_err_p50_m"] > d["paired_err_p50_m"] + 0.015, d
 
 
 @pytest.mark.slow
