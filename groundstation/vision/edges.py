@@ -33,7 +33,8 @@ class EdgeFit:
     """The result of refining one marker's corners.
 
     corners_px: 4x2 refined corners (undistorted pixel coordinates when ``undistorted``), in the input order.
-    blur_px: median edge blur sigma [px]. contrast: median white-minus-black across the edges [grey levels].
+    blur_px: edge blur sigma [px] of the most blurred edge (each edge's median). contrast: median white-minus-black
+    across the edges [grey levels].
     line_rms_px: RMS distance of the edge points from their fitted lines [px]. ok: every edge had enough points.
     """
 
@@ -123,7 +124,7 @@ def refine_corners(gray: NDArray[np.uint8] | NDArray[np.float32], corners_px: Fl
     half = float(np.clip(0.7 * cell, 1.0, 4.0))
     undistort = dist is not None and camera_matrix is not None and bool(np.any(np.asarray(dist) != 0))
     lines: list[tuple[FloatArray, FloatArray] | None] = []
-    blurs: list[float] = []
+    blurs: list[float] = []  # per edge
     contrasts: list[float] = []
     rmss: list[float] = []
     for i in range(4):
@@ -148,14 +149,15 @@ def refine_corners(gray: NDArray[np.uint8] | NDArray[np.float32], corners_px: Fl
         pts = base[has] + cross[has, None] * nrm[None, :]
         good_slope = slope[has] > 0
         if good_slope.any():
-            blurs.extend((contrast[has][good_slope] / (math.sqrt(2 * math.pi) * slope[has][good_slope])).tolist())
+            edge_blur = contrast[has][good_slope] / (math.sqrt(2 * math.pi) * slope[has][good_slope])
+            blurs.append(float(np.median(edge_blur)))
         contrasts.extend(contrast[has].tolist())
         if undistort:
             pts = cv2.undistortPoints(pts.reshape(-1, 1, 2), camera_matrix, dist, P=camera_matrix).reshape(-1, 2)
         p0, d0, rms = _fit_line(pts)
         rmss.append(rms)
         lines.append((p0, d0))
-    blur = float(np.median(blurs)) if blurs else math.inf
+    blur = max(blurs) if blurs else math.inf  # the worst edge: a motion blur smears the edges across it only
     contrast_med = float(np.median(contrasts)) if contrasts else 0.0
     line_rms = float(np.sqrt(np.mean(np.square(rmss)))) if rmss else math.inf
     start = c

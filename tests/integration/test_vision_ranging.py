@@ -199,3 +199,17 @@ def test_lens_distortion_is_rendered_and_ranged_through() -> None:
         if naive is not None:
             worst_ignored = max(worst_ignored, abs(naive.range_m - truth) / (0.02 * truth + 0.02))
     assert worst_ignored > 1.0  # the distortion matters: ignoring it breaks the bound off-centre
+
+
+@pytest.mark.parametrize(("length_px", "expect"), [(5.0, "flagged"), (15.0, "none")])
+def test_a_motion_blurred_frame_gives_no_range_or_a_flagged_one(ranger: MarkerRanger, length_px: float,
+                                                                expect: str) -> None:
+    """A horizontal smear blurs only the vertical edges: the worst edge decides (it read sharp as a median)."""
+    r = Renderer(effects=ImageEffects(motion_blur_px=length_px, noise_sigma=1.0))
+    for d in (1.0, 3.0):
+        res = ranger.process(r.render(*view(d, 0.0)[:2], [BodyPose(BODY, CENTRE)]), 0.0)
+        tr = res.range_to("target")
+        if expect == "flagged":
+            assert tr is not None and "blurred" in tr.flags, (d, tr)
+        else:
+            assert tr is None, (d, tr)
