@@ -32,7 +32,7 @@ Ranges (what stands for a range sensor to the simulated target):
   (:class:`TelloRangeSource`) stands for a range module beside the drone (a UWB tag with its own radio,
   as a real set-up would have): once per world tick it publishes ``<prefix>/agent/<id>/range/<target>``
   with the horizontal distance from the emulated drone's true position to its team's target, stamped on
-  the host clock (the world's, the clock the driver stamps odometry on) and with the world's tick, with
+  the host clock (the clock the driver stamps odometry on) and with the world's tick, with
   ``sim.range_noise_m`` and ``sim.dropout_probability``, while the drone is flying. It never goes through
   the driver: the driver is exactly what a real Tello flight runs.
 
@@ -102,6 +102,7 @@ class TelloRangeSource:
     """An external range source on the bus for emulated Tellos (see the module docstring).
 
     agents: agent id -> its team's target id. position_of: agent id -> (x, y, z, flying) true [m, world].
+    clock: the host clock [s] (the readings' ``t``: the clock the driver stamps odometry on).
     Call :meth:`on_tick` once per world tick, from the world's thread.
     """
 
@@ -109,6 +110,7 @@ class TelloRangeSource:
     world: Any
     agents: dict[str, str]
     position_of: Callable[[str], tuple[float, float, float, bool]]
+    clock: Callable[[], float]
     range_noise_m: float = 0.0
     dropout_probability: float = 0.0
     seed: int = 0
@@ -120,7 +122,7 @@ class TelloRangeSource:
         self._rng = np.random.default_rng([self.seed, 7_7_7])  # a stream of its own, not the world's
 
     def on_tick(self) -> None:
-        t_s = float(self.world.t_s)
+        t_s = float(self.clock())
         for aid, tid in self.agents.items():
             x, y, _z, flying = self.position_of(aid)
             tgt = self.world.targets.get(tid)
@@ -144,13 +146,13 @@ class TelloRangeSource:
 class MocapBridge:
     """A motion-capture bridge for emulated Tellos (``--mocap``): every ``period_s`` it publishes each drone's
     true world pose and velocity, the ``odom`` payload, on ``<prefix>/mocap/<agent>/odom``, stamped on the host
-    clock (the world's), which the Tello driver flies on (``position_source = "external"``)."""
+    clock, which the Tello driver flies on (``position_source = "external"``)."""
 
-    def __init__(self, bus: Any, world: Any, emulation: Emulation, period_s: float = 0.02,
-                 sigma_m: float = 0.002) -> None:
+    def __init__(self, bus: Any, world: Any, emulation: Emulation, clock: Callable[[], float],
+                 period_s: float = 0.02, sigma_m: float = 0.002) -> None:
         from groundstation.drivers.tello import external_pose_key
 
-        self.bus, self.world, self.emulation = bus, world, emulation
+        self.bus, self.world, self.emulation, self.clock = bus, world, emulation, clock
         self.period_s, self.sigma_m = period_s, sigma_m
         self.keys = {aid: external_pose_key(bus.keys.prefix, aid) for aid in emulation.starts}
         self.published = 0
@@ -168,7 +170,7 @@ class MocapBridge:
     def _run(self) -> None:
         seq = 0
         while not self._stop.wait(self.period_s):
-            t_s = float(self.world.t_s)
+            t_s = float(self.clock())
             for aid, key in self.keys.items():
                 with self.emulation.lock:
                     v = self.emulation.vehicles[aid]
@@ -211,9 +213,10 @@ class Emulation:
     lock: threading.RLock = field(default_factory=threading.RLock)
     _closed: bool = False
 
-    def start(self, world: Any, bus: Any) -> None:
-        """Start the emulators for ``world`` (the SITL world of the run: its targets, its clock), publishing
-        Tello ranges on ``bus``. Raises RuntimeError naming what could not start."""
+    def start(self, world: Any, bus: Any, clock: Callable[[], float] = time.monotonic) -> None:
+        """Start the emulators for ``world`` (the SITL world of the run: its targets), publishing Tello ranges
+        (and mocap poses) on ``bus`` stamped on ``clock`` (the host clock [s]). Raises RuntimeError naming what
+        could not start."""
         from groundstation.sitl.world import SimVehicle, SimWorld
 
         sim = self.cfg.sim
@@ -234,11 +237,11 @@ class Emulation:
                 self.emulator = emu
                 self.lock = emu.lock
                 self.range_source = TelloRangeSource(
-                    bus, world, dict(self.targets), self._position_flying, sim.range_noise_m,
+                    bus, world, dict(self.targets), self._position_flying, clock, sim.range_noise_m,
                     sim.dropout_probability, sim.seed)
                 world.tick_listeners.append(self.range_source.on_tick)
                 if self.position_source == "mocap":
-                    self.mocap = MocapBridge(bus, world, self)
+                    self.mocap = MocapBridge(bus, world, self, clock)
                     self.mocap.start()
             else:
                 from groundstation.sitl.mavlink_emulator import EmulatedVehicle, MavlinkEmulator

@@ -165,7 +165,8 @@ class Stack:
     sitl_only: build only the ``sitl://`` links (a dry run never contacts a vehicle).
     emulation: a driver dry run's emulators (:class:`groundstation.app.emulated.Emulation`): the SITL world is
         built even with no ``sitl://`` agent (it holds the targets), the emulators are started for it before the
-        links are made, its vehicles' true positions join the world's truth, and :meth:`close` stops them last.
+        links are made, its vehicles' true positions join the world's truth, the host clock is the wall clock
+        (``time.monotonic``, as on hardware; the world runs in real time), and :meth:`close` stops them last.
     """
 
     cfg: Config
@@ -235,9 +236,13 @@ class Stack:
             drv_side = TapBus(self.drv_bus, self.recorder.on_local)
         if cfg.agents_on("sitl") or self.emulation is not None:
             world = build_world(cfg)
+            # the host clock: the world's simulated time; a driver dry run's is the wall clock, as on hardware
+            # (the world then runs in real time), since the world's time moves in whole physics substeps (10 ms)
+            # and a real driver integrates on its clock (a Tello's dead reckoning)
+            host_clock: Callable[[], float] = time.monotonic if self.emulation is not None else lambda: world.t_s
             if self.emulation is not None:
-                self.emulation.start(world, drv_side)  # the emulated vehicles answer before any link opens
-            fleet = Fleet.from_config(cfg, drv_side, clock=lambda: world.t_s, resources={"sitl_world": world},
+                self.emulation.start(world, drv_side, host_clock)  # the emulated vehicles answer before any link
+            fleet = Fleet.from_config(cfg, drv_side, clock=host_clock, resources={"sitl_world": world},
                                       schemes={"sitl"} if self.sitl_only else None)
             if self.recorder is not None:
                 self.recorder.local_agents.update(fleet.host.agent_ids)
