@@ -25,9 +25,9 @@ the run is scored on true positions exactly as a plain dry run.
 
 Ranges (what stands for a range sensor to the simulated target):
 
-- MAVLink: the emulator's DISTANCE_SENSOR to the agent's team target in the same world (its targets are
-  the world's), read by the driver (``range_target``) as a UWB module reporting through the autopilot
-  would be: whole centimetres, no noise or dropout (``--range-noise`` and ``--dropout`` do not apply).
+- MAVLink (both drivers): the emulator's DISTANCE_SENSOR to the agent's team target in the same world (its
+  targets are the world's), read by the driver (``range_target``) as a UWB module reporting through the
+  autopilot would be: whole centimetres, no noise or dropout (``--range-noise`` and ``--dropout`` do not apply).
 - Tello: a Tello has no range sensor and its SDK carries none. An **external range source** on the bus
   (:class:`TelloRangeSource`) stands for a range module beside the drone (a UWB tag with its own radio,
   as a real set-up would have): once per world tick it publishes ``<prefix>/agent/<id>/range/<target>``
@@ -42,7 +42,14 @@ SITL vehicles' speed limit (``sim.max_axis_speed_mps``), else they could not fly
 emulator's default, 1 m/s, is a plain Tello's normal-mode figure); their response lag stays the emulator's
 Tello-like 0.15 s.
 
-Everything is on loopback: the emulators refuse other addresses, and the links' URIs are 127.0.0.x.
+Position: a Tello dead-reckons (its default); with ``mocap`` (``--mocap``) a :class:`MocapBridge` publishes the
+emulated drones' true poses as a motion-capture system would, and the driver flies on them.
+
+Clock: the host clock (the links', the range source's, the bridge's) is the wall clock, as on hardware; the
+world runs in real time beside it.
+
+Everything is on loopback: the emulators refuse other addresses, and the links' URIs are 127.0.0.x. (djitellopy
+binds its two local sockets on all interfaces, ``0.0.0.0``: its own choice, which ``drivers/tello.py`` documents.)
 """
 
 from __future__ import annotations
@@ -148,11 +155,11 @@ class MocapBridge:
     true world pose and velocity, the ``odom`` payload, on ``<prefix>/mocap/<agent>/odom``, stamped on the host
     clock, which the Tello driver flies on (``position_source = "external"``)."""
 
-    def __init__(self, bus: Any, world: Any, emulation: Emulation, clock: Callable[[], float],
-                 period_s: float = 0.02, sigma_m: float = 0.002) -> None:
+    def __init__(self, bus: Any, emulation: Emulation, clock: Callable[[], float], period_s: float = 0.02,
+                 sigma_m: float = 0.002) -> None:
         from groundstation.drivers.tello import external_pose_key
 
-        self.bus, self.world, self.emulation, self.clock = bus, world, emulation, clock
+        self.bus, self.emulation, self.clock = bus, emulation, clock
         self.period_s, self.sigma_m = period_s, sigma_m
         self.keys = {aid: external_pose_key(bus.keys.prefix, aid) for aid in emulation.starts}
         self.published = 0
@@ -190,8 +197,9 @@ class MocapBridge:
 class Emulation:
     """The emulators of a driver dry run and what they need; :meth:`start` once the world exists.
 
-    driver: ``tello``, ``mavlink`` or ``px4``. agents: the emulated agents, in config order, with their start
-    positions [m, world] and their team's target. ports: what :func:`prepare` chose (loopback UDP ports).
+    driver: ``tello``, ``mavlink`` or ``px4``. cfg: the rewritten config. starts: each emulated agent's start
+    position [m, world], in config order. targets: each one's team target. ports: the loopback UDP ports
+    :func:`prepare` chose. ips: each emulated Tello's address. system_ids: each MAVLink vehicle's.
     """
 
     driver: str
@@ -241,7 +249,7 @@ class Emulation:
                     sim.dropout_probability, sim.seed)
                 world.tick_listeners.append(self.range_source.on_tick)
                 if self.position_source == "mocap":
-                    self.mocap = MocapBridge(bus, world, self, clock)
+                    self.mocap = MocapBridge(bus, self, clock)
                     self.mocap.start()
             else:
                 from groundstation.sitl.mavlink_emulator import EmulatedVehicle, MavlinkEmulator
