@@ -135,8 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="no live view: a status line every 5 s on stderr and the summary at the end")
     p.add_argument("--no-plots", action="store_true", help="skip errors.png and trajectory.png")
     p.add_argument("--duration", type=float, metavar="S",
-                   help="with --config (a flight) or --driver: seconds to encircle before landing "
-                        "(default: flight.duration_s; with --driver and --steps: steps x dt_s)")
+                   help="with --config (a flight): seconds to encircle before landing (default: flight.duration_s); "
+                        "with --driver: the same (default: --steps, else sim.steps, times dt_s: the plain dry "
+                        "run's 30 s)")
     p.add_argument("--driver", choices=list(DRIVERS), default="sitl",
                    help="with --sitl: what flies the agents. sitl (default): the SITL link, lockstep. tello: the "
                         "real Tello driver (djitellopy) against emulated Tellos, each on its own 127.0.0.x; "
