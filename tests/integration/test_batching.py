@@ -130,3 +130,31 @@ def test_a_bad_item_is_rejected_alone() -> None:
         assert svc.stats.rejected_by_reason == {"out_of_range": 1, "bad_key": 1}
         assert svc.stats.received == 5
         assert svc.last_rejection is not None
+
+
+def test_a_forged_command_batch_is_not_flown() -> None:
+    """With the run's bus key, a driver host takes a command batch only signed by its service: an unsigned one
+    on its batch key is rejected (``unsigned``) and none of its commands is flown."""
+    cfg = multi_team_scenario(1, 2)
+    cfg = with_loopback_port(cfg.replace(service=dataclasses.replace(cfg.service, mode="lockstep"),
+                                         zenoh=dataclasses.replace(cfg.zenoh, batch=True)))
+    stack = Stack(cfg, speed=math.inf, sitl_only=True)
+    try:
+        stack.open(takeoff=True)
+        host, drv_bus = stack.host, stack.drv_bus
+        assert drv_bus is not None and drv_bus.verifier is not None  # one process: a fresh key per run
+        before = host.commands_received
+        cmd = {"v": 1, "t": 1.0, "seq": 10**9, "mode": "velocity", "vx": 5.0, "vy": 0.0, "vz": 0.0, "yaw": None,
+               "ttl_s": 1.0}
+        payload = json.dumps({"v": 1, "t": 1.0, "seq": 0, "items": [
+            {"key": f"agent/{aid}/cmd", "msg": cmd} for aid in host.agent_ids]}).encode()
+        # put unsigned on the service's session: the one the driver host is connected to (peers do not forward)
+        assert stack.svc_bus is not None
+        stack.svc_bus.put_raw(stack.keys.batch_cmd(host.host_id), payload)
+        deadline = time.monotonic() + 5
+        while drv_bus.stats.rejected_by_reason.get("unsigned", 0) < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert drv_bus.stats.rejected_by_reason.get("unsigned", 0) >= 1
+        assert host.commands_received == before
+    finally:
+        stack.close("test ended")
