@@ -164,15 +164,21 @@ class ChessboardPattern:
         return pts
 
     def find(self, gray: NDArray[np.uint8]) -> tuple[NDArray[np.float32], NDArray[np.float32]] | None:
-        """(object points Nx3, image points Nx2) of the board in a grey image, or None."""
-        ok, corners = cv2.findChessboardCornersSB(gray, (self.cols, self.rows), cv2.CALIB_CB_ACCURACY)
-        if not ok:
-            ok, corners = cv2.findChessboardCorners(gray, (self.cols, self.rows),
-                                                    cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
-            if not ok:
-                return None
+        """(object points Nx3, image points Nx2) of the board in a grey image, or None.
+
+        ``findChessboardCorners`` first (then ``cornerSubPix``): it finds a whole board in 3-20 ms, where
+        ``findChessboardCornersSB`` (more robust to blur and lighting) takes 150-350 ms, which is used only for
+        a picture where the first failed. (A board partly out of the picture can still take the first one
+        over a second to give up on: measured 1.3-2.4 s on one such 960x720 picture, fast check or not.)"""
+        flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
+        ok, corners = cv2.findChessboardCorners(gray, (self.cols, self.rows), flags)
+        if ok:
             corners = cv2.cornerSubPix(gray, corners, (5, 5), (-1, -1),
                                        (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.001))
+        else:
+            ok, corners = cv2.findChessboardCornersSB(gray, (self.cols, self.rows), cv2.CALIB_CB_ACCURACY)
+            if not ok:
+                return None
         return self.object_points(), corners.reshape(-1, 2).astype(np.float32)
 
 

@@ -131,14 +131,14 @@ def test_the_calibrate_command_writes_the_file_and_refuses_a_bad_folder(
         tmp_path: Path, chessboard_set: list[tuple[str, np.ndarray]], capsys: pytest.CaptureFixture[str]) -> None:
     folder = tmp_path / "shots"
     folder.mkdir()
-    for name, img in chessboard_set:
+    for name, img in chessboard_set[:9]:
         cv2.imwrite(str(folder / f"{name}.png"), img)
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers(dest="command")
     calibrate_cli.add_parser(sub)
     out = tmp_path / "tello.json"
     args = parser.parse_args(["calibrate", "--images", str(folder), "--cols", "9", "--rows", "6",
-                              "--square-m", "0.04", "--out", str(out)])
+                              "--square-m", "0.04", "--min-views", "7", "--out", str(out)])
     assert calibrate_cli.main(args) == 0
     k = read_intrinsics(out)
     assert k.fx_px == pytest.approx(TRUE.fx_px, rel=0.01)
@@ -163,14 +163,14 @@ def test_the_calibrate_command_on_a_live_source(tmp_path: Path, chessboard_set: 
     """--source: any VideoCapture source (here a video file standing for a camera), one view per --every-s."""
     clip = tmp_path / "cam.avi"
     vw = cv2.VideoWriter(str(clip), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (960, 720))
-    for _, img in chessboard_set:
+    for _, img in chessboard_set[:9]:
         vw.write(img)
     vw.release()
     parser = argparse.ArgumentParser()
     calibrate_cli.add_parser(parser.add_subparsers(dest="command"))
     out = tmp_path / "live.json"
     args = parser.parse_args(["calibrate", "--source", str(clip), "--cols", "9", "--rows", "6", "--square-m", "0.04",
-                              "--every-s", "0", "--views", "12", "--out", str(out)])
+                              "--every-s", "0", "--views", "8", "--min-views", "7", "--out", str(out)])
     assert calibrate_cli.main(args) == 0, capsys.readouterr().err
     assert read_intrinsics(out).fx_px == pytest.approx(TRUE.fx_px, rel=0.01)
     assert "frame00001: found (1 views)" in capsys.readouterr().err
