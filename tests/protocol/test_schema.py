@@ -1,7 +1,8 @@
 """The typed structs of ``groundstation/wire/schema.py`` are the one definition of the v1 payloads (issue 10).
 
 * ``docs/protocol.schema.json`` is exactly what the structs generate (regenerate:
-  ``python -m groundstation.wire.schema docs/protocol.schema.json``).
+  ``python -m groundstation.wire.schema docs/protocol.schema.json``), and the field tables of
+  ``docs/protocol.md`` list exactly the structs' fields.
 * The field checks (``protocol.SCHEMAS``) built from the structs are those of the hand-written contract:
   same fields, same order, same required flags.
 * The new decoder judges every payload as the frozen hand-written one did
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -191,3 +193,36 @@ def test_numpy_floats_are_accepted_as_before() -> None:
     with pytest.raises(protocol.ProtocolError) as info:
         protocol.validate("range", msg)
     assert info.value.reason == "bad_type"
+
+
+def _doc_field_tables() -> dict[tuple[str, ...], set[str]]:
+    """Per payload heading of docs/protocol.md (``### `odom` — ...``), the fields its ``| field |`` tables list."""
+    out: dict[tuple[str, ...], set[str]] = {}
+    kinds: tuple[str, ...] = ()
+    in_table = False
+    for line in (DOC_SCHEMA.parent / "protocol.md").read_text(encoding="utf-8").splitlines():
+        if line.startswith("## "):
+            kinds = ()
+        if line.startswith("### "):
+            kinds = tuple(k for k in re.findall(r"`([a-z_]+)`", line.split("—")[0]) if k in schema.STRUCTS)
+            if kinds:
+                out.setdefault(kinds, set())
+        if kinds and line.startswith("| field |"):
+            in_table = True
+            continue
+        if in_table and line.startswith("|"):
+            first = line.split("|")[1]
+            out[kinds].update(re.findall(r"`([a-z_]+)`", first))
+        elif not line.startswith("|"):
+            in_table = False
+    return out
+
+
+def test_the_field_tables_of_protocol_md_list_the_structs_fields() -> None:
+    """Every field of every struct is in its kind's table in docs/protocol.md, and the tables name no other."""
+    tables = _doc_field_tables()
+    assert {k for kinds in tables for k in kinds} == set(schema.STRUCTS)
+    common = {"v", "t", "seq"}
+    for kinds, documented in tables.items():
+        fields = {f for k in kinds for f in schema.STRUCTS[k].__struct_fields__}
+        assert documented - common == fields - common, kinds
