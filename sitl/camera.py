@@ -53,7 +53,9 @@ class ImageEffects:
 
     gain: exposure multiplier (1: none); gamma: ``out = 255 (in / 255) ** gamma`` after the gain;
     blur_sigma_px: Gaussian blur sigma [px] (0: none); motion_blur_px: length of a linear motion blur [px]
-    along ``motion_blur_angle_rad`` (0 rad: horizontal); noise_sigma: Gaussian noise, 1 sigma [grey levels].
+    along ``motion_blur_angle_rad`` (0 rad: horizontal); noise_sigma: Gaussian noise, 1 sigma [grey levels];
+    gain_jitter: a frame-to-frame exposure change, the gain of each frame times ``exp(N(0, gain_jitter))``
+    (an auto-exposure hunting; seeded).
     """
 
     gain: float = 1.0
@@ -62,12 +64,13 @@ class ImageEffects:
     motion_blur_px: float = 0.0
     motion_blur_angle_rad: float = 0.0
     noise_sigma: float = 0.0
+    gain_jitter: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("gain", "gamma"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
-        for name in ("blur_sigma_px", "motion_blur_px", "noise_sigma"):
+        for name in ("blur_sigma_px", "motion_blur_px", "noise_sigma", "gain_jitter"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
 
@@ -207,8 +210,9 @@ def apply_effects(grey: Image, effects: ImageEffects, rng: np.random.Generator, 
     """Exposure (gain then gamma, through a lookup table), Gaussian and motion blur, then Gaussian noise, on a grey
     frame; a new array. ``noise``: a bank to take the noise from (else it is drawn from ``rng``)."""
     out: Image = grey
-    if effects.gain != 1.0 or effects.gamma != 1.0:
-        levels = np.clip(np.arange(256, dtype=np.float64) * (effects.gain / 255.0), 0.0, 1.0) ** effects.gamma
+    gain = effects.gain * (math.exp(float(rng.normal(0.0, effects.gain_jitter))) if effects.gain_jitter else 1.0)
+    if gain != 1.0 or effects.gamma != 1.0:
+        levels = np.clip(np.arange(256, dtype=np.float64) * (gain / 255.0), 0.0, 1.0) ** effects.gamma
         out = cv2.LUT(grey, np.clip(np.rint(levels * 255.0), 0, 255).astype(np.uint8))
     if effects.blur_sigma_px > 0:
         out = cv2.GaussianBlur(out, (0, 0), effects.blur_sigma_px)

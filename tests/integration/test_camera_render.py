@@ -98,6 +98,9 @@ def test_effects_are_seeded_and_do_what_they_say() -> None:
     assert np.abs(np.diff(moved, axis=0)).max() > 0.8 * np.abs(np.diff(clean, axis=0)).max()  # horizontal only
     with pytest.raises(ValueError, match="gain"):
         ImageEffects(gain=0.0)
+    hunting = Renderer(effects=ImageEffects(gain_jitter=0.2), seed=1)
+    means = [hunting.render(cam, 0.0, scene)[..., 0].mean() for _ in range(6)]
+    assert np.std(means) / np.mean(means) > 0.05  # the exposure changes from frame to frame
 
 
 def test_a_vehicle_camera_follows_its_vehicle() -> None:

@@ -154,6 +154,10 @@ def test_exposure_changes_keep_the_range(ranger: MarkerRanger) -> None:
         r = Renderer(effects=ImageEffects(gain=gain, gamma=gamma, noise_sigma=2.0))
         tr = ranger.process(r.render(*view(3.0, 20.0)[:2], [BodyPose(BODY, CENTRE)]), 0.0).range_to("target")
         assert tr is not None and abs(tr.range_m - 3.0) <= 0.08
+    hunting = Renderer(effects=ImageEffects(gain_jitter=0.3, noise_sigma=2.0), seed=4)  # auto-exposure hunting
+    for _ in range(5):
+        tr = ranger.process(hunting.render(*view(3.0, 20.0)[:2], [BodyPose(BODY, CENTRE)]), 0.0).range_to("target")
+        assert tr is not None and abs(tr.range_m - 3.0) <= 0.08
 
 
 def test_two_targets_each_get_their_range(ranger: MarkerRanger) -> None:
