@@ -11,13 +11,18 @@ not a Tello's) to the two fixed targets of ``factories.TARGETS``, so that the su
 the driver. Dead reckoning
 from a velocity quantised to 0.1 m/s and a yaw to 1 deg sets ``pos_tol_m`` and ``yaw_tol_rad``.
 
-Not in ``factories.SHIPPED`` yet (issue 7): run against the suite (by registering it locally), 56 of 58 checks
-passed in about 280 s, more than the suite's time budget allows. The two that fail measure a speed from
-dead-reckoned odometry to 5 % (``test_the_direction_is_right_at_any_heading`` at some headings, 0.55 m/s for
-0.5: the state's vgx/vgy come in whole dm/s per axis, so at 45 deg to the start-up axes 0.35 m/s per axis reads
-0.4) and 2 % (``test_the_speed_is_clamped_to_the_vehicles_limits[up]``, 0.517 m/s for a 0.5 m/s limit: z is
-the state's height in whole cm, stamped on arrival). A quantisation-aware estimate (the commanded velocity
-through the response lag, kept within +-0.05 m/s of each measured axis) would likely pass them.
+Each step ends once every vehicle's odometry of a fresh state packet is in (:meth:`TelloHarness._end_step`, a
+:class:`PushClock` in front of the suite's sink): the suite measures a velocity from the latest odometry at two
+step ends, and at 10 Hz a packet's phase would otherwise move that by up to 16 % (the speed checks at 2 % and
+5 % failed by it under load).
+
+Not in ``factories.SHIPPED`` (issue 7): all 58 checks pass, in 234 s of wall time on this 2-core machine under
+load (about 4.7), over the suite's time budget. Where the time goes: the suite's own real-time windows
+(most checks take off first, about 1 s here; the two watchdog checks wait ``land_after_s`` 3 s plus the landing,
+about 9.5 s each; the four headings 8.2 s each; the yaw set-points 5.6 s each). Before this factory's changes:
+56 of 58 in 280 s (the 100 ms reply polls of djitellopy on every acknowledged command, a 0.8 s emulated take-off to
+1.3 m and a rc climb to 1.5 m; the speed checks failed on the state's whole-dm/s velocity, fixed by the driver's
+velocity estimate, and on the packets' phase, fixed by the step alignment).
 """
 
 from __future__ import annotations
@@ -62,6 +67,30 @@ EMULATOR_TAKEOFF_HEIGHT_M = 1.4
 (0.1 m to the suite's 1.5 m, 1.1 m to its 2.5 m): a short climb, still through the driver's rc climb."""
 
 
+STATE_ARRIVAL_S = 0.08
+"""A step waits at most this long after the emulator sent a state string for every vehicle's odometry of it [s]
+(loopback delivery, djitellopy's receive thread, the link's 5 ms poll: a few ms unloaded)."""
+
+
+class PushClock:
+    """A telemetry sink in front of the suite's: forwards everything and notes when each agent's odometry was
+    last pushed [s, time.monotonic()], so that the harness can end a step once a state's odometry is in."""
+
+    def __init__(self, inner: TelemetrySink) -> None:
+        self.inner = inner
+        self.last_push: dict[str, float] = {}
+
+    def odometry(self, agent_id: str, odom: Any) -> None:
+        self.inner.odometry(agent_id, odom)
+        self.last_push[agent_id] = time.monotonic()
+
+    def ranges(self, agent_id: str, readings: Any) -> None:
+        self.inner.ranges(agent_id, readings)
+
+    def status(self, agent_id: str, status: Any) -> None:
+        self.inner.status(agent_id, status)
+
+
 @dataclass
 class TelloHarness:
     """``n`` emulated Tellos on the wall clock."""
@@ -71,6 +100,7 @@ class TelloHarness:
     realtime: bool = True
     target_ids: tuple[str, ...] = tuple(TARGETS)
     emulator_options: dict[str, Any] = field(default_factory=dict)
+    pushes: PushClock = field(default_factory=lambda: PushClock(_NoSink()))
 
     def __post_init__(self) -> None:
         self.local_port, self.state_port = process_ports()
@@ -105,17 +135,40 @@ class TelloHarness:
     def clock(self) -> float:
         return time.monotonic()
 
+    def _end_step(self, t_nominal: float) -> None:
+        """End a step just after a state packet: sleep to ``t_nominal`` less half a state period, then until the
+        emulator has sent its next state string, then ``STATE_ARRIVAL_S`` more (its delivery and the link's 5 ms
+        poll). Every step then ends the same time after a state, so a velocity measured from the latest odometry
+        at two step ends is not off by the packets' phase (up to a 10 Hz period: 16 % over 0.6 s). Before any
+        state is sent (not connected), a plain sleep to ``t_nominal``."""
+        state_period = 1.0 / self.emulator.options.state_hz
+        time.sleep(max(0.0, t_nominal - 0.5 * state_period - time.monotonic()))
+        sent = next(iter(self.emulator.drones.values())).state_sent_t  # one thread sends every drone's state
+        t_from = time.monotonic()
+        deadline = t_from + 1.5 * state_period
+        while time.monotonic() < deadline:
+            if sent and sent[-1] >= t_from:
+                t_sent = sent[-1]
+                # then every vehicle that pushes odometry has pushed this state's (bounded: a silent one)
+                until = t_sent + STATE_ARRIVAL_S
+                while time.monotonic() < until and any(t < t_sent for t in self.pushes.last_push.values()):
+                    time.sleep(0.001)
+                return
+            time.sleep(0.002)
+        time.sleep(max(0.0, t_nominal - time.monotonic()))
+
     def step(self) -> None:
-        time.sleep(self.step_s)
+        self._end_step(time.monotonic() + self.step_s)
 
     def advance(self, seconds: float, each: Callable[[], None] | None = None) -> None:
-        """Whole steps, as the SITL harness: ``ceil(seconds / step_s)`` of them, ``each()`` before every one."""
+        """Whole steps, as the SITL harness: ``ceil(seconds / step_s)`` of them, ``each()`` before every one; each
+        step ends just after a state packet (:meth:`_end_step`)."""
         t = time.monotonic()
         for _ in range(max(1, math.ceil(seconds / self.step_s - 1e-9))):
             if each is not None:
                 each()
             t += self.step_s
-            time.sleep(max(0.0, t - time.monotonic()))
+            self._end_step(t)
 
     def run_blocking(self, fn: Callable[[], T], timeout_s: float, each: Callable[[], None] | None = None) -> T:
         out: list[Any] = []
@@ -161,10 +214,22 @@ class TelloHarness:
         self.emulator.close()
 
 
+class _NoSink:
+    def odometry(self, agent_id: str, odom: Any) -> None:
+        pass
+
+    def ranges(self, agent_id: str, readings: Any) -> None:
+        pass
+
+    def status(self, agent_id: str, status: Any) -> None:
+        pass
+
+
 def tello_factory(n: int, sink: TelemetrySink, land_after_s: float) -> Rig:
     """``n`` emulated Tellos on one ``tello://`` link (each vehicle's ``ip`` its own 127.0.0.x)."""
     h = TelloHarness(n)
-    ctx = LinkContext(clock=h.clock, sink=sink, land_after_s=land_after_s)
+    h.pushes = PushClock(sink)
+    ctx = LinkContext(clock=h.clock, sink=h.pushes, land_after_s=land_after_s)
     link = TelloLink("tello://127.0.0.2", h.link_options(), ctx)
     vehicles = [link.add_vehicle(aid, TelloVehicleOptions(ip=ip), LIMITS) for aid, ip in h.ips.items()]
     return Rig(link, vehicles, h, LIMITS)
