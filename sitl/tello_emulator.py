@@ -22,6 +22,9 @@ Firmware behaviour emulated (issue 7, part 4):
 * ``ap <ssid> <password>`` -> ``OK,drone will reboot in 3s``, then a reboot (deaf for ``reboot_s``, out of SDK
   mode after); ``port <state> <video>`` -> ``ok`` on SDK 30 (state and video go to those ports from then on),
   ``unknown command: port ...`` on SDK 20; ``mon``/``moff`` switch mission-pad detection (``mission_pads``);
+* video: a drone given a frame source (``frame_sources``, see :data:`FrameSource`) streams H.264 after
+  ``streamon`` to its client's video port (11111, or what ``port`` set), from its own thread (:class:`VideoStream`);
+  ``streamoff`` stops it;
 * on demand (:meth:`EmulatedTello.set_faults`): packet loss in both directions, a reply delay, and a
   drone that stops answering (no replies, no state; it keeps flying its last ``rc`` until auto-land).
 
