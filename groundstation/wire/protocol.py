@@ -582,6 +582,8 @@ def validate(kind: str, msg: object) -> dict[str, Any]:
     """Validate a decoded payload (a dict, or a struct of :mod:`~groundstation.wire.schema`) against the
     schema of ``kind``; returns the cleaned dict (numbers as float). Unknown extra fields are dropped
     (forward compatible within v1)."""
+    if isinstance(msg, EncodedBatch) and msg.kind == kind:
+        return msg.as_dict()  # its items were validated one by one when it was made
     cls = STRUCTS.get(kind)
     if cls is not None and kind not in BATCH_KINDS:
         if type(msg) is cls:
