@@ -192,7 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Benchmarks: accuracy over seeds, lockstep speed, real-time loop latency.")
     b.add_argument("which", nargs="*", metavar="WHICH",
                    help="any of: all (default: accuracy, speed, latency), accuracy, speed, latency, "
-                        "estimators (paper TPE vs window estimator, ~10 min)")
+                        "estimators (paper TPE vs window estimator, ~10 min), wire (per-message encode/decode)")
     b.add_argument("--seeds", type=_count, default=None,
                    help="seeds (default: 50 for accuracy, 100 for estimators)")
     b.add_argument("--ticks", type=_count, default=1000,
@@ -201,6 +201,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="estimators benchmark only: the paper's eq. (10) DASC (default: the whole table), the "
                         "predictive DASC with the window estimator, or both side by side")
     b.add_argument("--quick", action="store_true", help="fewer seeds and shorter runs (smoke test)")
+    b.add_argument("--profile", action="store_true",
+                   help="speed: one more run per size with the stage counters on, and the table of where a tick's "
+                        "time goes (publish, decode, ingest, estimate, control, command, apply, rest)")
+    b.add_argument("--batch", action="store_true",
+                   help="speed, latency: with zenoh.batch = true (a telemetry and a command batch per host per tick)")
+    b.add_argument("--teams", type=lambda v: tuple(int(x) for x in v.split(",")), default=None, dest="speed_teams",
+                   metavar="N,N,...", help="speed: team counts, comma-separated (default 1,4,32: 2, 8 and 64 agents)")
     b.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     o = sub.add_parser("control", help="an operator's request on the bus: hold, resume, land, emergency_stop, "
                                        "takeoff, start",
@@ -446,10 +453,10 @@ def _main(argv: list[str] | None = None) -> int:
         if args.command == "bench":
             from groundstation.app.bench import main as bench_main
 
-            bad = [w for w in args.which if w not in ("all", "accuracy", "speed", "latency", "estimators")]
+            bad = [w for w in args.which if w not in ("all", "accuracy", "speed", "latency", "estimators", "wire")]
             if bad:
                 parser.error(f"bench: unknown benchmark {bad[0]!r} "
-                             "(choose from all, accuracy, speed, latency, estimators)")
+                             "(choose from all, accuracy, speed, latency, estimators, wire)")
             if "estimators" in args.which:
                 from groundstation.app.bench_estimators import main as est_main
 
