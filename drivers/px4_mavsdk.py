@@ -785,6 +785,8 @@ class Px4MavsdkLink(Link):
         self._mavsdk: Any = None
         self._kick_event: asyncio.Event | None = None
         self._bg: set[asyncio.Task[Any]] = set()
+        self._own_tasks: list[asyncio.Task[None]] = []
+        self._stopping = False
         self.is_open = False
         self.measured_rates_hz: dict[str, float] = {}
         self.tick_gaps_s: list[float] = []
@@ -838,8 +840,10 @@ class Px4MavsdkLink(Link):
         except Exception as exc:  # noqa: BLE001 - MavsdkConnectionError and what ctypes raises
             raise DriverError(f"{self.uri}: MAVSDK cannot open {self.url} ({exc})") from None
         self._kick_event = asyncio.Event()
-        self.spawn(self._discover())
-        self.spawn(self._watchdog())
+        self._stopping = False
+        loop = asyncio.get_running_loop()
+        self._own_tasks = [loop.create_task(self._discover(), name=f"mavsdk discovery {self.uri}"),
+                           loop.create_task(self._watchdog(), name=f"mavsdk watchdog {self.uri}")]
 
     async def _discover(self) -> None:
         """Attach each discovered system to the vehicle of its system id (the others are ignored); polls."""
@@ -858,7 +862,7 @@ class Px4MavsdkLink(Link):
         ev = self._kick_event
         assert ev is not None
         last = time.monotonic()
-        while True:
+        while not self._stopping:
             wait_s = period
             now = self.context.clock()
             with self.lock:
@@ -871,6 +875,8 @@ class Px4MavsdkLink(Link):
             with contextlib.suppress(asyncio.TimeoutError):
                 await asyncio.wait_for(ev.wait(), max(0.0, wait_s))
             ev.clear()
+            if self._stopping:
+                return
             with self.lock:  # the clocks are read with the lock held: a stall before it shows as a gap
                 wall, now = time.monotonic(), self.context.clock()
             gap, last = wall - last, wall
@@ -980,10 +986,20 @@ class Px4MavsdkLink(Link):
         self._kick_event = None
 
     async def _shutdown(self) -> None:
-        tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+        """Stop the watchdog (by its flag: cancelling its wait_for can be swallowed), then cancel the rest."""
+        self._stopping = True
+        if self._kick_event is not None:
+            self._kick_event.set()
+        discover, watchdog = self._own_tasks or [None, None]
+        if watchdog is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(asyncio.shield(watchdog), 2.0)
+        tasks = [t for t in (discover, watchdog, *self._bg, *(t for v in self._by_sysid.values() for t in v._tasks))
+                 if t is not None and not t.done()]
         for t in tasks:
             t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
+        if tasks:
+            await asyncio.wait(tasks, timeout=2.0)
         for v in self._by_sysid.values():
             with contextlib.suppress(Exception):
                 await v._release_stream()

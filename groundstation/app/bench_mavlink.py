@@ -1,7 +1,8 @@
-"""Benchmark: telemetry ingest and command latency through the pymavlink driver (issue 8).
+"""Benchmark: telemetry ingest and command latency through the pymavlink or the MAVSDK driver (issue 8).
 
 ``N`` PX4-like emulated vehicles (``groundstation.sitl.mavlink_emulator``, each its own UDP socket on
-127.0.0.1) stream to one ``mavlink+udpin://127.0.0.1:<port>`` link; every vehicle is connected
+127.0.0.1) stream to one link: ``mavlink+udpin://127.0.0.1:<port>`` (``--driver mavlink``, the default)
+or ``px4+mavsdk://udpin://127.0.0.1:<port>`` (``--driver mavsdk``); every vehicle is connected
 (LOCAL_POSITION_NED asked at 50 Hz), armed and taken off into OFFBOARD, then:
 
 - **ingest**: for ``--seconds`` the odometry the link pushes per vehicle [Hz] (min and median over
@@ -13,6 +14,7 @@ Everything stays on loopback. Run::
 
     .venv/bin/python -m groundstation.app.bench_mavlink            # 1, 8 and 32 vehicles
     .venv/bin/python -m groundstation.app.bench_mavlink --vehicles 4 --seconds 2
+    .venv/bin/python -m groundstation.app.bench_mavlink --driver mavsdk --vehicles 1 8
 """
 
 from __future__ import annotations
@@ -30,11 +32,12 @@ from groundstation.drivers.base import (
     LinkContext,
     Odometry,
     RangeReading,
+    Vehicle,
     VehicleLimits,
     VehicleStatus,
     VelocityCommand,
 )
-from groundstation.drivers.mavlink import MavlinkLink, MavlinkLinkOptions, MavlinkVehicle, MavlinkVehicleOptions
+from groundstation.drivers.registry import make_link
 from groundstation.sitl.mavlink_emulator import EmulatedVehicle, MavlinkEmulator
 from groundstation.sitl.tello_emulator import free_udp_port
 from groundstation.sitl.world import SimVehicle, SimWorld
@@ -58,18 +61,23 @@ class _Counter:
         pass
 
 
-def run(n: int, seconds: float, commands: int) -> dict[str, float]:
-    """One case: ``n`` vehicles. Returns the figures (see the module docstring)."""
+URIS = {"mavlink": "mavlink+udpin://127.0.0.1:{port}", "mavsdk": "px4+mavsdk://udpin://127.0.0.1:{port}"}
+"""The link URI of each ``--driver``."""
+
+
+def run(n: int, seconds: float, commands: int, driver: str = "mavlink") -> dict[str, float]:
+    """One case: ``n`` vehicles on one link of ``driver`` (a key of :data:`URIS`). Returns the figures (see the
+    module docstring)."""
     starts = {f"v{i}": (3.0 * (i % 8), 3.0 * (i // 8), 0.0) for i in range(n)}
     world = SimWorld(dt_s=0.1, vehicles={a: SimVehicle(a, np.array(p)) for a, p in starts.items()}, targets={},
                      seed=0)
     port = free_udp_port()
     sink = _Counter()
-    link = MavlinkLink(f"mavlink+udpin://127.0.0.1:{port}", MavlinkLinkOptions(),
-                       LinkContext(clock=time.monotonic, sink=sink, land_after_s=5.0))
-    vehicles: list[MavlinkVehicle] = [link.add_vehicle(f"a{i}", MavlinkVehicleOptions(system_id=i + 1),
-                                                       VehicleLimits()) for i in range(n)]
-    link.open(2.0)
+    # land_after_s: no vehicle lands by the watchdog while the others still take off
+    link = make_link(URIS[driver].format(port=port), {}, LinkContext(clock=time.monotonic, sink=sink,
+                                                                     land_after_s=60.0))
+    vehicles: list[Vehicle] = [link.add_vehicle(f"a{i}", {"system_id": i + 1}, VehicleLimits()) for i in range(n)]
+    link.open(5.0)
     emu = MavlinkEmulator(world, [EmulatedVehicle(a, i + 1, port, native=FrameParams(origin_m=p, convention="ned"))
                                   for i, (a, p) in enumerate(starts.items())]).start()
     try:
@@ -115,12 +123,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vehicles", type=int, nargs="*", default=[1, 8, 32], help="cases (default: 1 8 32)")
     p.add_argument("--seconds", type=float, default=3.0, help="ingest window per case [s] (default 3)")
     p.add_argument("--commands", type=int, default=20, help="commands per vehicle for the latency (default 20)")
+    p.add_argument("--driver", choices=sorted(URIS), default="mavlink", help="the driver measured (default mavlink)")
     a = p.parse_args(argv)
+    print(f"driver: {a.driver} ({URIS[a.driver].split('://')[0]})")
     print("| vehicles | connect+arm+take-off [s] | odometry per vehicle min / median [Hz] | odometry in all [1/s] "
           "| command latency p50 / p99 / max [ms] |")
     print("|---:|---:|---:|---:|---:|")
     for n in a.vehicles:
-        r = run(n, a.seconds, a.commands)
+        r = run(n, a.seconds, a.commands, a.driver)
         print(f"| {n} | {r['ready_s']:.1f} | {r['odom_min_hz']:.1f} / {r['odom_median_hz']:.1f} | "
               f"{r['odom_total_per_s']:.0f} | {r['cmd_p50_ms']:.2f} / {r['cmd_p99_ms']:.2f} / {r['cmd_max_ms']:.2f} |",
               flush=True)
