@@ -125,8 +125,9 @@ def test_config_of_a_file_is_not_called_the_built_in_default(tmp_path: Path) -> 
 
 
 def test_errors_png_title_and_time_axis_label_do_not_overlap(tmp_path: Path, monkeypatch: Any) -> None:
+    from test_plots import write_synthetic_run  # tests/unit is on sys.path (not a package): works run alone too
+
     from groundstation.app import plots
-    from tests.unit.test_plots import write_synthetic_run
 
     figs: list[Any] = []
     real_save = plots._save
