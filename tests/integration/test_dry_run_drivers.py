@@ -9,10 +9,10 @@ docs/benchmarks.md) by a stated factor, and against the error the encirclement s
 escapes during the take-off): the figures of full 30 s runs, and what each part costs, are in docs/benchmarks.md
 ("Dry runs through the real drivers").
 
-Factors: MAVLink and MAVSDK 4 (measured 2.2-3x); a Tello on dead reckoning 40 (measured 5-30x in full runs: the drift of
-integrating whole-dm/s velocities from 10 Hz state packets, turned by a 1-degree yaw, dominates and varies from run
-to run; this only checks that the encirclement converges from its ~6 m start); a Tello on a motion-capture bridge's
-poses (``--mocap``) in a mixed team 8 (measured 2.6-5x alone: its 0.15 s response lag).
+Factors: MAVLink and MAVSDK 4 (measured 2-3x in full runs); a Tello on dead reckoning 40 (measured 5-29x: the
+drift of integrating whole-dm/s velocities from 10 Hz state packets dominates and varies from run to run; this only
+checks that the encirclement converges from its ~6 m start); a Tello on a motion-capture bridge's poses
+(``--mocap``) in a mixed team 8 (measured 2-3.6x alone: its 0.15 s response lag).
 
 ``prepare`` (the config rewriting) is tested without sockets at the end.
 """
