@@ -200,6 +200,10 @@ class ServiceConfig:
     on_agent_lost: what the rest of a team does when one of its agents leaves (liveliness token
         gone, or silent for ``drop_after_s``): ``respace`` (carry on, evenly re-spaced) or ``hold``
         (hold position until an operator's ``control`` ``resume`` or ``start``, or the agent returns).
+    shards, shard: the teams are split over ``shards`` service processes (docs/scaling.md); this one
+        is number ``shard`` (0-based) and owns the teams ``[[targets]]`` lists at positions ``j`` with
+        ``j % shards == shard`` (:func:`owned_teams`). Everyone reads ``shards``: a driver host then
+        takes commands from up to that many service sessions, each agent from one.
     """
 
     mode: str = "lockstep"
@@ -220,6 +224,8 @@ class ServiceConfig:
     max_range_m: float = 10_000.0
     outside_range_gate_m: float = 1.0
     on_agent_lost: str = "respace"
+    shards: int = 1
+    shard: int = 0
 
 
 @dataclass(frozen=True)
@@ -404,6 +410,14 @@ def paper_scenario() -> Config:
         ),
         targets=(TargetConfig(id="target", agents=("a1", "a2")),),
     )
+
+
+def owned_teams(cfg: Config) -> tuple[str, ...]:
+    """The target ids of the teams this service process owns: every ``shards``-th of ``[[targets]]``
+    from position ``shard`` (round robin in config order: the same answer in every process that
+    reads the same config; all teams when ``service.shards`` is 1)."""
+    s = cfg.service
+    return tuple(t.id for j, t in enumerate(cfg.targets) if j % s.shards == s.shard)
 
 
 def multi_team_scenario(n_teams: int, agents_per_team: int = 2, spacing_m: float = 30.0) -> Config:
@@ -754,6 +768,8 @@ def check_ranges(cfg: Config) -> Config:
     _require(cfg.service.on_agent_lost in ("respace", "hold"), "service.on_agent_lost", "must be 'respace' or 'hold'",
              cfg.service.on_agent_lost)
     _in_range("failsafe.land_below_battery_pct", cfg.failsafe.land_below_battery_pct, 0.0, 100.0, "% (0: off)")
+    _require(1 <= s.shards <= 1024, "service.shards", "must be an integer in [1, 1024]", s.shards)
+    _require(0 <= s.shard < s.shards, "service.shard", f"must be in [0, service.shards - 1 = {s.shards - 1}]", s.shard)
     e = cfg.estimator
     _in_range("estimator.excitation_threshold_m2", e.excitation_threshold_m2, 0.0, 1e12, "m^2")
     _in_range("estimator.min_baseline_m", e.min_baseline_m, 0.0, MAX_CONFIG_POSITION_M, "m")
