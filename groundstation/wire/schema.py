@@ -175,10 +175,12 @@ class Clock(_Base, kw_only=True):
 
 
 class TickDone(_Base, kw_only=True):
-    """``<p>/service/tick_done``: the service has answered a tick."""
+    """``<p>/service/tick_done``: the service has answered a tick (``teams``: the teams a shard answered
+    for, when several service processes share the teams; absent: all)."""
 
     tick: Tick
     agents: IdList | UnsetType = UNSET
+    teams: IdList | UnsetType = UNSET
 
 
 class Truth(_Base, kw_only=True):

@@ -381,7 +381,8 @@ SCHEMAS: dict[str, Schema] = {
         "agents": (_id_list(), True),
         "ranges": (_id_lists(), False),
     },
-    "tick_done": {**_COMMON, "tick": (_TICK, True), "agents": (_id_list(), False)},
+    "tick_done": {**_COMMON, "tick": (_TICK, True), "agents": (_id_list(), False),
+                  "teams": (_id_list(), False)},  # (optional, added within v1 for sharded services)
     "truth": {
         **_COMMON,
         "tick": (_TICK, True),
