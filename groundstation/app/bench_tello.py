@@ -13,7 +13,8 @@ Everything stays on loopback: the emulated drones answer from 127.0.0.2, 127.0.0
   poll, parsing, the sink, ``Vehicle.command`` (which sends its first rc at once), loopback UDP back.
 - **dead-reckoning drift**: one drone flies a 1.2 m circle at 0.5 m/s for ``--drift-seconds`` (60 s), steered on
   its own dead-reckoned odometry (a circle-following P controller); the distance between that odometry,
-  mapped to the world by the agent's frame, and the emulator's truth [m]: at the end, max, RMS. On the
+  mapped to the world by the agent's frame, and the emulator's truth [m]: at the end, max, RMS; with the
+  driver's velocity estimate (the default) and with the state's velocity integrated as it comes. On the
   emulator the drift comes from the state string's resolution (velocity in whole dm/s, yaw in whole degrees)
   and the 10 Hz integration; a real Tello's optical flow adds its own.
 
@@ -98,7 +99,7 @@ class _Rig:
         self.emu.close()
 
 
-def _rig(n: int) -> _Rig:
+def _rig(n: int, velocity_resolution_mps: float = 0.1) -> _Rig:
     from groundstation.drivers.tello import TelloLink, TelloLinkOptions
 
     local, state = _ports()
@@ -113,7 +114,8 @@ def _rig(n: int) -> _Rig:
     sink = _Sink()
     frames = {nm: VehicleFrame(FrameParams(origin_m=(*starts[nm], 0.0), yaw_rad=0.0)) for nm in names}
     link = TelloLink("tello://127.0.0.2", TelloLinkOptions(command_port=port, local_command_port=local,
-                                                           state_port=state, wifi_poll_s=0),
+                                                           state_port=state, wifi_poll_s=0,
+                                                           velocity_resolution_mps=velocity_resolution_mps),
                      LinkContext(clock=time.monotonic, sink=sink, land_after_s=5.0, resources={"frames": frames}))
     for i, nm in enumerate(names):
         link.add_vehicle(nm, {"ip": f"127.0.0.{i + 2}"}, LIMITS)
@@ -205,9 +207,11 @@ def state_to_rc(seconds: float) -> dict[str, float]:
             "max_ms": float(a.max())}
 
 
-def drift(seconds: float, radius_m: float = 1.2, speed_mps: float = 0.5) -> dict[str, float]:
-    """Dead-reckoning drift [m] of one drone flying a circle for ``seconds``, steered on its own odometry."""
-    r = _rig(1)
+def drift(seconds: float, radius_m: float = 1.2, speed_mps: float = 0.5,
+          velocity_resolution_mps: float = 0.1) -> dict[str, float]:
+    """Dead-reckoning drift [m] of one drone flying a circle for ``seconds``, steered on its own odometry.
+    ``velocity_resolution_mps`` 0: the state's velocity integrated as it comes (no rc-model estimate)."""
+    r = _rig(1, velocity_resolution_mps)
     nm = r.names[0]
     v = r.link.vehicles[nm]
     frame = r.frames[nm]
@@ -261,9 +265,10 @@ def main(argv: list[str] | None = None) -> int:
     lat = state_to_rc(a.seconds)
     print(f"state -> rc latency (1 drone, {lat['samples']:.0f} states): p50 {lat['p50_ms']:.1f} ms, "
           f"p99 {lat['p99_ms']:.1f} ms, max {lat['max_ms']:.1f} ms", flush=True)
-    dr = drift(a.drift_seconds)
-    print(f"dead-reckoning drift over a {dr['seconds']:.0f} s circle (r 1.2 m, 0.5 m/s): final {dr['final_m']:.3f} m, "
-          f"max {dr['max_m']:.3f} m, RMS {dr['rms_m']:.3f} m", flush=True)
+    for label, res in (("the driver's velocity estimate", 0.1), ("the state's velocity as it comes", 0.0)):
+        dr = drift(a.drift_seconds, velocity_resolution_mps=res)
+        print(f"dead-reckoning drift over a {dr['seconds']:.0f} s circle (r 1.2 m, 0.5 m/s), {label}: "
+              f"final {dr['final_m']:.3f} m, max {dr['max_m']:.3f} m, RMS {dr['rms_m']:.3f} m", flush=True)
     return 0
 
 
