@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 from groundstation.app.emulated import DRIVERS
+from groundstation.app.shards import parse_shard, with_shards
 from groundstation.config import Config, ConfigError, check, load, paper_scenario
 from groundstation.wire.protocol import CONTROL_ACTIONS
 
@@ -182,10 +183,16 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("service", help="run the TPE/DASC service alone", description="Run the service alone.")
     _add_common(s)
     s.add_argument("--mode", choices=["lockstep", "realtime"], help="service mode (default: service.mode)")
+    s.add_argument("--shard", type=parse_shard, metavar="I/N",
+                   help="be shard I (0-based) of N service processes: own every N-th team of [[targets]] from "
+                        "position I, ignore the others' (service.shard, service.shards; docs/scaling.md)")
     w = sub.add_parser("sim", help="run the SITL world alone (connects to the service)",
                        description="Run the SITL world and its loopback drivers alone.")
     _add_common(w)
     _add_run_flags(w)
+    w.add_argument("--shards", type=_count, metavar="N",
+                   help="the teams are answered by N service shards: wait for every team's tick_done, take "
+                        "commands from up to N service sessions (default: service.shards)")
     c = sub.add_parser("config", help="print the default config as TOML", description="Print a config as TOML.")
     _add_common(c)
     b = sub.add_parser("bench", help="run the benchmarks and print their tables",
@@ -486,9 +493,9 @@ def _main(argv: list[str] | None = None) -> int:
             sys.stdout.write(dump(cfg, str(args.config) if args.config else None))
             return 0
         if args.command == "service":
-            return _run_service(cfg)
+            return _run_service(with_shards(cfg, shard=args.shard))
         if args.command == "sim":
-            return _run_sim(cfg, args)
+            return _run_sim(with_shards(cfg, shards=args.shards), args)
         if args.command is None and (args.driver != "sitl" or args.driver_agents or args.mocap) and not args.sitl:
             parser.error("--driver, --driver-agents and --mocap go with --sitl (a dry run: groundstation --sitl "
                          "--driver tello)")
