@@ -19,7 +19,9 @@ checks that the encirclement converges from its ~6 m start); a Tello on a motion
 
 from __future__ import annotations
 
+import csv
 import json
+import math
 import os
 import signal
 import subprocess
@@ -81,7 +83,14 @@ def test_tello_dry_run_encircles_through_djitellopy(config_file: Path, tmp_path:
     assert summary["estimation_error_m"]["settled_p95"] <= 40 * LOCKSTEP_EST_P95_M, summary["estimation_error_m"]
     assert summary["as_error_m"]["settled_p95"] <= 40 * LOCKSTEP_AS_P95_M, summary["as_error_m"]
     assert summary["rejected_by_reason"] == {}
-    assert (tmp_path / "run" / "ticks.csv").exists() and (tmp_path / "run" / "agents.csv").exists()
+    # the external ranges are the simulated sensor's: the true horizontal distance of the tick they are filed under
+    target = {r["tick"]: (float(r["target_x_m"]), float(r["target_y_m"]))
+              for r in csv.DictReader((tmp_path / "run" / "ticks.csv").open())}
+    off = sorted(abs(math.hypot(float(r["x_m"]) - target[r["tick"]][0], float(r["y_m"]) - target[r["tick"]][1])
+                     - float(r["range_m"]))
+                 for r in csv.DictReader((tmp_path / "run" / "agents.csv").open())
+                 if r["range_m"] and r["tick"] in target)
+    assert len(off) > 100 and off[int(0.95 * len(off))] <= 0.02, off[-10:]
 
 
 @pytest.mark.slow
