@@ -241,7 +241,7 @@ class Stack:
             # and a real driver integrates on its clock (a Tello's dead reckoning)
             host_clock: Callable[[], float] = time.monotonic if self.emulation is not None else lambda: world.t_s
             if self.emulation is not None:
-                self.emulation.start(world, drv_side, host_clock)  # the emulated vehicles answer before any link
+                self.emulation.start(world, drv_side, host_clock)  # they answer before any link opens
             fleet = Fleet.from_config(cfg, drv_side, clock=host_clock, resources={"sitl_world": world},
                                       schemes={"sitl"} if self.sitl_only else None)
             if self.recorder is not None:
