@@ -689,7 +689,8 @@ class Px4MavsdkVehicle(Vehicle):
             time.sleep(0.2)
         with self._link.lock:
             self._state, self._release = _Offboard.IDLE, True
-        self._link.run(self._release_stream(), 1.0, f"{self._name()}: release the set-point stream")
+        self._link.kick()  # the watchdog stops MAVSDK's stream (only it touches the Offboard plugin)
+        self._wait(lambda: self._offboard is None, 1.0)
         raise DriverError(f"{self._name()}: OFFBOARD not entered ({last}; mode {self.mode})")
 
     def resume_offboard(self, timeout_s: float) -> None:
