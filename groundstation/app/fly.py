@@ -30,7 +30,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from groundstation.app.keys import KeyAction, KeyReader, operator_actions
 from groundstation.app.launcher import EMERGENCY, Stack
@@ -40,6 +40,9 @@ from groundstation.drivers.base import DriverError
 from groundstation.drivers.host import DriverHost, PhaseResult
 from groundstation.wire.auth import ReplayGuard
 from groundstation.wire.protocol import ProtocolError
+
+if TYPE_CHECKING:
+    from groundstation.app.emulated import Emulation
 
 log = logging.getLogger("groundstation.fly")
 
@@ -202,7 +205,7 @@ def _say(console: Any, text: str) -> None:
 
 
 def run_fly(cfg: Config, opts: FlyOptions, console: Any = None,
-            emulation: Any = None) -> tuple[dict[str, Any], int]:
+            emulation: Emulation | None = None) -> tuple[dict[str, Any], int]:
     """Fly the config's vehicles; returns (summary, exit code: 0 ok, 1 a phase failed).
 
     emulation: a driver dry run's emulators (``groundstation --sitl --driver ...``,

@@ -38,7 +38,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from groundstation.app.recorder import Recorder
 from groundstation.bus import Bus
@@ -49,6 +49,9 @@ from groundstation.service.service import Service
 from groundstation.sitl.build import build_world
 from groundstation.wire.auth import KeyFileError, new_key, read_key_file
 from groundstation.wire.protocol import Keys
+
+if TYPE_CHECKING:
+    from groundstation.app.emulated import Emulation
 
 log = logging.getLogger("groundstation.launcher")
 
@@ -174,7 +177,7 @@ class Stack:
     record: bool = True
     role: str = "all"
     sitl_only: bool = False
-    emulation: Any = None
+    emulation: Emulation | None = None
     keys: Keys = field(init=False)
     svc_bus: Bus | None = None
     drv_bus: Bus | None = None
