@@ -356,3 +356,35 @@ def test_emergency_stop_kills_the_motors_and_stops_the_stream(rig: Rig) -> None:
     v.command(VelocityCommand(0.5, 0.0, 0.0, None, time.monotonic() + 5.0))
     time.sleep(0.2)
     assert rig.setpoints() == n
+
+
+def test_after_a_frozen_process_mavsdk_retakes_offboard_until_the_driver_stops_it(rig: Rig) -> None:
+    """What the real PX4 showed (docs/drivers/px4.md): the whole process frozen past COM_OF_LOSS_T, PX4 falls back;
+    when it continues, libmavsdk's thread re-sends the stale set-point before the driver's loop runs and PX4 takes
+    OFFBOARD back by itself; the driver then sees its gap, zeroes the set-point and stops the stream, and PX4's
+    failsafe has the vehicle for good."""
+    v = rig.vehicles[0]
+    rig.up(v)
+    ap = rig.emu.vehicle(1)
+    sim = rig.world.vehicles["v0"]
+    with rig.emu.lock:
+        ap.params["COM_OBL_RC_ACT"] = (5, ap.params["COM_OBL_RC_ACT"][1])
+        real_setpoint = ap.setpoint
+    v.command(VelocityCommand(0.5, 0.0, 0.0, None, time.monotonic() + 0.4))  # north; it expires during the freeze
+    time.sleep(0.2)
+    with rig.link.lock:  # the link's loop is frozen ...
+        with rig.emu.lock:  # ... and so is MAVSDK's stream (a frozen process sends nothing)
+            ap.setpoint = lambda msg, now_s: None  # type: ignore[method-assign]
+        time.sleep(1.3)
+        assert ap.mode == "auto.loiter"  # PX4's offboard-loss failsafe
+        with rig.emu.lock:  # the process continues: libmavsdk's thread first, with the last set-point it had
+            ap.setpoint = real_setpoint
+        assert wait(lambda: ap.mode == "offboard", 0.5)  # taken back by PX4 itself
+        assert float(sim.velocity_mps[1]) == pytest.approx(0.5)  # flying the stale set-point
+    assert wait(lambda: float(np.linalg.norm(sim.velocity_mps)) == 0.0, 0.2)  # the driver's first tick: zero
+    st = v.status()
+    assert st.authority is Authority.PILOT and "stalled" in st.detail, st
+    assert wait(lambda: ap.mode == "auto.loiter", 1.5)  # the stream stopped: PX4 falls back again, for good
+    n = rig.setpoints()
+    fly(v, (0.5, 0.0, 0.0), 0.5)
+    assert ap.mode == "auto.loiter" and rig.setpoints() == n
