@@ -152,7 +152,9 @@ def test_takeoff_enters_offboard_and_velocity_is_flown_in_local_ned(rig: Rig) ->
                                                                    abs=0.05)
     periods = rig.link.sent_setpoint_periods_s[-40:]
     assert statistics.median(periods) == pytest.approx(0.05, abs=0.005)  # 20 Hz
-    assert max(periods) < 0.1
+    # What PX4 needs is a stream above 2 Hz (a gap under COM_OF_LOSS_T / 2 = 0.5 s, with room): one period
+    # stretched by the scheduler on a loaded 2-core machine (0.158 s was seen) is not a fault, a stall is.
+    assert max(periods) < 0.25
 
 
 def test_the_watchdog_holds_at_the_deadline_and_lands_land_after_s_later(rig: Rig) -> None:
