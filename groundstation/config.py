@@ -358,7 +358,11 @@ class TargetConfig:
 
 @dataclass(frozen=True)
 class Config:
-    """The whole configuration. ``dt_s`` is one control tick [s]."""
+    """The whole configuration. ``dt_s`` is one control tick [s].
+
+    ranging: the raw ``[ranging]`` table (camera ranging: marker bodies, intrinsics, video fps), kept as read;
+    the vision layer validates it where it is used (``groundstation.vision.settings.ranging_from_dict``, errors
+    naming the key; ``groundstation --sitl --driver tello --ranging vision``, docs/ranging.md)."""
 
     dt_s: float = 0.1
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
@@ -372,6 +376,7 @@ class Config:
     links: tuple[LinkConfig, ...] = (LinkConfig(id="sitl", uri="sitl://"),)
     agents: tuple[AgentConfig, ...] = ()
     targets: tuple[TargetConfig, ...] = ()
+    ranging: dict[str, Any] = field(default_factory=dict)
 
     @property
     def rate_hz(self) -> float:

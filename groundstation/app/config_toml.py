@@ -68,6 +68,8 @@ def header(source: str | None = None) -> str:
 def dump(cfg: Config, source: str | None = None) -> str:
     """The TOML text of ``cfg``; ``source``: the file it was loaded from (None: the built-in default)."""
     out = [header(source), f"dt_s = {_value(cfg.dt_s)}", ""]
+    if cfg.ranging:  # the raw [ranging] table, inline (a top-level key: before the first table header)
+        out[-1:] = [f"ranging = {_value(cfg.ranging)}", ""]
     for section in ("zenoh", "service", "estimator", "controller", "limits", "failsafe", "sim", "flight"):
         out.extend(_table(section, getattr(cfg, section)))
         out.append("")
