@@ -15,6 +15,13 @@ its own take-off ends. Commands for a vehicle whose gate is not armed are not fl
 loop on the wall clock) applies what the gates decide over time: hold when a command
 expires or the service goes away, land after ``land_after_s``; and publishes status.
 :meth:`shutdown` holds and then lands every vehicle, all at once; every exit path ends in it.
+
+Commands are flown only from the service session the host is bound to (with a bus key:
+:meth:`bind_service`, else the first signer). With several service shards
+(:attr:`DriverHost.max_services` > 1, ``service.shards``) each agent is bound on its own, to the first
+of at most ``max_services`` sessions that signs a command for it, so one host serves agents of
+several shards; a further session, or another session for an agent already bound, is still refused
+(``other_service``).
 """
 
 from __future__ import annotations
@@ -103,9 +110,13 @@ class DriverHost:
         """A flying vehicle whose status reports a battery below this [%] is landed (0: off)."""
         self.require_signed = bus.verifier is not None
         """With a bus key, only commands signed with it are accepted (:mod:`groundstation.wire.auth`)."""
-        self.bound_sid: str | None = None
-        """The signing session id of the service this host takes commands from (:meth:`bind_service`,
-        else the first signed command's); commands of any other session are refused."""
+        self._bound: dict[str, str] = {}
+        """Agent -> the signing session id of the service whose commands it flies (:meth:`bind_service`, else the
+        first signed command's; see :attr:`max_services`); commands of any other session are refused."""
+        self.max_services = 1
+        """How many service sessions this host may be bound to at once (``service.shards``). 1: the first signed
+        command binds every vehicle to its session; more: each vehicle is bound to the first session that signs
+        a command for it, among at most this many."""
         self.refused: Counter[str] = Counter()
         """Commands refused, by reason (``other_service``, ``replayed``, ``service_lost``)."""
         self._refused_logged: set[str] = set()
@@ -180,10 +191,31 @@ class DriverHost:
         self.bus.watch_presence(keys.alive_service(), self._on_service_presence)
         self.bus.subscribe(keys.control(), self._on_control, require_signed=self.require_signed)
 
-    def bind_service(self, sid: str | None) -> None:
-        """Take commands only from the session signing as ``sid`` (the launcher knows its service's)."""
+    @property
+    def bound_sid(self) -> str | None:
+        """The one service session every bound vehicle takes commands from (None: none bound, or several)."""
         with self._lock:
-            self.bound_sid = sid
+            sids = set(self._bound.values())
+        return next(iter(sids)) if len(sids) == 1 else None
+
+    @bound_sid.setter
+    def bound_sid(self, sid: str | None) -> None:
+        self.bind_service(sid)
+
+    def bound_sids(self) -> dict[str, str]:
+        """Agent -> the service session it takes commands from (the bound agents only)."""
+        with self._lock:
+            return dict(self._bound)
+
+    def bind_service(self, sid: str | None, agents: Iterable[str] | None = None) -> None:
+        """Take commands only from the session signing as ``sid`` (the launcher knows its service's), for
+        ``agents`` (default: every vehicle); ``sid`` None unbinds them (the next signer binds)."""
+        with self._lock:
+            for aid in (list(self._slots) if agents is None else [a for a in agents if a in self._slots]):
+                if sid is None:
+                    self._bound.pop(aid, None)
+                else:
+                    self._bound[aid] = sid
 
     def resume(self, reason: str = "operator", ids: Iterable[str] | None = None) -> list[str]:
         """An operator's decision: end an operator hold, and after a loss of the service fly the
@@ -192,8 +224,13 @@ class DriverHost:
         with self._lock:
             now = self.clock()
             slots = self._pick(ids)
-            if any(s.gate.lost for s in slots):
-                self.bound_sid = None
+            if self.max_services <= 1:
+                if any(s.gate.lost for s in slots):
+                    self._bound.clear()
+            else:  # shards: the vehicles cut off from their service fly the next session that signs for them
+                for s in slots:
+                    if s.gate.lost:
+                        self._bound.pop(s.vehicle.agent_id, None)
             out = [s.vehicle.agent_id for s in slots if s.flight_armed and (s.gate.lost or s.gate.on_operator_hold)
                    and s.gate.resume(now)]
             for aid in out:
@@ -556,13 +593,15 @@ class DriverHost:
         with self._lock:
             sid = ids.get("sid")
             if sid is not None:  # signed (the bus checked the signature): bound service only, no replays
-                if self.bound_sid is None and not any(s.gate.lost for s in self._slots.values()):
-                    self.bound_sid = sid
-                    log.info("taking commands from the service signing as %s", sid)
-                if sid != self.bound_sid:
-                    self._refuse("other_service", f"{slot.vehicle.agent_id}: signed by session {sid}, not by the "
-                                                  f"service this host is bound to ({self.bound_sid}); a restarted "
-                                                  "service is flown only after an operator resumes")
+                aid = slot.vehicle.agent_id
+                bound = self._bound.get(aid)
+                if bound is None:
+                    self._bind_first(slot, sid)
+                    bound = self._bound.get(aid)
+                if sid != bound:
+                    self._refuse("other_service", f"{aid}: signed by session {sid}, not by the service this "
+                                                  f"vehicle is bound to ({bound}); a restarted service is flown "
+                                                  "only after an operator resumes")
                     return
                 try:
                     self._replay.check(sid, self.bus.keys.cmd(slot.vehicle.agent_id), int(msg["seq"]))
@@ -591,6 +630,22 @@ class DriverHost:
         self._flush_events()
         if self.on_command is not None:
             self.on_command(slot.vehicle.agent_id, cmd)
+
+    def _bind_first(self, slot: _Slot, sid: str) -> None:
+        """The first signed command for an unbound vehicle (host lock held): one service (``max_services`` 1)
+        binds every vehicle, while none has lost the service; shards: this vehicle, while it has not lost its
+        service, to ``sid`` if that is a session already bound or there is room for one more."""
+        if self.max_services <= 1:
+            if not self._bound and not any(s.gate.lost for s in self._slots.values()):
+                self._bound = dict.fromkeys(self._slots, sid)
+                log.info("taking commands from the service signing as %s", sid)
+            return
+        sids = set(self._bound.values())
+        if not slot.gate.lost and (sid in sids or len(sids) < self.max_services):
+            self._bound[slot.vehicle.agent_id] = sid
+            if sid not in sids:
+                log.info("taking commands from the service signing as %s (a shard: %d of at most %d sessions)",
+                         sid, len(sids) + 1, self.max_services)
 
     def _on_service_presence(self, key: str, alive: bool) -> None:
         if key != self.bus.keys.alive_service():

@@ -8,7 +8,9 @@ Lockstep (``run_lockstep``), per tick k:
    which the DriverHost publishes;
 2. the world publishes ground truth ``<prefix>/sim/truth`` and ``<prefix>/clock`` (tick k);
 3. it waits (at most ``lockstep_timeout_s`` of wall time) for the service's
-   ``<prefix>/service/tick_done`` of tick k; the commands of tick k arrived before it;
+   ``<prefix>/service/tick_done`` of tick k, and the tick-k command of every agent it names; with
+   several service shards (``service.shards``), for the ``tick_done`` of tick k of every team that
+   has a vehicle here (each shard's names its ``teams``; one without ``teams`` answers for all);
 4. the hosts apply the commands (expiry is checked against simulated time) and
    the world advances to k + 1, paced to ``speed`` times real time unless unpaced.
 
@@ -51,8 +53,12 @@ class SimRunner:
         self.fleet = fleet or Fleet.from_config(cfg, bus, clock=lambda: self.world.t_s,
                                                 resources={"sitl_world": self.world}, schemes={"sitl"})
         self.host = self.fleet.host
-        self._done_tick = -1
-        self._done_agents: list[str] = []
+        self.host.max_services = max(self.host.max_services, cfg.service.shards)  # each shard signs as its own session
+        vehicles = set(self.world.vehicles)
+        self._teams_here = frozenset(t.id for t in cfg.targets if vehicles & set(t.agents))
+        """The teams with a vehicle in this world: a tick is answered once every one of them is."""
+        self._done: dict[int, tuple[set[str], list[str], bool]] = {}
+        """Per tick: (the teams answered, the agents commanded, whether a tick_done without ``teams`` came)."""
         self._cond = threading.Condition()
         self._seq = 0
         self.stop_event = threading.Event()
@@ -88,20 +94,34 @@ class SimRunner:
     def _on_tick_done(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
         tick = int(msg["tick"])
         with self._cond:
-            if tick > self._done_tick:
-                self._done_tick = tick
-                self._done_agents = [a for a in msg.get("agents", []) if a in self.world.vehicles]
-                self._cond.notify_all()
+            if tick < self.world.tick - 1:
+                return  # late: that tick is over
+            teams, agents, everyone = self._done.setdefault(tick, (set(), [], False))
+            agents.extend(a for a in msg.get("agents", []) if a in self.world.vehicles)
+            if "teams" in msg:
+                teams.update(msg["teams"])
+            elif not everyone:
+                self._done[tick] = (teams, agents, True)
+            for old in [t for t in self._done if t < tick - 8]:  # (bounded: a few ticks are in flight at most)
+                del self._done[old]
+            self._cond.notify_all()
 
     def _on_cmd_seen(self, agent_id: str, cmd: Command) -> None:
         with self._cond:
             self._cond.notify_all()
 
+    def _covered(self, tick: int) -> bool:
+        """The tick_done messages of ``tick`` answer for every team with a vehicle here."""
+        rec = self._done.get(tick)
+        return rec is not None and (rec[2] or self._teams_here <= rec[0])
+
     def _tick_answered(self, tick: int) -> bool:
-        """tick_done(tick) arrived and so did the tick-``tick`` command of every agent it names."""
-        if self._done_tick < tick:
-            return False
-        return all(self.host.last_command_tick(a) == tick for a in self._done_agents) or self._done_tick > tick
+        """The tick_done(tick) of every team arrived and so did the tick-``tick`` command of every agent they
+        name (or a later tick is already answered for every team)."""
+        if not self._covered(tick):
+            return any(t > tick and self._covered(t) for t in self._done)
+        return (all(self.host.last_command_tick(a) == tick for a in self._done[tick][1])
+                or any(t > tick and self._covered(t) for t in self._done))
 
     def _publish_tick(self) -> None:
         w = self.world

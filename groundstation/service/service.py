@@ -43,6 +43,11 @@ agent whose odometry is stale is told to hold).
 Every exit path of :meth:`Service.run` ends in :meth:`Service.shutdown`, which
 commands every known agent to hold and then to land.
 
+Shards (``service.shards`` > 1, docs/scaling.md): this service owns only the teams
+:func:`groundstation.config.owned_teams` gives it. The configured agents and the targets of the
+other teams are another shard's: their messages and tokens are ignored here (not rejected, not
+counted, not admitted as outside agents), and in lockstep its ``tick_done`` names its ``teams``.
+
 Events (an agent appeared, joined or left; a virtual target jumped; the estimator detected a
 jump; the estimate became ambiguous or poorly observed, or the target was re-acquired; the
 failsafe actions the service takes: hold on stale odometry, resume, hold and land at the end;
@@ -67,7 +72,7 @@ from typing import Any
 import numpy as np
 
 from groundstation.bus import Bus
-from groundstation.config import Config, TargetConfig
+from groundstation.config import Config, TargetConfig, owned_teams
 from groundstation.core import admission
 from groundstation.core.encircle import BoostState, team_commands
 from groundstation.core.estimator import Estimate
@@ -182,7 +187,15 @@ class Service:
         self.admission = admission.AdmissionPolicy(
             frozenset(a.id for a in cfg.agents), sc.accept_new_agents, frozenset(sc.admit_agents),
             sc.max_unknown_agents)
-        self.agents: dict[str, AgentTrack] = {a.id: self._new_track(a.id, True) for a in cfg.agents}
+        mine = owned_teams(cfg)
+        owned = set(mine)
+        self.owned_teams: tuple[str, ...] | None = mine if sc.shards > 1 else None
+        """The target ids of the teams this shard owns (None: one service owns all)."""
+        self._foreign_targets = frozenset(t.id for t in cfg.targets if t.id not in owned)
+        self._foreign_agents = frozenset(a for t in cfg.targets if t.id not in owned for a in t.agents)
+        """Another shard's targets and configured agents: ignored here."""
+        self.agents: dict[str, AgentTrack] = {a.id: self._new_track(a.id, True) for a in cfg.agents
+                                              if a.id not in self._foreign_agents}
         self.rejected_by_reason: Counter[str] = Counter()
         """Valid inputs the service rejected (plausibility, admission), by reason."""
         self.rejected_by_agent: dict[str, Counter[str]] = {}
@@ -194,7 +207,9 @@ class Service:
         self.teams: dict[str, Team] = {}
         self._limits = {a.id: cfg.limits_for(a.id) for a in cfg.agents}
         """Per configured agent, the central limits tightened by its own (others: the central ones)."""
-        for i, t in enumerate(cfg.targets):
+        for i, t in enumerate(cfg.targets):  # (i: the target's place in the config, which seeds a virtual one)
+            if t.id not in owned:
+                continue
             self.teams[t.id] = Team(t, list(t.agents), make_estimator(cfg, t), virtual=VirtualTarget(
                 t.motion, cfg.dt_s, cfg.sim.seed, i, cfg.sim.range_noise_m, cfg.sim.dropout_probability)
                 if t.virtual else None)
@@ -363,6 +378,8 @@ class Service:
 
     def _on_agent_msg(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
         aid = ids["agent"]
+        if aid in self._foreign_agents or (kind == "range" and ids["target"] in self._foreign_targets):
+            return  # another shard's (for an outside agent: a range to another shard's target joins nothing here)
         now = self.clock()
         with self._lock:
             keys = self.bus.keys
@@ -441,6 +458,8 @@ class Service:
 
     def _on_presence(self, key: str, alive: bool) -> None:
         aid = key.rsplit("/", 1)[-1]
+        if aid in self._foreign_agents:
+            return  # another shard's agent
         with self._lock:
             tr = self.agents.get(aid)
             if tr is None:
@@ -834,9 +853,11 @@ class Service:
                 now = float(msg["t"])
                 try:
                     commanded = self.step(tick, now, tick)
-                    self.bus.publish("tick_done", self.bus.keys.tick_done(),
-                                     {"v": 1, "t": now, "seq": self._seq_for(self.bus.keys.tick_done()), "tick": tick,
-                                      "agents": commanded})
+                    done: dict[str, Any] = {"v": 1, "t": now, "seq": self._seq_for(self.bus.keys.tick_done()),
+                                            "tick": tick, "agents": commanded}
+                    if self.owned_teams is not None:
+                        done["teams"] = list(self.owned_teams)  # a shard answers for its own teams only
+                    self.bus.publish("tick_done", self.bus.keys.tick_done(), done)
                 except Exception:
                     # A bug in one tick must not end the service: log it; the world times out and
                     # the vehicles run out their last command, then hold.

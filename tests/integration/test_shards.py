@@ -1,0 +1,153 @@
+"""Sharded service (issue 10 part 4, docs/scaling.md): a Zenoh router, 4 service shards and the SITL world, each
+its own process (``groundstation router``, ``groundstation service --shard I/4``, ``groundstation sim``), on
+loopback with scouting off, signed with a bus key file, fly a 4-team scenario in lockstep to exactly the
+trajectories one service gives (bit for bit: each team's arithmetic is the same, whichever process does it).
+
+The reference is the same config in one process (service and world over loopback Zenoh, as the dry run); the
+sharded run's trajectories are the world's ``<p>/sim/truth``, read by an observer session on the router.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from groundstation.app.config_toml import dump
+from groundstation.app.launcher import Stack
+from groundstation.app.run import with_loopback_port
+from groundstation.bus import Bus, free_loopback_port
+from groundstation.config import Config, ZenohSettings, multi_team_scenario, owned_teams
+from groundstation.wire.auth import write_key_file
+from integration.stack_helpers import wait_until
+
+STEPS = 60
+SHARDS = 4
+
+
+def scenario() -> Config:
+    """4 teams of 2, with range noise and dropouts (the estimators have something to do), lockstep."""
+    cfg = multi_team_scenario(4, 2)
+    return cfg.replace(sim=dataclasses.replace(cfg.sim, seed=5, steps=STEPS, range_noise_m=0.05,
+                                               dropout_probability=0.1),
+                       service=dataclasses.replace(cfg.service, mode="lockstep", lockstep_timeout_s=5.0))
+
+
+def one_service(cfg: Config) -> dict[int, dict[str, Any]]:
+    """Per tick, the world's truth (agents and targets) of a one-process lockstep run of ``cfg``."""
+    stack = Stack(with_loopback_port(cfg), speed=math.inf, record=False, sitl_only=True)
+    truths: dict[int, dict[str, Any]] = {}
+    try:
+        stack.open(takeoff=True)
+        runner = stack.runner
+        assert runner is not None
+        runner.on_published = lambda tick, _t: truths.setdefault(tick, runner.world.truth())
+        stack.start_service()
+        done = threading.Event()
+        stack.start_world(STEPS, math.inf, on_done=done.set)
+        assert done.wait(120), "the one-service run did not finish"
+        assert runner.timeouts == 0
+    finally:
+        stack.close("test ended")
+    return truths
+
+
+class Proc:
+    """A ``groundstation`` subcommand in its own process, its stderr collected line by line."""
+
+    def __init__(self, name: str, *args: str) -> None:
+        self.name = name
+        self.lines: list[str] = []
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.p = subprocess.Popen([sys.executable, "-m", "groundstation", *args], stdin=subprocess.DEVNULL,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.p.stderr is not None
+        for line in self.p.stderr:
+            self.lines.append(line.rstrip("\n"))
+
+    def saw(self, text: str) -> bool:
+        return any(text in line for line in self.lines)
+
+    def wait_for(self, text: str, timeout_s: float = 30.0) -> None:
+        ok = wait_until(lambda: self.saw(text) or self.p.poll() is not None, timeout_s, 0.02) and self.saw(text)
+        assert ok, f"{self.name}: no {text!r} within {timeout_s} s; stderr:\n" + "\n".join(self.lines[-30:])
+
+    def stop(self, timeout_s: float = 15.0) -> int:
+        if self.p.poll() is None:
+            self.p.send_signal(signal.SIGINT)
+            try:
+                self.p.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait(5)
+        self._reader.join(5)
+        return self.p.returncode
+
+
+@pytest.mark.slow
+def test_four_shards_fly_the_trajectories_of_one_service(tmp_path: Path) -> None:
+    cfg = scenario()
+    assert [owned_teams(cfg.replace(service=dataclasses.replace(cfg.service, shards=SHARDS, shard=i)))
+            for i in range(SHARDS)] == [("target0",), ("target1",), ("target2",), ("target3",)]
+    reference = one_service(cfg)
+
+    ep = f"tcp/127.0.0.1:{free_loopback_port()}"
+    key_file = tmp_path / "bus.key"
+    write_key_file(key_file)
+    router_toml = tmp_path / "router.toml"
+    router_toml.write_text(dump(cfg.replace(zenoh=ZenohSettings(listen=(ep,)))), encoding="utf-8")
+    swarm = cfg.replace(zenoh=ZenohSettings(mode="client", listen=(), connect=(ep,), bus_key_file=str(key_file)),
+                        service=dataclasses.replace(cfg.service, shards=SHARDS))
+    swarm_toml = tmp_path / "swarm.toml"
+    swarm_toml.write_text(dump(swarm), encoding="utf-8")
+
+    procs: list[Proc] = []
+    observer: Bus | None = None
+    truths: dict[int, dict[str, Any]] = {}
+    try:
+        router = Proc("router", "router", "--config", str(router_toml))
+        procs.append(router)
+        router.wait_for("router: listening on")
+        observer = Bus(ZenohSettings(mode="client", listen=(), connect=(ep,)), name="observer").open()
+        observer.subscribe(observer.keys.truth(),
+                           lambda kind, ids, msg: truths.setdefault(int(msg["tick"]), msg))
+        shards = [Proc(f"shard{i}", "service", "--config", str(swarm_toml), "--shard", f"{i}/{SHARDS}")
+                  for i in range(SHARDS)]
+        procs.extend(shards)
+        for sh in shards:
+            sh.wait_for("service: lockstep")
+        sim = Proc("sim", "sim", "--config", str(swarm_toml), "--steps", str(STEPS), "--speed", "max")
+        procs.append(sim)
+        assert sim.p.wait(60) == 0, "\n".join(sim.lines[-30:])
+        sim._reader.join(5)
+        assert sim.saw(f"sim: done: {STEPS} ticks") and sim.saw("lockstep timeouts 0"), "\n".join(sim.lines[-10:])
+        assert wait_until(lambda: STEPS in truths, 5.0)
+    finally:
+        codes = {p.name: p.stop() for p in reversed(procs)}
+        if observer is not None:
+            observer.close()
+    assert all(c == 0 for c in codes.values()), codes
+    for i, sh in enumerate(shards):  # each shard flew its own team and refused nobody
+        assert sh.saw(f"steps; agents heard from: t{i}a0, t{i}a1") and not any(
+            "refused" in line or "rejected" in line for line in sh.lines), "\n".join(sh.lines[-20:])
+    ticks = sorted(t for t in reference if t < STEPS)
+    assert ticks == list(range(STEPS))
+    for t in ticks:
+        got, want = truths[t], reference[t]
+        assert got["agents"] == want["agents"], f"tick {t}: agents differ"
+        assert got["targets"] == want["targets"], f"tick {t}: targets differ"
+    # the formation moved (the comparison is not of agents at rest)
+    p0, p1 = truths[0]["agents"]["t3a0"], truths[STEPS - 1]["agents"]["t3a0"]
+    assert math.dist((p0["x"], p0["y"]), (p1["x"], p1["y"])) > 1.0
