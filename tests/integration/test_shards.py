@@ -28,6 +28,7 @@ from groundstation.bus import Bus, free_loopback_port
 from groundstation.config import Config, ZenohSettings, multi_team_scenario, owned_teams
 from groundstation.wire.auth import write_key_file
 from integration.stack_helpers import wait_until
+from integration.test_command_auth import Scene
 
 STEPS = 60
 SHARDS = 4
@@ -151,3 +152,39 @@ def test_four_shards_fly_the_trajectories_of_one_service(tmp_path: Path) -> None
     # the formation moved (the comparison is not of agents at rest)
     p0, p1 = truths[0]["agents"]["t3a0"], truths[STEPS - 1]["agents"]["t3a0"]
     assert math.dist((p0["x"], p0["y"]), (p1["x"], p1["y"])) > 1.0
+
+
+def test_a_host_flies_each_agent_from_its_own_shard_and_refuses_the_rest() -> None:
+    """One driver host with agents of two shards (``max_services`` 2): each agent flies the signed commands of
+    the shard session that first commanded it; a third session, another shard's session for a bound agent and
+    an unsigned stranger are refused."""
+    scene = Scene(ids=("v1", "v2", "v3"))
+    try:
+        host = scene.host
+        host.max_services = 2
+        shard_a, shard_b, third = (scene.bus(n, scene.key) for n in ("shard-a", "shard-b", "third"))
+        stranger = scene.bus("stranger", None, mode="client")
+
+        def send(bus: Bus, agent: str, vx_mps: float) -> None:
+            def delivered() -> bool:
+                before = scene.hbus.stats.received
+                scene.cmd(bus, vx_mps, agent=agent)
+                return wait_until(lambda: scene.hbus.stats.received > before, 0.5)
+
+            assert wait_until(delivered, 10.0, period_s=0.0)
+
+        send(shard_a, "v1", 1.0)
+        send(shard_b, "v2", 2.0)
+        scene.step(0.1)
+        assert (scene.vx_of("v1"), scene.vx_of("v2")) == (pytest.approx(1.0), pytest.approx(2.0))
+        assert host.bound_sids() == {"v1": shard_a.sid, "v2": shard_b.sid} and host.bound_sid is None
+        send(third, "v3", 3.0)  # a third service session: more than max_services
+        send(shard_b, "v1", -1.0)  # a shard commanding another shard's agent
+        send(stranger, "v3", 4.0)
+        send(shard_a, "v3", 0.5)  # a bound session may take an agent no one has commanded yet
+        scene.step(0.1)
+        assert host.refused["other_service"] == 2 and scene.hbus.stats.rejected_by_reason["unsigned"] >= 1
+        assert host.bound_sids() == {"v1": shard_a.sid, "v2": shard_b.sid, "v3": shard_a.sid}
+        assert (scene.vx_of("v1"), scene.vx_of("v3")) == (pytest.approx(1.0), pytest.approx(0.5))
+    finally:
+        scene.close()
