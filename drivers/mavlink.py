@@ -161,10 +161,15 @@ class MavlinkVehicleOptions:
     range_target: str = ""
     range_sigma_m: float = 0.02
     allow_unsafe_params: bool = False
+    autopilot: str = "auto"
+    """``auto`` (the first heartbeat decides: PX4 or ArduPilot, ``drivers/ardupilot.py``), ``px4`` or
+    ``ardupilot`` (a heartbeat of the other autopilot is refused and connect fails)."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.system_id <= 254:
             raise ValueError(f"system_id must be in 1..254, got {self.system_id!r}")
+        if self.autopilot not in ("auto", "px4", "ardupilot"):
+            raise ValueError(f"autopilot must be auto, px4 or ardupilot, got {self.autopilot!r}")
 
 
 class _Offboard:
@@ -172,7 +177,15 @@ class _Offboard:
 
 
 class MavlinkVehicle(Vehicle):
-    """One PX4 vehicle on a MAVLink link. State is changed under the link's lock."""
+    """One PX4 vehicle on a MAVLink link. State is changed under the link's lock.
+
+    An ArduPilot heartbeat makes it a :class:`groundstation.drivers.ardupilot.ArduPilotVehicle` (the
+    autopilot-specific parts below are class attributes and methods that one overrides)."""
+
+    _LAND_MODE = "auto.land"
+    _LOSS_PARAM = "COM_OF_LOSS_T"
+    _PREFLIGHT_PARAMS: tuple[str, ...] = PX4_PARAMS
+    _judge_param = staticmethod(judge_param)
 
     def __init__(self, link: MavlinkLink, agent_id: str, options: MavlinkVehicleOptions,
                  limits: VehicleLimits) -> None:
@@ -306,6 +319,11 @@ class MavlinkVehicle(Vehicle):
         if kind == "HEARTBEAT":
             if msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
                 return None
+            if self._hb_count == 0:  # the first heartbeat decides the autopilot (PX4 or ArduPilot)
+                from groundstation.drivers.ardupilot import adopt_autopilot
+
+                if not adopt_autopilot(self, msg.autopilot):
+                    return None
             self._hb_wall_s, self._hb_count = wall_s, self._hb_count + 1
             self._custom_mode, self._base_mode = msg.custom_mode, msg.base_mode
             self._check_offboard(wall_s)
@@ -373,7 +391,7 @@ class MavlinkVehicle(Vehicle):
             return
         st = self._state
         if st == _Offboard.LANDING:
-            if (self.mode != "auto.land" and self._landed not in (LandedState.LANDING, LandedState.ON_GROUND)
+            if (self.mode != self._LAND_MODE and self._landed not in (LandedState.LANDING, LandedState.ON_GROUND)
                     and (self._land_sent_wall_s is None or wall_s - self._land_sent_wall_s > 0.5)):
                 self._send_land(wall_s)  # not seen landing yet: say it again
             return
@@ -420,7 +438,8 @@ class MavlinkVehicle(Vehicle):
             raise DriverError(f"{self._name()}: link not open")
         end = time.monotonic() + timeout_s
         if not self._wait(lambda: self._hb_count > 0, timeout_s):
-            raise DriverError(f"{self._name()}: no heartbeat within {timeout_s:.1f} s on {self._link.uri}")
+            raise DriverError(f"{self._name()}: no heartbeat within {timeout_s:.1f} s on {self._link.uri}"
+                              + (f" ({self._detail})" if self._detail else ""))
         o = self._link.options
         rates = {mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: o.telemetry_rate_hz,
                  mavlink.MAVLINK_MSG_ID_ATTITUDE: o.telemetry_rate_hz,
@@ -448,7 +467,7 @@ class MavlinkVehicle(Vehicle):
         if hz < o.min_rate_fraction * o.telemetry_rate_hz:
             raise DriverError(f"{self._name()}: LOCAL_POSITION_NED arrives at {hz:.1f} Hz, "
                               f"{o.telemetry_rate_hz:.0f} Hz requested")
-        loss = self._param("COM_OF_LOSS_T", min(1.0, max(0.2, end - time.monotonic())))
+        loss = self._param(self._LOSS_PARAM, min(1.0, max(0.2, end - time.monotonic())))
         with self._link.lock:
             if loss is not None and math.isfinite(loss) and loss > 0:
                 self._of_loss_t_s = loss
@@ -466,9 +485,9 @@ class MavlinkVehicle(Vehicle):
         dup = self._duplicate_seen(time.monotonic())
         checks.append(PreflightCheck("unique system id", dup is None, dup or f"system {self.options.system_id}"))
         per = max(0.2, timeout_s / 5)
-        for name in PX4_PARAMS:
+        for name in self._PREFLIGHT_PARAMS:
             val = self._param(name, per)
-            safe, why = judge_param(name, val)
+            safe, why = self._judge_param(name, val)
             if not safe and self.options.allow_unsafe_params and val is not None:
                 safe, why = True, f"{why}; flown anyway (allow_unsafe_params)"
             elif not safe and val is not None:
@@ -656,7 +675,12 @@ class MavlinkLink(Link):
             other = self._by_sysid[opts.system_id].agent_id
             raise DriverError(f"{self.uri}: system id {opts.system_id} is already {other!r}'s "
                               "(two vehicles with one id get merged)")
-        veh = MavlinkVehicle(self, agent_id, opts, limits)
+        if opts.autopilot == "ardupilot":
+            from groundstation.drivers.ardupilot import ArduPilotVehicle
+
+            veh: MavlinkVehicle = ArduPilotVehicle(self, agent_id, opts, limits)
+        else:
+            veh = MavlinkVehicle(self, agent_id, opts, limits)
         self.vehicles[agent_id] = veh
         self._by_sysid[opts.system_id] = veh
         return veh

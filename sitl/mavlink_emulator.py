@@ -146,6 +146,17 @@ class EmulatedVehicle:
     ready_after_s: float = 0.0
     range_target: str | None = None
     home_amsl_m: float = 0.0
+    autopilot: str = "px4"
+    """``px4`` (this module) or ``ardupilot`` (:mod:`groundstation.sitl.ardupilot_emulator`: an ArduCopter)."""
+    params: dict[str, float] = field(default_factory=dict)
+    """Parameter values that replace the personality's defaults (names it knows only)."""
+    signing_key: bytes | None = None
+    """A 32-byte MAVLink 2 signing key: every frame sent is signed, unsigned or badly signed ones are ignored."""
+    mavlink1: bool = False
+    """Send MAVLink 1 frames (an old radio or autopilot; a signing link must refuse them)."""
+    tcp_server: bool = False
+    """Serve MAVLink on a TCP socket on 127.0.0.1 (:meth:`MavlinkEmulator.tcp_port_of`), as ArduPilot SITL's 5760,
+    as well as on UDP: once a client connects, everything is sent to it."""
 
 
 class _Autopilot:
@@ -171,6 +182,17 @@ class _Autopilot:
         self.setpoint_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.setpoint_yaw: float | None = None
         self.received: list[str] = []  # message type names received (tests)
+        self.tcp_listen: socket.socket | None = None
+        self.tcp_conn: socket.socket | None = None
+        if spec.tcp_server:
+            self.tcp_listen = socket.create_server((LOOPBACK, 0))
+            self.tcp_listen.setblocking(False)
+        if spec.signing_key is not None:
+            if len(spec.signing_key) != 32:
+                raise ValueError(f"vehicle {spec.name}: a signing key is 32 bytes, got {len(spec.signing_key)}")
+            sig = self.mav.signing  # pymavlink's signing state; timestamps in 10 us since 2015-01-01 (MAVLink 2)
+            sig.secret_key, sig.sign_outgoing, sig.link_id = spec.signing_key, True, 0
+            sig.timestamp = int((time.time() - 1420070400) * 100_000)
         self.sent_counts: dict[str, int] = {}
         self.gcs_heartbeats = 0
 
@@ -191,10 +213,14 @@ class _Autopilot:
         return self.last_setpoint_s is not None and now_s - self.last_setpoint_s < self.params["COM_OF_LOSS_T"][0]
 
     def send(self, msg: mavlink.MAVLink_message) -> None:
+        data = msg.pack(self.mav, force_mavlink1=self.spec.mavlink1)
         try:
-            self.sock.sendto(msg.pack(self.mav), self.remote)
+            if self.tcp_conn is not None:
+                self.tcp_conn.sendall(data)
+            else:
+                self.sock.sendto(data, self.remote)
         except OSError:
-            return  # nobody listening (ICMP unreachable): harmless, as for a real PX4
+            return  # nobody listening (ICMP unreachable, a TCP client gone or slow): harmless, as for a real PX4
         name = msg.get_type()
         self.sent_counts[name] = self.sent_counts.get(name, 0) + 1
 
@@ -452,6 +478,13 @@ class MavlinkEmulator:
         """The UDP port on 127.0.0.1 the vehicle of ``system_id`` listens on (after :meth:`start`)."""
         return int(self.autopilots[system_id].sock.getsockname()[1])
 
+    def tcp_port_of(self, system_id: int) -> int:
+        """The TCP port on 127.0.0.1 of a vehicle made with ``tcp_server=True`` (after :meth:`start`)."""
+        listen = self.autopilots[system_id].tcp_listen
+        if listen is None:
+            raise ValueError(f"vehicle {system_id} has no TCP server (EmulatedVehicle.tcp_server)")
+        return int(listen.getsockname()[1])
+
     def vehicle(self, system_id: int) -> _Autopilot:
         return self.autopilots[system_id]
 
@@ -464,7 +497,12 @@ class MavlinkEmulator:
             return self
         self.started_s = self.now()
         for spec in self.specs:
-            self.autopilots[spec.system_id] = _Autopilot(self, spec, self.world.vehicles[spec.name])
+            ap = _autopilot_class(spec.autopilot)(self, spec, self.world.vehicles[spec.name])
+            for pid, value in spec.params.items():
+                if pid not in ap.params:
+                    raise ValueError(f"vehicle {spec.name}: unknown parameter {pid!r} (known: {', '.join(ap.params)})")
+                ap.params[pid] = (float(value), ap.params[pid][1])
+            self.autopilots[spec.system_id] = ap
         self._thread = threading.Thread(target=self._run, name="mavlink-emulator", daemon=True)
         self._thread.start()
         return self
@@ -474,8 +512,10 @@ class MavlinkEmulator:
         if self._thread is not None:
             self._thread.join(2.0)
         for ap in self.autopilots.values():
-            with contextlib.suppress(OSError):
-                ap.sock.close()
+            for sk in (ap.sock, ap.tcp_listen, ap.tcp_conn):
+                if sk is not None:
+                    with contextlib.suppress(OSError):
+                        sk.close()
 
     def __enter__(self) -> MavlinkEmulator:
         return self.start()
@@ -489,13 +529,17 @@ class MavlinkEmulator:
         next_step = last
         while not self._stop.is_set():
             timeout = max(0.0, next_step - self.now())
+            tcp = _tcp_sockets(self.autopilots.values())
             try:
-                readable, _, _ = select.select(list(socks), [], [], timeout)
+                readable, _, _ = select.select(list(socks) + list(tcp), [], [], timeout)
             except (OSError, ValueError):
                 return
             now = self.now()
             with self.lock:
                 for sk in readable:
+                    if sk in tcp:
+                        _serve_tcp(sk, tcp[sk], now)
+                        continue
                     ap = socks[sk]
                     while True:
                         try:
@@ -522,3 +566,57 @@ class MavlinkEmulator:
                     next_step += self.step_s
                     if next_step < now:
                         next_step = now + self.step_s
+
+
+def _autopilot_class(name: str) -> type[_Autopilot]:
+    """The state machine of a personality: ``px4`` or ``ardupilot``."""
+    if name == "px4":
+        return _Autopilot
+    if name == "ardupilot":
+        from groundstation.sitl.ardupilot_emulator import ArduCopterAutopilot
+
+        return ArduCopterAutopilot
+    raise ValueError(f"unknown autopilot personality {name!r} (px4 or ardupilot)")
+
+
+def _tcp_sockets(autopilots: object) -> dict[socket.socket, _Autopilot]:
+    """The TCP server sockets (listening, and the connected client's) of the vehicles that have one."""
+    out: dict[socket.socket, _Autopilot] = {}
+    for ap in autopilots:  # type: ignore[attr-defined]
+        if ap.tcp_listen is not None:
+            out[ap.tcp_listen] = ap
+        if ap.tcp_conn is not None:
+            out[ap.tcp_conn] = ap
+    return out
+
+
+def _serve_tcp(sk: socket.socket, ap: _Autopilot, now_s: float) -> None:
+    """Accept a TCP client (it replaces the previous one, as ArduPilot SITL's 5760 does) or read from it."""
+    if sk is ap.tcp_listen:
+        try:
+            conn, _ = sk.accept()
+        except OSError:
+            return
+        conn.setblocking(False)
+        if ap.tcp_conn is not None:
+            with contextlib.suppress(OSError):
+                ap.tcp_conn.close()
+        ap.tcp_conn = conn
+        return
+    try:
+        data = sk.recv(65536)
+    except (BlockingIOError, InterruptedError):
+        return
+    except OSError:
+        data = b""
+    if not data:  # the client went away
+        with contextlib.suppress(OSError):
+            sk.close()
+        ap.tcp_conn = None
+        return
+    try:
+        msgs = ap.mav.parse_buffer(data) or []
+    except mavlink.MAVError:
+        return
+    for msg in msgs:
+        ap.handle(msg, now_s)
