@@ -74,6 +74,7 @@ from groundstation.drivers.base import (
     VelocityCommand,
     YawControl,
 )
+from groundstation.drivers.mavlink_signing import LinkSigning
 from groundstation.drivers.px4_params import PARAMS as PX4_PARAMS
 from groundstation.drivers.px4_params import judge as judge_param
 from groundstation.drivers.registry import register_link
@@ -120,6 +121,8 @@ class MavlinkLinkOptions:
     asked for (mode changes and losses of OFFBOARD show sooner; a refusal is only logged).
     offboard_prestream_s: set-points streamed before the switch to OFFBOARD [s].
     gcs_system_id / gcs_component_id: our MAVLink identity.
+    signing_key_file: a 32-byte MAVLink 2 signing key (``drivers/mavlink_signing.py``): when set, every frame
+    sent is signed and unsigned, badly signed and MAVLink 1 frames are refused (counted by reason, logged).
     """
 
     setpoint_rate_hz: float = 20.0
@@ -130,6 +133,7 @@ class MavlinkLinkOptions:
     heartbeat_rate_hz: float = 5.0
     gcs_system_id: int = 255
     gcs_component_id: int = mavlink.MAV_COMP_ID_MISSIONPLANNER
+    signing_key_file: str = ""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.setpoint_rate_hz) and self.setpoint_rate_hz >= 10.0):
@@ -667,6 +671,8 @@ class MavlinkLink(Link):
         self.is_open = False
         self.started_wall_s = time.monotonic()
         self.measured_rates_hz: dict[str, float] = {}
+        self.signing: LinkSigning | None = None
+        """MAVLink 2 signing (link option ``signing_key_file``; set up at open): its ``refused_counts`` by reason."""
         self.sent_setpoint_periods_s: list[float] = []
 
     def add_vehicle(self, agent_id: str, options: Any, limits: VehicleLimits) -> MavlinkVehicle:
@@ -688,6 +694,9 @@ class MavlinkLink(Link):
     def open(self, timeout_s: float) -> None:
         if self.is_open:
             return
+        if self.options.signing_key_file and self.signing is None:
+            self.signing = LinkSigning.from_file(self.options.signing_key_file)  # DriverError naming the file
+            self.signing.apply(self.mav, self._rx)
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             sock.bind(self.bind)
@@ -759,6 +768,8 @@ class MavlinkLink(Link):
             pushes: list[tuple[str, Odometry | RangeReading]] = []
             with self.lock:
                 for msg in msgs:
+                    if self.signing is not None and self.signing.refused(msg, addr, self.uri):
+                        continue
                     veh = self._by_sysid.get(msg.get_srcSystem())
                     if veh is None or msg.get_srcComponent() != veh.options.component_id:
                         continue
