@@ -35,8 +35,8 @@ EXTRAS: dict[str, list[str]] = {
     # DJI Tello: djitellopy's video path decodes H.264 with av; the stand-in above turns its
     # opencv-python requirement into opencv-python-headless.
     "tello": ["djitellopy>=2.5,<2.6", "av>=12", f"opencv-python @ {OPENCV_SHIM.as_uri()}"],
-    # ArduPilot (and any MAVLink autopilot) through pymavlink.
-    "mavlink": ["pymavlink>=2.4,<3"],
+    # ArduPilot (and any MAVLink autopilot) through pymavlink; pyserial for mavlink+serial:// (telemetry radios).
+    "mavlink": ["pymavlink>=2.4,<3", "pyserial>=3.5,<4"],
     # PX4 through MAVSDK-Python 4.x: the in-process libmavsdk API (3.x talked gRPC to mavsdk_server).
     "px4": ["mavsdk>=4,<5"],
     # Camera frames (OpenCV without GUI: no libGL).

@@ -27,6 +27,9 @@ BUILTIN: dict[str, str] = {
     "sitl": "groundstation.drivers.sitl",
     "tello": "groundstation.drivers.tello",
     "mavlink+udpin": "groundstation.drivers.mavlink",
+    "mavlink+udpout": "groundstation.drivers.mavlink",
+    "mavlink+tcp": "groundstation.drivers.mavlink",
+    "mavlink+serial": "groundstation.drivers.mavlink",
 }
 """Scheme -> the module of this project that registers it (imported when the scheme is first asked for)."""
 
