@@ -54,7 +54,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
-from urllib.parse import urlsplit
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -75,6 +74,8 @@ from groundstation.drivers.base import (
     YawControl,
 )
 from groundstation.drivers.mavlink_signing import LinkSigning
+from groundstation.drivers.mavlink_transport import SCHEMES as TRANSPORT_SCHEMES
+from groundstation.drivers.mavlink_transport import PeerConnection, parse_uri
 from groundstation.drivers.px4_params import PARAMS as PX4_PARAMS
 from groundstation.drivers.px4_params import judge as judge_param
 from groundstation.drivers.registry import register_link
@@ -642,9 +643,12 @@ class MavlinkVehicle(Vehicle):
             return VehicleStatus(landed, armed, ok, mode, auth, self._battery_pct, (), self._detail)
 
 
-@register_link("mavlink+udpin")
+@register_link(*TRANSPORT_SCHEMES)
 class MavlinkLink(Link):
-    """``mavlink+udpin://<host>:<port>``: one UDP socket bound there, vehicles by source system id."""
+    """``mavlink+udpin://<host>:<port>``: one UDP socket bound there, vehicles by source system id.
+
+    ``mavlink+udpout://``, ``mavlink+tcp://`` and ``mavlink+serial://`` talk to one peer through pymavlink's
+    mavutil instead (``drivers/mavlink_transport.py``); the rest of the link is the same."""
 
     scheme = "mavlink+udpin"
     Options = MavlinkLinkOptions
@@ -652,17 +656,15 @@ class MavlinkLink(Link):
 
     def __init__(self, uri: str, options: MavlinkLinkOptions, context: LinkContext) -> None:
         super().__init__(uri, options, context)
-        parts = urlsplit(uri)
-        if parts.hostname is None or parts.port is None:
-            raise DriverError(f"{uri}: expected mavlink+udpin://<host>:<port>")
-        self.bind = (parts.hostname, parts.port)
+        self.endpoint = parse_uri(uri)  # DriverError showing the expected form
+        self.bind = (self.endpoint.host, self.endpoint.port)
         self.lock = threading.RLock()
         self.cond = threading.Condition(self.lock)
         self.mav = mavlink.MAVLink(None, srcSystem=options.gcs_system_id, srcComponent=options.gcs_component_id)
         self.mav.robust_parsing = True
         self._rx = mavlink.MAVLink(None, srcSystem=options.gcs_system_id, srcComponent=options.gcs_component_id)
         self._rx.robust_parsing = True
-        self._sock: socket.socket | None = None
+        self._sock: Any = None  # a UDP socket (udpin) or a PeerConnection shaped like one
         self._send_lock = threading.Lock()
         self._stop = threading.Event()
         self._kick = threading.Event()
@@ -697,12 +699,15 @@ class MavlinkLink(Link):
         if self.options.signing_key_file and self.signing is None:
             self.signing = LinkSigning.from_file(self.options.signing_key_file)  # DriverError naming the file
             self.signing.apply(self.mav, self._rx)
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            sock.bind(self.bind)
-        except OSError as exc:
-            sock.close()
-            raise DriverError(f"{self.uri}: cannot bind UDP {self.bind[0]}:{self.bind[1]} ({exc})") from None
+        if self.endpoint.scheme != "mavlink+udpin":
+            sock: Any = PeerConnection(self.endpoint, timeout_s)  # DriverError if it cannot connect
+        else:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                sock.bind(self.bind)
+            except OSError as exc:
+                sock.close()
+                raise DriverError(f"{self.uri}: cannot bind UDP {self.bind[0]}:{self.bind[1]} ({exc})") from None
         sock.settimeout(0.05)
         self._sock = sock
         self._stop.clear()
@@ -826,6 +831,9 @@ class MavlinkLink(Link):
                                         mavlink.MAV_STATE_ACTIVE)
         with self.lock:
             peers = {v._peer for v in self._by_sysid.values() if v._peer is not None}
+            fixed = getattr(self._sock, "fixed_peer", None)  # udpout, tcp, serial: the one peer, heard or not yet
+            if fixed is not None:
+                peers = {fixed}
         for addr in peers:
             with contextlib.suppress(DriverError):
                 self.send(msg, addr)
