@@ -73,6 +73,7 @@ from groundstation.drivers.base import (
     VelocityCommand,
     YawControl,
 )
+from groundstation.drivers.mavlink_forward import MavlinkForwarder, parse_endpoint
 from groundstation.drivers.mavlink_signing import LinkSigning
 from groundstation.drivers.mavlink_transport import SCHEMES as TRANSPORT_SCHEMES
 from groundstation.drivers.mavlink_transport import PeerConnection, parse_uri
@@ -124,6 +125,8 @@ class MavlinkLinkOptions:
     gcs_system_id / gcs_component_id: our MAVLink identity.
     signing_key_file: a 32-byte MAVLink 2 signing key (``drivers/mavlink_signing.py``): when set, every frame
     sent is signed and unsigned, badly signed and MAVLink 1 frames are refused (counted by reason, logged).
+    forward_to: ``"<host>:<port>"`` (QGroundControl: ``"127.0.0.1:14550"``) gets a copy of every frame of the
+    vehicles (``drivers/mavlink_forward.py``); what comes back is dropped unless ``forward_writable``.
     """
 
     setpoint_rate_hz: float = 20.0
@@ -135,6 +138,8 @@ class MavlinkLinkOptions:
     gcs_system_id: int = 255
     gcs_component_id: int = mavlink.MAV_COMP_ID_MISSIONPLANNER
     signing_key_file: str = ""
+    forward_to: str = ""
+    forward_writable: bool = False
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.setpoint_rate_hz) and self.setpoint_rate_hz >= 10.0):
@@ -149,6 +154,8 @@ class MavlinkLinkOptions:
             raise ValueError(f"offboard_prestream_s must be >= 0, got {self.offboard_prestream_s!r}")
         if not 1 <= self.gcs_system_id <= 255:
             raise ValueError(f"gcs_system_id must be in 1..255, got {self.gcs_system_id!r}")
+        if self.forward_to:
+            parse_endpoint(self.forward_to)  # ValueError saying the form
 
 
 @dataclass(frozen=True)
@@ -674,6 +681,8 @@ class MavlinkLink(Link):
         self.started_wall_s = time.monotonic()
         self.measured_rates_hz: dict[str, float] = {}
         self.signing: LinkSigning | None = None
+        self.forwarder: MavlinkForwarder | None = None
+        """Forwarding to ``forward_to`` (set up at open): its counters of frames sent and dropped."""
         """MAVLink 2 signing (link option ``signing_key_file``; set up at open): its ``refused_counts`` by reason."""
         self.sent_setpoint_periods_s: list[float] = []
 
@@ -709,6 +718,15 @@ class MavlinkLink(Link):
                 sock.close()
                 raise DriverError(f"{self.uri}: cannot bind UDP {self.bind[0]}:{self.bind[1]} ({exc})") from None
         sock.settimeout(0.05)
+        if self.options.forward_to:
+            fwd = MavlinkForwarder(parse_endpoint(self.options.forward_to), self.options.forward_writable,
+                                   self._forward_uplink, self.uri)
+            try:
+                fwd.open()
+            except DriverError:
+                sock.close()
+                raise
+            self.forwarder = fwd
         self._sock = sock
         self._stop.clear()
         self.is_open = True
@@ -735,6 +753,9 @@ class MavlinkLink(Link):
         if self._sock is not None:
             with contextlib.suppress(OSError):
                 self._sock.close()
+        if self.forwarder is not None:
+            self.forwarder.close()
+            self.forwarder = None
         self._threads = []
 
     def send(self, msg: mavlink.MAVLink_message, addr: tuple[str, int]) -> None:
@@ -748,6 +769,14 @@ class MavlinkLink(Link):
                 sock.sendto(data, addr)
             except OSError as exc:
                 raise DriverError(f"{self.uri}: send to {addr} failed ({exc})") from None
+
+    def _forward_uplink(self, msg: mavlink.MAVLink_message) -> None:
+        """A message from the forwarding endpoint (``forward_writable``): to its target vehicle, or all (0), as ours."""
+        target = int(getattr(msg, "target_system", 0) or 0)
+        with self.lock:
+            peers = [v._peer for s, v in self._by_sysid.items() if v._peer is not None and target in (0, s)]
+        for addr in peers:
+            self.send(msg, addr)
 
     def kick(self) -> None:
         """Wake the stream thread now (a new command or a hold is sent at once, not at the next period)."""
@@ -771,6 +800,7 @@ class MavlinkLink(Link):
             except mavlink.MAVError:
                 continue
             pushes: list[tuple[str, Odometry | RangeReading]] = []
+            forward: list[bytes] = []
             with self.lock:
                 for msg in msgs:
                     if self.signing is not None and self.signing.refused(msg, addr, self.uri):
@@ -779,9 +809,13 @@ class MavlinkLink(Link):
                     if veh is None or msg.get_srcComponent() != veh.options.component_id:
                         continue
                     od = veh._on_message(msg, addr, wall, host)
+                    if self.forwarder is not None and veh._peer == addr:
+                        forward.append(bytes(msg.get_msgbuf()))  # the vehicle's own frame (a twin's is not)
                     if od is not None:
                         pushes.append((veh.agent_id, od))
                 self.cond.notify_all()
+            if forward and self.forwarder is not None:
+                self.forwarder.downlink(forward)
             pushes.sort(key=lambda p: isinstance(p[1], Odometry))  # ranges first (the contract's order)
             for aid, od in pushes:
                 try:
