@@ -14,7 +14,8 @@ the emulator's ArduPilot personality only, ``sitl/ardupilot_emulator.py``; no re
   when a heartbeat received after the request reports it;
 - ``arm`` switches to GUIDED first (ArduCopter takes off in GUIDED only), ``takeoff`` sends
   MAV_CMD_NAV_TAKEOFF with the altitude in param7 [m above home], waits to be in the air at the
-  altitude, then confirms GUIDED from a heartbeat and starts streaming; ``land`` switches to LAND
+  altitude in GUIDED (a failsafe's or a pilot's mode chosen meanwhile is never overridden), then starts
+  streaming; ``land`` switches to LAND
   (DO_SET_MODE 9), re-sent until the vehicle is seen landing;
 - velocity + yaw set-points are the same SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED) at the
   link's set-point rate; ArduPilot drops a velocity target after ``GUID_TIMEOUT`` (3 s) and stops;
@@ -206,12 +207,19 @@ class ArduPilotVehicle(MavlinkVehicle):
         if not self._wait(climbed, max(0.0, end - time.monotonic())):
             raise DriverError(f"{self._name()}: take-off did not finish within {timeout_s:.1f} s "
                               f"(mode {self.mode}, {self._landed})")
-        self._enter_offboard(end)
         with self._link.lock:
+            # still in GUIDED (the last heartbeat says so): the stream is ours. No DO_SET_MODE here: a failsafe's or
+            # a pilot's mode chosen meanwhile is never overridden (a later heartbeat out of GUIDED loses it to them)
+            if self.mode != "guided":
+                raise DriverError(f"{self._name()}: left GUIDED during the take-off (mode {self.mode})")
+            self._state, self._cmd, self._yaw_sp, self._detail = _Offboard.ACTIVE, None, None, ""
+            self._last_sent_wall_s, self._stall_hold_since_s = None, None
+            self._active_since_wall_s = time.monotonic()
             self._hold_since_s = self._link.context.clock()  # the watchdog lands it if no command ever comes
 
     def _enter_offboard(self, end_wall_s: float) -> None:
-        """GUIDED, confirmed from a heartbeat received after the request; then the stream is ours (ACTIVE)."""
+        """GUIDED, confirmed from a heartbeat received after the request; then the stream is ours (ACTIVE).
+        Only for :meth:`resume_offboard` (an explicit decision); the take-off stays in the GUIDED it climbed in."""
         with self._link.lock:
             self._state, self._cmd, self._yaw_sp, self._detail = _Offboard.ENTERING, None, None, ""
             self._last_sent_wall_s, self._stall_hold_since_s = None, None

@@ -23,7 +23,8 @@ streams; this module only changes the autopilot's rules). What it reproduces of 
 - the GCS failsafe: with ``FS_GCS_ENABLE`` != 0, an armed vehicle in the air that received a GCS
   heartbeat (from system ``SYSID_MYGCS``, 255) and then none for ``FS_GCS_TIMEOUT`` [s] switches to
   RTL (1..4, 6) or LAND (5, 7); heartbeats coming back do not restore the previous mode;
-- MAV_CMD_NAV_LAND and MAV_CMD_NAV_RETURN_TO_LAUNCH as mode changes (LAND disarms on touch-down);
+- MAV_CMD_NAV_LAND and MAV_CMD_NAV_RETURN_TO_LAUNCH as mode changes (LAND disarms on touch-down; another
+  mode chosen while still in the air stops the descent);
 - the parameter protocol with ArduPilot's encoding: the float field carries the value **cast** to
   float whatever its type (``MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST``), never PX4's byte-wise
   INT32; the types are ArduPilot's (FS_GCS_ENABLE and FENCE_ENABLE INT8, GUID_TIMEOUT REAL32,
@@ -118,6 +119,8 @@ class ArduCopterAutopilot(_Autopilot):
         self.setpoint_yaw = None
         if name == "land" and self.sim.flying:
             self.sim.landing, self.sim.climb_to_m = True, None
+        elif self.sim.landing and self.sim.flying:
+            self.sim.landing = False  # another mode out of LAND in the air: it stops descending and holds
 
     def land(self) -> None:
         self.set_copter_mode("land")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import socket
+import threading
 import time
 from collections.abc import Callable, Iterator
 
@@ -193,13 +194,16 @@ def test_a_mode_switch_loses_the_vehicle_and_only_resume_offboard_takes_it_back(
 
 
 def test_the_gcs_failsafe_lands_a_vehicle_whose_ground_station_went_silent() -> None:
-    r = Rig(params={**RECOMMENDED, "FS_GCS_ENABLE": 5, "FS_GCS_TIMEOUT": 1.0})
+    # FS_GCS_TIMEOUT 2 s (ArduCopter's smallest; our heartbeat is 1 Hz); land_after_s long: the failsafe, not our
+    # watchdog, lands it
+    r = Rig(params={**RECOMMENDED, "FS_GCS_ENABLE": 5, "FS_GCS_TIMEOUT": 2.0}, land_after_s=10.0)
     try:
         v = r.vehicles[0]
         emu_v = r.emu.vehicle(1)
         r.up(v)
-        with r.link.lock:  # no GCS heartbeat (nor set-point) for 1.5 s
-            time.sleep(1.5)
+        assert emu_v.mode == "guided" and not emu_v.gcs_failsafe
+        with r.link.lock:  # no GCS heartbeat (nor set-point) for 2.2 s: under the stall rule's 0.8 * GUID_TIMEOUT
+            time.sleep(2.2)
         assert wait(lambda: emu_v.mode == "land", 0.5)
         assert wait(lambda: v.status().authority is Authority.PILOT and "mode land" in v.status().detail, 1.5)
         assert wait(lambda: not r.world.vehicles["v0"].flying, 5.0)
@@ -264,3 +268,27 @@ def test_the_personality_guid_timeout_stops_velocity_targets_but_not_position_ta
     finally:
         emu.stop()
         gcs.close()
+
+
+def test_a_mode_chosen_during_the_take_off_is_never_switched_back(rig: Rig) -> None:
+    v = rig.vehicles[0]
+    emu_v = rig.emu.vehicle(1)
+    sim = rig.world.vehicles["v0"]
+    v.connect(5.0)
+    v.arm(5.0)
+
+    commands_then: list[int] = []
+
+    def pilot() -> None:  # a failsafe or a pilot picks LAND while it climbs
+        assert wait(lambda: sim.taking_off, 3.0)
+        with rig.emu.lock:
+            emu_v.set_copter_mode("land")
+            commands_then.append(emu_v.received.count("COMMAND_LONG"))
+
+    th = threading.Thread(target=pilot)
+    th.start()
+    with pytest.raises(DriverError, match=r"take-off did not finish|left GUIDED during the take-off"):
+        v.takeoff(3.0, 3.0)
+    th.join()
+    assert emu_v.received.count("COMMAND_LONG") == commands_then[0]  # no DO_SET_MODE GUIDED after it
+    assert wait(lambda: not sim.flying, 5.0) and emu_v.mode == "land"
