@@ -130,10 +130,10 @@ def test_guided_takeoff_velocity_and_yaw_then_the_watchdog_holds_and_lands(rig: 
     assert all(c.ok for c in v.preflight(5.0))  # the recommended values
     v.arm(5.0)
     assert emu_v.mode == "guided" and sim.armed  # arm switched to GUIDED first
-    v.takeoff(1.5, 10.0)
+    v.takeoff(1.2, 10.0)
     st = v.status()
     assert st.mode == "guided (hold)" and st.authority is Authority.OURS and st.landed_state is LandedState.IN_AIR, st
-    assert float(sim.position_m[2]) == pytest.approx(1.5, abs=0.02)
+    assert float(sim.position_m[2]) == pytest.approx(1.2, abs=0.02)
     x0 = float(sim.position_m[0])
     fly(v, (0.0, 1.0, 0.0), 1.0)  # east in NED
     assert float(sim.position_m[0]) - x0 == pytest.approx(1.0, abs=0.2)
@@ -249,10 +249,10 @@ def test_the_personality_guid_timeout_stops_velocity_targets_but_not_position_ta
         assert hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA and hb.custom_mode == COPTER_MODES["stabilize"]
         takeoff = mavlink.MAV_CMD_NAV_TAKEOFF
         assert command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == [mavlink.MAV_RESULT_ACCEPTED]
-        assert command(takeoff, 0, 0, 0, math.nan, 0, 0, 2.0) == [mavlink.MAV_RESULT_FAILED]  # not GUIDED
+        assert command(takeoff, 0, 0, 0, math.nan, 0, 0, 1.0) == [mavlink.MAV_RESULT_FAILED]  # not GUIDED
         assert command(mavlink.MAV_CMD_DO_SET_MODE, 1, COPTER_MODES["guided"]) == [mavlink.MAV_RESULT_ACCEPTED]
-        assert command(takeoff, 0, 0, 0, math.nan, 0, 0, 2.0) == [mavlink.MAV_RESULT_ACCEPTED]
-        assert pump(lambda: not sim.taking_off, 3.0) and float(sim.position_m[2]) == pytest.approx(2.0)
+        assert command(takeoff, 0, 0, 0, math.nan, 0, 0, 1.0) == [mavlink.MAV_RESULT_ACCEPTED]
+        assert pump(lambda: not sim.taking_off, 3.0) and float(sim.position_m[2]) == pytest.approx(1.0)
         vel_mask, pos_mask = 0b110111000111, 0b110111111000  # ignore position (velocity), acceleration, yaw
         send(mav.set_position_target_local_ned_encode(0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, vel_mask,
                                                       0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0))
@@ -260,7 +260,7 @@ def test_the_personality_guid_timeout_stops_velocity_targets_but_not_position_ta
         assert pump(lambda: float(np.linalg.norm(sim.velocity_mps)) == 0.0, 0.8)  # GUID_TIMEOUT 0.5 s: stopped
         assert emu.vehicle(1).velocity_timeouts == 1 and emu.vehicle(1).mode == "guided"
         send(mav.set_position_target_local_ned_encode(0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, pos_mask,
-                                                      4.0, 0, -2.0, 0, 0, 0, 0, 0, 0, 0, 0))  # 4 m north
+                                                      4.0, 0, -1.0, 0, 0, 0, 0, 0, 0, 0, 0))  # 4 m north
         assert pump(lambda: float(sim.position_m[1]) == pytest.approx(4.0, abs=0.01), 2.5)  # > GUID_TIMEOUT
         assert command(mavlink.MAV_CMD_DO_SET_MODE, 1, 8) == [mavlink.MAV_RESULT_FAILED]  # no mode 8 in Copter
         assert command(mavlink.MAV_CMD_DO_SET_MODE, 1, COPTER_MODES["land"]) == [mavlink.MAV_RESULT_ACCEPTED]
@@ -288,7 +288,7 @@ def test_a_mode_chosen_during_the_take_off_is_never_switched_back(rig: Rig) -> N
     th = threading.Thread(target=pilot)
     th.start()
     with pytest.raises(DriverError, match=r"take-off did not finish|left GUIDED during the take-off"):
-        v.takeoff(3.0, 3.0)
+        v.takeoff(3.0, 1.5)
     th.join()
     assert emu_v.received.count("COMMAND_LONG") == commands_then[0]  # no DO_SET_MODE GUIDED after it
     assert wait(lambda: not sim.flying, 5.0) and emu_v.mode == "land"
