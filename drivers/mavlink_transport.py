@@ -7,8 +7,9 @@ The other forms talk to **one** peer, through pymavlink's own connection classes
 - ``mavlink+udpout://<host>:<port>``: we send to the vehicle's UDP port first (``mavutil.mavudp``
   with ``input=False``; the GCS heartbeat goes out from open, so the vehicle learns our address);
   e.g. ArduPilot SITL's or a companion computer's UDP server;
-- ``mavlink+tcp://<host>:<port>``: a TCP client (``mavutil.mavtcp``, reconnecting), e.g. ArduPilot
-  SITL's ``tcp:5760`` or a telemetry bridge (mavlink-router's TCP server);
+- ``mavlink+tcp://<host>:<port>``: a TCP client (``mavutil.mavtcp``), e.g. ArduPilot SITL's ``tcp:5760``
+  or a telemetry bridge (mavlink-router's TCP server); a lost connection is reconnected by the reader
+  thread, never by a send (which the link makes with its lock held);
 - ``mavlink+serial://<device>?baud=<baud>`` (``mavlink+serial:///dev/ttyUSB0?baud=57600``): a serial
   port (``mavutil.mavserial``, needs pyserial, in the ``mavlink`` extra): a telemetry radio or a
   flight controller's USB port.
@@ -152,9 +153,26 @@ class PeerConnection:
         return bytes(data) if not isinstance(data, str) else data.encode("latin-1"), self.fixed_peer
 
     def sendto(self, data: bytes, addr: object) -> int:
-        """Send ``data`` to the peer (``addr`` is always :attr:`fixed_peer`); mavutil drops it if the peer is gone."""
-        self.conn.write(data)
-        return len(data)
+        """Send ``data`` to the peer (``addr`` is always :attr:`fixed_peer`); dropped while the peer is gone.
+
+        Never blocks on a reconnection: the link sends with its lock held (the stream thread), so a TCP peer
+        that went away is only closed here and reconnected by :meth:`recvfrom` (the reader thread)."""
+        if self.endpoint.scheme != "mavlink+tcp":
+            self.conn.write(data)
+            return len(data)
+        port = self.conn.port
+        if port is None:
+            return 0
+        try:
+            return int(port.send(data))  # a non-blocking socket (mavtcp's): a full buffer drops the frame
+        except BlockingIOError:
+            return 0
+        except OSError as exc:
+            log.warning("%s: TCP send failed (%s): reconnecting", self.endpoint.label, exc)
+            with contextlib.suppress(OSError):
+                port.close()
+            self.conn.port = None
+            return 0
 
     def close(self) -> None:
         with contextlib.suppress(Exception):

@@ -158,3 +158,27 @@ def test_serial_over_a_pseudo_terminal_connects_and_flies() -> None:
     missing, _ = link_for("mavlink+serial:///dev/nonexistent-tty-for-a-test?baud=57600")
     with pytest.raises(DriverError, match="cannot connect"):
         missing.open(0.5)
+
+
+def test_tcp_reconnects_after_the_server_drops_the_connection() -> None:
+    w = world()
+    emu = MavlinkEmulator(w, [EmulatedVehicle("v0", 1, free_udp_port(), native=HOME, tcp_server=True)]).start()
+    link, v = link_for(f"mavlink+tcp://127.0.0.1:{emu.tcp_port_of(1)}")
+    try:
+        link.open(2.0)
+        v.connect(5.0)
+        ap = emu.vehicle(1)
+        with emu.lock:  # the vehicle's end goes away (a bridge restarting)
+            first = ap.tcp_conn
+            assert first is not None
+            first.close()
+            ap.tcp_conn = None
+        t_drop = time.monotonic()
+        assert wait(lambda: ap.tcp_conn is not None, 3.0)  # the link connected again
+        assert wait(lambda: v._hb_wall_s is not None and v._hb_wall_s > t_drop + 0.1, 3.0)
+        assert v.status().link_ok
+        v.arm(3.0)  # commands reach it over the new connection
+        assert w.vehicles["v0"].armed
+    finally:
+        link.close()
+        emu.stop()
