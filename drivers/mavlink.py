@@ -681,9 +681,9 @@ class MavlinkLink(Link):
         self.started_wall_s = time.monotonic()
         self.measured_rates_hz: dict[str, float] = {}
         self.signing: LinkSigning | None = None
+        """MAVLink 2 signing (link option ``signing_key_file``; set up at open): its ``refused_counts`` by reason."""
         self.forwarder: MavlinkForwarder | None = None
         """Forwarding to ``forward_to`` (set up at open): its counters of frames sent and dropped."""
-        """MAVLink 2 signing (link option ``signing_key_file``; set up at open): its ``refused_counts`` by reason."""
         self.sent_setpoint_periods_s: list[float] = []
 
     def add_vehicle(self, agent_id: str, options: Any, limits: VehicleLimits) -> MavlinkVehicle:
