@@ -1,8 +1,9 @@
 """The Zenoh edge: the one module that imports ``zenoh``.
 
 A :class:`Bus` is one Zenoh session plus the contract of :mod:`groundstation.wire.protocol`:
-every publication is encoded (and so validated) by the protocol, every received
-sample is decoded and validated before a handler sees it. A rejected sample is
+every publication is encoded (and so validated, once) by the protocol, every received
+sample is decoded and validated before a handler sees it; a sample this session published
+itself is not validated again when its own subscribers get it (:meth:`Bus.publish` keeps it). A rejected sample is
 counted, logged once per (key, reason), and dropped; the handler is not called and
 nothing else is disturbed. A handler that raises is logged and counted, never
 propagated into Zenoh's threads.
@@ -36,16 +37,43 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import zenoh
 
 from groundstation.config import ConfigError, ZenohSettings
+from groundstation.profiling import PROFILE, TELEMETRY_KINDS, perf_ns
 from groundstation.wire.auth import Signer, Verifier
-from groundstation.wire.protocol import Keys, ProtocolError, classify_kind_cached, decode, encode
+from groundstation.wire.protocol import (
+    BATCH_KINDS,
+    BatchEntry,
+    EncodedBatch,
+    Keys,
+    ProtocolError,
+    classify_kind_cached,
+    clean_of,
+    decode,
+    decode_batch,
+    encode_message,
+    to_dict,
+)
 
 log = logging.getLogger("groundstation.bus")
 
 Handler = Callable[[str, dict[str, str], dict[str, Any]], None]
 """``handler(kind, ids, msg)``: ``kind`` as in :meth:`Keys.classify`, ``ids`` the ids in the key."""
+
+_MEMO_SIZE = 2048
+_published = threading.local()
+
+
+def published_clean(kind: str, msg: Any) -> dict[str, Any] | None:
+    """The validated dict of ``msg`` when it is the message this thread's last :meth:`Bus.publish` (on any bus)
+    sent, else None: an in-process observer of a publication (the recorder, through the launcher's ``TapBus``)
+    need not validate it a second time."""
+    last = getattr(_published, "last", None)
+    if last is None or last[0] is not msg or last[1] != kind:
+        return None
+    return clean_of(last[2])
 
 
 ZENOH_CONFIG_ENV = "ZENOH_CONFIG"
@@ -260,7 +288,7 @@ def loopback_pair(port: int | None = None) -> tuple[ZenohSettings, ZenohSettings
     """Settings for a listening session and one that connects to it, on 127.0.0.1."""
     port = port or free_loopback_port()
     ep = f"tcp/127.0.0.1:{port}"
-    return ZenohSettings(listen=(ep,)), ZenohSettings(connect=(ep,))
+    return ZenohSettings(listen=(ep,)), ZenohSettings(listen=(), connect=(ep,))  # (not the default 7447 too)
 
 
 @dataclass
@@ -300,7 +328,9 @@ class Bus:
         self._lock = threading.Lock()
         self._logged: set[tuple[str, str]] = set()
         self.last_rejection: str | None = None
-        self._memo: dict[tuple[str, bytes], dict[str, Any]] = {}
+        self._memo: dict[tuple[str, bytes], Any] = {}
+        """(key, payload) -> its validated dict (or struct): samples decoded, and samples this bus published (a
+        session receives its own publications when it subscribes to their keys: validated once, on the way out)."""
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> Bus:
@@ -356,14 +386,28 @@ class Bus:
         """This session's signing id (None without a bus key)."""
         return self.signer.sid if self.signer is not None else None
 
-    def publish(self, kind: str, key: str, msg: dict[str, Any]) -> None:
-        """Encode ``msg`` as ``kind`` (validating it) and put it on ``key`` (signed with a bus key)."""
-        data = encode(kind, msg)
+    def publish(self, kind: str, key: str, msg: dict[str, Any] | msgspec.Struct) -> None:
+        """Encode ``msg`` (a dict, or a struct of :mod:`groundstation.wire.schema`) as ``kind``, validating it
+        once, and put it on ``key`` (signed with a bus key)."""
+        prof = PROFILE.on
+        if prof:
+            t0 = perf_ns()
+        data, st = encode_message(kind, msg)
+        _published.last = (msg, kind, st)
+        memo = self._memo
+        if len(memo) >= _MEMO_SIZE:
+            memo.clear()
+        memo[(key, data)] = st
+        if prof:
+            t1 = perf_ns()
+            PROFILE.add("publish" if kind in TELEMETRY_KINDS else "command", t1 - t0)
         if self.signer is not None:
             self._publisher(key).put(data, attachment=self.signer.attachment(key, data))
         else:
             self._publisher(key).put(data)
         self.stats.published += 1
+        if prof:
+            PROFILE.add("transport", perf_ns() - t1)
 
     def put_raw(self, key: str, data: bytes, attachment: bytes | None = None) -> None:
         """Put bytes without any validation or signing (tests use it to inject garbage)."""
@@ -387,12 +431,58 @@ class Bus:
         memo_key = (key, data)
         hit = self._memo.get(memo_key)
         if hit is not None:
-            return hit
-        msg = decode(kind, data)
-        if len(self._memo) >= 256:
+            if type(hit) is dict:
+                return hit
+            msg = to_dict(hit)  # a struct this bus published
+        else:
+            msg = decode(kind, data)
+        if len(self._memo) >= _MEMO_SIZE:
             self._memo.clear()
         self._memo[memo_key] = msg
         return msg
+
+    def _decode_batch(self, kind: str, key: str, data: bytes) -> list[BatchEntry]:
+        """:func:`decode_batch`'s items, with the memo of :meth:`_decode` (a batch this bus published is not
+        validated again)."""
+        memo_key = (key, data)
+        hit = self._memo.get(memo_key)
+        if isinstance(hit, list):
+            return hit
+        entries = hit.entries() if isinstance(hit, EncodedBatch) else decode_batch(kind, data)[1]
+        if len(self._memo) >= _MEMO_SIZE:
+            self._memo.clear()
+        self._memo[memo_key] = entries
+        return entries
+
+    def _deliver_batch(self, kind: str, key: str, ids: dict[str, str], payload: bytes, handler: Handler,
+                       kinds: frozenset[str] | None, t0: int | None) -> None:
+        """Each item of a batch to ``handler`` as if it had come alone on its own key (``ids`` with the batch's
+        ``host``, and ``sid`` when signed); a bad item is rejected under its own key, the others stand."""
+        try:
+            entries = self._decode_batch(kind, key, payload)
+        except ProtocolError as exc:
+            self.stats.received += 1
+            self.reject(key, exc.reason, str(exc))
+            return
+        self.stats.received += len(entries)
+        extra = {k: ids[k] for k in ("host", "sid") if k in ids}
+        if t0 is not None:
+            t1 = perf_ns()
+            PROFILE.add("decode", t1 - t0, len(entries))
+        for e in entries:
+            if e.error is not None:
+                self.reject(f"{self.keys.prefix}/{e.key}", e.error.reason,
+                            f"{e.error} (an item of the batch on {key})")
+                continue
+            if kinds is not None and e.kind not in kinds:
+                continue
+            try:
+                handler(e.kind, {**e.ids, **extra}, e.msg)  # type: ignore[arg-type]
+            except Exception:  # a handler bug must not kill Zenoh's thread
+                self.stats.handler_errors += 1
+                log.exception("%s: handler for %s (in the batch on %s) failed", self.name, e.key, key)
+        if t0 is not None:
+            PROFILE.add("apply" if kind == "cmd_batch" else "ingest", perf_ns() - t1, len(entries))
 
     def subscribe(self, key_expr: str, handler: Handler, kinds: frozenset[str] | None = None,
                   require_signed: bool = False) -> None:
@@ -402,12 +492,18 @@ class Bus:
         keys outside the contract are still rejected. Handlers must not mutate ``msg``.
         require_signed: accept only samples signed with this bus's key (the bus must have one);
         the handler gets the signer's session id as ``ids["sid"]``.
+        Batches (``<p>/batch/<host>/telemetry``, ``<p>/batch/<host>/cmd``; docs/protocol.md): each item is
+        handed over as the message it carries, with the kind and ids of its own key plus ``ids["host"]``;
+        ``kinds`` then filters the items.
         """
         verifier = self.verifier
         if require_signed and verifier is None:
             raise ValueError(f"{self.name}: require_signed needs a bus made with a bus key")
 
         def on_sample(sample: zenoh.Sample) -> None:
+            prof = PROFILE.on
+            if prof:
+                t0 = perf_ns()
             key = str(sample.key_expr)
             try:
                 kind, ids = classify_kind_cached(self.keys, key)
@@ -415,9 +511,11 @@ class Bus:
                 self.stats.received += 1
                 self.reject(key, exc.reason, str(exc))
                 return
-            if kinds is not None and kind not in kinds:
+            batch = kind in BATCH_KINDS
+            if kinds is not None and not (BATCH_KINDS[kind] & kinds if batch else kind in kinds):
                 return
-            self.stats.received += 1
+            if not batch:
+                self.stats.received += 1
             payload = sample.payload.to_bytes()
             if require_signed:
                 assert verifier is not None
@@ -425,19 +523,29 @@ class Bus:
                 try:
                     sid = verifier.verify(key, payload, att.to_bytes() if att is not None else None)
                 except ProtocolError as exc:
+                    if batch:
+                        self.stats.received += 1
                     self.reject(key, exc.reason, str(exc))
                     return
                 ids = {**ids, "sid": sid}
+            if batch:
+                self._deliver_batch(kind, key, ids, payload, handler, kinds, t0 if prof else None)
+                return
             try:
                 msg = self._decode(kind, key, payload)
             except ProtocolError as exc:
                 self.reject(key, exc.reason, str(exc))
                 return
+            if prof:
+                t1 = perf_ns()
+                PROFILE.add("decode", t1 - t0)
             try:
                 handler(kind, ids, msg)
             except Exception:  # a handler bug must not kill Zenoh's thread
                 self.stats.handler_errors += 1
                 log.exception("%s: handler for %s failed", self.name, key)
+            if prof:
+                PROFILE.add("apply" if kind in ("cmd", "control") else "ingest", perf_ns() - t1)
 
         self._entities.append(self.session.declare_subscriber(key_expr, on_sample))
 

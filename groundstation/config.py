@@ -118,6 +118,10 @@ class ZenohSettings:
     access_control: :class:`AccessControlSettings` (applied by ``groundstation router``).
     allow_insecure_network: listening on an address beyond loopback without mutual TLS or a
         ``users_file`` is refused unless this is true.
+    batch: a driver host publishes its vehicles' telemetry as one batch per tick
+        (``<prefix>/batch/<host>/telemetry``) and gets their commands as one batch per tick from the
+        service (``<prefix>/batch/<host>/cmd``) instead of one message per vehicle and kind; the service
+        takes both forms and answers in the form it was sent (docs/protocol.md, Batches).
     """
 
     mode: str = "peer"
@@ -134,6 +138,7 @@ class ZenohSettings:
     users_file: str = ""
     access_control: AccessControlSettings = field(default_factory=AccessControlSettings)
     allow_insecure_network: bool = False
+    batch: bool = False
 
     @property
     def secured(self) -> bool:
@@ -141,7 +146,7 @@ class ZenohSettings:
         return bool(self.tls.enabled or self.user or self.users_file or self.access_control.enabled)
 
 
-from groundstation.core.encircle import ESTIMATORS  # noqa: E402 - kept beside EstimatorConfig
+from groundstation.core.estimators import ESTIMATORS  # noqa: E402 - kept beside EstimatorConfig
 
 
 @dataclass(frozen=True)
@@ -152,7 +157,9 @@ class EstimatorConfig(TpeParams):
 
     kind: ``window`` (default: sliding-window range-only least squares with jump detection,
         ``groundstation/core/window_estimator.py``; the best measured, see docs/benchmarks.md) or
-        ``paper`` (the paper's RLS TPE, eqs. 6-8, for reproduction).
+        ``paper`` (the paper's RLS TPE, eqs. 6-8, for reproduction) or ``track`` (a coordinated-turn
+        EKF with memory and latency-aware ranges, the window estimator for re-acquisition,
+        ``groundstation/core/track_estimator.py``; its parameters are its defaults).
     """
 
     kind: str = "window"

@@ -19,6 +19,9 @@ Firmware behaviour emulated (issue 7, part 4):
   it is flown at ``move_speed_mps`` and answered ``ok`` when done;
 * the 15 s auto-land: airborne with no command received for ``auto_land_s`` -> it lands by itself;
 * ``emergency`` cuts the motors at once (the vehicle drops to the ground), with no reply;
+* ``ap <ssid> <password>`` -> ``OK,drone will reboot in 3s``, then a reboot (deaf for ``reboot_s``, out of SDK
+  mode after); ``port <state> <video>`` -> ``ok`` on SDK 30 (state and video go to those ports from then on),
+  ``unknown command: port ...`` on SDK 20; ``mon``/``moff`` switch mission-pad detection (``mission_pads``);
 * on demand (:meth:`EmulatedTello.set_faults`): packet loss in both directions, a reply delay, and a
   drone that stops answering (no replies, no state; it keeps flying its last ``rc`` until auto-land).
 
@@ -34,6 +37,7 @@ Use it only on loopback: :class:`TelloEmulator` refuses a non-loopback address.
 
 from __future__ import annotations
 
+import fractions
 import heapq
 import ipaddress
 import itertools
@@ -52,15 +56,27 @@ from groundstation.core.frames import body_to_world
 from groundstation.sitl.world import SimVehicle
 from groundstation.wire.tello import (
     READ_COMMANDS,
+    MissionPad,
+    PadPose,
     RcScale,
     TelloProtocolError,
     body_from_rc,
     command_name,
     format_state,
     parse_rc,
+    world_to_pad_fix,
 )
 
 log = logging.getLogger("groundstation.sitl.tello_emulator")
+
+VIDEO_SIZE: tuple[int, int] = (720, 960)
+"""A Tello's video frame: (height, width) [pixels]."""
+VIDEO_FPS_CHOICES: tuple[int, ...] = (5, 15, 30)
+VIDEO_DATAGRAM_BYTES = 1460
+"""A Tello cuts its H.264 stream into UDP datagrams of this size (the last of a frame shorter)."""
+FrameSource = Callable[[float], "np.ndarray | None"]
+"""``(now_s) -> BGR uint8 image of VIDEO_SIZE + (3,)``, or None for no frame now; ``now_s`` is the emulator's
+clock (``time.monotonic()``). Called on the drone's video thread, never on its command thread."""
 
 MOVE_AXES: dict[str, tuple[float, float, float]] = {
     "forward": (1.0, 0.0, 0.0), "back": (-1.0, 0.0, 0.0), "left": (0.0, 1.0, 0.0), "right": (0.0, -1.0, 0.0),
@@ -84,7 +100,7 @@ class TelloEmulatorOptions:
     response_lag_s: first-order time constant of the velocity response [s].
     max_speed_mps: the airframe's speed limit per axis [m/s]. rc_scale: m/s and rad/s per rc unit.
     move_speed_mps: speed of ``forward 50``-style moves [m/s]. battery_pct: at power-on [%].
-    battery_drain_pct_s: while flying [%/s]. sdk: ``sdk?`` reply (``20`` or ``30``).
+    battery_drain_pct_s: while flying [%/s]. sdk: ``sdk?`` reply (``20`` or ``30``; ``port`` needs ``30``).
     """
 
     command_port: int = 8889
@@ -101,19 +117,40 @@ class TelloEmulatorOptions:
     battery_pct: float = 87.0
     battery_drain_pct_s: float = 0.12
     sdk: str = "20"
+    video_port: int = 11111
+    """Where a drone's video goes on its client's address until ``port`` changes it (11111 on a real Tello)."""
+    reboot_s: float = 3.0
+    """How long ``ap`` makes a drone reboot (deaf, no state) [s]."""
+    video_fps: int = 30
+    """Video frames per second after ``streamon`` (a Tello's choices: 5, 15, 30; ``setfps`` changes it)."""
+    video_bitrate_bps: int = 2_000_000
+    """The H.264 encoder's target bit rate [bit/s]."""
+
+    def __post_init__(self) -> None:
+        if self.video_fps not in VIDEO_FPS_CHOICES:
+            raise ValueError(f"video_fps must be one of {VIDEO_FPS_CHOICES} (a Tello's), got {self.video_fps!r}")
     range_targets: tuple[tuple[str, float, float], ...] = ()
     """Not a Tello's: (target id, world x, world y [m]) of fixed targets whose horizontal distance each drone
     reports in its state string as ``rng_<id>:<cm>`` (standing for a range sensor riding on the drone)."""
+    mission_pads: tuple[PadPose, ...] = ()
+    """Mission pads lying in the world (Tello EDU): after ``mon``, a drone whose downward camera sees one (within
+    ``pad_detect_radius_m`` horizontally, ``pad_detect_heights_m`` above it) reports ``mid x y z mpry``
+    relative to it (:func:`groundstation.wire.tello.world_to_pad_fix`); else the ``mid:-1`` placeholders."""
+    pad_detect_radius_m: float = 0.4
+    pad_detect_heights_m: tuple[float, float] = (0.3, 1.2)
 
 
 @dataclass
 class Faults:
     """Faults injected on demand. loss: probability a datagram (either way) is dropped.
-    delay_s: added before every reply and state string [s]. silent: answers nothing, sends no state."""
+    delay_s: added before every reply and state string [s]. silent: answers nothing, sends no state.
+    grounded_takeoff: see below."""
 
     loss: float = 0.0
     delay_s: float = 0.0
     silent: bool = False
+    grounded_takeoff: bool = False
+    """``takeoff`` is answered ``ok`` but the drone stays on the ground (a motor that would not spin up)."""
 
 
 class EmulatedTello:
@@ -139,8 +176,32 @@ class EmulatedTello:
         """Replies waiting for a condition (take-off done, landed, move done)."""
         self.move_until_s: float | None = None
         self.auto_landed = False
+        self.sdk = emu.options.sdk
+        """What ``sdk?`` answers (``20``, ``30``); ``port`` needs 30."""
+        self.state_port = emu.options.state_port
+        """Where state strings go on the client's address (``port`` changes it)."""
+        self.video_port = emu.options.video_port
+        """Where video datagrams go on the client's address (``port`` changes it)."""
+        self.station: tuple[str, str] | None = None
+        """The (ssid, password) of the last ``ap``: station mode."""
+        self.rebooting_until_s: float | None = None
+        self.frame_source: FrameSource | None = None
+        """Video frames for ``streamon`` (see :data:`FrameSource`), or None: no video."""
+        self.video_fps = emu.options.video_fps
+        """Frames per second of the stream (``setfps low|middle|high``: 5, 15, 30)."""
+        self._video: VideoStream | None = None
+        self.video_frames_sent = 0
+        """Frames encoded and sent (tests, benchmarks)."""
+        self.wifi_snr = 90.0
+        """What ``wifi?`` answers (the SNR; tests change it)."""
+        self.mission_pads_on = False
+        """``mon`` received (``moff`` clears it): pad detection is on."""
         self.received: list[str] = []
         """Every command received (after loss), newest last (tests read it)."""
+        self.received_t: list[float] = []
+        """When each of :attr:`received` arrived [s, time.monotonic()] (benchmarks)."""
+        self.state_sent_t: list[float] = []
+        """When each state string was handed to the socket [s, time.monotonic()] (benchmarks)."""
         self.rng = random.Random(sum(ip.encode()))
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -151,9 +212,13 @@ class EmulatedTello:
     def address(self) -> tuple[str, int]:
         return self.ip, self.emu.options.command_port
 
-    def set_faults(self, loss: float | None = None, delay_s: float | None = None, silent: bool | None = None) -> None:
-        """Inject faults: loss probability [0..1], reply delay [s], silent (answers nothing)."""
+    def set_faults(self, loss: float | None = None, delay_s: float | None = None, silent: bool | None = None,
+                   grounded_takeoff: bool | None = None) -> None:
+        """Inject faults: loss probability [0..1], reply delay [s], silent (answers nothing), grounded_takeoff
+        (``takeoff`` answered ``ok``, no climb)."""
         with self.emu.lock:
+            if grounded_takeoff is not None:
+                self.faults.grounded_takeoff = grounded_takeoff
             if loss is not None:
                 self.faults.loss = loss
             if delay_s is not None:
@@ -181,6 +246,10 @@ class EmulatedTello:
         """One datagram from a client (the emulator's lock is held)."""
         if self.faults.silent or (self.faults.loss > 0 and self.rng.random() < self.faults.loss):
             return
+        if self.rebooting_until_s is not None:
+            if now_s < self.rebooting_until_s:
+                return  # rebooting: deaf
+            self._rebooted()
         try:
             text = data.decode("ascii").strip()
         except UnicodeDecodeError:
@@ -191,6 +260,7 @@ class EmulatedTello:
         if not self.sdk_mode and name != "command":
             return
         self.received.append(text)
+        self.received_t.append(now_s)
         self.client = addr
         self.last_rx_s = now_s
         v = self.vehicle
@@ -212,6 +282,9 @@ class EmulatedTello:
             if self.battery_pct < 10:
                 self._reply("error No valid imu")  # the firmware refuses on a flat battery with an error
                 return
+            if self.faults.grounded_takeoff:
+                self._reply("ok")
+                return
             self._start_takeoff()
             self.pending.append((lambda: not self.vehicle.taking_off and self.vehicle.flying, b"ok"))
         elif name == "land":
@@ -232,13 +305,92 @@ class EmulatedTello:
                 self._reply("error Motor stop")
                 return
             self._move(name, text)
-        elif name in ("keepalive", "speed", "mon", "moff", "mdirection", "streamon", "streamoff", "port",
-                      "setfps", "setbitrate", "setresolution", "downvision", "wifi", "ap", "motoron", "motoroff"):
+        elif name in ("mon", "moff"):
+            self.mission_pads_on = name == "mon"
+            self._reply("ok")
+        elif name == "ap":
+            self._ap(text, now_s)
+        elif name == "port":
+            self._port(text)
+        elif name in ("streamon", "streamoff"):
+            self._reply("ok")
+            if name == "streamon":
+                self._start_video()
+            else:
+                self._stop_video()
+        elif name == "setfps":
+            fps = {"low": 5, "middle": 15, "high": 30}.get(text.split()[1] if len(text.split()) == 2 else "")
+            if fps is None:
+                self._reply("error")
+            else:
+                self.video_fps = fps
+                self._reply("ok")
+        elif name in ("keepalive", "speed", "mdirection",
+                      "setbitrate", "setresolution", "downvision", "wifi", "motoron", "motoroff"):
             self._reply("ok")
         elif name in READ_COMMANDS:
             self._reply(self._read(name))
         else:
             self._reply(f"unknown command: {text}")
+
+    def _ap(self, text: str, now_s: float) -> None:
+        """``ap <ssid> <password>``: ``OK,drone will reboot in 3s``, then it reboots (silent for ``reboot_s``, out
+        of SDK mode after) into station mode. The emulator keeps its address: it stands for the one the router
+        gives. On the ground only (a flying Tello answers ``error``)."""
+        args = text.split()[1:]
+        if len(args) != 2:
+            self._reply("error")
+            return
+        if self.vehicle.flying:
+            self._reply("error")
+            return
+        self._reply("OK,drone will reboot in 3s")
+        self.station = (args[0], args[1])
+        self.rebooting_until_s = now_s + self.emu.options.reboot_s
+
+    def _port(self, text: str) -> None:
+        """``port <state> <video>`` (SDK 3.0): ``ok``, and state and video go to those ports from now on; an older
+        firmware does not know it."""
+        if int(self.sdk) < 30:
+            self._reply(f"unknown command: {text}")
+            return
+        try:
+            sp, vp = (int(a) for a in text.split()[1:])
+        except ValueError:
+            self._reply("error")
+            return
+        if not (1025 <= sp <= 65535 and 1025 <= vp <= 65535):
+            self._reply("error")
+            return
+        self.state_port, self.video_port = sp, vp
+        self._reply("ok")
+
+    # ----------------------------------------------------------------- video
+    def _start_video(self) -> None:
+        """``streamon``: start the video thread (if this drone has a frame source and no stream runs)."""
+        if self.frame_source is None or self.client is None:
+            return
+        if self._video is not None and self._video.is_alive():
+            return
+        self._video = VideoStream(self)
+        self._video.start()
+
+    def _stop_video(self) -> None:
+        if self._video is not None:
+            self._video.stop()
+            self._video = None
+
+    def video_destination(self) -> tuple[str, int] | None:
+        """Where video goes now: the video port on the address the commands came from (None: no client)."""
+        with self.emu.lock:
+            return None if self.client is None else (self.client[0], self.video_port)
+
+    def _rebooted(self) -> None:
+        self._stop_video()
+        self.rebooting_until_s = None
+        self.sdk_mode = False
+        self.client = None
+        self.mission_pads_on = False
 
     def _start_takeoff(self) -> None:
         o, v = self.emu.options, self.vehicle
@@ -301,9 +453,9 @@ class EmulatedTello:
         if name == "speed?":
             return f"{self.emu.options.move_speed_mps * 100.0:.1f}"
         if name == "wifi?":
-            return "90"
+            return str(round(self.wifi_snr))
         if name == "sdk?":
-            return self.emu.options.sdk
+            return self.sdk
         if name == "sn?":
             return f"0TQZEMU{self.ip.rsplit('.', 1)[1]:0>6}"
         if name == "baro?":
@@ -325,7 +477,23 @@ class EmulatedTello:
         return format_state(yaw_rad=self.yaw_tello_rad(), velocity_mps=(vf, vl, float(vw[2])),
                             height_m=h if v.flying else 0.0, tof_m=h + 0.1, baro_m=float(v.position_m[2]),
                             battery_pct=self.battery_pct, temp_low_c=85.0, temp_high_c=88.0,
-                            motor_time_s=self.motor_time_s, extra=self._range_fields())
+                            motor_time_s=self.motor_time_s, mission_pad=self.pad_seen(),
+                            extra=self._range_fields())
+
+    def pad_seen(self) -> MissionPad | None:
+        """The fix on the nearest configured pad the downward camera sees now (after ``mon``), or None."""
+        o = self.emu.options
+        if not self.mission_pads_on or not o.mission_pads:
+            return None
+        p = self.vehicle.position_m
+        pos = (float(p[0]), float(p[1]), float(p[2]))
+        lo, hi = o.pad_detect_heights_m
+        best: tuple[float, PadPose] | None = None
+        for pad in o.mission_pads:
+            d = math.hypot(pos[0] - pad.position_m[0], pos[1] - pad.position_m[1])
+            if d <= o.pad_detect_radius_m and lo <= pos[2] - pad.position_m[2] <= hi and (best is None or d < best[0]):
+                best = (d, pad)
+        return None if best is None else world_to_pad_fix(best[1], pos, float(self.vehicle.yaw_rad))
 
     def _range_fields(self) -> dict[str, str]:
         p = self.vehicle.position_m
@@ -354,10 +522,76 @@ class EmulatedTello:
             self._reply(p[1].decode())
 
     def close(self) -> None:
+        self._stop_video()
         try:
             self.sock.close()
         except OSError:
             pass
+
+
+class VideoStream(threading.Thread):
+    """One drone's video after ``streamon``: frames from its :data:`FrameSource` at its ``video_fps``, encoded with
+    PyAV (libx264, ultrafast, zero latency, a key frame every second, SPS/PPS in band: a decoder may join at any
+    key frame), cut into :data:`VIDEO_DATAGRAM_BYTES` datagrams and sent from the drone's address to its
+    :meth:`EmulatedTello.video_destination`. Its own thread: encoding never runs on the command thread."""
+
+    def __init__(self, drone: EmulatedTello) -> None:
+        super().__init__(name=f"tello-emu-video-{drone.name}", daemon=True)
+        self.drone = drone
+        self._stop_ev = threading.Event()
+        self.error: str | None = None
+
+    def stop(self) -> None:
+        self._stop_ev.set()
+
+    def run(self) -> None:
+        import av  # the tello extra's; only a stream needs it
+
+        d = self.drone
+        src = d.frame_source
+        if src is None:
+            return
+        h, w = VIDEO_SIZE
+        fps = d.video_fps
+        enc = av.CodecContext.create("libx264", "w")
+        enc.width, enc.height, enc.pix_fmt = w, h, "yuv420p"
+        enc.framerate = fps
+        enc.time_base = fractions.Fraction(1, fps)
+        enc.bit_rate = d.emu.options.video_bitrate_bps
+        enc.gop_size = fps
+        enc.options = {"preset": "ultrafast", "tune": "zerolatency"}
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind((d.ip, 0))
+        n = 0
+        next_t = time.monotonic()
+        try:
+            while not self._stop_ev.is_set():
+                next_t += 1.0 / fps
+                now = time.monotonic()
+                img = src(now)
+                dest = d.video_destination()
+                if img is not None and dest is not None:
+                    if img.shape != (h, w, 3) or img.dtype != np.uint8:
+                        self.error = f"frame source gave {img.dtype} {img.shape}, not uint8 {(h, w, 3)}"
+                        log.error("%s: video stopped: %s", d.name, self.error)
+                        return
+                    frame = av.VideoFrame.from_ndarray(img, format="bgr24").reformat(format="yuv420p")
+                    frame.pts = n
+                    n += 1
+                    for pkt in enc.encode(frame):
+                        data = bytes(pkt)
+                        for i in range(0, len(data), VIDEO_DATAGRAM_BYTES):
+                            try:
+                                sock.sendto(data[i:i + VIDEO_DATAGRAM_BYTES], dest)
+                            except OSError as exc:
+                                log.debug("%s: video datagram not sent: %s", d.name, exc)
+                    d.video_frames_sent += 1
+                if self._stop_ev.wait(max(0.0, next_t - time.monotonic())):
+                    break
+                if time.monotonic() - next_t > 1.0:
+                    next_t = time.monotonic()  # far behind (a loaded machine): skip, do not burst
+        finally:
+            sock.close()
 
 
 def _loopback(ip: str) -> str:
@@ -380,8 +614,13 @@ class TelloEmulator:
     """
 
     def __init__(self, drones: dict[str, tuple[str, SimVehicle]],
-                 options: TelloEmulatorOptions | None = None) -> None:
+                 options: TelloEmulatorOptions | None = None,
+                 frame_sources: dict[str, FrameSource] | None = None) -> None:
         self.options = options or TelloEmulatorOptions()
+        self._frame_sources = dict(frame_sources or {})
+        unknown = set(self._frame_sources) - set(drones)
+        if unknown:
+            raise ValueError(f"frame_sources for drones that do not exist: {sorted(unknown)}")
         self.lock = threading.RLock()
         self._drones_spec = {name: (_loopback(ip), veh) for name, (ip, veh) in drones.items()}
         self.drones: dict[str, EmulatedTello] = {}
@@ -403,6 +642,7 @@ class TelloEmulator:
             veh.max_axis_speed_mps = self.options.max_speed_mps
             veh.response_lag_s = self.options.response_lag_s
             self.drones[name] = EmulatedTello(self, name, ip, veh)
+            self.drones[name].frame_source = self._frame_sources.get(name)
         for d in self.drones.values():
             th = threading.Thread(target=self._receive, args=(d,), name=f"tello-emu-rx-{d.name}", daemon=True)
             th.start()
@@ -442,8 +682,9 @@ class TelloEmulator:
                 continue
             except OSError:
                 return
+            t_rx = time.monotonic()
             with self.lock:
-                d.handle(data, addr, time.monotonic())
+                d.handle(data, addr, t_rx)
                 self._flush(time.monotonic())
 
     def _run(self) -> None:
@@ -462,8 +703,11 @@ class TelloEmulator:
                 if now >= next_state:
                     next_state = max(next_state + state_every, now - state_every)
                     for d in self.drones.values():
-                        if d.sdk_mode and d.client is not None:
-                            self.send(d, d.state_datagram(), (d.client[0], o.state_port))
+                        if d.rebooting_until_s is not None and now >= d.rebooting_until_s:
+                            d._rebooted()
+                        if d.sdk_mode and d.client is not None and d.rebooting_until_s is None:
+                            self.send(d, d.state_datagram(), (d.client[0], d.state_port))
+                            d.state_sent_t.append(time.monotonic())
                 self._flush(now)
 
     # ----------------------------------------------------------------- test helpers

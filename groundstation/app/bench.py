@@ -11,6 +11,11 @@ at the end of its run.
 - speed: lockstep ticks per second of :func:`~groundstation.app.run.run_sitl` for 2,
   8 and 64 agents (1, 4 and 32 two-agent teams); the goal is 300 ticks in under
   1 s with 2 agents;
+- wire (``python -m groundstation.app.bench wire``): the per-message cost of the contract, encode and decode
+  of each kind, in this process without a bus;
+- ``speed --profile``: one more lockstep run per size with the stage counters of
+  :mod:`groundstation.profiling` on, and a table of where a tick's time goes; ``speed --batch``: with
+  ``zenoh.batch`` (docs/protocol.md, Batches);
 - latency: in real time, from the instant the world starts publishing the
   tick-k telemetry (just before its first odometry, see
   :attr:`groundstation.drivers.sitl_runner.SimRunner.on_published`) to the arrival, on the world's own
@@ -176,8 +181,9 @@ class _WorldFailure(logging.Filter):
         return True
 
 
-def _lockstep_run(cfg: Config, steps: int) -> tuple[dict[str, Any], str | None]:
-    """One headless lockstep run as fast as possible through run_sitl; (summary, failure or None)."""
+def _lockstep_run(cfg: Config, steps: int, on_tick: Any = None) -> tuple[dict[str, Any], str | None]:
+    """One headless lockstep run as fast as possible through run_sitl; (summary, failure or None).
+    ``on_tick(k)``: called by the world after each tick."""
     from groundstation.app.run import RunOptions, run_sitl, with_loopback_port
 
     cfg = with_loopback_port(cfg.replace(service=dataclasses.replace(cfg.service, mode="lockstep")))
@@ -188,7 +194,8 @@ def _lockstep_run(cfg: Config, steps: int) -> tuple[dict[str, Any], str | None]:
     try:
         # run_sitl's headless mode prints a status line every 5 s on stderr: keep our progress readable
         with contextlib.redirect_stderr(status):
-            summary = run_sitl(cfg, RunOptions(steps=steps, speed=math.inf, headless=True, plots=False))
+            summary = run_sitl(cfg, RunOptions(steps=steps, speed=math.inf, headless=True, plots=False,
+                                               on_tick=on_tick))
     except Exception as exc:  # noqa: BLE001 - a failed case is reported, the others go on
         return {}, f"{type(exc).__name__}: {exc}"
     finally:
@@ -337,14 +344,100 @@ class SpeedResult:
         return self.steps / self.wall_s if self.walls_s and self.wall_s > 0 else math.nan
 
 
-def bench_speed(teams: Sequence[int], steps: int, reps: int, console: Console, err: Console) -> list[SpeedResult]:
-    """Lockstep speed per team count (median of ``reps`` runs)."""
+@dataclass
+class StageProfile:
+    """Where the time of one lockstep tick goes (:mod:`groundstation.profiling`), for one team count."""
+
+    agents: int
+    ticks: int
+    wall_s: float
+    stages: dict[str, tuple[int, int]] = field(default_factory=dict)
+    """stage -> (nanoseconds, calls) over ``ticks`` ticks."""
+    failure: str | None = None
+
+
+PROFILE_WARMUP_TICKS = 5
+
+
+def _speed_cfg(n: int, batch: bool) -> Config:
+    cfg = multi_team_scenario(n, 2)
+    return cfg.replace(zenoh=dataclasses.replace(cfg.zenoh, batch=True)) if batch else cfg
+
+
+def profile_speed(teams: Sequence[int], steps: int, err: Console, batch: bool = False) -> list[StageProfile]:
+    """One more lockstep run per team count with the stage counters on, from tick ``PROFILE_WARMUP_TICKS`` to
+    the end of the run (the counters cost a few percent)."""
+    from groundstation.profiling import PROFILE
+
+    out: list[StageProfile] = []
+    with _Progress(err, "profile", len(teams)) as prog:
+        for n in teams:
+            marks: dict[str, float] = {}
+
+            def on_tick(k: int, last: int = steps - 1, marks: dict[str, float] = marks) -> None:
+                if k == PROFILE_WARMUP_TICKS - 1:
+                    marks["t0"] = time.perf_counter()
+                    PROFILE.start()
+                elif k == last and PROFILE.on:
+                    marks["stages"] = PROFILE.stop()  # type: ignore[assignment]
+                    marks["t1"] = time.perf_counter()
+
+            try:
+                _summary, failure = _lockstep_run(_speed_cfg(n, batch), steps, on_tick=on_tick)
+            finally:
+                PROFILE.on = False
+            res = StageProfile(agents=2 * n, ticks=steps - PROFILE_WARMUP_TICKS, wall_s=math.nan, failure=failure)
+            if failure is None and "t1" in marks:
+                res.wall_s = marks["t1"] - marks["t0"]
+                res.stages = marks["stages"]  # type: ignore[assignment]
+            elif failure is None:
+                res.failure = "the run ended before the profile did"
+            out.append(res)
+            prog.advance(f"{2 * n} agents")
+    return out
+
+
+def print_profile(results: Sequence[StageProfile], console: Console) -> None:
+    """The table of :func:`profile_speed`: per stage, ms per tick, share of the tick, calls per tick, us per call."""
+    from groundstation.profiling import STAGES
+
+    for r in results:
+        if r.failure:
+            console.print(f"[red]profile failed[/]: {r.agents} agents: {escape(r.failure)}")
+            continue
+        tick_ms = 1000 * r.wall_s / r.ticks
+        t = Table(title=escape(f"profile: one lockstep tick, {r.agents} agents, {tick_ms:.2f} ms/tick "
+                               f"(mean of {r.ticks} ticks)"))
+        for col in ("stage", "ms/tick", "% of tick", "calls/tick", "us/call"):
+            t.add_column(escape(col), justify="left" if col == "stage" else "right")
+        total = 0.0
+        for stage in (*STAGES, *sorted(set(r.stages) - set(STAGES))):
+            ns, calls = r.stages.get(stage, (0, 0))
+            ms = ns / 1e6 / r.ticks
+            total += ms
+            t.add_row(stage, f"{ms:.3f}", f"{100 * ms / tick_ms:.1f}", f"{calls / r.ticks:.1f}",
+                      f"{ns / 1e3 / calls:.1f}" if calls else "-")
+        rest = tick_ms - total
+        t.add_row("rest", f"{rest:.3f}", f"{100 * rest / tick_ms:.1f}", "", "")
+        console.print(t)
+    console.print(escape("stages (groundstation/profiling.py): publish = telemetry built and encoded (host, world); "
+                         "transport = Zenoh put of every message (with the lock handover and the delivery to the "
+                         "session's own subscribers); decode = classify + verify + parse + validate on arrival; "
+                         "ingest = the service's telemetry handlers; estimate = estimator updates; control = the "
+                         "rest of the service's step; command = the service's outputs encoded; apply = the host's "
+                         "command handling and tick. rest = the world's physics, Zenoh's own threads and the waits "
+                         "between threads (negative: stages on different threads overlapped)."))
+
+
+def bench_speed(teams: Sequence[int], steps: int, reps: int, console: Console, err: Console,
+                batch: bool = False) -> list[SpeedResult]:
+    """Lockstep speed per team count (median of ``reps`` runs); ``batch``: with ``zenoh.batch`` on."""
     results: list[SpeedResult] = []
     with _Progress(err, "speed", len(teams) * reps) as prog:
         for n in teams:
             r = SpeedResult(teams=n, agents=2 * n, steps=steps)
             results.append(r)
-            cfg = multi_team_scenario(n, 2)
+            cfg = _speed_cfg(n, batch)
             for i in range(reps):
                 summary, failure = _lockstep_run(cfg, steps)
                 if failure:
@@ -355,7 +448,7 @@ def bench_speed(teams: Sequence[int], steps: int, reps: int, console: Console, e
                 r.walls_s.append(float(summary["wall_s"]))
                 r.timeouts += int(summary.get("lockstep_timeouts", 0) or 0)
                 prog.advance(f"{r.agents} agents, run {i + 1}: {steps / summary['wall_s']:.0f} ticks/s")
-    _print_speed(results, reps, console)
+    _print_speed(results, reps, console, batch)
     return results
 
 
@@ -364,8 +457,9 @@ def speed_ok(results: Sequence[SpeedResult]) -> bool:
     return all(r.failure is None for r in results)
 
 
-def _print_speed(results: list[SpeedResult], reps: int, console: Console) -> None:
-    t = Table(title=f"speed: lockstep, speed=max, headless, no plots, median of {reps} run(s)")
+def _print_speed(results: list[SpeedResult], reps: int, console: Console, batch: bool = False) -> None:
+    t = Table(title=f"speed: lockstep, speed=max, headless, no plots, median of {reps} run(s)"
+                    + (", zenoh.batch = true" if batch else ""))
     for col in ("agents", "teams", "ticks", "wall [s]", "ticks/s", "ms/tick", "300 ticks [s]",
                 "runs [s]", "timeouts", "goal"):
         t.add_column(escape(col), justify="left" if col == "goal" else "right")
@@ -386,6 +480,98 @@ def _print_speed(results: list[SpeedResult], reps: int, console: Console) -> Non
     for r in results:
         if r.failure:
             console.print(f"[red]failed[/]: {r.agents} agents: {escape(r.failure)}")
+
+
+# --------------------------------------------------------------------------- wire
+
+WIRE_SAMPLES: dict[str, dict[str, Any]] = {
+    "odom": {"v": 1, "t": 3.0, "seq": 30, "x": 4.237, "y": 3.649, "z": 1.0, "yaw": -2.351, "vx": 4.261, "vy": -2.077,
+             "vz": 0.0, "frame": "world", "tick": 30, "pos_sigma_m": 0.0, "pos_source": "simulation"},
+    "range": {"v": 1, "t": 3.0, "seq": 30, "range_m": 2.029, "sigma_m": 0.0, "tick": 30},
+    "vrange": {"v": 1, "t": 3.0, "seq": 30, "range_m": 3.514, "sigma_m": 0.0, "virtual": True, "tick": 30},
+    "status": {"v": 1, "t": 3.0, "seq": 6, "armed": True, "flying": True, "battery_pct": 100.0, "mode": "in_air",
+               "link_ok": True, "holding": False, "detail": "", "landed_state": "in_air", "authority": "ours",
+               "preflight": ""},
+    "cmd": {"v": 1, "t": 3.0, "seq": 30, "mode": "velocity", "vx": 5.0, "vy": -1.607, "vz": 0.0, "yaw": -0.705,
+            "ttl_s": 0.25, "tick": 30},
+    "estimate": {"v": 1, "t": 3.0, "seq": 30, "x": 5.615, "y": 2.701, "cov": [[1226.131, 33.861], [33.861, 0.992]],
+                 "min_info_eig": 0.001, "health": "unexcited", "agents": ["a1", "a2"], "team": ["a1", "a2"],
+                 "tick": 30, "estimator": "paper"},
+    "clock": {"v": 1, "t": 3.0, "seq": 30, "tick": 30, "dt_s": 0.1, "agents": [f"a{i}" for i in range(1, 65)],
+              "ranges": {f"a{i}": [f"t{(i + 1) // 2}"] for i in range(1, 65)}},
+    "tick_done": {"v": 1, "t": 3.0, "seq": 30, "tick": 30, "agents": [f"a{i}" for i in range(1, 65)]},
+    "truth": {"v": 1, "t": 3.0, "seq": 30, "tick": 30,
+              "targets": {f"t{i}": {"x": 2.595 + i, "y": 2.622} for i in range(1, 33)},
+              "agents": {f"a{i}": {"x": 3.729 + i, "y": 4.305, "z": 1.0} for i in range(1, 65)}, "jumped": []},
+    "target_truth": {"v": 1, "t": 3.0, "seq": 30, "tick": 30, "x": 2.595, "y": 2.622, "jumped": False,
+                     "virtual": True, "last_jump_tick": 24},
+    "event": {"v": 1, "t": 12.5, "seq": 3, "level": "info", "source": "service",
+              "text": "agent 'ext1' joined the team of target 'target'", "code": "agent_joined", "agent": "ext1",
+              "target": "target"},
+    "control": {"v": 1, "t": 9.9, "seq": 1, "id": "3b53e3ad", "action": "hold", "agents": ["a1"], "reason": "wind"},
+    "control_ack": {"v": 1, "t": 9.93, "seq": 0, "id": "3b53e3ad", "action": "hold", "source": "drivers", "ok": True,
+                    "agents": ["a1"], "detail": "hold: a1"},
+}
+WIRE_SAMPLES["telemetry_batch"] = {"v": 1, "t": 3.0, "seq": 30, "items": [
+    item for i in range(1, 65) for item in (
+        {"key": f"agent/a{i}/odom", "msg": {**WIRE_SAMPLES["odom"], "x": 4.237 + i}},
+        {"key": f"agent/a{i}/range/t{(i + 1) // 2}", "msg": WIRE_SAMPLES["range"]})]}
+WIRE_SAMPLES["cmd_batch"] = {"v": 1, "t": 3.0, "seq": 30, "items": [
+    {"key": f"agent/a{i}/cmd", "msg": {**WIRE_SAMPLES["cmd"], "vx": 5.0 - 0.1 * i}} for i in range(1, 65)]}
+"""One typical message per kind (clock, tick_done and truth as at 64 agents in 32 teams; the batches: 64 agents'
+odometry and ranges, 64 commands)."""
+
+
+@dataclass
+class WireResult:
+    kind: str
+    size_b: int
+    encode_us: float
+    decode_us: float
+
+
+def _per_call_us(fn: Any, budget_s: float) -> float:
+    """Best of 5 rounds of ``fn()`` [us per call], each round about ``budget_s / 5``."""
+    n = 1
+    while True:  # calibrate: a round of n calls takes at least 10 ms
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        dt = time.perf_counter() - t0
+        if dt >= 0.01:
+            break
+        n *= 4
+    n = max(1, int(n * (budget_s / 5) / dt))
+    best = math.inf
+    for _ in range(5):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / n)
+    return best * 1e6
+
+
+def bench_wire(console: Console, quick: bool = False) -> list[WireResult]:
+    """Encode (``protocol.encode``: validate + serialize) and decode (``protocol.decode``: parse + validate) of
+    one message per kind (:data:`WIRE_SAMPLES`), in this process, no bus: the cost per message of the contract."""
+    from groundstation.wire import protocol
+
+    budget = 0.05 if quick else 0.5
+    out: list[WireResult] = []
+    for kind, msg in WIRE_SAMPLES.items():
+        data = protocol.encode(kind, msg)
+        out.append(WireResult(kind, len(data), _per_call_us(lambda k=kind, m=msg: protocol.encode(k, m), budget),
+                              _per_call_us(lambda k=kind, d=data: protocol.decode(k, d), budget)))
+    t = Table(title="wire: per message, one process, no bus (best of 5 rounds)")
+    for col in ("kind", "bytes", "encode [us]", "decode [us]", "both [us]"):
+        t.add_column(escape(col), justify="left" if col == "kind" else "right")
+    for r in out:
+        t.add_row(r.kind, str(r.size_b), f"{r.encode_us:.2f}", f"{r.decode_us:.2f}", f"{r.encode_us + r.decode_us:.2f}")
+    console.print(t)
+    console.print("encode: protocol.encode (validate, then JSON); decode: protocol.decode (JSON, then validate); "
+                  "clock, tick_done and truth as at 64 agents; telemetry_batch: 64 odom + 64 range, cmd_batch: 64 "
+                  "cmd (each item validated as alone).")
+    return out
 
 
 # --------------------------------------------------------------------------- latency
@@ -449,6 +635,8 @@ def _latency_run(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str | Non
         assert stack.svc_bus is not None and stack.drv_bus is not None and stack.runner is not None
         stack.svc_bus.subscribe(f"{keys.prefix}/agent/*/odom", probe.on_odom_at_service)
         stack.drv_bus.subscribe(f"{keys.prefix}/agent/*/cmd", probe.on_cmd)
+        stack.svc_bus.subscribe(keys.all_batch_telemetry(), probe.on_odom_at_service, kinds=frozenset({"odom"}))
+        stack.drv_bus.subscribe(keys.all_batch_cmd(), probe.on_cmd)
         stack.runner.on_published = probe.on_published
         svc_thread = stack.start_service()
         sim_thread = stack.start_world(steps, 1.0)
@@ -476,6 +664,7 @@ def _world_process(cfg: Config, steps: int, conn: Any) -> None:
         stack.open(takeoff=True)
         assert stack.drv_bus is not None and stack.runner is not None
         stack.drv_bus.subscribe(f"{stack.keys.prefix}/agent/*/cmd", probe.on_cmd)
+        stack.drv_bus.subscribe(stack.keys.all_batch_cmd(), probe.on_cmd)
         stack.runner.on_published = probe.on_published
         conn.send("started")
         conn.recv()  # the service has seen the agents
@@ -509,6 +698,7 @@ def _latency_run_split(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str
     assert service is not None and svc_bus is not None
     try:
         svc_bus.subscribe(f"{keys.prefix}/agent/*/odom", probe.on_odom_at_service)
+        svc_bus.subscribe(keys.all_batch_telemetry(), probe.on_odom_at_service, kinds=frozenset({"odom"}))
         proc = ctx.Process(target=_world_process, args=(cfg, steps, child), daemon=True)
         proc.start()
         try:
@@ -537,8 +727,10 @@ def _latency_run_split(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str
     return probe, service.ticks_done, failure
 
 
-def _latency_case(case: LatencyCase, duration_s: float) -> LatencyResult:
+def _latency_case(case: LatencyCase, duration_s: float, batch: bool = False) -> LatencyResult:
     cfg = multi_team_scenario(case.teams, 2) if case.teams > 1 else paper_scenario()
+    if batch:
+        cfg = cfg.replace(zenoh=dataclasses.replace(cfg.zenoh, batch=True))
     steps = max(LATENCY_WARMUP_TICKS + 10, round(duration_s / case.dt_s))
     cfg = cfg.replace(dt_s=case.dt_s, service=dataclasses.replace(cfg.service, mode="realtime", rate_hz=case.rate_hz),
                       sim=dataclasses.replace(cfg.sim, steps=steps))
@@ -565,11 +757,11 @@ def _latency_case(case: LatencyCase, duration_s: float) -> LatencyResult:
 
 
 def bench_latency(cases: Sequence[LatencyCase], duration_s: float, console: Console,
-                  err: Console) -> list[LatencyResult]:
+                  err: Console, batch: bool = False) -> list[LatencyResult]:
     results = []
     with _Progress(err, "latency", len(cases)) as prog:
         for case in cases:
-            r = _latency_case(case, duration_s)
+            r = _latency_case(case, duration_s, batch)
             results.append(r)
             prog.advance(f"{case.agents} agents at {case.rate_hz:g} Hz: p99 {_fmt(r.q(99), 2)} ms")
     _print_latency(results, duration_s, console)
@@ -618,7 +810,7 @@ def print_machine(console: Console) -> dict[str, str]:
 
 
 def run(which: Sequence[str], seeds: int = 50, quick: bool = False, speed_teams: Sequence[int] | None = None,
-        console: Console | None = None) -> dict[str, Any]:
+        console: Console | None = None, profile: bool = False, batch: bool = False) -> dict[str, Any]:
     """Run the named benchmarks and print their tables; returns the results (``ok``: all were measured)."""
     console = console or Console()
     if not console.is_terminal:
@@ -629,23 +821,31 @@ def run(which: Sequence[str], seeds: int = 50, quick: bool = False, speed_teams:
     n_seeds = max(1, min(seeds, 5) if quick else seeds)
     speed_steps, reps, lat_s = (60, 1, 2.0) if quick else (SPEED_STEPS, SPEED_REPS, LATENCY_S)
     flags = (f" --seeds {seeds}" if seeds != 50 else "") + (" --quick" if quick else "")
+    flags += (" --profile" if profile else "") + (" --batch" if batch else "")
     console.print(escape(f"command: groundstation bench {' '.join(which)}{flags}"))
     console.print("settings: " + "; ".join(
         ([f"accuracy {n_seeds} seeds x {ACCURACY_STEPS} ticks"] if "accuracy" in chosen else [])
         + ([f"speed {speed_steps} ticks x {reps} run(s)"] if "speed" in chosen else [])
         + ([f"latency ~{lat_s:g} s per case"] if "latency" in chosen else [])))
     t0 = time.monotonic()
+    if "wire" in chosen:
+        out["wire"] = bench_wire(console, quick)
     if "accuracy" in chosen:
         for est in ("paper", "window"):  # the paper's TPE (its own figures) and the default estimator
             acc = bench_accuracy(n_seeds, console, err, estimator=est)
             out[f"accuracy_{est}"] = acc
             out["ok"] &= len(acc.failed) == 0
     if "speed" in chosen:
-        sp = bench_speed(tuple(speed_teams or SPEED_TEAMS), speed_steps, reps, console, err)
+        sp = bench_speed(tuple(speed_teams or SPEED_TEAMS), speed_steps, reps, console, err, batch)
         out["speed"] = sp
         out["ok"] &= speed_ok(sp)
+        if profile:
+            prof = profile_speed(tuple(speed_teams or SPEED_TEAMS), speed_steps, err, batch)
+            print_profile(prof, console)
+            out["profile"] = prof
+            out["ok"] &= all(r.failure is None for r in prof)
     if "latency" in chosen:
-        lat = bench_latency(LATENCY_CASES, lat_s, console, err)
+        lat = bench_latency(LATENCY_CASES, lat_s, console, err, batch)
         out["latency"] = lat
         out["ok"] &= all(r.failure is None for r in lat)
     try:
@@ -669,9 +869,34 @@ def main(args: argparse.Namespace) -> int:
         return 2
     try:
         result = run(which, seeds=seeds, quick=bool(getattr(args, "quick", False)),
-                     speed_teams=getattr(args, "speed_teams", None))
+                     speed_teams=getattr(args, "speed_teams", None), profile=bool(getattr(args, "profile", False)),
+                     batch=bool(getattr(args, "batch", False)))
     except KeyboardInterrupt:
         print("groundstation bench: interrupted", file=sys.stderr)
         return 130
     return 0 if result["ok"] else 1
 
+
+
+def _cli(argv: Sequence[str] | None = None) -> int:
+    """``python -m groundstation.app.bench [wire|speed|accuracy|latency|all ...] [--quick] [--seeds N]``."""
+    p = argparse.ArgumentParser(prog="python -m groundstation.app.bench",
+                                description="The benchmarks of `groundstation bench`, and `wire` (per-message "
+                                            "encode/decode cost of the bus contract).")
+    p.add_argument("which", nargs="*", default=["all"],
+                   choices=["all", "accuracy", "speed", "latency", "wire"], metavar="WHICH",
+                   help="any of: all (accuracy, speed, latency), accuracy, speed, latency, wire")
+    p.add_argument("--seeds", type=int, default=50)
+    p.add_argument("--quick", action="store_true", help="fewer seeds and shorter runs (smoke test)")
+    p.add_argument("--profile", action="store_true",
+                   help="speed: one more run per size with the stage counters on, and the table of where a tick's "
+                        "time goes (publish, decode, ingest, estimate, control, command, apply, rest)")
+    p.add_argument("--batch", action="store_true",
+                   help="speed, latency: with zenoh.batch = true (a telemetry and a command batch per host per tick)")
+    p.add_argument("--teams", type=lambda v: tuple(int(x) for x in v.split(",")), default=None, dest="speed_teams",
+                   help="speed: team counts, comma-separated (default 1,4,32: 2, 8 and 64 agents)")
+    return main(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(_cli())

@@ -70,12 +70,13 @@ from groundstation.bus import Bus
 from groundstation.config import Config, TargetConfig
 from groundstation.core import admission
 from groundstation.core.encircle import BoostState, team_commands
-from groundstation.core.encircle import make_estimator as core_make_estimator
-from groundstation.core.estimator import Estimate, PaperTpe
+from groundstation.core.estimator import Estimate
+from groundstation.core.estimators import AnyEstimator
+from groundstation.core.estimators import make_estimator as core_make_estimator
 from groundstation.core.plausibility import POSITION_REANCHORED, AgentGate, PlausibilityLimits, Verdict
 from groundstation.core.timealign import PoseHistory
 from groundstation.core.virtual_target import VirtualTarget
-from groundstation.core.window_estimator import WindowEstimator
+from groundstation.profiling import PROFILE, perf_ns
 from groundstation.wire.auth import ReplayGuard
 from groundstation.wire.protocol import ProtocolError
 
@@ -137,7 +138,7 @@ class Team:
 
     target: TargetConfig
     members: list[str]
-    estimator: PaperTpe | WindowEstimator
+    estimator: AnyEstimator
     estimate: Estimate | None = None
     k: int = 0
     boost: BoostState = field(default_factory=BoostState)
@@ -159,7 +160,7 @@ class Team:
     resumes or they fly in it again); empty: the team flies."""
 
 
-def make_estimator(cfg: Config, target: TargetConfig) -> PaperTpe | WindowEstimator:
+def make_estimator(cfg: Config, target: TargetConfig) -> AnyEstimator:
     """The estimator ``estimator.kind`` names, for one target."""
     e = cfg.estimator
     return core_make_estimator(e.kind, e, e.window, target.initial_estimate_m)
@@ -203,6 +204,9 @@ class Service:
         self._odom_cond = threading.Condition(self._lock)
         self._odom_since_step: set[str] = set()
         self._seq: dict[str, int] = {}
+        self._cmd_host: dict[str, str] = {}
+        """Agent -> the driver host whose telemetry batch brought its latest odometry: its commands go in that
+        host's command batch (docs/protocol.md, Batches); an agent not here gets them one at a time."""
         self._last_velocity: dict[str, tuple[float, float, float]] = {}
         """Each agent's last commanded velocity [m/s, world], for ``limits.max_accel_mps2``."""
         self.stop_event = threading.Event()
@@ -232,6 +236,7 @@ class Service:
         keys = self.bus.keys
         self.bus.declare_token(keys.alive_service())
         self.bus.subscribe(keys.all_agents(), self._on_agent_msg, kinds=frozenset({"odom", "range", "status"}))
+        self.bus.subscribe(keys.all_batch_telemetry(), self._on_agent_msg, kinds=frozenset({"odom", "range", "status"}))
         self.bus.watch_presence(keys.all_alive_agents(), self._on_presence)
         if self.cfg.service.mode == "lockstep":
             self.bus.subscribe(keys.clock(), self._on_clock)
@@ -369,6 +374,11 @@ class Service:
             tr.ever_seen = True
             ref_s, clock_tick, tick_s = self._reference()
             if kind == "odom":
+                host = ids.get("host")  # answer in the form it was sent: a batch's agents get a command batch
+                if host is None:
+                    self._cmd_host.pop(aid, None)
+                elif self._cmd_host.get(aid) != host:
+                    self._cmd_host[aid] = host
                 self._odom_since_step.add(aid)  # (rejected or not: the real-time round does not wait for it)
                 v = tr.gate.odom(msg["t"], msg["x"], msg["y"], ref_s, msg.get("tick"), clock_tick, tick_s)
                 if v.reason not in ("tick_ahead", "tick_behind"):
@@ -564,6 +574,10 @@ class Service:
         keys = self.bus.keys
         step_s = step_s or cfg.dt_s
         out: list[tuple[str, str, dict[str, Any]]] = []
+        prof = PROFILE.on
+        if prof:
+            t_step = perf_ns()
+            est_ns = 0
         with self._lock:
             if self._t0 is None and tick is None:
                 self._t0 = now
@@ -653,7 +667,11 @@ class Service:
                 if int(np.count_nonzero(np.isfinite(rng))) >= 2 or team.ranged_s is None:
                     team.ranged_s = now  # (from the first step: a team that never ranged starts its clock)
                 if new_range or tick is not None or team.estimate is None:
+                    if prof:
+                        t_est = perf_ns()
                     team.estimate = team.estimator.update(pos_at_range, rng, now, sigma)
+                    if prof:
+                        est_ns += perf_ns() - t_est
                     # ids now: the indices refer to this step's list of active agents
                     team.estimate_agents = [active[i].id for i in team.estimate.agents_used]
                 est = team.estimate
@@ -710,12 +728,43 @@ class Service:
                         "ttl_s": cfg.service.cmd_ttl_s, **tick_field,
                     }))
                 team.k = k
+        if prof:
+            PROFILE.add("estimate", est_ns, len(self.teams))
+            PROFILE.add("control", perf_ns() - t_step - est_ns)
+        # the commands first (the vehicles wait for them; estimates and truths are for observers): each host's
+        # command batch, then the single ones, then the rest in the order computed
         commanded: list[str] = []
+        batches: dict[str, list[tuple[str, str, dict[str, Any]]]] = {}
+        singles: list[tuple[str, str, dict[str, Any]]] = []
+        rest: list[tuple[str, str, dict[str, Any]]] = []
+        skip = len(keys.prefix) + 1
         for kind, key, msg in out:
+            if kind != "cmd":
+                rest.append((kind, key, msg))
+                continue
+            aid = key.split("/")[-2]
+            host = self._cmd_host.get(aid)
+            if host is None:
+                singles.append((aid, key, msg))
+            else:
+                batches.setdefault(host, []).append((aid, key[skip:], msg))
+        for host, items in batches.items():
+            bkey = keys.batch_cmd(host)
+            try:
+                self.bus.publish("cmd_batch", bkey, {"v": 1, "t": now, "seq": self._seq_for(bkey),
+                                                     "items": [{"key": k, "msg": m} for _a, k, m in items]})
+                commanded.extend(a for a, _k, _m in items)
+            except Exception:
+                log.exception("could not publish the command batch on %s", bkey)
+        for aid, key, msg in singles:
+            try:
+                self.bus.publish("cmd", key, msg)
+                commanded.append(aid)
+            except Exception:
+                log.exception("could not publish cmd on %s", key)
+        for kind, key, msg in rest:
             try:
                 self.bus.publish(kind, key, msg)
-                if kind == "cmd":
-                    commanded.append(key.split("/")[-2])
             except Exception:
                 log.exception("could not publish %s on %s", kind, key)
         self.flush_events()

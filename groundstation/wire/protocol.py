@@ -1,13 +1,19 @@
 """The bus contract, version 1: key expressions and JSON payloads. Pure, no I/O.
 
-This module knows nothing of Zenoh: it builds key expressions, encodes message
-dicts to bytes and decodes/validates bytes to dicts. :mod:`groundstation.bus`
-is the only module that imports zenoh. ``docs/protocol.md`` is the human copy
-of this contract; keep the two in step.
+This module knows nothing of Zenoh: it builds key expressions, encodes messages to bytes and
+decodes/validates bytes to dicts. :mod:`groundstation.bus` is the only module that imports zenoh.
+The payloads are defined once, as the typed structs of :mod:`groundstation.wire.schema`; the
+validator below (msgspec, one pass) and the checks that say what is wrong (:data:`SCHEMAS`, built
+from the same structs) come from them, as does ``docs/protocol.schema.json``. ``docs/protocol.md``
+is the human copy of this contract; keep the two in step.
 
 Every payload is a UTF-8 JSON object with ``"v": 1``, a timestamp ``t``
 [s, the sender's clock] and a per-sender sequence number ``seq``. Units are SI,
 angles radians, positions in the common ``world`` frame (x east, y north, z up).
+
+Decoding takes msgspec's path (parse and check against the struct in one pass); a payload msgspec
+refuses goes through the contract's field checks (:func:`validate`), which name the field, the value
+and the rule, and which also have the last word: msgspec never rejects what they accept.
 """
 
 from __future__ import annotations
@@ -15,27 +21,73 @@ from __future__ import annotations
 import json
 import math
 import re
-from collections.abc import Callable, Mapping
+import typing
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
-SCHEMA_VERSION = 1
+import msgspec
+import msgspec.inspect as mi
+
+from groundstation.wire.schema import (
+    AUTHORITIES,
+    CONTROL_ACTIONS,
+    ID_PATTERN,
+    KIND_OF,
+    LANDED_STATES,
+    MAX_ABS_POSITION_M,
+    MAX_ABS_SPEED_MPS,
+    MAX_BATCH_ITEMS,
+    MAX_ID_LEN,
+    MAX_RANGE_M,
+    SCHEMA_VERSION,
+    STRUCTS,
+)
+
+__all__ = [
+    "AUTHORITIES",
+    "BATCH_KINDS",
+    "CONTROL_ACTIONS",
+    "EVENT_CODES",
+    "ID_RE",
+    "LANDED_STATES",
+    "MAX_ABS_POSITION_M",
+    "MAX_ABS_SPEED_MPS",
+    "MAX_BATCH_BYTES",
+    "MAX_ID_LEN",
+    "MAX_PAYLOAD_BYTES",
+    "MAX_RANGE_M",
+    "SCHEMAS",
+    "SCHEMA_VERSION",
+    "STRUCTS",
+    "BatchEntry",
+    "EncodedBatch",
+    "Keys",
+    "ProtocolError",
+    "batch_item_kind",
+    "batch_item_size",
+    "check_id",
+    "classify_kind_cached",
+    "clean_of",
+    "decode",
+    "decode_batch",
+    "encode",
+    "encode_batch",
+    "encode_message",
+    "prepare_batch",
+    "to_dict",
+    "validate",
+]
+
 MAX_PAYLOAD_BYTES = 16 * 1024
-MAX_ID_LEN = 64
-ID_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")  # always used with fullmatch
-# Coordinates beyond this are certainly garbage (an SI-unit swarm spans metres to kilometres).
-MAX_ABS_POSITION_M = 1.0e6
-MAX_ABS_SPEED_MPS = 1.0e3
-MAX_RANGE_M = 1.0e5
-LANDED_STATES = ("on_ground", "taking_off", "in_air", "landing", "unknown")
-"""A vehicle's landed state as it reports it (status ``landed_state``)."""
-AUTHORITIES = ("ours", "pilot", "none")
-"""Who controls the vehicle (status ``authority``): this ground station, a pilot (RC), or nobody."""
-CONTROL_ACTIONS = ("hold", "resume", "land", "emergency_stop", "takeoff", "start")
-"""An operator's requests (``control.action``). The driver hosts answer ``hold``, ``resume``, ``land`` and
-``emergency_stop`` (they act on vehicles); an operator-driven ``groundstation fly`` answers ``takeoff`` and
-``start`` (phases of the flight); the service answers ``resume`` and ``start`` when
-``service.on_agent_lost = "hold"`` (a team held for a lost agent flies again). docs/protocol.md."""
+ID_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")  # always used with fullmatch (schema.ID_PATTERN: the same rule)
+# Coordinates beyond MAX_ABS_POSITION_M are certainly garbage (an SI-unit swarm spans metres to kilometres).
+# LANDED_STATES: a vehicle's landed state as it reports it (status ``landed_state``).
+# AUTHORITIES: who controls the vehicle (status ``authority``): this ground station, a pilot (RC), or nobody.
+# CONTROL_ACTIONS: an operator's requests (``control.action``). The driver hosts answer ``hold``, ``resume``,
+# ``land`` and ``emergency_stop`` (they act on vehicles); an operator-driven ``groundstation fly`` answers
+# ``takeoff`` and ``start`` (phases of the flight); the service answers ``resume`` and ``start`` when
+# ``service.on_agent_lost = "hold"`` (a team held for a lost agent flies again). docs/protocol.md.
 
 
 class ProtocolError(ValueError):
@@ -108,7 +160,21 @@ class Keys:
         """A driver host's answer to an operator's request."""
         return f"{self.prefix}/control/ack"
 
+    def batch_telemetry(self, host: str) -> str:
+        """A driver host's telemetry of one tick, as one batch (docs/protocol.md, Batches)."""
+        return f"{self.prefix}/batch/{host}/telemetry"
+
+    def batch_cmd(self, host: str) -> str:
+        """The service's commands of one step to one driver host's agents, as one batch."""
+        return f"{self.prefix}/batch/{host}/cmd"
+
     # wildcards
+    def all_batch_telemetry(self) -> str:
+        return f"{self.prefix}/batch/*/telemetry"
+
+    def all_batch_cmd(self) -> str:
+        return f"{self.prefix}/batch/*/cmd"
+
     def all_agents(self) -> str:
         return f"{self.prefix}/agent/**"
 
@@ -128,7 +194,8 @@ class Keys:
         """Split a concrete key into (kind, ids). Raises ProtocolError for keys outside the contract.
 
         kinds: odom, range, vrange, status, cmd, estimate, target_truth, clock, tick_done, truth,
-        event, control, control_ack, alive_agent, alive_service, alive_sim.
+        event, control, control_ack, telemetry_batch, cmd_batch (ids: ``host``), alive_agent, alive_service,
+        alive_sim.
         """
         pre = self.prefix + "/"
         if not key.startswith(pre):
@@ -157,6 +224,9 @@ class Keys:
         if len(parts) == 3 and parts[0] == "target" and parts[2] in ("estimate", "truth"):
             check_id(parts[1], "target id in key " + repr(key))
             return ("estimate" if parts[2] == "estimate" else "target_truth"), {"target": parts[1]}
+        if len(parts) == 3 and parts[0] == "batch" and parts[2] in ("telemetry", "cmd"):
+            check_id(parts[1], "host id in key " + repr(key))
+            return ("telemetry_batch" if parts[2] == "telemetry" else "cmd_batch"), {"host": parts[1]}
         if len(parts) == 3 and parts[:2] == ["alive", "agent"]:
             check_id(parts[2], "agent id in key " + repr(key))
             return "alive_agent", {"agent": parts[2]}
@@ -249,8 +319,8 @@ def _id_list(max_len: int = 1024) -> Check:
     return check
 
 
-def _id_lists(max_items: int = 1024) -> Check:
-    lists = _id_list()
+def _id_lists(max_items: int = 1024, max_len: int = 1024) -> Check:
+    lists = _id_list(max_len)
 
     def check(name: str, value: Any) -> dict[str, list[str]]:
         if not isinstance(value, dict) or len(value) > max_items:
@@ -260,15 +330,8 @@ def _id_lists(max_items: int = 1024) -> Check:
     return check
 
 
-def _matrix2(name: str, value: Any) -> list[list[float]]:
-    if not (isinstance(value, list) and len(value) == 2 and all(isinstance(r, list) and len(r) == 2 for r in value)):
-        raise ProtocolError("bad_type", f"field {name!r} must be a 2x2 list of numbers")
-    num = _number(-1e12, 1e12)
-    return [[num(f"{name}[{i}][{j}]", value[i][j]) for j in range(2)] for i in range(2)]
-
-
-def _point_map(max_items: int = 1024, with_z: bool = False) -> Check:
-    pos = _number(-MAX_ABS_POSITION_M, MAX_ABS_POSITION_M)
+def _point_map(max_items: int = 1024, with_z: bool = False, pos: Check | None = None) -> Check:
+    pos = pos or _number(-MAX_ABS_POSITION_M, MAX_ABS_POSITION_M)
 
     def check(name: str, value: Any) -> dict[str, dict[str, float]]:
         if not isinstance(value, dict) or len(value) > max_items:
@@ -288,143 +351,142 @@ def _point_map(max_items: int = 1024, with_z: bool = False) -> Check:
     return check
 
 
-_POS = _number(-MAX_ABS_POSITION_M, MAX_ABS_POSITION_M)
-_SPEED = _number(-MAX_ABS_SPEED_MPS, MAX_ABS_SPEED_MPS)
-_ANGLE = _number(-100.0, 100.0)  # radians; any wrap is accepted, a huge value is garbage
-_TIME = _number(-1e12, 1e12)
-_SEQ = _integer(0, 2**63 - 1)
-_TICK = _integer(0, 2**53)
+def _matrix(rows: int, cols: int, entry: Check) -> Check:
+    def check(name: str, value: Any) -> list[list[float]]:
+        if not (isinstance(value, list) and len(value) == rows
+                and all(isinstance(r, list) and len(r) == cols for r in value)):
+            raise ProtocolError("bad_type", f"field {name!r} must be a {rows}x{cols} list of numbers")
+        return [[entry(f"{name}[{i}][{j}]", value[i][j]) for j in range(cols)] for i in range(rows)]
+
+    return check
+
+
+# ----------------------------------------------------------------------------- checks from the structs
+
+def _bare(t: Any) -> Any:
+    """A msgspec type without its Metadata wrapper (descriptions)."""
+    return t.type if isinstance(t, mi.Metadata) else t
+
+
+def _is_id(t: Any) -> bool:
+    t = _bare(t)
+    return isinstance(t, mi.StrType) and t.pattern == ID_PATTERN
+
+
+def _literal_values(hint: Any) -> list[tuple[Any, ...]]:
+    """The value tuples of every ``Literal`` in a type hint, in their written order (msgspec sorts them)."""
+    if typing.get_origin(hint) is typing.Literal:
+        return [typing.get_args(hint)]
+    return [vals for arg in typing.get_args(hint) for vals in _literal_values(arg)]
+
+
+def _check_for(t: Any, where: str, hint: Any = None) -> Check:
+    """The check of one field, from its msgspec type (``msgspec.inspect``): the same checks, with the same
+    messages, the contract's hand-written validator made. Raises TypeError for a shape it cannot check (a
+    struct field of a new shape needs a case here)."""
+    t = _bare(t)
+    if isinstance(t, mi.FloatType):
+        return _number(t.ge, t.le)
+    if isinstance(t, mi.IntType):
+        return _integer(t.ge, t.le)
+    if isinstance(t, mi.BoolType):
+        return _boolean
+    if isinstance(t, mi.StrType):
+        return _id if t.pattern == ID_PATTERN else _string(t.max_length)
+    if isinstance(t, mi.LiteralType):
+        written = [v for v in _literal_values(hint) if set(v) == set(t.values)]
+        return _choice(*(written[0] if written else t.values))
+    if isinstance(t, mi.UnionType):
+        inner = [x for x in t.types if not isinstance(x, mi.NoneType)]
+        if len(inner) == 1 and len(t.types) == 2:
+            return _optional(_check_for(inner[0], where, hint))
+    if isinstance(t, mi.ListType):
+        item = _bare(t.item_type)
+        if _is_id(item):
+            return _id_list(t.max_length)
+        if isinstance(item, mi.ListType) and t.min_length == t.max_length and item.min_length == item.max_length:
+            return _matrix(t.max_length, item.max_length, _check_for(item.item_type, where))
+    if isinstance(t, mi.DictType) and _is_id(t.key_type):
+        value = _bare(t.value_type)
+        if isinstance(value, mi.ListType) and _is_id(value.item_type):
+            return _id_lists(t.max_length, value.max_length)
+        if isinstance(value, mi.StructType):
+            axes = [f.name for f in value.fields]
+            first = _bare(value.fields[0].type)
+            return _point_map(t.max_length, axes == ["x", "y", "z"], _number(first.ge, first.le))
+    raise TypeError(f"{where}: no check for the field type {t!r}")
+
+
+def _schema_of(kind: str, cls: type[msgspec.Struct]) -> dict[str, tuple[Check, bool]]:
+    info = mi.type_info(cls)
+    assert isinstance(info, mi.StructType)
+    hints = typing.get_type_hints(cls, include_extras=True)
+    out: dict[str, tuple[Check, bool]] = {}
+    for f in info.fields:
+        # v: the version is checked first (bad_version); what reaches the field check is an integer
+        if f.name == "v":
+            check = _integer(0, 2**31)
+        elif kind in BATCH_KINDS and f.name == "items":
+            check = _batch_items(kind, _bare(f.type).max_length)
+        else:
+            check = _check_for(f.type, f"{cls.__name__}.{f.name}", hints[f.name])
+        out[f.name] = (check, f.required)
+    return out
+
 
 # name -> (check, required)
 Schema = Mapping[str, tuple[Check, bool]]
 
-_COMMON: dict[str, tuple[Check, bool]] = {"v": (_integer(0, 2**31), True), "t": (_TIME, True), "seq": (_SEQ, True)}
+BATCH_KINDS: dict[str, frozenset[str]] = {"telemetry_batch": frozenset({"odom", "range", "status"}),
+                                          "cmd_batch": frozenset({"cmd"})}
+"""Batch kind -> the kinds its items may be (docs/protocol.md, Batches)."""
+MAX_BATCH_BYTES = 1024 * 1024
+"""The size limit of a batch payload (each of its messages keeps the 16 KiB limit of a v1 payload)."""
+_ITEM_KEYS = Keys("p")
 
-SCHEMAS: dict[str, Schema] = {
-    "odom": {
-        **_COMMON,
-        "x": (_POS, True),
-        "y": (_POS, True),
-        "z": (_POS, True),
-        "yaw": (_ANGLE, True),
-        "vx": (_SPEED, True),
-        "vy": (_SPEED, True),
-        "vz": (_SPEED, True),
-        "frame": (_choice("world"), False),
-        "tick": (_TICK, False),
-        # position quality (optional, v1-compatible additions of contract v2)
-        "pos_sigma_m": (_optional(_number(0.0, MAX_RANGE_M)), False),
-        "pos_source": (_string(32), False),
-    },
-    "range": {
-        **_COMMON,
-        "range_m": (_number(0.0, MAX_RANGE_M), True),
-        "sigma_m": (_number(0.0, MAX_RANGE_M), True),
-        "tick": (_TICK, False),
-    },
-    # a range to a virtual target, computed by the service from the agent's odometry: t is the
-    # odometry sample's (the agent's clock), tick the virtual target's tick whose position was used
-    # (in lockstep: the odometry's tick); virtual is always true
-    "vrange": {
-        **_COMMON,
-        "range_m": (_number(0.0, MAX_RANGE_M), True),
-        "sigma_m": (_number(0.0, MAX_RANGE_M), True),
-        "virtual": (_boolean, True),
-        "tick": (_TICK, False),
-    },
-    "status": {
-        **_COMMON,
-        "armed": (_boolean, True),
-        "flying": (_boolean, True),
-        "battery_pct": (_optional(_number(0.0, 100.0)), False),
-        "mode": (_string(), True),
-        "link_ok": (_boolean, True),
-        "holding": (_boolean, False),
-        "target": (_optional(_id), False),
-        "detail": (_string(256), False),
-        # driver contract v2 (optional, v1-compatible additions)
-        "landed_state": (_choice(*LANDED_STATES), False),
-        "authority": (_choice(*AUTHORITIES), False),
-        "preflight": (_string(256), False),
-    },
-    "cmd": {
-        **_COMMON,
-        "mode": (_choice("velocity", "hold", "land"), True),
-        "vx": (_SPEED, True),
-        "vy": (_SPEED, True),
-        "vz": (_SPEED, True),
-        "yaw": (_optional(_ANGLE), True),
-        "ttl_s": (_number(1e-3, 10.0), True),
-        "tick": (_TICK, False),
-    },
-    "estimate": {
-        **_COMMON,
-        "x": (_POS, True),
-        "y": (_POS, True),
-        "cov": (_matrix2, True),
-        "min_info_eig": (_number(0.0, 1e12), True),
-        "health": (_choice("ok", "unexcited", "no_baseline", "no_data", "ambiguous"), True),
-        "agents": (_id_list(), True),
-        "team": (_id_list(), False),
-        "tick": (_TICK, False),
-        "estimator": (_string(), False),
-    },
-    "clock": {
-        **_COMMON,
-        "tick": (_TICK, True),
-        "dt_s": (_number(1e-6, 3600.0), True),
-        "agents": (_id_list(), True),
-        "ranges": (_id_lists(), False),
-    },
-    "tick_done": {**_COMMON, "tick": (_TICK, True), "agents": (_id_list(), False)},
-    "truth": {
-        **_COMMON,
-        "tick": (_TICK, True),
-        "targets": (_point_map(), True),
-        "agents": (_point_map(with_z=True), True),
-        "jumped": (_id_list(), True),
-    },
-    # a virtual target's true position s(tick), published by the service every step; jumped: the
-    # displacement of this tick includes a jump (the paper's k_m); last_jump_tick: the latest k_m <= tick
-    # (real-time steps can skip a tick, this still names its jump)
-    "target_truth": {
-        **_COMMON,
-        "tick": (_TICK, True),
-        "x": (_POS, True),
-        "y": (_POS, True),
-        "jumped": (_boolean, True),
-        "virtual": (_boolean, True),
-        "last_jump_tick": (_TICK, False),
-    },
-    # a human-readable event; code, agent, target: optional (added within v1) so that a program can act on it
-    # (the service's codes: EVENT_CODES)
-    "event": {
-        **_COMMON,
-        "level": (_choice("info", "warning", "error"), True),
-        "source": (_string(), True),
-        "text": (_string(512), True),
-        "tick": (_TICK, False),
-        "code": (_string(), False),
-        "agent": (_id, False),
-        "target": (_id, False),
-    },
-    "control": {
-        **_COMMON,
-        "id": (_string(), True),
-        "action": (_choice(*CONTROL_ACTIONS), True),
-        "agents": (_id_list(), False),
-        "reason": (_string(256), False),
-    },
-    "control_ack": {
-        **_COMMON,
-        "id": (_string(), True),
-        "action": (_choice(*CONTROL_ACTIONS), True),
-        "source": (_string(), True),
-        "ok": (_boolean, True),
-        "agents": (_id_list(), True),
-        "detail": (_string(512), True),
-    },
-}
+
+def batch_item_kind(batch_kind: str, key: str) -> tuple[str, dict[str, str]]:
+    """The kind and ids of a batch item's ``key`` (under the prefix: ``agent/a1/odom``); ProtocolError
+    (``bad_key``, ``bad_id``) when it is not a key of the contract or not a kind this batch may carry."""
+    hit = _ITEM_CACHE.get((batch_kind, key)) if isinstance(key, str) else None
+    if hit is not None:
+        return hit
+    if not isinstance(key, str) or key.startswith("/"):
+        raise ProtocolError("bad_key", f"item key {key!r} is not a key under the prefix")
+    kind, ids = classify_kind_cached(_ITEM_KEYS, "p/" + key)
+    if kind not in BATCH_KINDS[batch_kind]:
+        raise ProtocolError("bad_key", f"a {batch_kind} carries {', '.join(sorted(BATCH_KINDS[batch_kind]))} "
+                                       f"messages, not {kind} (item key {key!r})")
+    if len(_ITEM_CACHE) < 65_536:
+        _ITEM_CACHE[(batch_kind, key)] = (kind, ids)
+    return kind, ids
+
+
+_ITEM_CACHE: dict[tuple[str, str], tuple[str, dict[str, str]]] = {}
+
+
+def _batch_items(batch_kind: str, max_len: int) -> Check:
+    def check(name: str, value: Any) -> list[dict[str, Any]]:
+        if not isinstance(value, list) or len(value) > max_len:
+            raise ProtocolError("bad_type", f"field {name!r} must be a list of at most {max_len} items")
+        out = []
+        for i, item in enumerate(value):
+            if not isinstance(item, dict) or item.keys() != {"key", "msg"}:
+                raise ProtocolError("bad_type", f"field {name!r}[{i}] must be an object of key and msg")
+            try:
+                kind, _ids = batch_item_kind(batch_kind, item["key"])
+                out.append({"key": item["key"], "msg": _validate_checks(kind, item["msg"])})
+            except ProtocolError as exc:
+                raise ProtocolError(exc.reason, f"field {name!r}[{i}] ({item['key']!r}): {exc.detail}") from None
+        return out
+
+    return check
+
+
+SCHEMAS: dict[str, Schema] = {kind: _schema_of(kind, cls) for kind, cls in STRUCTS.items()}
+"""Per kind, field name -> (check, required), in the struct's order: built from the structs of
+:mod:`groundstation.wire.schema` (the one definition). :func:`validate` runs these checks to say what is wrong
+with a message msgspec refused (and, to be sure, to judge what msgspec refuses but they accept)."""
 
 
 EVENT_CODES: dict[str, str] = {
@@ -486,11 +548,9 @@ EVENT_CODES: dict[str, str] = {
 Receivers must accept codes they do not know (new ones may be added within v1)."""
 
 
-def validate(kind: str, msg: object) -> dict[str, Any]:
-    """Validate a decoded payload against ``SCHEMAS[kind]``; returns the cleaned dict (numbers as float).
-
-    Unknown extra fields are dropped (forward compatible within v1).
-    """
+def _validate_checks(kind: str, msg: object) -> dict[str, Any]:
+    """The field checks of :data:`SCHEMAS` (slow, precise): the cleaned dict, or ProtocolError naming
+    what is wrong and where."""
     schema = SCHEMAS.get(kind)
     if schema is None:
         raise ProtocolError("bad_key", f"no payload schema for {kind!r}")
@@ -509,14 +569,36 @@ def validate(kind: str, msg: object) -> dict[str, Any]:
     return out
 
 
+_to_builtins = msgspec.to_builtins
+_MSGSPEC_REFUSED = (msgspec.ValidationError, msgspec.DecodeError, TypeError, ValueError, OverflowError, RecursionError)
+
+
+def to_dict(msg: msgspec.Struct) -> dict[str, Any]:
+    """A payload struct as the dict receivers get (fields left UNSET are absent)."""
+    return _to_builtins(msg)
+
+
+def validate(kind: str, msg: object) -> dict[str, Any]:
+    """Validate a decoded payload (a dict, or a struct of :mod:`~groundstation.wire.schema`) against the
+    schema of ``kind``; returns the cleaned dict (numbers as float). Unknown extra fields are dropped
+    (forward compatible within v1)."""
+    cls = STRUCTS.get(kind)
+    if cls is not None and kind not in BATCH_KINDS:
+        if type(msg) is cls:
+            msg = _to_builtins(msg)  # constructing a struct checks nothing: check its values below
+        try:
+            return _to_builtins(msgspec.convert(msg, cls))
+        except _MSGSPEC_REFUSED:
+            pass  # say what is wrong, or accept what msgspec is stricter about (a float subclass, say)
+    return _validate_checks(kind, msg)
+
+
 def _reject_constant(token: str) -> float:
     raise ProtocolError("not_finite", f"JSON constant {token} is not allowed")
 
 
-def decode(kind: str, payload: bytes) -> dict[str, Any]:
-    """Bytes to a validated dict. Raises ProtocolError naming what is wrong."""
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise ProtocolError("too_large", f"payload is {len(payload)} bytes, limit {MAX_PAYLOAD_BYTES}")
+def _decode_checks(kind: str, payload: bytes) -> dict[str, Any]:
+    """The contract's own decoding: the standard library's JSON, then :func:`_validate_checks`."""
     try:
         text = payload.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -527,16 +609,265 @@ def decode(kind: str, payload: bytes) -> dict[str, Any]:
         raise
     except (ValueError, RecursionError) as exc:
         raise ProtocolError("not_json", f"payload is not JSON ({exc})") from None
-    return validate(kind, msg)
+    return _validate_checks(kind, msg)
 
 
-def encode(kind: str, msg: Mapping[str, Any]) -> bytes:
-    """A dict to bytes; validates first so that we never publish what we would reject."""
-    clean = validate(kind, dict(msg))
-    data = json.dumps(clean, separators=(",", ":"), allow_nan=False).encode("utf-8")
+_DECODERS: dict[str, msgspec.json.Decoder[Any]] = {kind: msgspec.json.Decoder(cls) for kind, cls in STRUCTS.items()}
+_ENCODER = msgspec.json.Encoder()
+_LONG_INT = re.compile(rb"[0-9]{4301}")
+"""A run of digits longer than Python's default int_max_str_digits (4300): the standard library refuses such
+an integer (not_json) where msgspec may skip it in an unknown field; such payloads take the checks' path."""
+_NESTING_CHECKED = 256
+"""Payloads with more opening brackets than this take the checks' path: nesting too deep for the standard
+library's parser is not_json, whatever msgspec makes of it."""
+
+
+def _unusual(payload: bytes) -> bool:
+    """A payload whose judgement is left to the contract's own decoding (msgspec might differ on it)."""
+    if not payload.isascii():  # msgspec lets bytes that are not UTF-8 pass in a field it skips
+        try:
+            payload.decode("utf-8")
+        except UnicodeDecodeError:
+            return True
+    n = len(payload)
+    if n > 4300 and _LONG_INT.search(payload) is not None:
+        return True
+    return n > _NESTING_CHECKED and payload.count(b"[") + payload.count(b"{") > _NESTING_CHECKED
+
+
+def decode_struct(kind: str, payload: bytes) -> msgspec.Struct | dict[str, Any]:
+    """Bytes to the payload's struct (validated), or to the cleaned dict when only the contract's own
+    checks accept it. Raises ProtocolError naming what is wrong."""
+    if kind in BATCH_KINDS:
+        return decode(kind, payload)
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError("too_large", f"payload is {len(payload)} bytes, limit {MAX_PAYLOAD_BYTES}")
+    dec = _DECODERS.get(kind)
+    if dec is not None and not _unusual(payload):
+        try:
+            return dec.decode(payload)
+        except _MSGSPEC_REFUSED:
+            pass
+    return _decode_checks(kind, payload)
+
+
+def decode(kind: str, payload: bytes) -> dict[str, Any]:
+    """Bytes to a validated dict. Raises ProtocolError naming what is wrong (for a batch: its first bad item)."""
+    if kind in BATCH_KINDS:
+        head, entries = decode_batch(kind, payload)
+        for e in entries:
+            if e.error is not None:
+                raise e.error
+        return {**head, "items": [{"key": e.key, "msg": e.msg} for e in entries]}
+    out = decode_struct(kind, payload)
+    return out if type(out) is dict else _to_builtins(out)
+
+
+def encode_message(kind: str, msg: Mapping[str, Any] | msgspec.Struct) -> tuple[bytes, msgspec.Struct]:
+    """A message (a dict, or a struct of ``kind``) to its bytes and its validated struct; validates once, so that
+    we never publish what we would reject. Raises ProtocolError naming what is wrong."""
+    cls = STRUCTS.get(kind)
+    if cls is None:
+        raise ProtocolError("bad_key", f"no payload schema for {kind!r}")
+    if kind in BATCH_KINDS:
+        if isinstance(msg, EncodedBatch) and msg.kind == kind:
+            return msg.data, msg  # validated item by item by prepare_batch's caller
+        return _encode_batch_message(kind, msg)
+    try:
+        if type(msg) is cls:  # a struct's constructor checks no constraint: check it through its bytes
+            st = _DECODERS[kind].decode(_ENCODER.encode(msg))
+        else:
+            st = msgspec.convert(msg, cls)
+    except _MSGSPEC_REFUSED:
+        plain = _to_builtins(msg) if isinstance(msg, msgspec.Struct) else msg
+        st = msgspec.convert(_validate_checks(kind, dict(plain) if isinstance(plain, Mapping) else plain), cls)
+    data = _ENCODER.encode(st)
     if len(data) > MAX_PAYLOAD_BYTES:
         raise ProtocolError("too_large", f"{kind} payload is {len(data)} bytes, limit {MAX_PAYLOAD_BYTES}")
-    return data
+    return data, st
+
+
+def encode(kind: str, msg: Mapping[str, Any] | msgspec.Struct) -> bytes:
+    """A message to bytes; validates first so that we never publish what we would reject."""
+    return encode_message(kind, msg)[0]
+
+
+# ----------------------------------------------------------------------------- batches
+
+
+class BatchEntry(NamedTuple):
+    """One item of a received batch: its key under the prefix, kind and ids, and the validated message, or the
+    ProtocolError that rejects it (then ``msg`` is None)."""
+
+    key: str
+    kind: str
+    ids: dict[str, str]
+    msg: dict[str, Any] | None
+    error: ProtocolError | None
+
+
+@dataclass(frozen=True)
+class EncodedBatch:
+    """What :func:`encode_batch` validated: the envelope's ``t`` and ``seq`` and each item as (key, kind, struct)."""
+
+    kind: str
+    t: float
+    seq: int
+    items: list[tuple[str, str, msgspec.Struct]]
+    data: bytes = b""
+    """The batch's bytes, as published."""
+
+    def as_dict(self) -> dict[str, Any]:
+        """The batch as its receivers decode it."""
+        return {"v": SCHEMA_VERSION, "t": self.t, "seq": self.seq,
+                "items": [{"key": k, "msg": _to_builtins(st)} for k, _kind, st in self.items]}
+
+    def entries(self) -> list[BatchEntry]:
+        """The items as a receiver's :func:`decode_batch` gives them."""
+        return [BatchEntry(k, kind, batch_item_kind(self.kind, k)[1], _to_builtins(st), None)
+                for k, kind, st in self.items]
+
+
+def encode_batch(kind: str, t: float, seq: int,
+                 items: Sequence[tuple[str, str, Mapping[str, Any] | msgspec.Struct]]) -> tuple[bytes, EncodedBatch]:
+    """A batch of ``kind`` (``telemetry_batch``, ``cmd_batch``) from ``items`` = (key under the prefix, kind,
+    message): each message validated once, as it would be alone, and written into the batch as its own bytes.
+    Raises ProtocolError naming the item."""
+    if len(items) > MAX_BATCH_ITEMS:
+        raise ProtocolError("out_of_range", f"a {kind} carries at most {MAX_BATCH_ITEMS} items, not {len(items)}")
+    done: list[tuple[str, str, bytes, msgspec.Struct]] = []
+    for i, (key, item_kind, msg) in enumerate(items):
+        try:
+            k, _ids = batch_item_kind(kind, key)
+            if k != item_kind:
+                raise ProtocolError("bad_key", f"item key {key!r} is a key of {k}, not of {item_kind}")
+            data, st = encode_message(item_kind, msg)
+        except ProtocolError as exc:
+            raise ProtocolError(exc.reason, f"field 'items'[{i}] ({key!r}): {exc.detail}") from None
+        done.append((key, item_kind, data, st))
+    batch = prepare_batch(kind, t, seq, done)
+    return batch.data, batch
+
+
+def batch_item_size(key: str, data: bytes) -> int:
+    """The bytes an item of ``key`` and encoded message ``data`` takes in a batch (with its comma)."""
+    return len(key) + len(data) + 19
+
+
+def prepare_batch(kind: str, t: float, seq: int,
+                  items: Sequence[tuple[str, str, bytes, msgspec.Struct]]) -> EncodedBatch:
+    """A batch from items already validated one by one (key under the prefix, kind, the bytes and struct
+    :func:`encode_message` gave): only the envelope is checked here. Publish it with ``Bus.publish(kind, key,
+    batch)``. Raises ProtocolError (``too_large`` beyond :data:`MAX_BATCH_BYTES`)."""
+    schema = SCHEMAS[kind]
+    t = schema["t"][0]("t", t)
+    seq = schema["seq"][0]("seq", seq)
+    if len(items) > MAX_BATCH_ITEMS:
+        raise ProtocolError("out_of_range", f"a {kind} carries at most {MAX_BATCH_ITEMS} items, not {len(items)}")
+    data = (b'{"v":1,"t":' + _ENCODER.encode(t) + b',"seq":' + _ENCODER.encode(seq) + b',"items":['
+            + b",".join([b'{"key":' + _ENCODER.encode(k) + b',"msg":' + d + b"}" for k, _kind, d, _st in items])
+            + b"]}")
+    if len(data) > MAX_BATCH_BYTES:
+        raise ProtocolError("too_large", f"{kind} payload is {len(data)} bytes, limit {MAX_BATCH_BYTES}")
+    return EncodedBatch(kind, t, seq, [(k, kind_, st) for k, kind_, _d, st in items], data)
+
+
+def _encode_batch_message(kind: str, msg: Any) -> tuple[bytes, Any]:
+    """:func:`encode_message` of a batch given as its dict (``{"v", "t", "seq", "items": [{"key", "msg"}]}``)."""
+    if isinstance(msg, msgspec.Struct) or not isinstance(msg, Mapping):
+        raise ProtocolError("not_object", f"a {kind} is published as a dict, got {type(msg).__name__}")
+    head = {n: msg[n] for n in ("v", "t", "seq") if n in msg}
+    _validate_checks(kind, {**head, "items": []})  # version, t, seq
+    items = msg.get("items")
+    if not isinstance(items, list) or not all(isinstance(i, Mapping) and i.keys() == {"key", "msg"} for i in items):
+        raise ProtocolError("bad_type", "field 'items' must be a list of objects of key and msg")
+    entries = []
+    for i, item in enumerate(items):
+        try:
+            item_kind = batch_item_kind(kind, item["key"])[0]
+        except ProtocolError as exc:
+            raise ProtocolError(exc.reason, f"field 'items'[{i}] ({item['key']!r}): {exc.detail}") from None
+        entries.append((item["key"], item_kind, item["msg"]))
+    return encode_batch(kind, msg["t"], msg["seq"], entries)
+
+
+def _not_utf8(payload: bytes) -> bool:
+    if payload.isascii():
+        return False
+    try:
+        payload.decode("utf-8")
+    except UnicodeDecodeError:
+        return True
+    return False
+
+
+def decode_batch(kind: str, payload: bytes) -> tuple[dict[str, Any], list[BatchEntry]]:
+    """A batch's bytes to its envelope (``v``, ``t``, ``seq``) and its items, each judged as it would be alone
+    (a bad item is an entry with its error; the others stand). Raises ProtocolError when the batch itself is
+    bad: too large, not UTF-8 or JSON, no version, no ``items`` list."""
+    if len(payload) > MAX_BATCH_BYTES:
+        raise ProtocolError("too_large", f"payload is {len(payload)} bytes, limit {MAX_BATCH_BYTES}")
+    env: Any = None
+    if not _not_utf8(payload):
+        try:
+            env = _DECODERS[kind].decode(payload)
+        except _MSGSPEC_REFUSED:
+            env = None
+    if env is not None and len(payload) > 4300:
+        # an integer of more digits than the standard library reads (not_json) may only hide outside the items
+        # (each item is judged by decode, with that check): look for one when there is room for it
+        outside = len(payload) - sum(len(it.msg) + len(it.key) + 16 for it in env.items)
+        if outside > 4300 and _LONG_INT.search(payload) is not None:
+            env = None
+    entries: list[BatchEntry] = []
+    if env is not None:
+        for it in env.items:
+            try:
+                item_kind, ids = batch_item_kind(kind, it.key)
+                entries.append(BatchEntry(it.key, item_kind, ids, decode(item_kind, bytes(it.msg)), None))
+            except ProtocolError as exc:
+                entries.append(BatchEntry(it.key, "", {}, None, exc))
+        return {"v": SCHEMA_VERSION, "t": env.t, "seq": env.seq}, entries
+    try:  # the checks' path: the standard library's JSON, the envelope, then each item
+        obj = json.loads(payload.decode("utf-8"), parse_constant=_reject_constant)
+    except UnicodeDecodeError as exc:
+        raise ProtocolError("not_utf8", f"payload is not UTF-8 ({exc.reason} at byte {exc.start})") from None
+    except ProtocolError:
+        raise
+    except (ValueError, RecursionError) as exc:
+        raise ProtocolError("not_json", f"payload is not JSON ({exc})") from None
+    if not isinstance(obj, dict):
+        raise ProtocolError("not_object", f"payload must be a JSON object, got {type(obj).__name__}")
+    items = obj.get("items")
+    head = _validate_checks(kind, {**obj, "items": []})  # version, t, seq
+    if "items" not in obj:
+        raise ProtocolError("missing_field", "field 'items' is missing")
+    if not isinstance(items, list) or len(items) > MAX_BATCH_ITEMS:
+        raise ProtocolError("bad_type", f"field 'items' must be a list of at most {MAX_BATCH_ITEMS} items")
+    for i, item in enumerate(items):
+        key = item.get("key") if isinstance(item, dict) else None
+        try:
+            if not isinstance(item, dict) or item.keys() != {"key", "msg"}:
+                raise ProtocolError("bad_type", f"field 'items'[{i}] must be an object of key and msg")
+            item_kind, ids = batch_item_kind(kind, key)  # type: ignore[arg-type]
+            entries.append(BatchEntry(key, item_kind, ids, _validate_checks(item_kind, item["msg"]), None))
+        except ProtocolError as exc:
+            entries.append(BatchEntry(key if isinstance(key, str) else f"items[{i}]", "", {}, None, exc))
+    return {n: head[n] for n in ("v", "t", "seq")}, entries
+
+
+def clean_of(validated: Any) -> dict[str, Any]:
+    """The dict receivers get, from what :func:`encode_message` validated (a struct, a dict, an EncodedBatch)."""
+    if isinstance(validated, msgspec.Struct):
+        return _to_builtins(validated)
+    if isinstance(validated, EncodedBatch):
+        return validated.as_dict()
+    return dict(validated)
+
+
+def kind_of(msg: msgspec.Struct) -> str:
+    """The payload kind of a struct of :mod:`groundstation.wire.schema`."""
+    return KIND_OF[type(msg)]
 
 
 _CLASSIFY_CACHE: dict[tuple[str, str], tuple[str, dict[str, str]]] = {}
