@@ -25,6 +25,7 @@ streams; this module only changes the autopilot's rules). What it reproduces of 
   RTL (1..4, 6) or LAND (5, 7); heartbeats coming back do not restore the previous mode;
 - MAV_CMD_NAV_LAND and MAV_CMD_NAV_RETURN_TO_LAUNCH as mode changes (LAND disarms on touch-down; another
   mode chosen while still in the air stops the descent);
+- AUTOPILOT_VERSION (MAV_CMD_REQUEST_MESSAGE) with ArduPilot's capabilities, PARAM_ENCODE_C_CAST among them;
 - the parameter protocol with ArduPilot's encoding: the float field carries the value **cast** to
   float whatever its type (``MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST``), never PX4's byte-wise
   INT32; the types are ArduPilot's (FS_GCS_ENABLE and FENCE_ENABLE INT8, GUID_TIMEOUT REAL32,
@@ -75,6 +76,18 @@ DEFAULT_PARAMS: dict[str, tuple[float, int]] = {
     "LOG_BITMASK": (176126, INT32),  # an INT32: cast to float on the wire, not byte-wise
 }
 """The parameters of the ArduPilot personality: name -> (ArduCopter's default, MAV_PARAM_TYPE)."""
+
+ARDUPILOT_CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                          | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                          | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+                          | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                          | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                          | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+                          | mavlink.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION
+                          | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+                          | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
+                          | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+"""AUTOPILOT_VERSION.capabilities of the ArduPilot personality (parameters cast to float: PARAM_ENCODE_C_CAST)."""
 
 WPNAV_SPEED_MPS = 5.0
 """Horizontal speed towards a GUIDED position target [m/s] (WPNAV_SPEED, capped by the vehicle's limit)."""
@@ -162,8 +175,9 @@ class ArduCopterAutopilot(_Autopilot):
 
     def command(self, msg: mavlink.MAVLink_message, now_s: float) -> None:
         c, s = msg.command, self.sim
-        if c == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            super().command(msg, now_s)
+        if c in (mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAV_CMD_REQUEST_MESSAGE,
+                 mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            super().command(msg, now_s)  # rates and requested messages: as the PX4 personality
         elif c == mavlink.MAV_CMD_DO_SET_MODE:
             name = copter_mode_name(int(msg.param2))
             if not int(msg.param1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED or name not in FLOWN_MODES:
@@ -279,6 +293,13 @@ class ArduCopterAutopilot(_Autopilot):
             return
         self.gcs_failsafe = True
         self.set_copter_mode("land" if act in (5, 7) else "rtl")
+
+    def autopilot_version(self) -> mavlink.MAVLink_message:
+        """AUTOPILOT_VERSION as ArduCopter 4.5 advertises itself: parameters as C casts, not byte-wise."""
+        zeros8 = [0] * 8
+        version = (4 << 24) | (5 << 16) | (0 << 8) | mavlink.FIRMWARE_VERSION_TYPE_OFFICIAL
+        return self.mav.autopilot_version_encode(ARDUPILOT_CAPABILITIES, version, 0, 0, 0, zeros8, zeros8, zeros8,
+                                                 0, 0, 2000 + self.sysid)
 
     def telemetry(self, mid: int, now_s: float) -> mavlink.MAVLink_message | None:
         if mid != mavlink.MAVLINK_MSG_ID_HEARTBEAT:

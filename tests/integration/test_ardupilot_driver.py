@@ -247,6 +247,10 @@ def test_the_personality_guid_timeout_stops_velocity_targets_but_not_position_ta
         assert pump(lambda: any(m.get_type() == "HEARTBEAT" for m in got), 2.0)
         hb = next(m for m in got if m.get_type() == "HEARTBEAT")
         assert hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA and hb.custom_mode == COPTER_MODES["stabilize"]
+        assert command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == [0]
+        caps = next(m.capabilities for m in got if m.get_type() == "AUTOPILOT_VERSION")
+        assert caps & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+        assert not caps & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
         takeoff = mavlink.MAV_CMD_NAV_TAKEOFF
         assert command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == [mavlink.MAV_RESULT_ACCEPTED]
         assert command(takeoff, 0, 0, 0, math.nan, 0, 0, 1.0) == [mavlink.MAV_RESULT_FAILED]  # not GUIDED
