@@ -1,4 +1,4 @@
-"""Dry runs through the real drivers: ``groundstation --sitl --driver tello|mavlink|px4``.
+"""Dry runs through the real drivers: ``groundstation --sitl --driver tello|mavlink|px4|ardupilot``.
 
 :func:`prepare` rewrites a config so that its ``sitl://`` agents (all of them, or the ones named)
 are flown by a real driver over loopback UDP instead of the SITL link, and returns an
@@ -15,6 +15,9 @@ are flown by a real driver over loopback UDP instead of the SITL link, and retur
 - ``px4``: the MAVSDK driver (``drivers/px4_mavsdk.py``) on one ``px4+mavsdk://udpin://127.0.0.1:<free port>``
   link against the same MAVLink emulator; where it cannot load (no ``px4`` extra), :func:`prepare` refuses
   with a clear message.
+- ``ardupilot``: the pymavlink driver's ArduPilot path (``drivers/ardupilot.py``, GUIDED) as ``mavlink``,
+  against the emulator's ArduCopter personality (``sitl/ardupilot_emulator.py``) with the recommended
+  failsafe parameters (``drivers/ardupilot_params.py``); each vehicle insists on ``autopilot = "ardupilot"``.
 
 The world. The SITL world (:class:`~groundstation.sitl.world.SimWorld` of the rewritten config) keeps the
 targets (stepped by the SITL runner in real time) and the agents left on ``sitl://`` (a mixed team). The
@@ -60,10 +63,11 @@ import numpy as np
 
 from groundstation.config import AgentConfig, Config, ConfigError, LinkConfig
 from groundstation.core.frames import FrameParams
+from groundstation.drivers.ardupilot_params import RECOMMENDED as ARDUPILOT_RECOMMENDED
 
 log = logging.getLogger("groundstation.app.emulated")
 
-DRIVERS: tuple[str, ...] = ("sitl", "tello", "mavlink", "px4")
+DRIVERS: tuple[str, ...] = ("sitl", "tello", "mavlink", "px4", "ardupilot")
 """What ``--driver`` takes: ``sitl`` (the SITL link, the default), or a real driver against emulators."""
 PX4_SCHEME = "px4+mavsdk"
 TELLO_MPS_PER_RC_UNIT = 0.05
@@ -245,9 +249,12 @@ class Emulation:
 
                 emu_world = SimWorld(dt_s=world.dt_s, vehicles=self.vehicles, targets={}, seed=sim.seed)
                 emu_world.targets = world.targets  # the same targets: DISTANCE_SENSOR ranges the run's target
+                # --driver ardupilot: ArduCopters (sitl/ardupilot_emulator.py) with the recommended failsafe values
+                personality: dict[str, Any] = {"autopilot": "ardupilot", "params": dict(ARDUPILOT_RECOMMENDED)} \
+                    if self.driver == "ardupilot" else {}
                 specs = [EmulatedVehicle(aid, self.system_ids[aid], self.ports["link"],
                                          native=FrameParams(origin_m=self.starts[aid], convention="ned"),
-                                         range_target=self.targets.get(aid))
+                                         range_target=self.targets.get(aid), **personality)
                          for aid in self.vehicles]
                 self.emulator = MavlinkEmulator(emu_world, specs).start()
                 self.lock = self.emulator.lock
@@ -374,12 +381,14 @@ def prepare(cfg: Config, driver: str, agent_ids: list[str] | None = None,
         port = _free_udp_port("127.0.0.1")
         sysids = {aid: i + 1 for i, aid in enumerate(wanted)}
         # the pymavlink driver's URI names the port it binds; the MAVSDK driver's carries MAVSDK's connection URL
-        uri = f"mavlink+udpin://127.0.0.1:{port}" if driver == "mavlink" else f"{PX4_SCHEME}://udpin://127.0.0.1:{port}"
+        uri = f"mavlink+udpin://127.0.0.1:{port}" if driver in ("mavlink", "ardupilot") \
+            else f"{PX4_SCHEME}://udpin://127.0.0.1:{port}"
         link = LinkConfig(link_id, uri, {})
 
         def agent(a: AgentConfig) -> AgentConfig:
             veh: dict[str, Any] = {"system_id": sysids[a.id], "range_target": targets.get(a.id, ""),
-                                   "position_source": "simulation"}
+                                   "position_source": "simulation",
+                                   **({"autopilot": "ardupilot"} if driver == "ardupilot" else {})}
             return dataclasses.replace(a, link=link_id, vehicle=veh,
                                        frame=FrameParams(origin_m=starts[a.id], convention="ned"))
         emu = Emulation(driver, cfg, starts, targets, {"link": port}, system_ids=sysids)
