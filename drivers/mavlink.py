@@ -54,7 +54,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
-from urllib.parse import urlsplit
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -74,6 +73,10 @@ from groundstation.drivers.base import (
     VelocityCommand,
     YawControl,
 )
+from groundstation.drivers.mavlink_forward import MavlinkForwarder, parse_endpoint
+from groundstation.drivers.mavlink_signing import LinkSigning
+from groundstation.drivers.mavlink_transport import SCHEMES as TRANSPORT_SCHEMES
+from groundstation.drivers.mavlink_transport import PeerConnection, parse_uri
 from groundstation.drivers.px4_params import PARAMS as PX4_PARAMS
 from groundstation.drivers.px4_params import judge as judge_param
 from groundstation.drivers.registry import register_link
@@ -120,6 +123,10 @@ class MavlinkLinkOptions:
     asked for (mode changes and losses of OFFBOARD show sooner; a refusal is only logged).
     offboard_prestream_s: set-points streamed before the switch to OFFBOARD [s].
     gcs_system_id / gcs_component_id: our MAVLink identity.
+    signing_key_file: a 32-byte MAVLink 2 signing key (``drivers/mavlink_signing.py``): when set, every frame
+    sent is signed and unsigned, badly signed and MAVLink 1 frames are refused (counted by reason, logged).
+    forward_to: ``"<host>:<port>"`` (QGroundControl: ``"127.0.0.1:14550"``) gets a copy of every frame of the
+    vehicles (``drivers/mavlink_forward.py``); what comes back is dropped unless ``forward_writable``.
     """
 
     setpoint_rate_hz: float = 20.0
@@ -130,6 +137,9 @@ class MavlinkLinkOptions:
     heartbeat_rate_hz: float = 5.0
     gcs_system_id: int = 255
     gcs_component_id: int = mavlink.MAV_COMP_ID_MISSIONPLANNER
+    signing_key_file: str = ""
+    forward_to: str = ""
+    forward_writable: bool = False
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.setpoint_rate_hz) and self.setpoint_rate_hz >= 10.0):
@@ -144,6 +154,8 @@ class MavlinkLinkOptions:
             raise ValueError(f"offboard_prestream_s must be >= 0, got {self.offboard_prestream_s!r}")
         if not 1 <= self.gcs_system_id <= 255:
             raise ValueError(f"gcs_system_id must be in 1..255, got {self.gcs_system_id!r}")
+        if self.forward_to:
+            parse_endpoint(self.forward_to)  # ValueError saying the form
 
 
 @dataclass(frozen=True)
@@ -161,10 +173,15 @@ class MavlinkVehicleOptions:
     range_target: str = ""
     range_sigma_m: float = 0.02
     allow_unsafe_params: bool = False
+    autopilot: str = "auto"
+    """``auto`` (the first heartbeat decides: PX4 or ArduPilot, ``drivers/ardupilot.py``), ``px4`` or
+    ``ardupilot`` (a heartbeat of the other autopilot is refused and connect fails)."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.system_id <= 254:
             raise ValueError(f"system_id must be in 1..254, got {self.system_id!r}")
+        if self.autopilot not in ("auto", "px4", "ardupilot"):
+            raise ValueError(f"autopilot must be auto, px4 or ardupilot, got {self.autopilot!r}")
 
 
 class _Offboard:
@@ -172,7 +189,15 @@ class _Offboard:
 
 
 class MavlinkVehicle(Vehicle):
-    """One PX4 vehicle on a MAVLink link. State is changed under the link's lock."""
+    """One PX4 vehicle on a MAVLink link. State is changed under the link's lock.
+
+    An ArduPilot heartbeat makes it a :class:`groundstation.drivers.ardupilot.ArduPilotVehicle` (the
+    autopilot-specific parts below are class attributes and methods that one overrides)."""
+
+    _LAND_MODE = "auto.land"
+    _LOSS_PARAM = "COM_OF_LOSS_T"
+    _PREFLIGHT_PARAMS: tuple[str, ...] = PX4_PARAMS
+    _judge_param = staticmethod(judge_param)
 
     def __init__(self, link: MavlinkLink, agent_id: str, options: MavlinkVehicleOptions,
                  limits: VehicleLimits) -> None:
@@ -306,6 +331,11 @@ class MavlinkVehicle(Vehicle):
         if kind == "HEARTBEAT":
             if msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
                 return None
+            if self._hb_count == 0:  # the first heartbeat decides the autopilot (PX4 or ArduPilot)
+                from groundstation.drivers.ardupilot import adopt_autopilot
+
+                if not adopt_autopilot(self, msg.autopilot):
+                    return None
             self._hb_wall_s, self._hb_count = wall_s, self._hb_count + 1
             self._custom_mode, self._base_mode = msg.custom_mode, msg.base_mode
             self._check_offboard(wall_s)
@@ -373,7 +403,7 @@ class MavlinkVehicle(Vehicle):
             return
         st = self._state
         if st == _Offboard.LANDING:
-            if (self.mode != "auto.land" and self._landed not in (LandedState.LANDING, LandedState.ON_GROUND)
+            if (self.mode != self._LAND_MODE and self._landed not in (LandedState.LANDING, LandedState.ON_GROUND)
                     and (self._land_sent_wall_s is None or wall_s - self._land_sent_wall_s > 0.5)):
                 self._send_land(wall_s)  # not seen landing yet: say it again
             return
@@ -420,7 +450,8 @@ class MavlinkVehicle(Vehicle):
             raise DriverError(f"{self._name()}: link not open")
         end = time.monotonic() + timeout_s
         if not self._wait(lambda: self._hb_count > 0, timeout_s):
-            raise DriverError(f"{self._name()}: no heartbeat within {timeout_s:.1f} s on {self._link.uri}")
+            raise DriverError(f"{self._name()}: no heartbeat within {timeout_s:.1f} s on {self._link.uri}"
+                              + (f" ({self._detail})" if self._detail else ""))
         o = self._link.options
         rates = {mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: o.telemetry_rate_hz,
                  mavlink.MAVLINK_MSG_ID_ATTITUDE: o.telemetry_rate_hz,
@@ -448,7 +479,7 @@ class MavlinkVehicle(Vehicle):
         if hz < o.min_rate_fraction * o.telemetry_rate_hz:
             raise DriverError(f"{self._name()}: LOCAL_POSITION_NED arrives at {hz:.1f} Hz, "
                               f"{o.telemetry_rate_hz:.0f} Hz requested")
-        loss = self._param("COM_OF_LOSS_T", min(1.0, max(0.2, end - time.monotonic())))
+        loss = self._param(self._LOSS_PARAM, min(1.0, max(0.2, end - time.monotonic())))
         with self._link.lock:
             if loss is not None and math.isfinite(loss) and loss > 0:
                 self._of_loss_t_s = loss
@@ -466,9 +497,9 @@ class MavlinkVehicle(Vehicle):
         dup = self._duplicate_seen(time.monotonic())
         checks.append(PreflightCheck("unique system id", dup is None, dup or f"system {self.options.system_id}"))
         per = max(0.2, timeout_s / 5)
-        for name in PX4_PARAMS:
+        for name in self._PREFLIGHT_PARAMS:
             val = self._param(name, per)
-            safe, why = judge_param(name, val)
+            safe, why = self._judge_param(name, val)
             if not safe and self.options.allow_unsafe_params and val is not None:
                 safe, why = True, f"{why}; flown anyway (allow_unsafe_params)"
             elif not safe and val is not None:
@@ -619,9 +650,12 @@ class MavlinkVehicle(Vehicle):
             return VehicleStatus(landed, armed, ok, mode, auth, self._battery_pct, (), self._detail)
 
 
-@register_link("mavlink+udpin")
+@register_link(*TRANSPORT_SCHEMES)
 class MavlinkLink(Link):
-    """``mavlink+udpin://<host>:<port>``: one UDP socket bound there, vehicles by source system id."""
+    """``mavlink+udpin://<host>:<port>``: one UDP socket bound there, vehicles by source system id.
+
+    ``mavlink+udpout://``, ``mavlink+tcp://`` and ``mavlink+serial://`` talk to one peer through pymavlink's
+    mavutil instead (``drivers/mavlink_transport.py``); the rest of the link is the same."""
 
     scheme = "mavlink+udpin"
     Options = MavlinkLinkOptions
@@ -629,17 +663,15 @@ class MavlinkLink(Link):
 
     def __init__(self, uri: str, options: MavlinkLinkOptions, context: LinkContext) -> None:
         super().__init__(uri, options, context)
-        parts = urlsplit(uri)
-        if parts.hostname is None or parts.port is None:
-            raise DriverError(f"{uri}: expected mavlink+udpin://<host>:<port>")
-        self.bind = (parts.hostname, parts.port)
+        self.endpoint = parse_uri(uri)  # DriverError showing the expected form
+        self.bind = (self.endpoint.host, self.endpoint.port)
         self.lock = threading.RLock()
         self.cond = threading.Condition(self.lock)
         self.mav = mavlink.MAVLink(None, srcSystem=options.gcs_system_id, srcComponent=options.gcs_component_id)
         self.mav.robust_parsing = True
         self._rx = mavlink.MAVLink(None, srcSystem=options.gcs_system_id, srcComponent=options.gcs_component_id)
         self._rx.robust_parsing = True
-        self._sock: socket.socket | None = None
+        self._sock: Any = None  # a UDP socket (udpin) or a PeerConnection shaped like one
         self._send_lock = threading.Lock()
         self._stop = threading.Event()
         self._kick = threading.Event()
@@ -648,6 +680,10 @@ class MavlinkLink(Link):
         self.is_open = False
         self.started_wall_s = time.monotonic()
         self.measured_rates_hz: dict[str, float] = {}
+        self.signing: LinkSigning | None = None
+        """MAVLink 2 signing (link option ``signing_key_file``; set up at open): its ``refused_counts`` by reason."""
+        self.forwarder: MavlinkForwarder | None = None
+        """Forwarding to ``forward_to`` (set up at open): its counters of frames sent and dropped."""
         self.sent_setpoint_periods_s: list[float] = []
 
     def add_vehicle(self, agent_id: str, options: Any, limits: VehicleLimits) -> MavlinkVehicle:
@@ -656,7 +692,12 @@ class MavlinkLink(Link):
             other = self._by_sysid[opts.system_id].agent_id
             raise DriverError(f"{self.uri}: system id {opts.system_id} is already {other!r}'s "
                               "(two vehicles with one id get merged)")
-        veh = MavlinkVehicle(self, agent_id, opts, limits)
+        if opts.autopilot == "ardupilot":
+            from groundstation.drivers.ardupilot import ArduPilotVehicle
+
+            veh: MavlinkVehicle = ArduPilotVehicle(self, agent_id, opts, limits)
+        else:
+            veh = MavlinkVehicle(self, agent_id, opts, limits)
         self.vehicles[agent_id] = veh
         self._by_sysid[opts.system_id] = veh
         return veh
@@ -664,13 +705,28 @@ class MavlinkLink(Link):
     def open(self, timeout_s: float) -> None:
         if self.is_open:
             return
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            sock.bind(self.bind)
-        except OSError as exc:
-            sock.close()
-            raise DriverError(f"{self.uri}: cannot bind UDP {self.bind[0]}:{self.bind[1]} ({exc})") from None
+        if self.options.signing_key_file and self.signing is None:
+            self.signing = LinkSigning.from_file(self.options.signing_key_file)  # DriverError naming the file
+            self.signing.apply(self.mav, self._rx)
+        if self.endpoint.scheme != "mavlink+udpin":
+            sock: Any = PeerConnection(self.endpoint, timeout_s)  # DriverError if it cannot connect
+        else:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                sock.bind(self.bind)
+            except OSError as exc:
+                sock.close()
+                raise DriverError(f"{self.uri}: cannot bind UDP {self.bind[0]}:{self.bind[1]} ({exc})") from None
         sock.settimeout(0.05)
+        if self.options.forward_to:
+            fwd = MavlinkForwarder(parse_endpoint(self.options.forward_to), self.options.forward_writable,
+                                   self._forward_uplink, self.uri)
+            try:
+                fwd.open()
+            except DriverError:
+                sock.close()
+                raise
+            self.forwarder = fwd
         self._sock = sock
         self._stop.clear()
         self.is_open = True
@@ -697,6 +753,9 @@ class MavlinkLink(Link):
         if self._sock is not None:
             with contextlib.suppress(OSError):
                 self._sock.close()
+        if self.forwarder is not None:
+            self.forwarder.close()
+            self.forwarder = None
         self._threads = []
 
     def send(self, msg: mavlink.MAVLink_message, addr: tuple[str, int]) -> None:
@@ -710,6 +769,14 @@ class MavlinkLink(Link):
                 sock.sendto(data, addr)
             except OSError as exc:
                 raise DriverError(f"{self.uri}: send to {addr} failed ({exc})") from None
+
+    def _forward_uplink(self, msg: mavlink.MAVLink_message) -> None:
+        """A message from the forwarding endpoint (``forward_writable``): to its target vehicle, or all (0), as ours."""
+        target = int(getattr(msg, "target_system", 0) or 0)
+        with self.lock:
+            peers = [v._peer for s, v in self._by_sysid.items() if v._peer is not None and target in (0, s)]
+        for addr in peers:
+            self.send(msg, addr)
 
     def kick(self) -> None:
         """Wake the stream thread now (a new command or a hold is sent at once, not at the next period)."""
@@ -733,15 +800,22 @@ class MavlinkLink(Link):
             except mavlink.MAVError:
                 continue
             pushes: list[tuple[str, Odometry | RangeReading]] = []
+            forward: list[bytes] = []
             with self.lock:
                 for msg in msgs:
+                    if self.signing is not None and self.signing.refused(msg, addr, self.uri):
+                        continue
                     veh = self._by_sysid.get(msg.get_srcSystem())
                     if veh is None or msg.get_srcComponent() != veh.options.component_id:
                         continue
                     od = veh._on_message(msg, addr, wall, host)
+                    if self.forwarder is not None and veh._peer == addr:
+                        forward.append(bytes(msg.get_msgbuf()))  # the vehicle's own frame (a twin's is not)
                     if od is not None:
                         pushes.append((veh.agent_id, od))
                 self.cond.notify_all()
+            if forward and self.forwarder is not None:
+                self.forwarder.downlink(forward)
             pushes.sort(key=lambda p: isinstance(p[1], Odometry))  # ranges first (the contract's order)
             for aid, od in pushes:
                 try:
@@ -791,6 +865,9 @@ class MavlinkLink(Link):
                                         mavlink.MAV_STATE_ACTIVE)
         with self.lock:
             peers = {v._peer for v in self._by_sysid.values() if v._peer is not None}
+            fixed = getattr(self._sock, "fixed_peer", None)  # udpout, tcp, serial: the one peer, heard or not yet
+            if fixed is not None:
+                peers = {fixed}
         for addr in peers:
             with contextlib.suppress(DriverError):
                 self.send(msg, addr)
