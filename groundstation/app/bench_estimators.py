@@ -1,25 +1,27 @@
-"""Estimator benchmark: the paper's TPE against the window estimator in the paper's scenario.
+"""Estimator benchmark: the paper's TPE, the window and the track estimators in the paper's scenario.
 
-``groundstation bench estimators`` runs, for each condition (range noise 0 and
-0.05 m, with and without 10 % range dropouts) and each estimator, ``--seeds``
-seeds (default 100) of ``--ticks`` ticks (default 1000) with the offline loop
-(:mod:`groundstation.app.offline`, which reproduces a lockstep run tick for tick),
-in parallel worker processes, and prints per estimator:
+``groundstation bench estimators`` runs, for each condition of :data:`CONDITIONS` (range noise 0 and
+0.05 m; on time, with 10 % range dropouts, with 0.1 s range latency told to the estimator, and, noise-
+free, with that latency taken as of each range's arrival) and each estimator, ``--seeds`` seeds
+(default 100) of ``--ticks`` ticks (default 1000) with the offline loop
+(:mod:`groundstation.app.offline`, which reproduces a lockstep run tick for tick), in parallel worker
+processes, and prints per estimator and controller:
 
 - lost-target rate: fraction of seeds with a settled tick where |e_hat| > 5 m;
 - settled p95 of |e_hat| and |e_s| over all settled ticks of all seeds [m];
 - recovery ticks after jumps (median, p90) and the fraction never recovered;
-- the Cramer-Rao bound of the range-only geometry: for each settled tick, the
-  smallest RMS error any unbiased estimator could reach from the ranges of the
-  last ``CRB_WINDOW_TICKS`` ticks with the target's motion known (a lower bound
-  for the window estimator; an unknown drift velocity only raises it), reported
-  as the median over ticks and as a p95 radius (x 2.45 / sqrt 2 for a 2-D
-  Gaussian); only where the range noise is non-zero.
+- the fraction of settled errors inside the 95 % ellipse of the estimate's reported covariance;
+- two bounds computed on the geometry flown and the ranges received, as the p95 of |e_hat| they
+  imply pooled over the settled ticks (:func:`p95_of_bound_m`), only where the range noise is
+  non-zero: the Cramer-Rao bound of the last ``CRB_WINDOW_TICKS`` ticks' ranges with the target's
+  motion known (:func:`crb_rms_m`, the window estimator's horizon) and the posterior CRB of the track
+  estimator's model, a coordinated turn with jumps of unknown size (:func:`pcrb_rms_m`).
 
-The paper's TPE appears as published (gamma1 = 0.3, no excitation boost), at the
-best gamma1 of a sweep (``GAMMA1_SWEEP``, a quarter of the seeds, noise-free,
-chosen by lost-target rate and then settled p95) when that is not 0.3, and with the
-controller's excitation boost; the window estimator runs with the boost (the default).
+``--controller paper`` (the default): the paper's TPE as published (gamma1 = 0.3, no excitation
+boost), at the best gamma1 of a sweep (``GAMMA1_SWEEP``, a quarter of the seeds, noise-free, chosen by
+lost-target rate and then settled p95) when that is not 0.3, and with the excitation boost; the
+window and track estimators with the boost; all with eq. (10). ``predictive``: the window and track
+estimators with the predictive DASC; ``both``: those two with either controller.
 """
 
 from __future__ import annotations
