@@ -26,7 +26,7 @@ import threading
 import time
 from pathlib import Path
 
-from groundstation.app.emulated import DRIVERS
+from groundstation.app.emulated import DRIVERS, RANGING
 from groundstation.app.shards import parse_shard, with_shards
 from groundstation.config import Config, ConfigError, check, load, paper_scenario
 from groundstation.wire.protocol import CONTROL_ACTIONS
@@ -40,6 +40,7 @@ EPILOG = """examples:
   groundstation --sitl --driver tello                   the real Tello driver against emulated Tellos, real time
   groundstation --sitl --driver mavlink --duration 20   the pymavlink driver against PX4-like emulated vehicles
   groundstation --sitl --driver tello --driver-agents a1   a mixed team: a1 an emulated Tello, a2 a SITL agent
+  groundstation --sitl --driver tello --ranging vision   ranges from each emulated Tello's camera (docs/ranging.md)
   groundstation config > my.toml && groundstation --sitl --config my.toml
   groundstation service --config my.toml                the service alone (agents attach over Zenoh)
   groundstation sim --config my.toml                    the SITL world alone, against that service
@@ -155,6 +156,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --driver tello: a motion-capture bridge publishes each emulated drone's true pose on "
                         "<prefix>/mocap/<agent>/odom at 50 Hz and the driver flies on it (vehicle.position_source = "
                         "'external') instead of dead reckoning")
+    p.add_argument("--ranging", choices=list(RANGING), default="sensor",
+                   help="with --driver tello: sensor (default): an external range source publishes the true "
+                        "distances; vision: each emulated Tello streams its SITL camera view as H.264, djitellopy "
+                        "decodes it and the marker pipeline publishes the ranges with the frames' capture times "
+                        "(the [ranging] table, default the 0.28 m cube; docs/ranging.md)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     f = sub.add_parser("fly", help="fly the config's vehicles (default: SITL links, real time)",
                        description="Fly the vehicles the config's [[links]] and [[agents]] name: connect, pre-flight, "
@@ -496,9 +502,10 @@ def _main(argv: list[str] | None = None) -> int:
             return _run_service(with_shards(cfg, shard=args.shard))
         if args.command == "sim":
             return _run_sim(with_shards(cfg, shards=args.shards), args)
-        if args.command is None and (args.driver != "sitl" or args.driver_agents or args.mocap) and not args.sitl:
-            parser.error("--driver, --driver-agents and --mocap go with --sitl (a dry run: groundstation --sitl "
-                         "--driver tello)")
+        if args.command is None and (args.driver != "sitl" or args.driver_agents or args.mocap
+                                     or args.ranging != "sensor") and not args.sitl:
+            parser.error("--driver, --driver-agents, --mocap and --ranging go with --sitl (a dry run: "
+                         "groundstation --sitl --driver tello)")
         if args.command == "fly" or (not args.sitl and args.config is not None):
             return _run_fly(cfg, args)
         if not args.sitl:
@@ -521,7 +528,7 @@ def _run_dry(cfg: Config, args: argparse.Namespace) -> int:
               "(fly real vehicles with `groundstation fly --config FILE`)", file=sys.stderr)
         return 2
     cfg = resolve_dry_run_endpoint(cfg)
-    if args.driver != "sitl" or args.driver_agents or args.mocap:
+    if args.driver != "sitl" or args.driver_agents or args.mocap or args.ranging != "sensor":
         return _run_driver_dry(cfg, args)
     out = args.out or default_run_dir()
     opts = RunOptions(steps=cfg.sim.steps, speed=args.speed or 1.0, out_dir=out, summary_json=args.summary_json,
@@ -549,7 +556,7 @@ def _run_driver_dry(cfg: Config, args: argparse.Namespace) -> int:
     from groundstation.app.liveview import print_summary
 
     if args.driver == "sitl":
-        raise ConfigError("--driver-agents and --mocap need a real driver: --driver tello, mavlink or px4")
+        raise ConfigError("--driver-agents, --mocap and --ranging need a real driver: --driver tello, mavlink or px4")
     if args.mode == "lockstep" or (args.speed is not None and args.speed != 1.0):
         raise ConfigError(f"--driver {args.driver} runs in real time at speed 1 (the emulated vehicles fly on the wall "
                           "clock): drop --mode lockstep and --speed")
@@ -562,7 +569,7 @@ def _run_driver_dry(cfg: Config, args: argparse.Namespace) -> int:
         duration = cfg.sim.steps * cfg.dt_s
     if not (math.isfinite(duration) and duration > 0):
         raise ConfigError(f"--duration must be a number of seconds > 0 with --driver, got {duration}")
-    cfg, emulation = prepare(cfg, args.driver, agents, mocap=args.mocap)
+    cfg, emulation = prepare(cfg, args.driver, agents, mocap=args.mocap, ranging=args.ranging)
     out = args.out or Path("runs") / time.strftime(f"sitl-{args.driver}-%Y%m%d-%H%M%S")
     console = Console(stderr=False)
     # (headless too: it says what answers on loopback)

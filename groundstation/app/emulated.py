@@ -45,6 +45,15 @@ SITL vehicles' speed limit (``sim.max_axis_speed_mps``), else they could not fly
 emulator's default, 1 m/s, is a plain Tello's normal-mode figure); their response lag stays the emulator's
 Tello-like 0.15 s.
 
+Camera ranges (``ranging = "vision"``, ``--ranging vision``, Tello only): instead of the external range source,
+each emulated Tello is given a video frame source, its :class:`~groundstation.sitl.camera.CameraView` of the SITL
+world (the targets' marker bodies of the ``[ranging]`` table, by default the 0.28 m cube of
+``groundstation.vision.markers.default_layout`` on the agent's team target, rendered from the emulated drone's
+true pose with the Tello's nominal camera), and streams it as H.264 after ``streamon``; a
+:class:`~groundstation.app.vision_ranges.VisionRangeSource` per agent asks its drone for the video (``port``,
+``setfps``, ``streamon``: the emulators answer as SDK 3.0 Tellos), decodes it with djitellopy, ranges the markers
+and publishes the ranges on the bus, stamped with the frames' capture times. No marker in view: no range.
+
 Position: a Tello dead-reckons (its default); with ``mocap`` (``--mocap``) a :class:`MocapBridge` publishes the
 emulated drones' true poses as a motion-capture system would, and the driver flies on them.
 
@@ -76,6 +85,8 @@ log = logging.getLogger("groundstation.app.emulated")
 
 DRIVERS: tuple[str, ...] = ("sitl", "tello", "mavlink", "px4", "ardupilot")
 """What ``--driver`` takes: ``sitl`` (the SITL link, the default), or a real driver against emulators."""
+RANGING: tuple[str, ...] = ("sensor", "vision")
+"""What ``--ranging`` takes: ``sensor`` (the external range source, the default) or ``vision`` (camera ranges)."""
 PX4_SCHEME = "px4+mavsdk"
 TELLO_MPS_PER_RC_UNIT = 0.05
 """rc 100 = 5 m/s for the emulated Tellos (see the module docstring: the scenario needs about 2.6 m/s)."""
@@ -218,8 +229,15 @@ class Emulation:
     true poses and the driver flies on them, ``position_source = "external"``)."""
     emulator_options: dict[str, Any] = field(default_factory=dict)
     """Overrides of the Tello emulator's options (``TelloEmulatorOptions`` fields; experiments and tests)."""
+    ranging: str = "sensor"
+    """Emulated Tellos' ranges: ``sensor`` (a :class:`TelloRangeSource`) or ``vision`` (camera ranges: a
+    :class:`~groundstation.app.vision_ranges.VisionRangeSource` per agent, ``ranging_settings`` their table)."""
+    ranging_settings: Any = None
+    """The validated ``[ranging]`` table (``groundstation.vision.settings.RangingSettings``) with ``vision``."""
     emulator: Any = None
     range_source: TelloRangeSource | None = None
+    vision: dict[str, Any] = field(default_factory=dict)
+    """Agent id -> its ``VisionRangeSource`` (``ranging = "vision"``)."""
     mocap: MocapBridge | None = None
     vehicles: dict[str, Any] = field(default_factory=dict)
     lock: threading.RLock = field(default_factory=threading.RLock)
@@ -240,18 +258,24 @@ class Emulation:
                 from groundstation.sitl.tello_emulator import TelloEmulator, TelloEmulatorOptions
                 from groundstation.wire.tello import RcScale
 
+                vision = self.ranging == "vision"
+                extra: dict[str, Any] = {"sdk": "30", "video_fps": self.ranging_settings.video_fps} if vision else {}
                 opts = TelloEmulatorOptions(command_port=self.ports["command"], state_port=self.ports["state"],
                                             max_speed_mps=sim.max_axis_speed_mps,
                                             rc_scale=RcScale(mps_per_unit=TELLO_MPS_PER_RC_UNIT),
-                                            **self.emulator_options)
-                emu = TelloEmulator({aid: (self.ips[aid], v) for aid, v in self.vehicles.items()}, opts)
+                                            **{**extra, **self.emulator_options})
+                emu = TelloEmulator({aid: (self.ips[aid], v) for aid, v in self.vehicles.items()}, opts,
+                                    frame_sources=self._frame_sources(world) if vision else None)
+                self.lock = emu.lock
                 emu.start()
                 self.emulator = emu
-                self.lock = emu.lock
-                self.range_source = TelloRangeSource(
-                    bus, world, dict(self.targets), self._position_flying, clock, sim.range_noise_m,
-                    sim.dropout_probability, sim.seed)
-                world.tick_listeners.append(self.range_source.on_tick)
+                if vision:
+                    self._start_vision(bus, clock)
+                else:
+                    self.range_source = TelloRangeSource(
+                        bus, world, dict(self.targets), self._position_flying, clock, sim.range_noise_m,
+                        sim.dropout_probability, sim.seed)
+                    world.tick_listeners.append(self.range_source.on_tick)
                 if self.position_source == "mocap":
                     self.mocap = MocapBridge(bus, self, clock)
                     self.mocap.start()
@@ -272,6 +296,50 @@ class Emulation:
         except OSError as exc:
             self.close()
             raise RuntimeError(f"the {self.driver} emulator could not start on loopback: {exc}") from None
+
+    def _frame_sources(self, world: Any) -> dict[str, Callable[[float], Any]]:
+        """Each emulated Tello's camera: what it sees of the world's targets' marker bodies from its true pose."""
+        from groundstation.sitl.camera import BodyPose, CameraView, Renderer
+
+        layout = self.ranging_settings.layout
+        bodies = {b.target_id: b for b in layout.bodies}
+
+        def scene() -> list[BodyPose]:
+            out = []
+            for tid, t in list(world.targets.items()):
+                b = bodies.get(tid)
+                if b is not None:
+                    xy = np.asarray(t.position_m, float)
+                    out.append(BodyPose(b, (float(xy[0]), float(xy[1]), b.centre_height_m)))
+            return out
+
+        def pose_of(aid: str) -> Callable[[], tuple[Any, float]]:
+            def pose() -> tuple[Any, float]:
+                with self.lock:
+                    v = self.vehicles[aid]
+                    return np.array(v.position_m, float), float(v.yaw_rad)
+            return pose
+
+        return {aid: CameraView(pose_of(aid), scene, Renderer(dictionary=layout.dictionary)).frame
+                for aid in self.vehicles}
+
+    def _start_vision(self, bus: Any, clock: Callable[[], float]) -> None:
+        """A camera range source per emulated Tello: the video asked for now (the drones answer at once, before any
+        link opens), decoded and ranged from threads of their own."""
+        from groundstation.app.vision_ranges import VisionRangeError, VisionRangeSource
+
+        for aid in self.vehicles:
+            tid = self.targets.get(aid)
+            if tid is None:
+                continue  # no team target: nothing to range
+            src = VisionRangeSource(bus, aid, tid, (self.ips[aid], self.ports["command"]), self.ports["state"],
+                                    _free_udp_port("127.0.0.1"), self.ranging_settings, clock)
+            try:
+                src.start_stream()
+            except VisionRangeError as exc:
+                raise RuntimeError(str(exc)) from None
+            self.vision[aid] = src
+            src.start()
 
     def _position_flying(self, aid: str) -> tuple[float, float, float, bool]:
         with self.lock:
@@ -306,6 +374,11 @@ class Emulation:
             per[aid] = {"z_m": z, "flying": flying, "address": self.ips.get(aid) or f"system {self.system_ids[aid]}"}
         out: dict[str, Any] = {"driver": self.driver, "emulated": per,
                                "external_ranges": self.range_source.published if self.range_source is not None else 0}
+        if self.driver == "tello":
+            out["ranging"] = self.ranging
+        if self.vision:
+            out["vision_ranges"] = {aid: v.report() for aid, v in self.vision.items()}
+            out["video_fps"] = self.ranging_settings.video_fps
         if self.mocap is not None:
             out["mocap_poses"] = self.mocap.published
         return out
@@ -317,6 +390,8 @@ class Emulation:
         self._closed = True
         if self.mocap is not None:
             self.mocap.stop()
+        for src in self.vision.values():  # while the emulator still answers streamoff
+            src.close()
         emu, self.emulator = self.emulator, None
         if emu is None:
             return
@@ -329,12 +404,39 @@ class Emulation:
             log.exception("stopping the %s emulator failed", self.driver)
 
 
+def ranging_settings(cfg: Config, agent_ids: list[str] | None = None) -> Any:
+    """The validated ``[ranging]`` table of ``cfg`` (``groundstation.vision.settings.RangingSettings``), or, with no
+    table, the default cube (``default_layout``) on the team target of the first of ``agent_ids`` that has one.
+    ConfigError naming the key (``ranging.video_fps: ...``), or a target the agents range to with no marker body."""
+    from groundstation.vision.markers import MarkerConfigError, default_layout
+    from groundstation.vision.settings import RangingSettings, ranging_from_dict
+
+    team_of = {aid: t.id for t in cfg.targets if not t.virtual for aid in t.agents}
+    wanted = [a for a in (agent_ids if agent_ids is not None else [a.id for a in cfg.agents]) if a in team_of]
+    if not cfg.ranging:
+        first = team_of[wanted[0]] if wanted else (cfg.targets[0].id if cfg.targets else "target")
+        settings = RangingSettings(default_layout(first))
+    else:
+        try:
+            settings = ranging_from_dict(cfg.ranging)
+        except MarkerConfigError as exc:
+            raise ConfigError(str(exc)) from None
+    have = {b.target_id for b in settings.layout.bodies}
+    missing = sorted({team_of[a] for a in wanted} - have)
+    if missing:
+        raise ConfigError(f"ranging.bodies: no marker body for target {', '.join(map(repr, missing))}, which "
+                          f"agents range to with --ranging vision (bodies for: {', '.join(sorted(have)) or 'none'})")
+    return settings
+
+
 def prepare(cfg: Config, driver: str, agent_ids: list[str] | None = None,
-            mocap: bool = False) -> tuple[Config, Emulation]:
+            mocap: bool = False, ranging: str = "sensor") -> tuple[Config, Emulation]:
     """The config flown through ``driver`` against emulators, and the :class:`Emulation` to start.
 
     agent_ids: the ``sitl://`` agents to emulate (None: all of them); the others stay on ``sitl://`` (a
     mixed team). mocap: emulated Tellos fly on a motion-capture bridge's poses instead of dead reckoning.
+    ranging: ``sensor`` (the external range source) or ``vision`` (camera ranges, Tello only; the ``[ranging]``
+    table validated here).
     Raises ConfigError: an unknown driver, an agent that is not a ``sitl://`` one, or a
     driver not available (``px4`` before the MAVSDK driver exists, a missing extra)."""
     if driver not in DRIVERS or driver == "sitl":
@@ -357,6 +459,11 @@ def prepare(cfg: Config, driver: str, agent_ids: list[str] | None = None,
                           f"127.0.0.254 ({255 - TELLO_IP_BASE} at most)")
     if driver != "tello" and len(wanted) > 254:
         raise ConfigError(f"--driver {driver}: {len(wanted)} agents, but MAVLink has 254 system ids")
+    if ranging not in RANGING:
+        raise ConfigError(f"--ranging {ranging!r}: expected one of {', '.join(RANGING)}")
+    if ranging == "vision" and driver != "tello":
+        raise ConfigError(f"--ranging vision: only for --driver tello (a {driver} vehicle ranges with the "
+                          "emulator's DISTANCE_SENSOR)")
     if mocap and driver != "tello":
         raise ConfigError(f"--mocap: only for --driver tello (a {driver} vehicle reports its own position)")
     team_of = {aid: t.id for t in cfg.targets if not t.virtual for aid in t.agents}
@@ -387,7 +494,8 @@ def prepare(cfg: Config, driver: str, agent_ids: list[str] | None = None,
             return dataclasses.replace(a, link=link_id, vehicle=veh,
                                        frame=FrameParams(origin_m=starts[a.id], yaw_rad=START_YAW_RAD))
         emu = Emulation(driver, cfg, starts, targets, ports, ips=ips,
-                        position_source="mocap" if mocap else "dead_reckoning")
+                        position_source="mocap" if mocap else "dead_reckoning", ranging=ranging,
+                        ranging_settings=ranging_settings(cfg, wanted) if ranging == "vision" else None)
     else:
         port = _free_udp_port("127.0.0.1")
         sysids = {aid: i + 1 for i, aid in enumerate(wanted)}
@@ -404,8 +512,12 @@ def prepare(cfg: Config, driver: str, agent_ids: list[str] | None = None,
                                        frame=FrameParams(origin_m=starts[a.id], convention="ned"))
         emu = Emulation(driver, cfg, starts, targets, {"link": port}, system_ids=sysids)
     agents = tuple(agent(a) if a.id in starts else a for a in cfg.agents)
-    new = cfg.replace(links=(*cfg.links, link), agents=agents,
-                      service=dataclasses.replace(cfg.service, mode="realtime"))
+    service = dataclasses.replace(cfg.service, mode="realtime")
+    if ranging == "vision":
+        # a camera team searches by circling its last estimate while it faces it: held still (the failsafe for
+        # ranges lost, service.ranges_lost_hold_s) a drone facing away from the marker would never see it again
+        service = dataclasses.replace(service, ranges_lost_hold_s=0.0)
+    new = cfg.replace(links=(*cfg.links, link), agents=agents, service=service)
     emu.cfg = new
     from groundstation.drivers.registry import check_links
 
