@@ -35,7 +35,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-from groundstation.bus import Bus
+from groundstation.bus import Bus, shard_of_token
 from groundstation.core.failsafe import Action, Command, CommandGate
 from groundstation.core.frames import IDENTITY, VehicleFrame
 from groundstation.drivers.base import (
@@ -114,6 +114,9 @@ class DriverHost:
         """Agent -> the signing session id of the service whose commands it flies (:meth:`bind_service`, else the
         first signed command's; see :attr:`max_services`); commands of any other session are refused."""
         self.max_services = 1
+        self.shard_of: dict[str, int] = {}
+        """Agent -> the index of the service shard that owns it (``service.shards`` > 1; set before :meth:`start`):
+        when that shard's token ``<p>/alive/shard/<i>`` goes, its agents hold as on a loss of the service."""
         """How many service sessions this host may be bound to at once (``service.shards``). 1: the first signed
         command binds every vehicle to its session; more: each vehicle is bound to the first session that signs
         a command for it, among at most this many."""
@@ -189,6 +192,8 @@ class DriverHost:
             self.bus.subscribe(keys.batch_cmd(self.host_id), self._on_cmd, kinds=frozenset({"cmd"}),
                                require_signed=self.require_signed)
         self.bus.watch_presence(keys.alive_service(), self._on_service_presence)
+        if self.shard_of:
+            self.watch_shards()
         self.bus.subscribe(keys.control(), self._on_control, require_signed=self.require_signed)
 
     @property
@@ -653,9 +658,30 @@ class DriverHost:
             self._refuse("foreign_token", f"ignored a liveliness token {key!r}: only "
                                           f"{self.bus.keys.alive_service()!r} is the service's")
             return
+        self._service_presence(list(self._slots.values()), alive, "the service's")
+
+    def watch_shards(self) -> None:
+        """Watch the service shards' tokens ``<p>/alive/shard/*`` (:attr:`shard_of`; :meth:`start` does it when
+        that is set)."""
+        self.bus.watch_presence(f"{self.bus.keys.prefix}/alive/shard/*", self._on_shard_presence)
+
+    def _on_shard_presence(self, key: str, alive: bool) -> None:
+        """A service shard's token ``<p>/alive/shard/<i>``: only the agents that shard owns are concerned."""
+        index = shard_of_token(self.bus.keys, key)
+        if index is None:
+            self._refuse("foreign_token", f"ignored a liveliness token {key!r}: not a service shard's")
+            return
+        slots = [s for a, s in self._slots.items() if self.shard_of.get(a) == index]
+        if slots:
+            self._service_presence(slots, alive, f"service shard {index}'s")
+
+    def _service_presence(self, slots: list[_Slot], alive: bool, whose: str) -> None:
+        """The service (or the shard) that commands ``slots`` came (``alive``) or went: gone, they void their
+        command and hold at once, and land after ``land_after_s`` unless an operator resumes; back, nothing
+        resumes by itself."""
         with self._lock:
             now = self.clock()
-            for slot in self._slots.values():
+            for slot in slots:
                 if alive:
                     slot.gate.service_back()
                 else:
@@ -664,23 +690,23 @@ class DriverHost:
                     if not slot.gate.landed:
                         aid = slot.vehicle.agent_id
                         if not alive:
-                            self._failsafe_event(aid, "failsafe_service_lost", "the service's liveliness token is "
+                            self._failsafe_event(aid, "failsafe_service_lost", f"{whose} liveliness token is "
                                                  f"gone: holding, landing in {self.land_after_s:g} s unless an "
                                                  "operator resumes")
                         elif slot.gate.lost is not None:
-                            self._failsafe_event(aid, "failsafe_service_back", "the service's token is back: "
+                            self._failsafe_event(aid, "failsafe_service_back", f"{whose} token is back: "
                                                  "its commands are not flown until an operator resumes",
                                                  level="info")
                     self._act(slot, now)
-            after_loss = any(s.gate.lost is not None for s in self._slots.values())
+            after_loss = any(s.gate.lost is not None for s in slots)
         if not alive:
-            log.warning("the service's liveliness token is gone: holding, landing in %.1f s unless an operator "
-                        "resumes", self.land_after_s)
+            log.warning("%s liveliness token is gone: holding, landing in %.1f s unless an operator resumes",
+                        whose, self.land_after_s)
         elif after_loss:
-            log.warning("the service's liveliness token is back: its commands are not flown until an operator "
-                        "resumes (motion never resumes by itself after a loss of the service)")
+            log.warning("%s liveliness token is back: its commands are not flown until an operator "
+                        "resumes (motion never resumes by itself after a loss of the service)", whose)
         else:
-            log.info("the service is present")
+            log.info("%s token is present", whose)
         self._flush_events()
 
     # ------------------------------------------------------------------ failsafe events

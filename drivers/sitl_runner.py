@@ -29,7 +29,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from groundstation.bus import Bus
+from groundstation.bus import Bus, shard_token
 from groundstation.config import Config
 from groundstation.core.failsafe import Command
 from groundstation.drivers.fleet import Fleet
@@ -53,7 +53,13 @@ class SimRunner:
         self.fleet = fleet or Fleet.from_config(cfg, bus, clock=lambda: self.world.t_s,
                                                 resources={"sitl_world": self.world}, schemes={"sitl"})
         self.host = self.fleet.host
-        self.host.max_services = max(self.host.max_services, cfg.service.shards)  # each shard signs as its own session
+        n = cfg.service.shards
+        self.host.max_services = max(self.host.max_services, n)  # each shard signs as its own session
+        if n > 1:  # the team at place j of [[targets]] is shard j % n's (groundstation.config.owned_teams)
+            self.host.shard_of = {a: j % n for j, t in enumerate(cfg.targets) for a in t.agents
+                                  if a in self.host.agent_ids}
+        self.wait_shards_s = 30.0
+        """With ``service.shards`` > 1, how long :meth:`start` waits for every shard's token [s, wall]."""
         vehicles = set(self.world.vehicles)
         self._teams_here = frozenset(t.id for t in cfg.targets if vehicles & set(t.agents))
         """The teams with a vehicle in this world: a tick is answered once every one of them is."""
@@ -79,6 +85,7 @@ class SimRunner:
     def start(self, takeoff: bool = True) -> None:
         """Presence, subscriptions; with ``takeoff`` also open the links, connect and take off (instant in SITL)."""
         keys = self.bus.keys
+        self.wait_for_shards(self.wait_shards_s)
         self.bus.declare_token(keys.alive_sim())
         self.bus.subscribe(keys.tick_done(), self._on_tick_done)
         self.host.on_command = self._on_cmd_seen  # wakes the lockstep wait when a command lands
@@ -91,6 +98,23 @@ class SimRunner:
                 bad = [r for r in res.values() if not r.ok]
                 if bad:
                     raise RuntimeError(f"SITL {phase} failed: " + "; ".join(f"{r.agent_id}: {r.detail}" for r in bad))
+    def wait_for_shards(self, timeout_s: float) -> None:
+        """With ``service.shards`` > 1: wait until every shard's token ``<p>/alive/shard/<i>`` is on the bus, so
+        that no team's first ticks go unanswered; RuntimeError naming the missing ones after ``timeout_s``."""
+        n = self.cfg.service.shards
+        if n <= 1:
+            return
+        deadline = time.monotonic() + timeout_s
+        missing = list(range(n))
+        while missing:
+            i = missing[0]
+            if self.bus.wait_for_presence(shard_token(self.bus.keys, i), max(0.0, deadline - time.monotonic())):
+                missing.pop(0)
+            elif time.monotonic() >= deadline:
+                raise RuntimeError(f"service shard(s) {', '.join(map(str, missing))} of {n} not on the bus after "
+                                   f"{timeout_s:g} s (groundstation service --shard I/{n}, for each I)")
+        log.info("all %d service shards are on the bus", n)
+
     def _on_tick_done(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
         tick = int(msg["tick"])
         with self._cond:

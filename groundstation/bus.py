@@ -171,7 +171,7 @@ def acl_config(settings: ZenohSettings) -> dict[str, Any]:
 
     grant("service", list(a.service),
           [f"{p}/agent/*/cmd", f"{p}/agent/*/vrange/*", f"{p}/target/*/estimate", f"{p}/target/*/truth",
-           f"{p}/service/tick_done", f"{p}/event"], [f"{p}/alive/service"])
+           f"{p}/service/tick_done", f"{p}/event"], [f"{p}/alive/service", f"{p}/alive/shard/*"])
     by_identity: dict[str, list[str]] = {}
     for aid, ident in a.agents.items():
         by_identity.setdefault(ident, []).append(aid)
@@ -275,6 +275,20 @@ class Router:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def shard_token(keys: Keys, shard: int) -> str:
+    """The liveliness token of service shard ``shard`` (``service.shards`` > 1, docs/scaling.md), declared beside
+    ``<p>/alive/service``: ``<p>/alive/shard/<shard>``. Zenoh merges equal tokens of several sessions (a watcher of
+    ``<p>/alive/service`` sees it go only when the last shard goes), so each shard also holds its own."""
+    return f"{keys.prefix}/alive/shard/{shard}"
+
+
+def shard_of_token(keys: Keys, key: str) -> int | None:
+    """The shard index of a :func:`shard_token` key; None for any other key (a wildcard token, say)."""
+    pre = f"{keys.prefix}/alive/shard/"
+    tail = key[len(pre):] if key.startswith(pre) else ""
+    return int(tail) if tail.isdigit() and tail == str(int(tail)) else None
 
 
 def free_loopback_port() -> int:

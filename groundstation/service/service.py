@@ -71,7 +71,7 @@ from typing import Any
 
 import numpy as np
 
-from groundstation.bus import Bus
+from groundstation.bus import Bus, shard_token
 from groundstation.config import Config, TargetConfig, owned_teams
 from groundstation.core import admission
 from groundstation.core.encircle import BoostState, team_commands
@@ -258,6 +258,8 @@ class Service:
         if self.cfg.service.on_agent_lost == "hold":  # an operator's resume releases a team held for a lost agent
             self.bus.subscribe(keys.control(), self._on_control,
                                require_signed=getattr(self.bus, "verifier", None) is not None)
+        if self.cfg.service.shards > 1:  # its own token too, once it listens: the world waits for it before tick 0,
+            self.bus.declare_token(shard_token(keys, self.cfg.service.shard))  # the hosts hold its agents without it
 
     def _event(self, text: str, code: str, level: str = "info", agent: str | None = None,
                target: str | None = None, tick: int | None = None) -> None:

@@ -16,6 +16,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,7 @@ import pytest
 from groundstation.app.config_toml import dump
 from groundstation.app.launcher import Stack
 from groundstation.app.run import with_loopback_port
-from groundstation.bus import Bus, free_loopback_port
+from groundstation.bus import Bus, free_loopback_port, shard_token
 from groundstation.config import Config, ZenohSettings, multi_team_scenario, owned_teams
 from groundstation.wire.auth import write_key_file
 from integration.stack_helpers import wait_until
@@ -125,12 +126,17 @@ def test_four_shards_fly_the_trajectories_of_one_service(tmp_path: Path) -> None
         observer.subscribe(observer.keys.truth(),
                            lambda kind, ids, msg: truths.setdefault(int(msg["tick"]), msg))
         shards = [Proc(f"shard{i}", "service", "--config", str(swarm_toml), "--shard", f"{i}/{SHARDS}")
-                  for i in range(SHARDS)]
+                  for i in range(SHARDS - 1)]
         procs.extend(shards)
+        sim = Proc("sim", "sim", "--config", str(swarm_toml), "--steps", str(STEPS), "--speed", "max")
         for sh in shards:
             sh.wait_for("service: lockstep")
-        sim = Proc("sim", "sim", "--config", str(swarm_toml), "--steps", str(STEPS), "--speed", "max")
-        procs.append(sim)
+        sim.wait_for("sim: waiting for the service")
+        time.sleep(1.0)  # the world is up and waits for the last shard (without that, its team's ticks time out)
+        assert sim.p.poll() is None and not sim.saw("sim: 8 agent(s)")
+        shards.append(Proc(f"shard{SHARDS - 1}", "service", "--config", str(swarm_toml), "--shard",
+                           f"{SHARDS - 1}/{SHARDS}"))
+        procs.extend([shards[-1], sim])  # (stopped in reverse order: the world, the shards, the router)
         assert sim.p.wait(60) == 0, "\n".join(sim.lines[-30:])
         sim._reader.join(5)
         assert sim.saw(f"sim: done: {STEPS} ticks") and sim.saw("lockstep timeouts 0"), "\n".join(sim.lines[-10:])
@@ -186,5 +192,47 @@ def test_a_host_flies_each_agent_from_its_own_shard_and_refuses_the_rest() -> No
         assert host.refused["other_service"] == 2 and scene.hbus.stats.rejected_by_reason["unsigned"] >= 1
         assert host.bound_sids() == {"v1": shard_a.sid, "v2": shard_b.sid, "v3": shard_a.sid}
         assert (scene.vx_of("v1"), scene.vx_of("v3")) == (pytest.approx(1.0), pytest.approx(0.5))
+    finally:
+        scene.close()
+
+
+def test_a_lost_shard_holds_its_own_agents_only_and_its_restart_flies_after_an_operator() -> None:
+    """Shard 0 commands v1, shard 1 commands v2, each holding its token ``<p>/alive/shard/<i>``. Shard 0's
+    session dies: v1 holds at once, v2 flies on. Shard 0 restarted (a new session) is refused for v1 until an
+    operator resumes v1; then it is flown."""
+    scene = Scene(ids=("v1", "v2"))
+    try:
+        host = scene.host
+        host.max_services = 2
+        host.shard_of = {"v1": 0, "v2": 1}
+        host.watch_shards()
+        shard_a, shard_b = (scene.bus(n, scene.key) for n in ("shard-a", "shard-b"))
+        for i, b in enumerate((shard_a, shard_b)):
+            b.declare_token(b.keys.alive_service())
+            b.declare_token(shard_token(b.keys, i))
+        scene.cmd(shard_a, 1.0, agent="v1")
+        scene.cmd(shard_b, 2.0, agent="v2")
+        assert wait_until(lambda: host.commands_received >= 2, 5.0)
+        scene.step(0.1)
+        assert (scene.vx_of("v1"), scene.vx_of("v2")) == (pytest.approx(1.0), pytest.approx(2.0))
+
+        shard_a.close()
+        assert wait_until(lambda: host.gate("v1").lost is not None, 5.0)
+        scene.cmd(shard_b, 2.5, agent="v2")
+        assert wait_until(lambda: host.commands_received >= 3, 5.0)
+        scene.step(0.1)
+        assert scene.vx_of("v1") == 0.0 and scene.vx_of("v2") == pytest.approx(2.5)
+        assert host.gate("v2").lost is None
+
+        restarted = scene.bus("shard-a-restarted", scene.key)
+        restarted.declare_token(shard_token(restarted.keys, 0))
+        scene.cmd(restarted, 3.0, agent="v1")
+        assert wait_until(lambda: host.refused["other_service"] >= 1, 5.0)
+        assert host.resume("test operator", ["v1"]) == ["v1"]
+        scene.cmd(restarted, 3.0, agent="v1")
+        assert wait_until(lambda: host.commands_received >= 4, 5.0)
+        scene.step(0.1)
+        assert scene.vx_of("v1") == pytest.approx(3.0)
+        assert host.bound_sids() == {"v1": restarted.sid, "v2": shard_b.sid}
     finally:
         scene.close()
