@@ -13,6 +13,17 @@ them by tick and writes:
 A virtual target's truth takes the place of the SITL world's for that target, so its
 errors are computed exactly as a SITL target's.
 
+An estimate without a ``tick`` (real time through a hardware driver: its odometry carries no SITL tick)
+is scored against the truth *at its own measurement time*, not the newest truth received: that time is
+the mean, over the agents whose ranges made it (its ``agents``), of the measurement time of each one's
+newest range received before the estimate (the range's ``t`` put on this recorder's clock with the
+smallest receipt-minus-``t`` seen from that agent; without such a range, the estimate's receipt). The
+truth there is interpolated linearly between the truths received around it (receipt times on this
+recorder's clock; not across a jump), and the estimate is filed under the earlier of the two ticks
+(the newest by measurement time when several fall there); ``ticks.csv`` ``est_dt_s`` is that time
+minus the tick's truth receipt. :attr:`Recorder.estimate_pairing` ``"received"`` keeps the old filing
+(under the newest truth tick received, scored against it) for comparison.
+
 Odometry without a ``tick`` (an outside agent's, on its own clock and at its own rate) is
 filed, for the tables, under the tick whose truth arrived nearest in time to it: each tick
 takes, of the samples nearest to it, the one received nearest to its truth (receipt times
@@ -56,12 +67,14 @@ import numpy as np
 from groundstation.app.status import AgentStatus, StatusSnapshot, TargetStatus
 from groundstation.bus import Bus, published_clean
 from groundstation.core.controller import as_error
+from groundstation.core.metrics import truth_at
 from groundstation.wire.protocol import BATCH_KINDS, ProtocolError, batch_item_kind, classify_kind_cached, validate
 
 log = logging.getLogger("groundstation.recorder")
 
 TICK_COLUMNS = ["tick", "t_s", "target", "target_x_m", "target_y_m", "est_x_m", "est_y_m", "est_err_m",
-                "as_err_x_m", "as_err_y_m", "as_err_m", "health", "min_info_eig", "n_agents", "jump", "virtual"]
+                "as_err_x_m", "as_err_y_m", "as_err_m", "health", "min_info_eig", "n_agents", "jump", "virtual",
+                "est_dt_s"]
 AGENT_COLUMNS = ["tick", "t_s", "agent", "target", "x_m", "y_m", "z_m", "yaw_rad", "range_m", "cmd_vx_mps",
                  "cmd_vy_mps", "cmd_mode", "range_virtual", "odom_offset_s"]
 
@@ -145,6 +158,18 @@ class Recorder:
         since the recorder was made, on :attr:`clock`."""
         self._t_start = clock()
         self.failsafe_events: list[dict[str, Any]] = []
+        self.estimate_pairing = "time"
+        """How an estimate without a ``tick`` is scored: ``"time"`` against the truth at its measurement time
+        (see the module docstring); ``"published"`` against the truth when it was published (its receipt here),
+        the time the service stamped it; ``"received"`` under the newest truth tick when it arrived (the old
+        way, up to a tick off). The last two are for comparison."""
+        self._last_range: dict[tuple[str, str], float] = {}
+        """Per (agent, target), the ``t`` of its newest sensor range [s, the agent's clock]."""
+        self._range_offset_s: dict[str, float] = {}
+        """Per agent, the smallest (receipt on this recorder's clock - range ``t``) seen [s]."""
+        self._free_est: dict[str, list[tuple[float, dict[str, Any], list[tuple[str, float]]]]] = defaultdict(list)
+        """Per target, its estimates without a tick: (receipt time, message, [(agent, range t) of the newest range
+        of each agent it used]), in order of receipt."""
 
     def start(self, wired: bool = False) -> None:
         """Subscribe on the bus. ``wired``: the process's own publishers feed :meth:`on_local`; take from the bus
@@ -256,6 +281,10 @@ class Recorder:
             elif kind == "estimate":
                 k = self._tick_of(msg)
                 tid = ids["target"]
+                if msg.get("tick") is None:
+                    used = [(a, self._last_range[(a, tid)]) for a in msg.get("agents", ())
+                            if (a, tid) in self._last_range]
+                    self._free_est[tid].append((self.clock(), msg, used))
                 self._ticks[k].estimates[tid] = msg
                 self.latest_estimate_tick[tid] = max(self.latest_estimate_tick.get(tid, -1), k)
                 team = msg.get("team")
@@ -278,6 +307,11 @@ class Recorder:
                     rec.virtual_ranges.add(pair)
                 else:
                     rec.virtual_ranges.discard(pair)
+                    t_r = float(msg["t"])
+                    self._last_range[pair] = t_r
+                    off = self.clock() - t_r
+                    if off < self._range_offset_s.get(pair[0], math.inf):
+                        self._range_offset_s[pair[0]] = off
             elif kind == "odom":
                 self._ticks[self._tick_of(msg)].odom[ids["agent"]] = msg  # the live view: the newest
                 if msg.get("tick") is None:
@@ -316,8 +350,12 @@ class Recorder:
                                    "health": est["health"] if est else "", "n_agents": len(members),
                                    "min_info_eig": est["min_info_eig"] if est else math.nan,
                                    "jump": int(k in self.jumps.get(tid, [])),
-                                   "virtual": int(tid in rec.vtruth)}
-            row["est_err_m"] = math.hypot(s["x"] - est["x"], s["y"] - est["y"]) if s and est else math.nan
+                                   "virtual": int(tid in rec.vtruth),
+                                   "est_dt_s": est.get("_dt_s", math.nan) if est else math.nan}
+            # an estimate scored at its own measurement time: against the truth there (else the tick's)
+            sx, sy = est["_truth_xy"] if est is not None and "_truth_xy" in est else (
+                (s["x"], s["y"]) if s else (math.nan, math.nan))
+            row["est_err_m"] = math.hypot(sx - est["x"], sy - est["y"]) if s and est else math.nan
             if s and members:
                 e = as_error(np.array([[pts[a]["x"], pts[a]["y"]] for a in members]),  # type: ignore[index]
                              np.array([s["x"], s["y"]]))
@@ -346,14 +384,53 @@ class Recorder:
                     out[k][agent] = {**msg, "_offset_s": off}
         return out
 
+    def _paired_estimates(self) -> dict[int, dict[str, dict[str, Any]]]:
+        """Per tick, per target, its estimate without a tick filed by measurement time (see the module
+        docstring), with ``_truth_xy`` (the truth interpolated at that time [m, world]) and ``_dt_s`` (that time
+        minus the tick's truth receipt [s]). Call with the lock."""
+        out: dict[int, dict[str, dict[str, Any]]] = defaultdict(dict)
+        for tid, ests in self._free_est.items():
+            timed = sorted((r.rx_s, k) for k, r in self._ticks.items()
+                           if math.isfinite(r.rx_s) and tid in (r.truth or {}).get("targets", {}))
+            if not timed:
+                continue
+            rxs = [t for t, _ in timed]
+            ks = [k for _, k in timed]
+            xy = np.array([[self._ticks[k].truth["targets"][tid]["x"],  # type: ignore[index]
+                            self._ticks[k].truth["targets"][tid]["y"]] for k in ks])  # type: ignore[index]
+            jumps = sorted(self.jumps.get(tid, []))
+            # no interpolation from a tick towards the next across a jump (k <= k_m < the next tick)
+            hold = []
+            for k, k_next in zip(ks, [*ks[1:], ks[-1] + 1], strict=True):
+                j = bisect_left(jumps, k)
+                hold.append(j < len(jumps) and jumps[j] < k_next)
+            best: dict[int, float] = {}
+            for rx, msg, used in ests:
+                times = [t + self._range_offset_s[a] for a, t in used if a in self._range_offset_s]
+                t_meas = float(np.mean(times)) if times and self.estimate_pairing == "time" else rx
+                i, s = truth_at(t_meas, rxs, xy, hold)
+                k = ks[i]
+                if t_meas >= best.get(k, -math.inf):
+                    best[k] = t_meas
+                    out[k][tid] = {**msg, "_truth_xy": (float(s[0]), float(s[1])), "_dt_s": t_meas - rxs[i]}
+        return out
+
     def _with_carried(self) -> Iterator[tuple[int, _Tick, dict[str, tuple[int, dict[str, Any]]]]]:
         """Every tick in order (odometry without a tick re-filed by :meth:`_nearest_odom`), with each
         agent's newest (tick, odometry) up to it (one dict, updated as it goes: use it before the next
         item). Call with the lock."""
         carried: dict[str, tuple[int, dict[str, Any]]] = {}
         nearest = self._nearest_odom()
-        for k in sorted(self._ticks):
+        by_time = self.estimate_pairing in ("time", "published") and bool(self._free_est)
+        paired = self._paired_estimates() if by_time else {}
+        ticks = sorted(set(self._ticks) | set(paired))
+        for k in ticks:
             rec = self._ticks[k]
+            if by_time:  # estimates without a tick: where their measurement time puts them, not where they came
+                ests = {tid: e for tid, e in rec.estimates.items()
+                        if not (tid in self._free_est and e.get("tick") is None)}
+                ests.update(paired.get(k, {}))
+                rec = dataclasses.replace(rec, estimates=ests)
             if self._free_odom:
                 odom = {a: od for a, od in rec.odom.items() if a not in self._free_odom}
                 odom.update(nearest.get(k, {}))

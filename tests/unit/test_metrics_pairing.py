@@ -1,0 +1,104 @@
+"""An estimate without a tick (real time through a hardware driver) is scored against the truth at its own
+measurement time (the ranges that made it), not against the newest truth tick received when it arrived."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from groundstation.app.recorder import Recorder
+from groundstation.core.metrics import truth_at
+from groundstation.wire.protocol import Keys
+
+
+class _NoBus:
+    keys = Keys()
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def _feed(rec: Recorder, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+    rec._on_msg(kind, ids, {"v": 1, "seq": 0, **msg})
+
+
+def test_truth_at_interpolates_and_holds_across_a_jump() -> None:
+    times = [10.0, 10.1, 10.2]
+    xy = np.array([[0.0, 0.0], [0.2, 0.0], [5.0, 5.0]])
+    i, s = truth_at(10.05, times, xy)
+    assert i == 0 and np.allclose(s, [0.1, 0.0])
+    i, s = truth_at(10.15, times, xy, hold=[False, True, False])  # a jump between samples 1 and 2
+    assert i == 1 and np.allclose(s, [0.2, 0.0])
+    assert np.allclose(truth_at(9.0, times, xy)[1], [0.0, 0.0])  # before the first: the first
+    assert np.allclose(truth_at(11.0, times, xy)[1], [5.0, 5.0])  # after the last: the last, not extrapolated
+    with pytest.raises(ValueError, match="no truth samples"):
+        truth_at(1.0, [], np.zeros((0, 2)))
+
+
+def _run(rec: Recorder, clock: _Clock) -> None:
+    """A target moving 0.02 m per 0.1 s tick along x; truth of tick k received at 100 + 0.1 k on the recorder's
+    clock. Two agents range it at 100.15 (between ticks 1 and 2; their clock is 50 s behind the recorder's);
+    their receipt 1 ms later is the least latency seen, so on the recorder's clock they were taken at 100.151,
+    when the truth was x = 0.0302. The estimate made from them (exactly that) arrives at 100.32, after tick 3."""
+    for k in range(6):
+        clock.now = 100.0 + 0.1 * k
+        _feed(rec, "truth", {}, {"t": 0.1 * k, "tick": k, "targets": {"target": {"x": 0.02 * k, "y": 0.0}},
+                                 "agents": {"a1": {"x": 2.0, "y": 0.0, "z": 1.0},
+                                            "a2": {"x": -2.0, "y": 0.0, "z": 1.0}},
+                                 "jumped": []})
+        if k == 1:
+            clock.now = 100.151  # received 1 ms after its measurement
+            for a in ("a1", "a2"):
+                _feed(rec, "range", {"agent": a, "target": "target"}, {"t": 50.15, "range_m": 2.0, "sigma_m": 0.0})
+        if k == 3:
+            clock.now = 100.32
+            _feed(rec, "estimate", {"target": "target"}, {
+                "t": 100.32, "x": 0.0302, "y": 0.0, "cov": [[1, 0], [0, 1]], "min_info_eig": 1.0, "health": "ok",
+                "agents": ["a1", "a2"], "team": ["a1", "a2"]})
+
+
+def test_an_estimate_is_scored_against_the_truth_at_its_measurement_time(tmp_path: Path) -> None:
+    clock = _Clock()
+    rec = Recorder(_NoBus(), {"target": ["a1", "a2"]}, clock=clock)  # type: ignore[arg-type]
+    _run(rec, clock)
+    tab = rec.target_table()["target"]
+    err = dict(zip(tab["tick"].astype(int).tolist(), tab["est_err_m"].tolist(), strict=True))
+    assert err[1] == pytest.approx(0.0, abs=1e-9)  # filed under tick 1 (the tick before), truth at 100.151
+    assert math.isnan(err[3])  # not under tick 3, the newest when it arrived (0.03 m off there)
+    ticks_csv, _ = rec.write(tmp_path)
+    row = next(r for r in csv.DictReader(ticks_csv.open()) if r["tick"] == "1")
+    assert float(row["est_dt_s"]) == pytest.approx(0.051, abs=1e-9)
+    assert float(row["target_x_m"]) == pytest.approx(0.02)  # the tick's own truth stays in the table
+
+    old = Recorder(_NoBus(), {"target": ["a1", "a2"]}, clock=clock)  # type: ignore[arg-type]
+    old.estimate_pairing = "received"
+    _run(old, clock)
+    tab = old.target_table()["target"]
+    err = dict(zip(tab["tick"].astype(int).tolist(), tab["est_err_m"].tolist(), strict=True))
+    assert err[3] == pytest.approx(0.0298)  # the old filing: the newest truth tick, 1.5 ticks of motion off
+    assert math.isnan(err[1])
+
+
+def test_a_tick_stamped_estimate_keeps_its_tick() -> None:
+    clock = _Clock()
+    rec = Recorder(_NoBus(), {"target": ["a1", "a2"]}, clock=clock)  # type: ignore[arg-type]
+    for k in range(3):
+        clock.now = 100.0 + 0.1 * k
+        _feed(rec, "truth", {}, {"t": 0.1 * k, "tick": k, "targets": {"target": {"x": 0.02 * k, "y": 0.0}},
+                                 "agents": {}, "jumped": []})
+    clock.now = 100.25
+    _feed(rec, "estimate", {"target": "target"}, {
+        "t": 0.0, "tick": 0, "x": 0.0, "y": 0.0, "cov": [[1, 0], [0, 1]], "min_info_eig": 1.0, "health": "ok",
+        "agents": [], "team": []})
+    tab = rec.target_table()["target"]
+    assert tab["est_err_m"][0] == pytest.approx(0.0) and np.isnan(tab["est_err_m"][1:]).all()
