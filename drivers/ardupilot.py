@@ -43,7 +43,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from groundstation.drivers.ardupilot_params import PARAMS as ARDUPILOT_PARAMS
 from groundstation.drivers.ardupilot_params import judge as judge_ardupilot_param
 from groundstation.drivers.base import DriverError, LandedState, Odometry, RangeReading
-from groundstation.drivers.mavlink import STREAM_GAP_FRACTION, MavlinkVehicle, _Offboard
+from groundstation.drivers.mavlink import STREAM_GAP_FRACTION, MavlinkVehicle
+from groundstation.drivers.offboard import OffboardState
 
 log = logging.getLogger("groundstation.drivers.ardupilot")
 
@@ -113,24 +114,24 @@ class ArduPilotVehicle(MavlinkVehicle):
 
     def _check_offboard(self, wall_s: float) -> None:
         """A heartbeat: a vehicle we had in GUIDED that reports another mode is lost to us (no silent return)."""
-        if self._state == _Offboard.ACTIVE and wall_s > self._active_since_wall_s and self.mode != "guided":
+        if self._state == OffboardState.ACTIVE and wall_s > self._active_since_wall_s and self.mode != "guided":
             self._lose(f"vehicle left GUIDED (mode {self.mode})")
         if self._stall_hold_since_s is not None and self.mode != "guided":
             self._stall_hold_since_s = None  # a pilot or a failsafe has it now: no hold or landing of ours
-        if self._state == _Offboard.LANDING and not self.armed and self._landed is LandedState.ON_GROUND:
-            self._state = _Offboard.IDLE
+        if self._state == OffboardState.LANDING and not self.armed and self._landed is LandedState.ON_GROUND:
+            self._state = OffboardState.IDLE
 
     # ----------------------------------------------------------- the stream thread (lock held)
     def _service(self, now_s: float, wall_s: float) -> None:
         if not self._connected or self._peer is None:
             return
-        if self._state == _Offboard.ACTIVE and self._last_sent_wall_s is not None:
+        if self._state == OffboardState.ACTIVE and self._last_sent_wall_s is not None:
             gap = wall_s - self._last_sent_wall_s
             if gap > STREAM_GAP_FRACTION * self._of_loss_t_s:
                 self._lose(f"our set-point stream stalled for {gap:.2f} s (GUID_TIMEOUT {self._of_loss_t_s:.2f} s: "
                            "it stopped by itself); holding, then landing")
                 self._stall_hold_since_s = now_s - gap
-        if self._state == _Offboard.LOST and self._stall_hold_since_s is not None:
+        if self._state == OffboardState.LOST and self._stall_hold_since_s is not None:
             if now_s - self._stall_hold_since_s >= self._link.context.land_after_s:
                 log.warning("%s: held %.1f s in GUIDED after our stream stalled: landing (link watchdog)",
                             self.agent_id, now_s - self._stall_hold_since_s)
@@ -212,7 +213,7 @@ class ArduPilotVehicle(MavlinkVehicle):
             # a pilot's mode chosen meanwhile is never overridden (a later heartbeat out of GUIDED loses it to them)
             if self.mode != "guided":
                 raise DriverError(f"{self._name()}: left GUIDED during the take-off (mode {self.mode})")
-            self._state, self._cmd, self._yaw_sp, self._detail = _Offboard.ACTIVE, None, None, ""
+            self._state, self._cmd, self._yaw_sp, self._detail = OffboardState.ACTIVE, None, None, ""
             self._last_sent_wall_s, self._stall_hold_since_s = None, None
             self._active_since_wall_s = time.monotonic()
             self._hold_since_s = self._link.context.clock()  # the watchdog lands it if no command ever comes
@@ -221,15 +222,15 @@ class ArduPilotVehicle(MavlinkVehicle):
         """GUIDED, confirmed from a heartbeat received after the request; then the stream is ours (ACTIVE).
         Only for :meth:`resume_offboard` (an explicit decision); the take-off stays in the GUIDED it climbed in."""
         with self._link.lock:
-            self._state, self._cmd, self._yaw_sp, self._detail = _Offboard.ENTERING, None, None, ""
+            self._state, self._cmd, self._yaw_sp, self._detail = OffboardState.ENTERING, None, None, ""
             self._last_sent_wall_s, self._stall_hold_since_s = None, None
         try:
             self.set_mode("guided", max(0.3, end_wall_s - time.monotonic()))
         except DriverError:
             with self._link.lock:
-                self._state = _Offboard.IDLE
+                self._state = OffboardState.IDLE
             raise
         with self._link.lock:
-            if self._state != _Offboard.ENTERING:
+            if self._state != OffboardState.ENTERING:
                 raise DriverError(f"{self._name()}: GUIDED entry interrupted ({self._detail or self._state})")
-            self._state, self._active_since_wall_s = _Offboard.ACTIVE, time.monotonic()
+            self._state, self._active_since_wall_s = OffboardState.ACTIVE, time.monotonic()

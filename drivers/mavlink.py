@@ -58,7 +58,6 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink
 
 from groundstation.drivers.base import (
-    Authority,
     Capabilities,
     DriverError,
     LandedState,
@@ -67,9 +66,7 @@ from groundstation.drivers.base import (
     Odometry,
     PreflightCheck,
     RangeReading,
-    Vehicle,
     VehicleLimits,
-    VehicleStatus,
     VelocityCommand,
     YawControl,
 )
@@ -77,6 +74,7 @@ from groundstation.drivers.mavlink_forward import MavlinkForwarder, parse_endpoi
 from groundstation.drivers.mavlink_signing import LinkSigning
 from groundstation.drivers.mavlink_transport import SCHEMES as TRANSPORT_SCHEMES
 from groundstation.drivers.mavlink_transport import PeerConnection, parse_uri
+from groundstation.drivers.offboard import OffboardSetpointVehicle, OffboardState
 from groundstation.drivers.px4_params import PARAMS as PX4_PARAMS
 from groundstation.drivers.px4_params import judge as judge_param
 from groundstation.drivers.registry import register_link
@@ -184,11 +182,9 @@ class MavlinkVehicleOptions:
             raise ValueError(f"autopilot must be auto, px4 or ardupilot, got {self.autopilot!r}")
 
 
-class _Offboard:
-    IDLE, ENTERING, ACTIVE, LANDING, LOST = "idle", "entering", "active", "landing", "lost"
 
 
-class MavlinkVehicle(Vehicle):
+class MavlinkVehicle(OffboardSetpointVehicle):
     """One PX4 vehicle on a MAVLink link. State is changed under the link's lock.
 
     An ArduPilot heartbeat makes it a :class:`groundstation.drivers.ardupilot.ArduPilotVehicle` (the
@@ -228,7 +224,7 @@ class MavlinkVehicle(Vehicle):
         self._params: dict[str, tuple[float, float]] = {}  # name -> (value, wall time received)
         self._of_loss_t_s = 1.0
         # offboard and the watchdog
-        self._state = _Offboard.IDLE
+        self._state = OffboardState.IDLE
         self._cmd: VelocityCommand | None = None
         self._yaw_sp: float | None = None
         self._hold_since_s: float | None = None
@@ -386,14 +382,14 @@ class MavlinkVehicle(Vehicle):
 
     def _check_offboard(self, wall_s: float) -> None:
         """A heartbeat: a vehicle we had in OFFBOARD that reports another mode is lost to us (no silent return)."""
-        if self._state == _Offboard.ACTIVE and wall_s > self._active_since_wall_s and self.mode != "offboard":
+        if self._state == OffboardState.ACTIVE and wall_s > self._active_since_wall_s and self.mode != "offboard":
             self._lose(f"vehicle left offboard (mode {self.mode})")
-        if self._state == _Offboard.LANDING and not self.armed and self._landed is LandedState.ON_GROUND:
-            self._state = _Offboard.IDLE
+        if self._state == OffboardState.LANDING and not self.armed and self._landed is LandedState.ON_GROUND:
+            self._state = OffboardState.IDLE
 
     def _lose(self, why: str) -> None:
         log.warning("%s: %s: set-point stream stopped; not resuming without resume_offboard()", self.agent_id, why)
-        self._state, self._cmd, self._hold_since_s = _Offboard.LOST, None, None
+        self._state, self._cmd, self._hold_since_s = OffboardState.LOST, None, None
         self._detail = f"{why}; resume_offboard() to fly again"
 
     # ----------------------------------------------------------- the stream thread (lock held)
@@ -402,12 +398,12 @@ class MavlinkVehicle(Vehicle):
         if not self._connected or self._peer is None:
             return
         st = self._state
-        if st == _Offboard.LANDING:
+        if st == OffboardState.LANDING:
             if (self.mode != self._LAND_MODE and self._landed not in (LandedState.LANDING, LandedState.ON_GROUND)
                     and (self._land_sent_wall_s is None or wall_s - self._land_sent_wall_s > 0.5)):
                 self._send_land(wall_s)  # not seen landing yet: say it again
             return
-        if st not in (_Offboard.ACTIVE, _Offboard.ENTERING):
+        if st not in (OffboardState.ACTIVE, OffboardState.ENTERING):
             return
         if self._last_sent_wall_s is not None and wall_s - self._last_sent_wall_s > STREAM_GAP_FRACTION * \
                 self._of_loss_t_s:
@@ -418,7 +414,7 @@ class MavlinkVehicle(Vehicle):
         if cmd is not None and now_s >= cmd.valid_until_s:
             log.info("%s: command deadline passed: holding (link watchdog)", self.agent_id)
             self._cmd, cmd, self._hold_since_s = None, None, cmd.valid_until_s
-        if (st == _Offboard.ACTIVE and self._hold_since_s is not None
+        if (st == OffboardState.ACTIVE and self._hold_since_s is not None
                 and now_s - self._hold_since_s >= self._link.context.land_after_s):
             log.warning("%s: no command for %.1f s after the last deadline: landing (link watchdog)",
                         self.agent_id, now_s - self._hold_since_s)
@@ -441,7 +437,7 @@ class MavlinkVehicle(Vehicle):
                                                           math.nan, math.nan, math.nan))
 
     def _start_landing(self, wall_s: float) -> None:
-        self._state, self._cmd, self._hold_since_s, self._last_sent_wall_s = _Offboard.LANDING, None, None, None
+        self._state, self._cmd, self._hold_since_s, self._last_sent_wall_s = OffboardState.LANDING, None, None, None
         self._send_land(wall_s)
 
     # ----------------------------------------------------------- lifecycle
@@ -555,13 +551,13 @@ class MavlinkVehicle(Vehicle):
     def _enter_offboard(self, end_wall_s: float) -> None:
         """Stream zero set-points, switch to OFFBOARD, trust only the final ACK, confirm from a heartbeat."""
         with self._link.lock:
-            self._state, self._cmd, self._yaw_sp, self._detail = _Offboard.ENTERING, None, None, ""
+            self._state, self._cmd, self._yaw_sp, self._detail = OffboardState.ENTERING, None, None, ""
             self._last_sent_wall_s = None
         time.sleep(self._link.options.offboard_prestream_s)
         last: Any = None
         while time.monotonic() < end_wall_s:
             with self._link.lock:
-                if self._state != _Offboard.ENTERING:
+                if self._state != OffboardState.ENTERING:
                     raise DriverError(f"{self._name()}: offboard entry interrupted ({self._detail or self._state})")
             t0 = time.monotonic()
             last = self._command_long(mavlink.MAV_CMD_DO_SET_MODE,
@@ -571,18 +567,18 @@ class MavlinkVehicle(Vehicle):
                     lambda t0=t0: self._hb_wall_s is not None and self._hb_wall_s > t0 and self.mode == "offboard",
                     max(0.0, min(2.5, end_wall_s - time.monotonic()))):
                 with self._link.lock:
-                    self._state, self._active_since_wall_s = _Offboard.ACTIVE, time.monotonic()
+                    self._state, self._active_since_wall_s = OffboardState.ACTIVE, time.monotonic()
                 return
             time.sleep(0.2)
         with self._link.lock:
-            self._state = _Offboard.IDLE
+            self._state = OffboardState.IDLE
         raise DriverError(f"{self._name()}: OFFBOARD not entered (last result {last}, mode {self.mode})")
 
     def resume_offboard(self, timeout_s: float) -> None:
         """The explicit decision to fly a ``lost`` vehicle again: the full OFFBOARD entry, holding at first."""
         self._need()
         with self._link.lock:
-            if self._state not in (_Offboard.LOST, _Offboard.IDLE) or self._landed is not LandedState.IN_AIR:
+            if self._state not in (OffboardState.LOST, OffboardState.IDLE) or self._landed is not LandedState.IN_AIR:
                 raise DriverError(f"{self._name()}: nothing to resume ({self._state}, {self._landed})")
         self._enter_offboard(time.monotonic() + timeout_s)
         with self._link.lock:
@@ -591,63 +587,22 @@ class MavlinkVehicle(Vehicle):
     def land(self) -> None:
         self._need()
         with self._link.lock:
-            if self._state == _Offboard.LANDING or (self._landed is LandedState.ON_GROUND and not self.armed):
+            if self._state == OffboardState.LANDING or (self._landed is LandedState.ON_GROUND and not self.armed):
                 return
             self._start_landing(time.monotonic())
 
     def emergency_stop(self) -> None:
         self._need()
         with self._link.lock:
-            self._state, self._cmd = _Offboard.IDLE, None
+            self._state, self._cmd = OffboardState.IDLE, None
             self._send(self._link.mav.command_long_encode(self.options.system_id, self.options.component_id,
                                                           mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0.0,
                                                           FORCE_DISARM_MAGIC, 0, 0, 0, 0, 0))
 
-    # ----------------------------------------------------------- control
-    def command(self, cmd: VelocityCommand) -> None:
-        self._need()
-        if not all(math.isfinite(c) for c in (cmd.vx_mps, cmd.vy_mps, cmd.vz_mps, cmd.valid_until_s)):
-            raise DriverError(f"{self._name()}: non-finite command {cmd}")
-        if cmd.yaw_rad is not None and not math.isfinite(cmd.yaw_rad):
-            raise DriverError(f"{self._name()}: non-finite yaw {cmd.yaw_rad}")
-        vx, vy, vz = self.limits.clamp(cmd.vx_mps, cmd.vy_mps, cmd.vz_mps)
-        with self._link.lock:
-            if self._state != _Offboard.ACTIVE:
-                return  # landing, on the ground, or lost to us: not flown
-            self._cmd = VelocityCommand(vx, vy, vz, cmd.yaw_rad, cmd.valid_until_s)
-            self._hold_since_s = None
-            if cmd.yaw_rad is not None:
-                self._yaw_sp = cmd.yaw_rad
-            self._link.kick()
+    telemetry_lost_s = HEARTBEAT_LOST_S
 
-    def hold(self) -> None:
-        self._need()
-        with self._link.lock:
-            self._cmd = None
-            if self._state == _Offboard.ACTIVE:
-                if self._hold_since_s is None:
-                    self._hold_since_s = self._link.context.clock()
-                self._link.kick()
-
-    def status(self) -> VehicleStatus:
-        if not self._connected or not self._link.is_open:
-            return VehicleStatus(LandedState.UNKNOWN, False, False, "disconnected", Authority.NONE)
-        with self._link.lock:
-            ok = self._hb_wall_s is not None and time.monotonic() - self._hb_wall_s < HEARTBEAT_LOST_S
-            armed = self.armed
-            if not ok or not armed:
-                auth = Authority.NONE
-            elif self._state == _Offboard.LOST:
-                auth = Authority.PILOT
-            else:
-                auth = Authority.OURS
-            mode = self.mode
-            landed = self._landed
-            if self._state == _Offboard.LANDING and landed in (LandedState.IN_AIR, LandedState.TAKING_OFF):
-                landed = LandedState.LANDING  # we commanded it; EXTENDED_SYS_STATE follows within a sample
-            if self._state == _Offboard.ACTIVE and self._cmd is None:
-                mode = f"{mode} (hold)"
-            return VehicleStatus(landed, armed, ok, mode, auth, self._battery_pct, (), self._detail)
+    def _telemetry_wall_s_last(self) -> float | None:
+        return self._hb_wall_s
 
 
 @register_link(*TRANSPORT_SCHEMES)
@@ -748,7 +703,7 @@ class MavlinkLink(Link):
             self.is_open = False
             for v in self._by_sysid.values():
                 v._connected = False
-                v._state = _Offboard.IDLE
+                v._state = OffboardState.IDLE
             self.cond.notify_all()
         if self._sock is not None:
             with contextlib.suppress(OSError):

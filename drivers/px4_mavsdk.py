@@ -82,7 +82,6 @@ from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
 from groundstation.drivers.base import (
-    Authority,
     Capabilities,
     DriverError,
     LandedState,
@@ -91,12 +90,11 @@ from groundstation.drivers.base import (
     Odometry,
     PreflightCheck,
     RangeReading,
-    Vehicle,
     VehicleLimits,
-    VehicleStatus,
     VelocityCommand,
     YawControl,
 )
+from groundstation.drivers.offboard import OffboardSetpointVehicle, OffboardState
 from groundstation.drivers.px4_params import PARAMS as PX4_PARAMS
 from groundstation.drivers.px4_params import judge as judge_param
 from groundstation.drivers.registry import register_link
@@ -248,11 +246,9 @@ class Px4MavsdkVehicleOptions:
             raise ValueError(f"range_sigma_m must be > 0, got {self.range_sigma_m!r}")
 
 
-class _Offboard:
-    IDLE, ENTERING, ACTIVE, LANDING, LOST = "idle", "entering", "active", "landing", "lost"
 
 
-class Px4MavsdkVehicle(Vehicle):
+class Px4MavsdkVehicle(OffboardSetpointVehicle):
     """One PX4 vehicle through MAVSDK. State is changed under the link's lock; MAVSDK is called on the link's loop."""
 
     def __init__(self, link: Px4MavsdkLink, agent_id: str, options: Px4MavsdkVehicleOptions,
@@ -285,7 +281,7 @@ class Px4MavsdkVehicle(Vehicle):
         self._of_loss_t_s = 1.0
         self._since_wall_s = time.monotonic()
         # offboard and the watchdog
-        self._state = _Offboard.IDLE
+        self._state = OffboardState.IDLE
         self._cmd: VelocityCommand | None = None
         self._yaw_sp: float | None = None  # [rad, NED: clockwise from north]
         self._hold_since_s: float | None = None
@@ -393,7 +389,7 @@ class Px4MavsdkVehicle(Vehicle):
         with self._link.cond:
             self._seen(wall)
             self._mode_code, self._mode_wall_s = int(mode), wall
-            if self._state == _Offboard.ACTIVE and wall > self._active_since_wall_s and self.mode != "offboard":
+            if self._state == OffboardState.ACTIVE and wall > self._active_since_wall_s and self.mode != "offboard":
                 self._lose(f"vehicle left offboard (mode {self.mode})")
             self._link.cond.notify_all()
 
@@ -413,8 +409,8 @@ class Px4MavsdkVehicle(Vehicle):
             self._link.cond.notify_all()
 
     def _settle_landing(self) -> None:
-        if self._state == _Offboard.LANDING and not self.armed and self._landed is LandedState.ON_GROUND:
-            self._state = _Offboard.IDLE
+        if self._state == OffboardState.LANDING and not self.armed and self._landed is LandedState.ON_GROUND:
+            self._state = OffboardState.IDLE
 
     def _on_battery(self, bat: Any) -> None:
         pct = float(bat.remaining_percent)
@@ -436,7 +432,7 @@ class Px4MavsdkVehicle(Vehicle):
     def _lose(self, why: str) -> None:
         """Lock held: the vehicle is no longer ours; a zero set-point, then MAVSDK's stream stops (next tick)."""
         log.warning("%s: %s: set-point stream stopped; not resuming without resume_offboard()", self.agent_id, why)
-        self._state, self._cmd, self._hold_since_s = _Offboard.LOST, None, None
+        self._state, self._cmd, self._hold_since_s = OffboardState.LOST, None, None
         self._release = True
         self._detail = f"{why}; resume_offboard() to fly again"
         self._link.kick()
@@ -450,24 +446,24 @@ class Px4MavsdkVehicle(Vehicle):
             if not self._connected:
                 return
             st = self._state
-            if st in (_Offboard.ACTIVE, _Offboard.ENTERING) and gap_s > STREAM_GAP_FRACTION * self._of_loss_t_s:
+            if st in (OffboardState.ACTIVE, OffboardState.ENTERING) and gap_s > STREAM_GAP_FRACTION * self._of_loss_t_s:
                 self._lose(f"our set-point loop stalled for {gap_s:.2f} s (COM_OF_LOSS_T {self._of_loss_t_s:.2f} s)")
                 st = self._state
-            if st in (_Offboard.LOST, _Offboard.IDLE):  # lost to us, or stopped (a failed entry, a kill switch)
+            if st in (OffboardState.LOST, OffboardState.IDLE):  # lost to us, or stopped (a failed entry, a kill switch)
                 release, self._release = self._release, False
                 if release and self._sent is not None and self._sent[:3] != (0.0, 0.0, 0.0):
                     setpoint = (0.0, 0.0, 0.0, self._sent[3])  # whatever PX4 does next, never the stale velocity
-            elif st == _Offboard.LANDING:
+            elif st == OffboardState.LANDING:
                 release, self._release = self._release, False
                 if (self.mode != "auto.land" and self._landed not in (LandedState.LANDING, LandedState.ON_GROUND)
                         and (self._land_sent_wall_s is None or wall_s - self._land_sent_wall_s > LAND_RESEND_S)):
                     land, self._land_sent_wall_s = True, wall_s
-            elif st in (_Offboard.ACTIVE, _Offboard.ENTERING):
+            elif st in (OffboardState.ACTIVE, OffboardState.ENTERING):
                 cmd = self._cmd
                 if cmd is not None and now_s >= cmd.valid_until_s:
                     log.info("%s: command deadline passed: holding (link watchdog)", self.agent_id)
                     self._cmd, cmd, self._hold_since_s = None, None, cmd.valid_until_s
-                if (st == _Offboard.ACTIVE and self._hold_since_s is not None
+                if (st == OffboardState.ACTIVE and self._hold_since_s is not None
                         and now_s - self._hold_since_s >= self._link.context.land_after_s):
                     log.warning("%s: no command for %.1f s after the last deadline: landing (link watchdog)",
                                 self.agent_id, now_s - self._hold_since_s)
@@ -523,7 +519,7 @@ class Px4MavsdkVehicle(Vehicle):
             log.warning("%s: land: %s", self.agent_id, exc)
 
     def _start_landing(self) -> None:
-        self._state, self._cmd, self._hold_since_s = _Offboard.LANDING, None, None
+        self._state, self._cmd, self._hold_since_s = OffboardState.LANDING, None, None
 
     # ----------------------------------------------------------- lifecycle (host threads; blocking)
     def connect(self, timeout_s: float) -> None:
@@ -656,14 +652,14 @@ class Px4MavsdkVehicle(Vehicle):
     def _enter_offboard(self, end_wall_s: float) -> None:
         """Stream a zero set-point, offboard.start(), and trust only the heartbeat's flight mode."""
         with self._link.lock:
-            self._state, self._cmd, self._yaw_sp, self._detail = _Offboard.ENTERING, None, None, ""
+            self._state, self._cmd, self._yaw_sp, self._detail = OffboardState.ENTERING, None, None, ""
             self._hold_since_s, self._release = None, False
         self._link.kick()  # the watchdog sets the zero set-point: MAVSDK streams it from now on
         time.sleep(self._link.options.offboard_prestream_s)
         last = "no answer"
         while time.monotonic() < end_wall_s:
             with self._link.lock:
-                if self._state != _Offboard.ENTERING:
+                if self._state != OffboardState.ENTERING:
                     raise DriverError(f"{self._name()}: offboard entry interrupted ({self._detail or self._state})")
                 off = self._offboard
             if off is None:
@@ -684,11 +680,11 @@ class Px4MavsdkVehicle(Vehicle):
 
             if self._wait(confirmed, max(0.0, min(MODE_CONFIRM_S, end_wall_s - time.monotonic()))):
                 with self._link.lock:
-                    self._state, self._active_since_wall_s = _Offboard.ACTIVE, time.monotonic()
+                    self._state, self._active_since_wall_s = OffboardState.ACTIVE, time.monotonic()
                 return
             time.sleep(0.2)
         with self._link.lock:
-            self._state, self._release = _Offboard.IDLE, True
+            self._state, self._release = OffboardState.IDLE, True
         self._link.kick()  # the watchdog stops MAVSDK's stream (only it touches the Offboard plugin)
         self._wait(lambda: self._offboard is None, 1.0)
         raise DriverError(f"{self._name()}: OFFBOARD not entered ({last}; mode {self.mode})")
@@ -697,7 +693,7 @@ class Px4MavsdkVehicle(Vehicle):
         """The explicit decision to fly a ``lost`` vehicle again: the full OFFBOARD entry, holding at first."""
         self._need()
         with self._link.lock:
-            if self._state not in (_Offboard.LOST, _Offboard.IDLE) or self._landed is not LandedState.IN_AIR:
+            if self._state not in (OffboardState.LOST, OffboardState.IDLE) or self._landed is not LandedState.IN_AIR:
                 raise DriverError(f"{self._name()}: nothing to resume ({self._state}, {self._landed})")
         self._enter_offboard(time.monotonic() + timeout_s)
         with self._link.lock:
@@ -706,7 +702,7 @@ class Px4MavsdkVehicle(Vehicle):
     def land(self) -> None:
         self._need()
         with self._link.lock:
-            if self._state == _Offboard.LANDING or (self._landed is LandedState.ON_GROUND and not self.armed):
+            if self._state == OffboardState.LANDING or (self._landed is LandedState.ON_GROUND and not self.armed):
                 return
             self._start_landing()
             self._release, self._land_sent_wall_s = True, None
@@ -715,55 +711,14 @@ class Px4MavsdkVehicle(Vehicle):
     def emergency_stop(self) -> None:
         self._need()
         with self._link.lock:
-            self._state, self._cmd, self._release = _Offboard.IDLE, None, True
+            self._state, self._cmd, self._release = OffboardState.IDLE, None, True
         self._link.kick()
         self._link.spawn(self._action.kill())
 
-    # ----------------------------------------------------------- control (never blocks)
-    def command(self, cmd: VelocityCommand) -> None:
-        self._need()
-        if not all(math.isfinite(c) for c in (cmd.vx_mps, cmd.vy_mps, cmd.vz_mps, cmd.valid_until_s)):
-            raise DriverError(f"{self._name()}: non-finite command {cmd}")
-        if cmd.yaw_rad is not None and not math.isfinite(cmd.yaw_rad):
-            raise DriverError(f"{self._name()}: non-finite yaw {cmd.yaw_rad}")
-        vx, vy, vz = self.limits.clamp(cmd.vx_mps, cmd.vy_mps, cmd.vz_mps)
-        with self._link.lock:
-            if self._state != _Offboard.ACTIVE:
-                return  # landing, on the ground, or lost to us: not flown
-            self._cmd = VelocityCommand(vx, vy, vz, cmd.yaw_rad, cmd.valid_until_s)
-            self._hold_since_s = None
-            if cmd.yaw_rad is not None:
-                self._yaw_sp = cmd.yaw_rad
-            self._link.kick()
+    telemetry_lost_s = HEARTBEAT_LOST_S
 
-    def hold(self) -> None:
-        self._need()
-        with self._link.lock:
-            self._cmd = None
-            if self._state == _Offboard.ACTIVE:
-                if self._hold_since_s is None:
-                    self._hold_since_s = self._link.context.clock()
-                self._link.kick()
-
-    def status(self) -> VehicleStatus:
-        if not self._connected or not self._link.is_open:
-            return VehicleStatus(LandedState.UNKNOWN, False, False, "disconnected", Authority.NONE)
-        with self._link.lock:
-            ok = self._telemetry_wall_s is not None and time.monotonic() - self._telemetry_wall_s < HEARTBEAT_LOST_S
-            armed = self.armed
-            if not ok or not armed:
-                auth = Authority.NONE
-            elif self._state == _Offboard.LOST:
-                auth = Authority.PILOT
-            else:
-                auth = Authority.OURS
-            mode = self.mode
-            landed = self._landed
-            if self._state == _Offboard.LANDING and landed in (LandedState.IN_AIR, LandedState.TAKING_OFF):
-                landed = LandedState.LANDING  # we commanded it; telemetry follows within a sample
-            if self._state == _Offboard.ACTIVE and self._cmd is None:
-                mode = f"{mode} (hold)"
-            return VehicleStatus(landed, armed, ok, mode, auth, self._battery_pct, (), self._detail)
+    def _telemetry_wall_s_last(self) -> float | None:
+        return self._telemetry_wall_s
 
 
 @register_link(SCHEME)
@@ -871,7 +826,7 @@ class Px4MavsdkLink(Link):
                     c = v._cmd
                     if c is not None:
                         wait_s = min(wait_s, c.valid_until_s - now)
-                    if v._hold_since_s is not None and v._state == _Offboard.ACTIVE:
+                    if v._hold_since_s is not None and v._state == OffboardState.ACTIVE:
                         wait_s = min(wait_s, v._hold_since_s + self.context.land_after_s - now)
             with contextlib.suppress(asyncio.TimeoutError):
                 await asyncio.wait_for(ev.wait(), max(0.0, wait_s))
@@ -966,7 +921,7 @@ class Px4MavsdkLink(Link):
         with self.lock:
             for v in self._by_sysid.values():
                 v._connected = False
-                v._state = _Offboard.IDLE
+                v._state = OffboardState.IDLE
             self.cond.notify_all()
         if loop is not None and self._thread is not None and self._thread.is_alive():
             with contextlib.suppress(Exception):
