@@ -66,6 +66,8 @@ binds its two local sockets on all interfaces, ``0.0.0.0``: its own choice, whic
 
 from __future__ import annotations
 
+import bisect
+import collections
 import dataclasses
 import logging
 import math
@@ -92,6 +94,8 @@ TELLO_MPS_PER_RC_UNIT = 0.05
 """rc 100 = 5 m/s for the emulated Tellos (see the module docstring: the scenario needs about 2.6 m/s)."""
 TELLO_IP_BASE = 2
 """The first emulated Tello answers from 127.0.0.<TELLO_IP_BASE>, the next from the address after it."""
+CAPTURE_LOG = 30 * 3600
+"""Frames' capture records kept per camera (an hour at 30 fps)."""
 START_YAW_RAD = math.pi / 2
 """Every emulated vehicle stands heading north (world yaw, counter-clockwise from east) [rad]."""
 
@@ -238,6 +242,9 @@ class Emulation:
     range_source: TelloRangeSource | None = None
     vision: dict[str, Any] = field(default_factory=dict)
     """Agent id -> its ``VisionRangeSource`` (``ranging = "vision"``)."""
+    captures: dict[str, collections.deque[tuple[float, float]]] = field(default_factory=dict)
+    """Agent id -> (capture time [s, host clock], true horizontal distance to its team target [m]) of each frame its
+    camera rendered (``ranging = "vision"``): what the published ranges are scored against."""
     mocap: MocapBridge | None = None
     vehicles: dict[str, Any] = field(default_factory=dict)
     lock: threading.RLock = field(default_factory=threading.RLock)
@@ -320,8 +327,22 @@ class Emulation:
                     return np.array(v.position_m, float), float(v.yaw_rad)
             return pose
 
-        return {aid: CameraView(pose_of(aid), scene, Renderer(dictionary=layout.dictionary)).frame
-                for aid in self.vehicles}
+        def source_of(aid: str) -> Callable[[float], Any]:
+            view = CameraView(pose_of(aid), scene, Renderer(dictionary=layout.dictionary))
+            tid = self.targets.get(aid)
+            log_ = self.captures.setdefault(aid, collections.deque(maxlen=CAPTURE_LOG))
+
+            def frame(now_s: float) -> Any:
+                with self.lock:
+                    p = self.vehicles[aid].position_m
+                    x, y = float(p[0]), float(p[1])
+                t = world.targets.get(tid) if tid is not None else None
+                if t is not None:
+                    log_.append((float(now_s), math.hypot(x - float(t.position_m[0]), y - float(t.position_m[1]))))
+                return view.frame(now_s)
+            return frame
+
+        return {aid: source_of(aid) for aid in self.vehicles}
 
     def _start_vision(self, bus: Any, clock: Callable[[], float]) -> None:
         """A camera range source per emulated Tello: the video asked for now (the drones answer at once, before any
@@ -354,6 +375,39 @@ class Emulation:
             out[aid] = {"x": x, "y": y, "z": z}
         return out
 
+    def true_distance_at(self, agent_id: str, t_s: float) -> float | None:
+        """The true horizontal distance from ``agent_id`` to its team target at ``t_s`` [s, host clock], linear
+        between the two frames captured around it (None outside the captured span or more than 0.2 s from a
+        frame)."""
+        log_ = list(self.captures.get(agent_id, ()))
+        i = bisect.bisect_left(log_, (t_s, -math.inf))
+        if i == 0 or i >= len(log_):
+            return None
+        (t0, d0), (t1, d1) = log_[i - 1], log_[i]
+        if t1 - t0 > 0.2:
+            return None
+        return d0 + (d1 - d0) * (t_s - t0) / (t1 - t0) if t1 > t0 else d0
+
+    def range_errors(self, agent_id: str) -> dict[str, Any]:
+        """The camera ranges published for ``agent_id`` against the true distance at their stamps: how many could be
+        scored, |error| p50 / p95 / max [m], and the share within 2 % + 2 cm and within 3 sigma."""
+        src = self.vision.get(agent_id)
+        errs, in_bound, in_sigma = [], 0, 0
+        for t_s, r_m, sigma_m in list(src.published_log) if src is not None else []:
+            d = self.true_distance_at(agent_id, t_s)
+            if d is None:
+                continue
+            e = abs(r_m - d)
+            errs.append(e)
+            in_bound += e <= 0.02 * d + 0.02
+            in_sigma += e <= 3.0 * sigma_m
+        if not errs:
+            return {"scored": 0}
+        a = np.asarray(errs)
+        return {"scored": len(errs), "err_p50_m": float(np.percentile(a, 50)), "err_p95_m": float(np.percentile(a, 95)),
+                "err_max_m": float(a.max()), "within_2pct_2cm": in_bound / len(errs),
+                "within_3sigma": in_sigma / len(errs)}
+
     def wait_touchdown(self, timeout_s: float = 2.0) -> bool:
         """Wait (at most ``timeout_s``) until no emulated vehicle flies: a driver may call a vehicle landed a few
         centimetres up (the Tello driver: 5 cm), while the emulator still lets it descend. True when all are down."""
@@ -377,7 +431,7 @@ class Emulation:
         if self.driver == "tello":
             out["ranging"] = self.ranging
         if self.vision:
-            out["vision_ranges"] = {aid: v.report() for aid, v in self.vision.items()}
+            out["vision_ranges"] = {aid: {**v.report(), **self.range_errors(aid)} for aid, v in self.vision.items()}
             out["video_fps"] = self.ranging_settings.video_fps
         if self.mocap is not None:
             out["mocap_poses"] = self.mocap.published

@@ -25,6 +25,7 @@ Loopback only: the video address is 127.0.0.1, the drone's address must be a loo
 
 from __future__ import annotations
 
+import collections
 import ipaddress
 import logging
 import socket
@@ -41,6 +42,8 @@ log = logging.getLogger("groundstation.app.vision_ranges")
 
 SETFPS = {5: "low", 15: "middle", 30: "high"}
 """The Tello SDK's ``setfps`` argument for each frame rate [frames/s]."""
+LOG_RANGES = 30 * 3600
+"""Published ranges remembered per source (an hour at 30 fps), for scoring them."""
 VIDEO_IP = "127.0.0.1"
 """Where the video is received (loopback)."""
 
@@ -82,6 +85,9 @@ class VisionRangeSource:
     reader: Any = None
     worker: Any = None
     source: Any = None
+    published_log: collections.deque[tuple[float, float, float]] = field(
+        default_factory=lambda: collections.deque(maxlen=LOG_RANGES))
+    """(t [s, the frame's capture], range_m, sigma_m) of the ranges published, the newest ``LOG_RANGES``."""
     _seq: int = 0
     _stop: threading.Event = field(default_factory=threading.Event)
     _thread: threading.Thread | None = None
@@ -161,6 +167,7 @@ class VisionRangeSource:
                                             "range_m": float(r.range_m), "sigma_m": float(r.sigma_m)})
             self._seq += 1
             self.stats.published += 1
+            self.published_log.append((float(t_capture_s), float(r.range_m), float(r.sigma_m)))
         except Exception:  # a lost reading, never a stopped pipeline
             log.exception("publishing the camera range of %s failed", self.agent_id)
 
