@@ -9,16 +9,18 @@ import numpy as np
 import pytest
 
 from groundstation.core.estimator import EstimateHealth, PaperTpe, TpeParams
+from groundstation.core.track_estimator import TrackEstimator, TrackParams
 from groundstation.core.window_estimator import WindowEstimator, WindowParams
 
 DT = 0.1
-Factory = Callable[[tuple[float, float]], PaperTpe | WindowEstimator]
+Factory = Callable[[tuple[float, float]], PaperTpe | WindowEstimator | TrackEstimator]
 ESTIMATORS: dict[str, Factory] = {
     "paper": lambda s0: PaperTpe(TpeParams(), s0),
     "window": lambda s0: WindowEstimator(WindowParams(), s0),
+    "track": lambda s0: TrackEstimator(TrackParams(), WindowParams(), s0),
 }
 # the paper's TPE is a static-target RLS: it lags a drifting target (its known ~0.15 m floor)
-DRIFT_TOL_M = {"paper": 0.2, "window": 0.01}
+DRIFT_TOL_M = {"paper": 0.2, "window": 0.01, "track": 0.01}
 
 
 def formation(center: np.ndarray, k: int, r: float = 2.0) -> np.ndarray:
