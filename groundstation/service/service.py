@@ -46,7 +46,9 @@ commands every known agent to hold and then to land.
 Shards (``service.shards`` > 1, docs/scaling.md): this service owns only the teams
 :func:`groundstation.config.owned_teams` gives it. The configured agents and the targets of the
 other teams are another shard's: their messages and tokens are ignored here (not rejected, not
-counted, not admitted as outside agents), and in lockstep its ``tick_done`` names its ``teams``.
+counted, not admitted as outside agents), and in lockstep its ``tick_done`` names its ``teams``. A shard
+that admits no outside agents (``accept_new_agents`` off, no ``admit_agents``) subscribes to its own agents'
+keys only, so the router does not forward it the others' telemetry (nor strangers': no shard counts those).
 
 Events (an agent appeared, joined or left; a virtual target jumped; the estimator detected a
 jump; the estimate became ambiguous or poorly observed, or the target was re-acquired; the
@@ -250,7 +252,15 @@ class Service:
     def start(self) -> None:
         keys = self.bus.keys
         self.bus.declare_token(keys.alive_service())
-        self.bus.subscribe(keys.all_agents(), self._on_agent_msg, kinds=frozenset({"odom", "range", "status"}))
+        telemetry = frozenset({"odom", "range", "status"})
+        sc = self.cfg.service
+        if self.owned_teams is not None and not sc.accept_new_agents and not sc.admit_agents:
+            # a shard that admits no outside agent: only its own agents' keys, so that the router forwards it
+            # only their samples (not every agent's, decoded here to be ignored)
+            for aid in self.agents:
+                self.bus.subscribe(f"{keys.prefix}/agent/{aid}/**", self._on_agent_msg, kinds=telemetry)
+        else:
+            self.bus.subscribe(keys.all_agents(), self._on_agent_msg, kinds=telemetry)
         self.bus.subscribe(keys.all_batch_telemetry(), self._on_agent_msg, kinds=frozenset({"odom", "range", "status"}))
         self.bus.watch_presence(keys.all_alive_agents(), self._on_presence)
         if self.cfg.service.mode == "lockstep":
