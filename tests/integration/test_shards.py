@@ -98,7 +98,6 @@ class Proc:
         return self.p.returncode
 
 
-@pytest.mark.slow
 def test_four_shards_fly_the_trajectories_of_one_service(tmp_path: Path) -> None:
     cfg = scenario()
     assert [owned_teams(cfg.replace(service=dataclasses.replace(cfg.service, shards=SHARDS, shard=i)))
