@@ -235,3 +235,44 @@ def test_a_lost_shard_holds_its_own_agents_only_and_its_restart_flies_after_an_o
         assert host.bound_sids() == {"v1": restarted.sid, "v2": shard_b.sid}
     finally:
         scene.close()
+
+
+@pytest.mark.parametrize("outside", [False, True], ids=["own-keys", "wildcard"])
+def test_a_shard_ignores_the_other_shards_agents_and_targets_without_rejecting_them(outside: bool) -> None:
+    """Shard 0 of 2 on a real bus: another shard's agents' odometry, ranges, status and tokens, and an outside
+    agent's range to another shard's target, are neither tracked, rejected, counted nor reported; its own agent's
+    are taken. Both with its own agents' subscriptions and (admitting outside agents) with the wildcard one."""
+    from groundstation.bus import loopback_pair
+    from groundstation.service.service import Service
+
+    cfg = multi_team_scenario(2, 2)
+    cfg = cfg.replace(service=dataclasses.replace(cfg.service, shards=2, shard=0, mode="realtime",
+                                                  accept_new_agents=outside))
+    listen, connect = loopback_pair()
+    with Bus(listen, name="shard0") as sbus, Bus(connect, name="agents") as abus:
+        svc = Service(cfg, sbus)
+        svc.start()
+        assert svc.owned_teams == ("target0",) and set(svc.teams) == {"target0"}
+        keys = abus.keys
+        for aid in ("t1a0", "t0a0"):
+            abus.declare_token(keys.alive_agent(aid))
+        events: list[dict[str, Any]] = []
+        svc.on_event = events.append
+
+        def odom(aid: str, seq: int, x: float) -> None:
+            abus.publish("odom", keys.odom(aid), {"v": 1, "t": 0.1 * seq, "seq": seq, "x": x, "y": 0.0, "z": 1.0,
+                                                  "yaw": 0.0, "vx": 0.0, "vy": 0.0, "vz": 0.0, "frame": "world"})
+
+        for seq in range(20):
+            odom("t1a0", seq, 30.0)
+            abus.publish("range", keys.range("t1a0", "target1"), {"v": 1, "t": 0.1 * seq, "seq": seq,
+                                                                  "range_m": 2.0, "sigma_m": 0.1})
+            abus.publish("range", keys.range("ext1", "target1"), {"v": 1, "t": 0.1 * seq, "seq": seq,
+                                                                  "range_m": 2.0, "sigma_m": 0.1})
+            odom("t0a0", seq, 0.0)
+        assert wait_until(lambda: svc.agents["t0a0"].odom is not None and svc.agents["t0a0"].alive, 10.0)
+        time.sleep(0.3)  # (the last samples of the other agents, sent before t0a0's, are in by now)
+        assert "t1a0" not in svc.agents and "ext1" not in svc.agents
+        assert sbus.stats.rejected == 0 and not svc.rejected_by_reason
+        assert not [e for e in events if e.get("agent") in ("t1a0", "ext1")]
+        svc.shutdown("test over")
