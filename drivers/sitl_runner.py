@@ -98,6 +98,7 @@ class SimRunner:
                 bad = [r for r in res.values() if not r.ok]
                 if bad:
                     raise RuntimeError(f"SITL {phase} failed: " + "; ".join(f"{r.agent_id}: {r.detail}" for r in bad))
+
     def wait_for_shards(self, timeout_s: float) -> None:
         """With ``service.shards`` > 1: wait until every shard's token ``<p>/alive/shard/<i>`` is on the bus, so
         that no team's first ticks go unanswered; RuntimeError naming the missing ones after ``timeout_s``."""
