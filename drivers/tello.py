@@ -61,6 +61,7 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -263,6 +264,8 @@ class TelloVehicle(Vehicle):
         """External poses refused (not an odom payload, or unsigned with a bus key)."""
         self._ask_lock = threading.Lock()
         self._last_reply_s = -math.inf
+        self._rc_log: deque[tuple[float, RcCommand]] = deque(maxlen=64)
+        """The rc sent lately, (host clock [s], rc): the velocity estimate's model input, piece by piece."""
         self._v_su: tuple[float, float, float] | None = None
         """The velocity estimate [m/s, the Tello's start-up frame] (:meth:`_velocity_estimate`)."""
         self._z: float | None = None
@@ -359,6 +362,7 @@ class TelloVehicle(Vehicle):
             log.warning("%s: send %r failed: %s", self._name(), text, exc)
 
     def _send_rc(self, rc: RcCommand) -> None:
+        self._rc_log.append((self._clock(), rc))
         self.last_rc = rc
         self.rc_sent += 1
         self._send(rc.encode().decode())
@@ -635,7 +639,7 @@ class TelloVehicle(Vehicle):
             self._yaw0 = wrap_angle(st.yaw_rad - ext[2])
         airborne = self._landed is not LandedState.ON_GROUND and st.height_m > LANDED_HEIGHT_M
         dt = 0.0 if prev_t is None else min(max(0.0, t_s - prev_t), 0.5)
-        vf, vl, vu = self._velocity_estimate(st, dt if airborne else 0.0)
+        vf, vl, vu = self._velocity_estimate(st, prev_t if airborne else None, t_s)
         c, s = math.cos(-self._yaw0), math.sin(-self._yaw0)
         v = (c * vf - s * vl, s * vf + c * vl, vu)
         if fix is None:
@@ -664,25 +668,38 @@ class TelloVehicle(Vehicle):
                       position_source=source)
         return od, rr
 
-    def _velocity_estimate(self, st: TelloState, dt_s: float) -> tuple[float, float, float]:
-        """The velocity [m/s, the Tello's start-up frame] from the state's, which comes in whole dm/s per axis.
+    def _velocity_estimate(self, st: TelloState, t0_s: float | None, t1_s: float) -> tuple[float, float, float]:
+        """The velocity [m/s, the Tello's start-up frame] at ``t1_s`` from the state's, which comes in whole dm/s
+        per axis.
 
-        The rc in force, through a first-order lag of ``response_lag_s``, predicts it from the last estimate;
-        the prediction is kept within half a resolution step (``velocity_resolution_mps`` / 2) of each measured
-        axis: the estimate closest to the model that the measurement allows. ``dt_s`` 0 (on the ground, the
+        A model predicts it from the last estimate (at ``t0_s``, the previous state): each rc sent in between,
+        from when it was sent, through a first-order lag of ``response_lag_s`` (turned with the state's heading).
+        The prediction is kept within half a resolution step (``velocity_resolution_mps`` / 2) of each measured
+        axis: the estimate closest to the model that the measurement allows. ``t0_s`` None (on the ground, the
         first state) or ``velocity_resolution_mps`` 0: the measurement as it is."""
         o = self._link.options
         meas = st.velocity_mps
         q = 0.5 * o.velocity_resolution_mps
         prev = self._v_su
-        if dt_s <= 0 or q <= 0 or prev is None:
+        if t0_s is None or t1_s <= t0_s or q <= 0 or prev is None:
             self._v_su = meas
             return meas
-        f, left, up, _ = body_from_rc(self.last_rc, o.rc_scale)
         c, s = math.cos(st.yaw_rad), math.sin(st.yaw_rad)
-        cmd = (c * f - s * left, s * f + c * left, up)
-        a = 1.0 - math.exp(-dt_s / o.response_lag_s) if o.response_lag_s > 0 else 1.0
-        est = tuple(min(max(p + a * (cm - p), m - q), m + q) for p, cm, m in zip(prev, cmd, meas, strict=True))
+        log_ = list(self._rc_log)
+        cur = next((rc for t, rc in reversed(log_) if t <= t0_s), RC_ZERO)
+        v = list(prev)
+        t = t0_s
+        for tr, rc in [*((tr, rc) for tr, rc in log_ if t0_s < tr <= t1_s), (t1_s, None)]:
+            dt = tr - t
+            if dt > 0:
+                f, left, up, _ = body_from_rc(cur, o.rc_scale)
+                cmd = (c * f - s * left, s * f + c * left, up)
+                a = 1.0 - math.exp(-dt / o.response_lag_s) if o.response_lag_s > 0 else 1.0
+                v = [p + a * (cm - p) for p, cm in zip(v, cmd, strict=True)]
+            t = tr
+            if rc is not None:
+                cur = rc
+        est = tuple(min(max(p, m - q), m + q) for p, m in zip(v, meas, strict=True))
         self._v_su = (est[0], est[1], est[2])
         return self._v_su
 

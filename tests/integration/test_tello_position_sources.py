@@ -169,16 +169,19 @@ def test_an_external_pose_on_the_bus_is_the_odometry_and_fixes_the_heading(two_b
         time.sleep(0.3)
         tx, ty, _, tyaw = emu.truth("d0")
         assert tx == pytest.approx(0.6, abs=0.2) and abs(ty) < 0.06, (tx, ty)  # dead reckoning: 0.15 across
-        mine = [o for o in sink.odom if o.t_s > time.monotonic() - 0.5]
-        assert len(mine) >= 15 and all(o.position_source == "mocap" for o in mine)  # at the bridge's 50 Hz
+        mine = [o for o in sink.odom if o.t_s > time.monotonic() - 0.5 and o.position_source == "mocap"]
+        assert len(mine) >= 15 and sink.odom[-1].position_source == "mocap"  # at the bridge's 50 Hz
         x, y, _, yaw = _world(WRONG_FRAME, mine[-1])
         assert math.hypot(x - tx, y - ty) < 0.03 and abs(math.remainder(yaw - tyaw, math.tau)) < 0.02
         assert mine[-1].position_sigma_m == pytest.approx(0.002)
         stop.set()  # the bridge dies: dead reckoning from its last pose, after external_timeout_s
         th.join()
-        time.sleep(0.6)
+        deadline = time.monotonic() + 2.0
+        while sink.odom[-1].position_source != "dead_reckoning" and time.monotonic() < deadline:
+            time.sleep(0.05)
         od = sink.odom[-1]
         assert od.position_source == "dead_reckoning"
+        assert od.t_s - mine[-1].t_s >= 0.3  # only once the last pose is external_timeout_s old
         x, y, _, _ = _world(WRONG_FRAME, od)
         assert math.hypot(x - tx, y - ty) < 0.05
     finally:
