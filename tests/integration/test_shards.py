@@ -22,6 +22,7 @@ from typing import Any
 
 import pytest
 
+import integration.test_bus_security as sec
 from groundstation.app.config_toml import dump
 from groundstation.app.launcher import Stack
 from groundstation.app.run import with_loopback_port
@@ -29,6 +30,7 @@ from groundstation.bus import Bus, free_loopback_port, shard_token
 from groundstation.config import Config, ZenohSettings, multi_team_scenario, owned_teams
 from groundstation.wire.auth import write_key_file
 from integration.stack_helpers import wait_until
+from integration.test_bus_security import passwords, router, sessions  # noqa: F401 (fixtures)
 from integration.test_command_auth import Scene
 
 STEPS = 60
@@ -276,3 +278,25 @@ def test_a_shard_ignores_the_other_shards_agents_and_targets_without_rejecting_t
         assert sbus.stats.rejected == 0 and not svc.rejected_by_reason
         assert not [e for e in events if e.get("agent") in ("t1a0", "ext1")]
         svc.shutdown("test over")
+
+
+def test_the_access_control_lets_service_identities_declare_shard_tokens_and_no_one_else(
+        passwords: Path, router: Any, sessions: Any) -> None:  # noqa: F811 (the fixtures)
+    """With ``zenoh.access_control`` (passwords): two service identities (two shards) declare their shard
+    tokens, which reach a watcher; an agent's identity declaring a shard token is denied at the router."""
+    ep = router(users_file=str(passwords / "users.txt"),
+                access_control={"enabled": True, "service": ["service", "a2"], "agents": {"a1": "a1"},
+                                "observers": ["obs"]})
+
+    def who(name: str) -> ZenohSettings:
+        return sec.client(ep, user=name, password_file=str(passwords / f"{name}.pw"))
+
+    watcher = sessions.open(who("obs"), "observer")
+    tokens: list[tuple[str, bool]] = []
+    watcher.watch_presence(f"{sec.KEYS.prefix}/alive/shard/*", lambda key, alive: tokens.append((key, alive)))
+    sessions.open(who("a1"), "a1-host").declare_token(shard_token(sec.KEYS, 0))  # an agent's host as shard 0: denied
+    for i, name in enumerate(("service", "a2")):
+        sessions.open(who(name), f"shard{i + 1}").declare_token(shard_token(sec.KEYS, i + 1))
+    assert wait_until(lambda: len(tokens) >= 2, sec.CROSS_S), tokens
+    time.sleep(sec.NOT_CROSS_S)
+    assert sorted(k for k, alive in tokens if alive) == [shard_token(sec.KEYS, 1), shard_token(sec.KEYS, 2)]
