@@ -16,10 +16,12 @@ errors are computed exactly as a SITL target's.
 An estimate without a ``tick`` (real time through a hardware driver: its odometry carries no SITL tick)
 is scored against the truth *at its own measurement time*, not the newest truth received: that time is
 the mean, over the agents whose ranges made it (its ``agents``), of the measurement time of each one's
-newest range received before the estimate (the range's ``t`` put on this recorder's clock with the
-smallest receipt-minus-``t`` seen from that agent; without such a range, the estimate's receipt). The
-truth there is interpolated linearly between the truths received around it (receipt times on this
-recorder's clock; not across a jump), and the estimate is filed under the earlier of the two ticks
+newest range received before the estimate: a range with a ``tick`` (an external range source on the
+world's tick) was taken when that tick's truth was, so its time is that truth's receipt; one without,
+its ``t`` put on this recorder's clock with the smallest receipt-minus-``t`` seen from that agent
+(without such a range, the estimate's receipt). The truth there is interpolated linearly between the
+truths received around it (receipt times on this recorder's clock; across a jump, the nearer one),
+and the estimate is filed under the earlier of the two ticks
 (the newest by measurement time when several fall there); ``ticks.csv`` ``est_dt_s`` is that time
 minus the tick's truth receipt. :attr:`Recorder.estimate_pairing` ``"received"`` keeps the old filing
 (under the newest truth tick received, scored against it) for comparison.
@@ -163,13 +165,14 @@ class Recorder:
         (see the module docstring); ``"published"`` against the truth when it was published (its receipt here),
         the time the service stamped it; ``"received"`` under the newest truth tick when it arrived (the old
         way, up to a tick off). The last two are for comparison."""
-        self._last_range: dict[tuple[str, str], float] = {}
-        """Per (agent, target), the ``t`` of its newest sensor range [s, the agent's clock]."""
+        self._last_range: dict[tuple[str, str], tuple[float, int | None]] = {}
+        """Per (agent, target), the ``t`` [s, the agent's clock] and ``tick`` of its newest sensor range."""
         self._range_offset_s: dict[str, float] = {}
         """Per agent, the smallest (receipt on this recorder's clock - range ``t``) seen [s]."""
-        self._free_est: dict[str, list[tuple[float, dict[str, Any], list[tuple[str, float]]]]] = defaultdict(list)
-        """Per target, its estimates without a tick: (receipt time, message, [(agent, range t) of the newest range
-        of each agent it used]), in order of receipt."""
+        self._free_est: dict[str, list[tuple[float, dict[str, Any], list[tuple[str, float, int | None]]]]] = \
+            defaultdict(list)
+        """Per target, its estimates without a tick: (receipt time, message, [(agent, range t, range tick) of the
+        newest range of each agent it used]), in order of receipt."""
 
     def start(self, wired: bool = False) -> None:
         """Subscribe on the bus. ``wired``: the process's own publishers feed :meth:`on_local`; take from the bus
@@ -282,7 +285,7 @@ class Recorder:
                 k = self._tick_of(msg)
                 tid = ids["target"]
                 if msg.get("tick") is None:
-                    used = [(a, self._last_range[(a, tid)]) for a in msg.get("agents", ())
+                    used = [(a, *self._last_range[(a, tid)]) for a in msg.get("agents", ())
                             if (a, tid) in self._last_range]
                     self._free_est[tid].append((self.clock(), msg, used))
                 self._ticks[k].estimates[tid] = msg
@@ -308,7 +311,8 @@ class Recorder:
                 else:
                     rec.virtual_ranges.discard(pair)
                     t_r = float(msg["t"])
-                    self._last_range[pair] = t_r
+                    tick = msg.get("tick")
+                    self._last_range[pair] = (t_r, int(tick) if tick is not None else None)
                     off = self.clock() - t_r
                     if off < self._range_offset_s.get(pair[0], math.inf):
                         self._range_offset_s[pair[0]] = off
@@ -399,14 +403,16 @@ class Recorder:
             xy = np.array([[self._ticks[k].truth["targets"][tid]["x"],  # type: ignore[index]
                             self._ticks[k].truth["targets"][tid]["y"]] for k in ks])  # type: ignore[index]
             jumps = sorted(self.jumps.get(tid, []))
-            # no interpolation from a tick towards the next across a jump (k <= k_m < the next tick)
+            # no interpolation from a tick towards the next across a jump (k <= k_m < the next tick): the nearer
             hold = []
             for k, k_next in zip(ks, [*ks[1:], ks[-1] + 1], strict=True):
                 j = bisect_left(jumps, k)
                 hold.append(j < len(jumps) and jumps[j] < k_next)
             best: dict[int, float] = {}
             for rx, msg, used in ests:
-                times = [t + self._range_offset_s[a] for a, t in used if a in self._range_offset_s]
+                times = [self._ticks[k_r].rx_s if k_r is not None and k_r in self._ticks
+                         and math.isfinite(self._ticks[k_r].rx_s) else t + self._range_offset_s[a]
+                         for a, t, k_r in used if a in self._range_offset_s]
                 t_meas = float(np.mean(times)) if times and self.estimate_pairing == "time" else rx
                 i, s = truth_at(t_meas, rxs, xy, hold)
                 k = ks[i]

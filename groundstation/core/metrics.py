@@ -39,9 +39,10 @@ def truth_at(t_s: float, times_s: Sequence[float], xy_m: np.ndarray,
 
     times_s: the samples' times [s, any one clock, the same as ``t_s``], increasing; xy_m: their positions,
     shape (n, 2) [m, world]; hold: per sample, True where the position must not be interpolated towards the
-    next sample (a jump between the two: the target's displacement is impulsive, so the position between them
-    is the earlier one). Returns (the index of the last sample at or before ``t_s`` (0 before the first), the
-    position [m]). Before the first sample: the first position; after the last: the last (no extrapolation).
+    next sample (a jump between the two: the target's displacement is impulsive, so between them it is the
+    position of the nearer sample in time). Returns (the index of the last sample at or before ``t_s`` (0 before
+    the first), the position [m]). Before the first sample: the first position; after the last: the last (no
+    extrapolation).
     """
     times = np.asarray(times_s, dtype=float)
     xy = np.asarray(xy_m, dtype=float)
@@ -50,9 +51,11 @@ def truth_at(t_s: float, times_s: Sequence[float], xy_m: np.ndarray,
     i = int(np.searchsorted(times, t_s, side="right")) - 1
     if i < 0:
         return 0, xy[0].copy()
-    if i + 1 >= times.size or (hold is not None and hold[i]) or times[i + 1] <= times[i]:
+    if i + 1 >= times.size or times[i + 1] <= times[i]:
         return i, xy[i].copy()
     f = min(max((t_s - times[i]) / (times[i + 1] - times[i]), 0.0), 1.0)
+    if hold is not None and hold[i]:
+        return i, (xy[i] if f < 0.5 else xy[i + 1]).copy()
     return i, xy[i] + f * (xy[i + 1] - xy[i])
 
 

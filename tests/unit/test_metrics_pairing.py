@@ -37,8 +37,9 @@ def test_truth_at_interpolates_and_holds_across_a_jump() -> None:
     xy = np.array([[0.0, 0.0], [0.2, 0.0], [5.0, 5.0]])
     i, s = truth_at(10.05, times, xy)
     assert i == 0 and np.allclose(s, [0.1, 0.0])
-    i, s = truth_at(10.15, times, xy, hold=[False, True, False])  # a jump between samples 1 and 2
+    i, s = truth_at(10.14, times, xy, hold=[False, True, False])  # a jump between samples 1 and 2: the nearer
     assert i == 1 and np.allclose(s, [0.2, 0.0])
+    assert np.allclose(truth_at(10.16, times, xy, hold=[False, True, False])[1], [5.0, 5.0])
     assert np.allclose(truth_at(9.0, times, xy)[1], [0.0, 0.0])  # before the first: the first
     assert np.allclose(truth_at(11.0, times, xy)[1], [5.0, 5.0])  # after the last: the last, not extrapolated
     with pytest.raises(ValueError, match="no truth samples"):
@@ -102,3 +103,27 @@ def test_a_tick_stamped_estimate_keeps_its_tick() -> None:
         "agents": [], "team": []})
     tab = rec.target_table()["target"]
     assert tab["est_err_m"][0] == pytest.approx(0.0) and np.isnan(tab["est_err_m"][1:]).all()
+
+
+def test_a_tick_stamped_range_times_its_estimate_at_that_ticks_truth_even_across_a_jump() -> None:
+    """An external range source publishes tick k's range just before the world's tick-k truth (the same world
+    state); the target jumps between ticks 1 and 2. The estimate from tick 2's ranges (exactly s(2)) is scored
+    against s(2), filed under tick 2, not against s(1) (its range received a hair before tick 2's truth)."""
+    clock = _Clock()
+    rec = Recorder(_NoBus(), {"target": ["a1", "a2"]}, clock=clock)  # type: ignore[arg-type]
+    pos = {0: 0.0, 1: 0.02, 2: 1.0, 3: 1.02}
+    for k in range(4):
+        clock.now = 100.0 + 0.1 * k - 1e-6
+        for a in ("a1", "a2"):
+            _feed(rec, "range", {"agent": a, "target": "target"},
+                  {"t": clock.now, "tick": k, "range_m": 2.0, "sigma_m": 0.0})
+        clock.now += 1e-6
+        _feed(rec, "truth", {}, {"t": 0.1 * k, "tick": k, "targets": {"target": {"x": pos[k], "y": 0.0}},
+                                 "agents": {}, "jumped": ["target"] if k == 1 else []})
+        clock.now += 0.03
+        _feed(rec, "estimate", {"target": "target"}, {
+            "t": clock.now, "x": pos[k], "y": 0.0, "cov": [[1, 0], [0, 1]], "min_info_eig": 1.0, "health": "ok",
+            "agents": ["a1", "a2"], "team": ["a1", "a2"]})
+    tab = rec.target_table()["target"]
+    assert list(tab["tick"]) == [0, 1, 2, 3]
+    assert np.allclose(tab["est_err_m"], 0.0, atol=1e-9), tab["est_err_m"]
