@@ -14,17 +14,19 @@ A virtual target's truth takes the place of the SITL world's for that target, so
 errors are computed exactly as a SITL target's.
 
 An estimate without a ``tick`` (real time through a hardware driver: its odometry carries no SITL tick)
-is scored against the truth *at its own measurement time*, not the newest truth received: that time is
+is scored against the truth *in force at its own measurement time*, not the newest truth received
+when it arrived: that time is
 the mean, over the agents whose ranges made it (its ``agents``), of the measurement time of each one's
 newest range received before the estimate: a range with a ``tick`` (an external range source on the
 world's tick) was taken when that tick's truth was, so its time is that truth's receipt; one without,
 its ``t`` put on this recorder's clock with the smallest receipt-minus-``t`` seen from that agent
-(without such a range, the estimate's receipt). The truth there is interpolated linearly between the
-truths received around it (receipt times on this recorder's clock; across a jump, the nearer one),
-and the estimate is filed under the earlier of the two ticks
-(the newest by measurement time when several fall there); ``ticks.csv`` ``est_dt_s`` is that time
-minus the tick's truth receipt. :attr:`Recorder.estimate_pairing` ``"received"`` keeps the old filing
-(under the newest truth tick received, scored against it) for comparison.
+(without such a range, the estimate's receipt). The truth in force then is the newest one received
+at or before it (receipt times on this recorder's clock; the world's targets move in whole ticks,
+just before each tick's truth is published, so it is exact, not interpolated), and the estimate is
+filed under that tick (the newest by measurement time when several fall there); ``ticks.csv``
+``est_dt_s`` is that time minus the tick's truth receipt. :attr:`Recorder.estimate_pairing`
+``"received"`` keeps the old filing (under the newest truth tick received, scored against it) for
+comparison.
 
 Odometry without a ``tick`` (an outside agent's, on its own clock and at its own rate) is
 filed, for the tables, under the tick whose truth arrived nearest in time to it: each tick
@@ -69,7 +71,7 @@ import numpy as np
 from groundstation.app.status import AgentStatus, StatusSnapshot, TargetStatus
 from groundstation.bus import Bus, published_clean
 from groundstation.core.controller import as_error
-from groundstation.core.metrics import truth_at
+from groundstation.core.metrics import truth_index_at
 from groundstation.wire.protocol import BATCH_KINDS, ProtocolError, batch_item_kind, classify_kind_cached, validate
 
 log = logging.getLogger("groundstation.recorder")
@@ -162,7 +164,8 @@ class Recorder:
         self.failsafe_events: list[dict[str, Any]] = []
         self.estimate_pairing = "time"
         """How an estimate without a ``tick`` is scored: ``"time"`` against the truth at its measurement time
-        (see the module docstring); ``"published"`` against the truth when it was published (its receipt here),
+        (see the module docstring); ``"published"`` against the truth in force when it was published (its
+        receipt here),
         the time the service stamped it; ``"received"`` under the newest truth tick when it arrived (the old
         way, up to a tick off). The last two are for comparison."""
         self._last_range: dict[tuple[str, str], tuple[float, int | None]] = {}
@@ -356,10 +359,7 @@ class Recorder:
                                    "jump": int(k in self.jumps.get(tid, [])),
                                    "virtual": int(tid in rec.vtruth),
                                    "est_dt_s": est.get("_dt_s", math.nan) if est else math.nan}
-            # an estimate scored at its own measurement time: against the truth there (else the tick's)
-            sx, sy = est["_truth_xy"] if est is not None and "_truth_xy" in est else (
-                (s["x"], s["y"]) if s else (math.nan, math.nan))
-            row["est_err_m"] = math.hypot(sx - est["x"], sy - est["y"]) if s and est else math.nan
+            row["est_err_m"] = math.hypot(s["x"] - est["x"], s["y"] - est["y"]) if s and est else math.nan
             if s and members:
                 e = as_error(np.array([[pts[a]["x"], pts[a]["y"]] for a in members]),  # type: ignore[index]
                              np.array([s["x"], s["y"]]))
@@ -389,9 +389,8 @@ class Recorder:
         return out
 
     def _paired_estimates(self) -> dict[int, dict[str, dict[str, Any]]]:
-        """Per tick, per target, its estimate without a tick filed by measurement time (see the module
-        docstring), with ``_truth_xy`` (the truth interpolated at that time [m, world]) and ``_dt_s`` (that time
-        minus the tick's truth receipt [s]). Call with the lock."""
+        """Per tick, per target, its estimates without a tick filed by measurement time (see the module
+        docstring), with ``_dt_s`` (that time minus the tick's truth receipt [s]). Call with the lock."""
         out: dict[int, dict[str, dict[str, Any]]] = defaultdict(dict)
         for tid, ests in self._free_est.items():
             timed = sorted((r.rx_s, k) for k, r in self._ticks.items()
@@ -399,26 +398,17 @@ class Recorder:
             if not timed:
                 continue
             rxs = [t for t, _ in timed]
-            ks = [k for _, k in timed]
-            xy = np.array([[self._ticks[k].truth["targets"][tid]["x"],  # type: ignore[index]
-                            self._ticks[k].truth["targets"][tid]["y"]] for k in ks])  # type: ignore[index]
-            jumps = sorted(self.jumps.get(tid, []))
-            # no interpolation from a tick towards the next across a jump (k <= k_m < the next tick): the nearer
-            hold = []
-            for k, k_next in zip(ks, [*ks[1:], ks[-1] + 1], strict=True):
-                j = bisect_left(jumps, k)
-                hold.append(j < len(jumps) and jumps[j] < k_next)
             best: dict[int, float] = {}
             for rx, msg, used in ests:
                 times = [self._ticks[k_r].rx_s if k_r is not None and k_r in self._ticks
                          and math.isfinite(self._ticks[k_r].rx_s) else t + self._range_offset_s[a]
                          for a, t, k_r in used if a in self._range_offset_s]
                 t_meas = float(np.mean(times)) if times and self.estimate_pairing == "time" else rx
-                i, s = truth_at(t_meas, rxs, xy, hold)
-                k = ks[i]
+                i = truth_index_at(t_meas, rxs)
+                k = timed[i][1]
                 if t_meas >= best.get(k, -math.inf):
                     best[k] = t_meas
-                    out[k][tid] = {**msg, "_truth_xy": (float(s[0]), float(s[1])), "_dt_s": t_meas - rxs[i]}
+                    out[k][tid] = {**msg, "_dt_s": t_meas - rxs[i]}
         return out
 
     def _with_carried(self) -> Iterator[tuple[int, _Tick, dict[str, tuple[int, dict[str, Any]]]]]:

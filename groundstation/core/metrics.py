@@ -4,7 +4,7 @@ Definitions (also in ``docs/metrics.md``):
 
 - ``|e_hat|(k) = |s(k) - s_hat(k)|`` [m], with ``s_hat(k)`` the estimate computed
   from the tick-k observations; an estimate without a tick (real time through a hardware driver) is
-  scored against the truth at its own measurement time, :func:`truth_at`;
+  scored against the truth in force at its own measurement time, :func:`truth_index_at`;
 - ``|e_s|(k)`` the anti-synchronization error (see :func:`groundstation.core.controller.as_error`);
 - a jump at tick ``k_m`` changes ``s(k_m + 1)``; tick ``k`` is *settled* when
   ``k >= 30`` and at least ``20`` ticks (the minimum jump interval) have passed since
@@ -33,30 +33,17 @@ TOO_CLOSE_TO_END = "too_close_to_end"
 """A jump's recovery in ``summary.json`` when the run ended too soon after it to judge (not null: never)."""
 
 
-def truth_at(t_s: float, times_s: Sequence[float], xy_m: np.ndarray,
-             hold: Sequence[bool] | None = None) -> tuple[int, np.ndarray]:
-    """The truth at time ``t_s``, linearly interpolated between the truth samples around it.
+def truth_index_at(t_s: float, times_s: Sequence[float]) -> int:
+    """The index of the truth in force at time ``t_s``: the newest sample at or before it (0 before the first).
 
-    times_s: the samples' times [s, any one clock, the same as ``t_s``], increasing; xy_m: their positions,
-    shape (n, 2) [m, world]; hold: per sample, True where the position must not be interpolated towards the
-    next sample (a jump between the two: the target's displacement is impulsive, so between them it is the
-    position of the nearer sample in time). Returns (the index of the last sample at or before ``t_s`` (0 before
-    the first), the position [m]). Before the first sample: the first position; after the last: the last (no
-    extrapolation).
+    times_s: the truth samples' times [s, the same clock as ``t_s``], increasing. The truth is a step
+    function, not interpolated: the SITL world's targets (and a virtual target) move in whole ticks, once
+    per tick just before that tick's truth is published, so between two truths the earlier one is exact.
     """
     times = np.asarray(times_s, dtype=float)
-    xy = np.asarray(xy_m, dtype=float)
     if times.size == 0:
-        raise ValueError("truth_at: no truth samples")
-    i = int(np.searchsorted(times, t_s, side="right")) - 1
-    if i < 0:
-        return 0, xy[0].copy()
-    if i + 1 >= times.size or times[i + 1] <= times[i]:
-        return i, xy[i].copy()
-    f = min(max((t_s - times[i]) / (times[i + 1] - times[i]), 0.0), 1.0)
-    if hold is not None and hold[i]:
-        return i, (xy[i] if f < 0.5 else xy[i + 1]).copy()
-    return i, xy[i] + f * (xy[i + 1] - xy[i])
+        raise ValueError("truth_index_at: no truth samples")
+    return max(int(np.searchsorted(times, t_s, side="right")) - 1, 0)
 
 
 def settled_mask(ticks: Sequence[int], jumps: Sequence[int], min_tick: int = SETTLE_MIN_TICK,
