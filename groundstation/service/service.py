@@ -61,6 +61,7 @@ the step, or within 50 ms while the service waits for a clock.
 
 from __future__ import annotations
 
+import inspect
 import logging
 import math
 import queue
@@ -69,6 +70,7 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -165,6 +167,12 @@ class Team:
     lost_hold: set[str] = field(default_factory=set)
     """``service.on_agent_lost = "hold"``: the agents whose loss holds the team (until an operator
     resumes or they fly in it again); empty: the team flies."""
+
+    @cached_property
+    def takes_range_times(self) -> bool:
+        """The estimator takes each range's measurement time (``range_t_s``: the window and track
+        estimators; the paper's TPE has no notion of time)."""
+        return "range_t_s" in inspect.signature(self.estimator.update).parameters
 
 
 def make_estimator(cfg: Config, target: TargetConfig) -> AnyEstimator:
@@ -663,6 +671,10 @@ class Service:
                 tick_field = {"tick": label} if label is not None and label >= 0 else {}
                 rng = np.full(len(active), np.nan)
                 pos_at_range = pos.copy()  # each agent where it was when its range was taken
+                # real time: each range's measurement time on the service's clock (the sender's t plus the
+                # offset its gate learnt: clock offset and least latency), so a late range (a camera's) is
+                # used as of when it was taken, not as of now (issue 11 part 3); lockstep: all at the tick
+                range_t = np.full(len(active), now) if tick is None and team.takes_range_times else None
                 sigma = 0.0
                 new_range = False
                 trusted = self._trusted_estimate(team)
@@ -676,6 +688,9 @@ class Service:
                         at = tr.history.at(msg["t"])
                         if at is not None:
                             pos_at_range[i] = at
+                        off_s = tr.gate.offset_s
+                        if range_t is not None and off_s is not None:
+                            range_t[i] = min(now, msg["t"] + off_s)
                         seen = tr.used_range_seq.get(tid) == msg["seq"]
                         tr.used_range_seq[tid] = msg["seq"]
                         if trusted is not None and not tr.configured and team.virtual is None:
@@ -700,7 +715,10 @@ class Service:
                 if new_range or tick is not None or team.estimate is None:
                     if prof:
                         t_est = perf_ns()
-                    team.estimate = team.estimator.update(pos_at_range, rng, now, sigma)
+                    if range_t is not None:
+                        team.estimate = team.estimator.update(pos_at_range, rng, now, sigma, range_t_s=range_t)
+                    else:
+                        team.estimate = team.estimator.update(pos_at_range, rng, now, sigma)
                     if prof:
                         est_ns += perf_ns() - t_est
                     # ids now: the indices refer to this step's list of active agents
