@@ -357,8 +357,9 @@ class Emulation:
                                     _free_udp_port("127.0.0.1"), self.ranging_settings, clock)
             try:
                 src.start_stream()
-            except VisionRangeError as exc:
-                raise RuntimeError(str(exc)) from None
+            except (VisionRangeError, OSError) as exc:
+                self.close()  # the sources started so far and the emulator
+                raise RuntimeError(f"--ranging vision: {exc}") from None
             self.vision[aid] = src
             src.start()
 

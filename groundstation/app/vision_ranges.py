@@ -54,12 +54,11 @@ class VisionRangeError(RuntimeError):
 
 @dataclass
 class VisionStats:
-    """What one source did: ranges published, frames ranged and dropped, when the first frame came [s]."""
+    """What one source did: ranges published, frames ranged and dropped, why the video did not open (if so)."""
 
     published: int = 0
     frames: int = 0
     dropped: int = 0
-    first_frame_s: float | None = None
     error: str | None = None
 
 
@@ -157,8 +156,6 @@ class VisionRangeSource:
 
     def _on_range(self, t_capture_s: float, r: TargetRange) -> None:
         """On the worker's thread: publish a range to the team's target, stamped with the frame's capture time."""
-        if self.stats.first_frame_s is None:
-            self.stats.first_frame_s = t_capture_s
         if r.target_id != self.target_id:
             return
         key = self.bus.keys.range(self.agent_id, self.target_id)

@@ -126,3 +126,18 @@ def test_ranging_option_errors() -> None:
     new, emu = prepare(cfg, "tello", ranging="vision")
     assert emu.ranging == "vision" and emu.ranging_settings is not None
     assert new.service.ranges_lost_hold_s == 0.0  # a camera team circles its estimate to find the marker again
+
+
+def test_vision_refuses_a_tello_without_the_port_command() -> None:
+    """An SDK 2.0 Tello cannot move its video off port 11111, so two could not stream at once: the start is refused
+    naming the drone and its answer, over real UDP against the emulator, and the emulator is stopped."""
+    import threading
+    from types import SimpleNamespace
+
+    _, emu = prepare(paper_scenario(), "tello", ranging="vision")
+    emu.emulator_options = {"sdk": "20"}
+    world = SimpleNamespace(targets={}, tick_listeners=[], dt_s=0.1)
+    with pytest.raises(RuntimeError, match=r"a1: the Tello at 127\.0\.0\.2 answered 'unknown command: port .*SDK 3\.0"):
+        emu.start(world, SimpleNamespace())
+    assert emu.emulator is None and emu.vision == {}
+    assert not [t.name for t in threading.enumerate() if t.name.startswith(("tello-emu", "vision-open", "ranging-"))]
