@@ -155,22 +155,79 @@ class Trace:
     commanded velocity (stale commands flown)."""
 
 
-class Drivers:
-    """SITL vehicles in real time on the drivers' side of the bus (this process), sampled on the world's clock."""
+VEHICLE_KINDS: tuple[str, ...] = ("sitl", "mavsdk")
+"""What flies the measured vehicles: ``sitl`` (the SITL link: the world steps them, times on the world's clock) or
+``mavsdk`` (the MAVSDK driver, ``px4+mavsdk://``, on one loopback UDP link to the PX4-like MAVLink emulator, as
+``groundstation --sitl --driver px4`` flies: connect, arm, take off, OFFBOARD; times on the host clock, the wall
+clock both the driver and the emulator run on)."""
 
-    def __init__(self, cfg: Config, wait_service_s: float = 15.0) -> None:
+
+class Drivers:
+    """The measured vehicles on the drivers' side of the bus (this process), sampled every :data:`SAMPLE_S`.
+
+    kind: see :data:`VEHICLE_KINDS`. With ``mavsdk`` the samples are the emulator's vehicles (what the autopilot
+    flies from the set-points MAVSDK sends), and :attr:`setpoints` records, per agent, (host time [s], horizontal
+    speed [m/s]) of every ``SET_POSITION_TARGET_LOCAL_NED`` the emulator received: MAVSDK's own 20 Hz re-sending
+    included."""
+
+    def __init__(self, cfg: Config, wait_service_s: float = 15.0, kind: str = "sitl") -> None:
+        if kind not in VEHICLE_KINDS:
+            raise ValueError(f"vehicle kind {kind!r}: expected one of {', '.join(VEHICLE_KINDS)}")
+        self.kind = kind
+        self.emulation: Any = None
+        self.setpoints: dict[str, list[tuple[float, float]]] = {}
+        if kind == "mavsdk":
+            from groundstation.app.emulated import prepare
+
+            cfg, self.emulation = prepare(cfg, "px4")
         self.cfg = cfg
-        self.stack = Stack(cfg, speed=1.0, record=False, role="drivers")
+        self.stack = Stack(cfg, speed=1.0, record=False, role="drivers", emulation=self.emulation)
         self.samples: list[Sample] = []
         self._stop = threading.Event()
         self.accepted: dict[str, list[int]] = {}
         """Per agent, the ``seq`` of every command the host accepted (bound service, not a replay), in order."""
-        self.stack.open(takeoff=True, wait_service_s=wait_service_s)
-        assert self.stack.runner is not None
-        self.world = self.stack.runner.world
-        self.stack.start_world(10**7, 1.0)
         self._sampler = threading.Thread(target=self._sample, name="sampler", daemon=True)
+        try:
+            self.stack.open(takeoff=kind == "sitl", wait_service_s=wait_service_s)
+            assert self.stack.runner is not None
+            self.world = self.stack.runner.world
+            if kind == "sitl":
+                self.vehicles: dict[str, Any] = self.world.vehicles
+                self._lock: Any = contextlib.nullcontext()
+                self.clock = lambda: self.world.t_s
+                self.stack.start_world(10**7, 1.0)
+            else:
+                self._open_emulated()
+        except BaseException:
+            self.stack.close("fault scenario could not start")
+            raise
         self._sampler.start()
+
+    def _open_emulated(self) -> None:
+        emu = self.emulation
+        self.vehicles = emu.vehicles
+        self._lock = emu.lock
+        self.clock = time.monotonic
+        for aid, sysid in emu.system_ids.items():
+            ap = emu.emulator.vehicle(sysid)
+            log: list[tuple[float, float]] = self.setpoints.setdefault(aid, [])
+            orig = ap.setpoint
+
+            def setpoint(msg: Any, now_s: float, orig: Any = orig, log: list[tuple[float, float]] = log) -> None:
+                log.append((time.monotonic(), math.hypot(float(msg.vx), float(msg.vy))))
+                orig(msg, now_s)
+
+            ap.setpoint = setpoint
+        self.stack.start_world(10**7, 1.0)  # the targets (DISTANCE_SENSOR ranges them)
+        self.stack.start_host()
+        assert self.stack.fleet is not None
+        self.stack.fleet.open(15.0)
+        host = self.stack.host
+        for phase, res in (("connect", host.connect_all(30.0)),
+                           ("takeoff", host.takeoff_all(self.cfg.limits.altitude_m, 60.0))):
+            bad = [f"{r.agent_id}: {r.detail}" for r in res.values() if not r.ok]
+            if bad:
+                raise RuntimeError(f"MAVSDK vehicles: {phase} failed: {bad}")
 
     @property
     def host(self) -> DriverHost:
@@ -178,14 +235,34 @@ class Drivers:
 
     def _sample(self) -> None:
         while not self._stop.is_set():
-            w = self.world
-            snap = {aid: (math.hypot(*(float(c) for c in v.commanded_mps)), float(v.position_m[2]), 0.0,
-                          bool(v.flying), bool(v.landing)) for aid, v in w.vehicles.items()}
-            self.samples.append(Sample(w.t_s, snap))
+            with self._lock:
+                snap = {aid: (math.hypot(*(float(c) for c in v.commanded_mps)), float(v.position_m[2]), 0.0,
+                              bool(v.flying), bool(v.landing)) for aid, v in self.vehicles.items()}
+                t_s = self.clock()
+            self.samples.append(Sample(t_s, snap))
             self._stop.wait(SAMPLE_S)
 
     def now(self) -> float:
-        return self.world.t_s
+        """The clock the samples are stamped on [s]: the world's (``sitl``) or the host's (``mavsdk``)."""
+        return self.clock()
+
+    def setpoint_counts(self, t_fault: float, stale_after_s: float = TTL_S + SLACK_S) -> dict[str, int]:
+        """``mavsdk``: the set-points the emulator received after ``t_fault``, over the vehicles: ``stale`` (non-zero,
+        later than ``stale_after_s`` after the fault: MAVSDK re-sending a dead command), ``zero`` (the hold, re-sent
+        by MAVSDK), ``after_landing`` (after the vehicle's landing began: the stream not stopped)."""
+        out = {"stale": 0, "zero": 0, "after_landing": 0}
+        for aid, log in self.setpoints.items():
+            land_t = next((s.t_s for s in self.samples if s.t_s >= t_fault and s.v[aid][4]), None)
+            for t, v in list(log):
+                if t < t_fault:
+                    continue
+                if land_t is not None and t >= land_t:
+                    out["after_landing"] += 1
+                elif v > 0.0 and t > t_fault + stale_after_s:
+                    out["stale"] += 1
+                elif v == 0.0:
+                    out["zero"] += 1
+        return out
 
     def flying_commands(self, seconds: float = 10.0) -> bool:
         """Wait until every vehicle flies a non-zero commanded velocity (the service is in control)."""
@@ -212,7 +289,7 @@ class Drivers:
         with a non-zero commanded velocity before the landing) and to its landing's start; the samples that flew
         later than ``stale_after_s`` after the fault (no command sent before the fault lives that long)."""
         out: dict[str, Trace] = {}
-        for aid in agents or list(self.world.vehicles):
+        for aid in agents or list(self.vehicles):
             tr = Trace()
             seq = [s for s in self.samples if s.t_s >= t_fault and (until is None or s.t_s < until)]
             last_moving: float | None = None
@@ -315,15 +392,21 @@ def _service_rig(tmp: Path, seed: int) -> tuple[Config, Path]:
     return cfg, write(cfg, tmp / f"service-{port}.toml")
 
 
-def service_signal(tmp: Path, sig: int, seed: int = 0, stop_s: float = 1.2, fly_s: float = 0.5) -> Result:
-    """kill -9 (``SIGKILL``) or ``SIGSTOP`` for ``stop_s`` then ``SIGCONT``, of the service mid-flight."""
+def service_signal(tmp: Path, sig: int, seed: int = 0, stop_s: float = 1.2, fly_s: float = 0.5,
+                   kind: str = "sitl") -> Result:
+    """kill -9 (``SIGKILL``) or ``SIGSTOP`` for ``stop_s`` then ``SIGCONT``, of the service mid-flight; the
+    vehicles flown by ``kind`` (:data:`VEHICLE_KINDS`). With ``mavsdk``, ``extra`` also counts the set-points the
+    emulator received after the fault (:meth:`Drivers.setpoint_counts`): a stale one (MAVSDK re-sending a dead
+    command) or one after the landing began (the stream not stopped) fails the run."""
     name = "service kill -9" if sig == signal.SIGKILL else f"service SIGSTOP {stop_s:g} s, SIGCONT"
+    if kind == "mavsdk":
+        name += " (MAVSDK driver, MAVLink emulator)"
     r = Result(name)
     cfg, path = _service_rig(tmp, seed)
     svc = start_service(path)
     drv: Drivers | None = None
     try:
-        drv = Drivers(cfg)
+        drv = Drivers(cfg, kind=kind)
         r.check(drv.flying_commands(), "the service never flew the vehicles")
         time.sleep(fly_s)
         before = drv.host.commands_received
@@ -341,6 +424,14 @@ def service_signal(tmp: Path, sig: int, seed: int = 0, stop_s: float = 1.2, fly_
             r.check(all(drv.host.gate(a).lost for a in drv.host.agent_ids), "no gate counts the service as lost")
         traces = drv.trace(t_fault)
         _worst(traces, r, TTL_S + SLACK_S, LAND_AFTER_S + TTL_S + SLACK_S)
+        if kind == "mavsdk":
+            time.sleep(0.3)  # set-points still on their way after the landing began
+            sp = drv.setpoint_counts(t_fault)
+            r.extra["setpoints_after_fault"] = sp
+            r.check(sp["zero"] > 0, "no zero set-point reached the vehicle after the fault (MAVSDK's stream?)")
+            r.check(sp["stale"] == 0, f"{sp['stale']} non-zero set-points reached the vehicle after the hold")
+            r.check(sp["after_landing"] == 0, f"{sp['after_landing']} set-points after the landing began")
+            r.bad += sp["stale"]
     finally:
         if drv is not None:
             drv.close()

@@ -31,6 +31,8 @@ Scenario = Callable[[Path, int], h.Result]
 SCENARIOS: dict[str, Scenario] = {
     "kill9": lambda tmp, seed: h.service_signal(tmp, signal.SIGKILL, seed),
     "sigstop": lambda tmp, seed: h.service_signal(tmp, signal.SIGSTOP, seed, stop_s=1.2),
+    "kill9-mavsdk": lambda tmp, seed: h.service_signal(tmp, signal.SIGKILL, seed, kind="mavsdk"),
+    "sigstop-mavsdk": lambda tmp, seed: h.service_signal(tmp, signal.SIGSTOP, seed, stop_s=1.2, kind="mavsdk"),
     "restart": lambda tmp, seed: h.service_restart(tmp, seed),
     "resume": lambda tmp, seed: h.service_restart_resume(tmp, seed),
     "driver": lambda tmp, seed: h.driver_kill(tmp, seed),
@@ -93,6 +95,11 @@ def main(argv: list[str] | None = None) -> int:
             latched = sum(1 for r in results if r.extra.get("events_under_loss", {}).get("failsafe_service_lost"))
             extra = (f"longest hold under loss {longest:.2f} s; replays refused {refused} of {sent}; runs where "
                      f"the loss alone latched a vehicle (held, landed) {latched}")
+        if name.endswith("-mavsdk") and not name.startswith("px4"):
+            sp = [r.extra.get("setpoints_after_fault", {}) for r in results]
+            extra = (f"set-points reaching the vehicle after the fault: zero {sum(x.get('zero', 0) for x in sp)}, "
+                     f"stale {sum(x.get('stale', 0) for x in sp)}, after the landing began "
+                     f"{sum(x.get('after_landing', 0) for x in sp)}")
         if name.endswith("-stall"):
             n_stale = sum(r.extra.get("replayed_after_return", 0) for r in results)
             lasted = max(r.extra.get("replay_lasted_s", 0.0) for r in results)

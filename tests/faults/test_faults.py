@@ -28,6 +28,19 @@ def test_service_kill9_mid_flight_holds_at_once_and_lands_land_after_s_later(tmp
     assert r.land_s is not None and h.LAND_AFTER_S - 0.1 <= r.land_s
 
 
+def test_service_kill9_with_mavsdk_vehicles_holds_although_mavsdk_resends_and_lands(tmp_path: Path) -> None:
+    """The MAVSDK driver against the MAVLink emulator (about 8 s): MAVSDK re-sends the last set-point at 20 Hz by
+    itself, so only zeros may reach the vehicle after the hold, and nothing once its landing began."""
+    pytest.importorskip("mavsdk")
+    pytest.importorskip("pymavlink")
+    r = h.service_signal(tmp_path, signal.SIGKILL, kind="mavsdk")
+    _ok(r)
+    assert r.hold_s is not None and r.hold_s <= h.TTL_S
+    assert r.land_s is not None and h.LAND_AFTER_S - 0.1 <= r.land_s
+    sp = r.extra["setpoints_after_fault"]
+    assert sp["zero"] > 0 and sp["stale"] == 0 and sp["after_landing"] == 0, sp
+
+
 def test_service_sigstop_then_sigcont_its_resumed_commands_are_not_flown(tmp_path: Path) -> None:
     r = h.service_signal(tmp_path, signal.SIGSTOP, stop_s=1.2)
     _ok(r)
