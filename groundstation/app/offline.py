@@ -12,13 +12,15 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from groundstation.config import Config
+from groundstation.core.batch_window import BatchPaperTpe, BatchWindowEstimator
 from groundstation.core.controller import as_error
 from groundstation.core.encircle import BoostState, team_commands
-from groundstation.core.estimator import PaperTpe
+from groundstation.core.estimator import Estimate, PaperTpe
 from groundstation.core.estimators import make_estimator
 from groundstation.core.virtual_target import VirtualTarget
 from groundstation.sitl.build import build_world
@@ -45,7 +47,7 @@ class TargetTrace:
 
 
 def simulate(cfg: Config, steps: int | None = None, oracle: bool = False, range_latency_s: float = 0.0,
-             latency_aware: bool = True) -> dict[str, TargetTrace]:
+             latency_aware: bool = True, batched: bool = False) -> dict[str, TargetTrace]:
     """Run ``steps`` ticks (default ``sim.steps``) of the config's scenario; per-target traces.
 
     oracle: a study of the controller alone (not a real run): the controller is given the true
@@ -56,6 +58,10 @@ def simulate(cfg: Config, steps: int | None = None, oracle: bool = False, range_
         range's time (as the service's time alignment gives them). latency_aware: the estimator is
         told each range's measurement time (``range_t_s``; the paper's TPE has no time and ignores
         it); False: the range is taken as of the tick it arrives at, as the service does today.
+    batched: every team's estimator update of a tick in one vectorized call
+        (:mod:`groundstation.core.batch_window`: ``paper`` and ``window`` estimators, ranges on time;
+        the same results to the last bit, ``tests/unit/test_batch_estimators.py``); the controller
+        still runs team by team.
     """
     steps = cfg.sim.steps if steps is None else steps
     if not (range_latency_s >= 0.0 and math.isfinite(range_latency_s)):
@@ -66,6 +72,8 @@ def simulate(cfg: Config, steps: int | None = None, oracle: bool = False, range_
         v.position_m[2] = cfg.limits.altitude_m
     teams = {t.id: (t, make_estimator(cfg.estimator.kind, cfg.estimator, cfg.estimator.window,
                                           t.initial_estimate_m)) for t in cfg.targets}
+    batch = _make_batch(cfg, range_latency_s) if batched else None
+    team_row = {t.id: i for i, t in enumerate(cfg.targets)}
     boost = {t.id: BoostState() for t in cfg.targets}
     last_v: dict[str, tuple[float, float, float]] = {}
     ranged_s: dict[str, float] = {}  # each agent's last commanded velocity, as the service keeps it
@@ -86,12 +94,15 @@ def simulate(cfg: Config, steps: int | None = None, oracle: bool = False, range_
     for k in range(steps):
         t_s = world.t_s
         sensed = {aid: {s.target_id: s for s in world.sense(aid)} for aid in world.vehicles}
+        batch_est = _batch_step(batch, cfg, world, sensed, virtual, k, team_row) if batch is not None else {}
         for tid, (tcfg, estimator) in teams.items():
             members = [a for a in tcfg.agents if a in world.vehicles]
             if not members:
                 continue
             pos = np.array([world.vehicles[a].position_m[:2] for a in members])
-            if tid in virtual:
+            if batch is not None:  # measured once, by the batched step
+                rng = batch_est[tid][1][: len(members)]
+            elif tid in virtual:
                 vr = [virtual[tid].measure(p, k) for p in pos]
                 rng = np.array([r.range_m if r is not None and r.range_m is not None else np.nan for r in vr])
             else:
@@ -112,7 +123,9 @@ def simulate(cfg: Config, steps: int | None = None, oracle: bool = False, range_
                 at_pos, rng_t = pos, None
             if int(np.count_nonzero(np.isfinite(rng))) >= 2 or tid not in ranged_s:
                 ranged_s[tid] = t_s  # as the service: service.ranges_lost_hold_s
-            if rng_t is not None and latency_aware and not isinstance(estimator, PaperTpe):
+            if batch is not None:
+                est = batch_est[tid][0]
+            elif rng_t is not None and latency_aware and not isinstance(estimator, PaperTpe):
                 est = estimator.update(at_pos, rng, t_s, cfg.sim.range_noise_m, range_t_s=rng_t)
             else:
                 est = estimator.update(at_pos, rng, t_s, cfg.sim.range_noise_m)  # as the service in lockstep
@@ -146,6 +159,53 @@ def simulate(cfg: Config, steps: int | None = None, oracle: bool = False, range_
     return {tid: TargetTrace(est_err[tid], as_err[tid], list(world.targets[tid].jump_ticks), health[tid],
                              agents_m[tid], target_m[tid], estimate_m[tid], cov_m2[tid], ranges_m[tid])
             for tid in teams}
+
+
+def _make_batch(cfg: Config, range_latency_s: float) -> BatchWindowEstimator | BatchPaperTpe:
+    """One batched estimator for every team of ``cfg`` (rows in ``cfg.targets`` order, teams padded with
+    missing ranges to the largest team)."""
+    kind = cfg.estimator.kind
+    if kind not in ("window", "paper"):
+        raise ValueError(f"batched=True runs the 'window' and 'paper' estimators, not estimator.kind {kind!r}")
+    if range_latency_s > 0.0:
+        raise ValueError("batched=True takes ranges on time (range_latency_s = 0)")
+    n_agents = max(2, *(len(t.agents) for t in cfg.targets)) if cfg.targets else 2
+    s0 = np.array([t.initial_estimate_m for t in cfg.targets], dtype=float).reshape(-1, 2)
+    if kind == "window":
+        return BatchWindowEstimator(cfg.estimator.window, s0, n_agents, tpe=cfg.estimator)
+    return BatchPaperTpe(cfg.estimator, s0, n_agents)
+
+
+def _batch_step(batch: BatchWindowEstimator | BatchPaperTpe, cfg: Config, world: Any,
+                sensed: dict[str, dict[str, Any]], virtual: dict[str, VirtualTarget], k: int,
+                team_row: dict[str, int]) -> dict[str, tuple[Estimate, np.ndarray]]:
+    """The estimates and ranges (A,) of tick ``k`` of every team with a member in the world: one batched update, the
+    positions and ranges gathered as the per-team loop gathers them (a virtual target measured here,
+    in team order, as the per-team loop does; its model draws only its own noise)."""
+    a_n = batch.n_agents
+    rows, pos_l, rng_l, ids = [], [], [], []
+    for tcfg in cfg.targets:
+        members = [a for a in tcfg.agents if a in world.vehicles]
+        if not members:
+            continue
+        pos = np.full((a_n, 2), np.nan)
+        rng = np.full(a_n, np.nan)
+        pos[: len(members)] = [world.vehicles[a].position_m[:2] for a in members]
+        tid = tcfg.id
+        if tid in virtual:
+            vr = [virtual[tid].measure(p, k) for p in pos[: len(members)]]
+            rng[: len(members)] = [r.range_m if r is not None and r.range_m is not None else np.nan for r in vr]
+        else:
+            rng[: len(members)] = [(sensed[a][tid].range_m if sensed[a][tid].range_m is not None else np.nan)
+                                   for a in members]
+        rows.append(team_row[tid])
+        pos_l.append(pos)
+        rng_l.append(rng)
+        ids.append(tid)
+    if not rows:
+        return {}
+    out = batch.update(np.array(rows), np.array(pos_l), np.array(rng_l), world.t_s, cfg.sim.range_noise_m)
+    return {tid: (out.estimate(i), rng_l[i]) for i, tid in enumerate(ids)}
 
 
 def lost(trace: TargetTrace, settled: np.ndarray, threshold_m: float = 5.0) -> bool:
