@@ -375,7 +375,10 @@ class BatchWindowEstimator:
         active = np.ones(n_p, dtype=bool)
 
         def evaluate(rows: IntArray) -> None:
-            r[rows], J[rows] = self._residuals(*(x[rows] for x in win), s[rows], v[rows], t[rows])
+            if len(rows) == n_p:  # every problem: no gather
+                r[:], J[:] = self._residuals(*win, s, v, t)
+            else:
+                r[rows], J[rows] = self._residuals(*(x[rows] for x in win), s[rows], v[rows], t[rows])
             dv = v[rows] - v_prior[rows]
             for mm, g_idx in self._groups(m[rows]):
                 q = rows[g_idx]
