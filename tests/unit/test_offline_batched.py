@@ -48,3 +48,13 @@ def test_batched_simulate_refuses_what_it_does_not_batch() -> None:
     track = cfg.replace(estimator=dataclasses.replace(cfg.estimator, kind="track"))
     with pytest.raises(ValueError, match="'track'"):
         simulate(track, steps=2, batched=True)
+
+
+def test_bench_batch_prints_its_table(capsys: pytest.CaptureFixture[str]) -> None:
+    from groundstation.app import bench_batch
+
+    assert bench_batch.main(["--agents", "2", "4", "--steps", "5"]) == 0  # 0: the batched runs equalled the per-team
+    out = capsys.readouterr().out.splitlines()
+    rows = [line for line in out if line.strip().split("|")[0].strip().isdigit()]
+    assert [int(r.split("|")[0]) for r in rows] == [2, 4]
+    assert all(r.rstrip().endswith("yes") for r in rows)
