@@ -311,29 +311,31 @@ class BatchWindowEstimator:
 
     # ------------------------------------------------------------------ model
     @staticmethod
-    def _residuals(X: FloatArray, D: FloatArray, T: FloatArray, Wt: FloatArray, s: FloatArray, v: FloatArray,
-                   t: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Whitened residuals (P, M) and Jacobians (P, M, 4) of P problems over their windows (P, M[, 2])."""
+    def _residuals(X0: FloatArray, X1: FloatArray, D: FloatArray, T: FloatArray, Wt: FloatArray, s: FloatArray,
+                   v: FloatArray, t: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Whitened residuals (P, M) and Jacobians (P, M, 4) of P problems over their windows (x, y of the
+        agents, ranges, times, weights: (P, M) each); ``WindowEstimator._residuals``' arithmetic per element."""
         dt = T - t[:, None]
-        diff = s[:, None, :] + dt[:, :, None] * v[:, None, :] - X
-        dist = np.maximum(np.sqrt(diff[:, :, 0] * diff[:, :, 0] + diff[:, :, 1] * diff[:, :, 1]), 1e-9)
-        u = diff / dist[:, :, None]
-        J = np.empty((*X.shape[:2], 4))
-        J[:, :, :2] = -u * Wt[:, :, None]
-        J[:, :, 2:] = J[:, :, :2] * dt[:, :, None]
+        dx = s[:, 0:1] + dt * v[:, 0:1] - X0
+        dy = s[:, 1:2] + dt * v[:, 1:2] - X1
+        dist = np.maximum(np.sqrt(dx * dx + dy * dy), 1e-9)
+        J = np.empty((*D.shape, 4))
+        j0 = -(dx / dist) * Wt
+        j1 = -(dy / dist) * Wt
+        J[:, :, 0], J[:, :, 1], J[:, :, 2], J[:, :, 3] = j0, j1, j0 * dt, j1 * dt
         return (D - dist) * Wt, J
 
     @staticmethod
     def _compact(win: tuple[FloatArray, FloatArray, FloatArray, FloatArray]
-                 ) -> tuple[tuple[FloatArray, FloatArray, FloatArray, FloatArray], IntArray]:
+                 ) -> tuple[tuple[FloatArray, ...], IntArray]:
         """Each problem's window rows with a range first, in window order (the per-team estimator's rows),
-        and their number per problem: the sums then run over exactly the per-team rows."""
+        as (x, y, ranges, times, weights), and their number per problem: the sums then run over exactly
+        the per-team rows."""
         live = win[3] > 0.0
         order = np.argsort(~live, axis=1, kind="stable")
         m = live.sum(axis=1)
-        cut = int(m.max(initial=0))
-        order = order[:, :cut]
-        return (np.take_along_axis(win[0], order[:, :, None], axis=1),
+        order = order[:, :int(m.max(initial=0))]
+        return (np.take_along_axis(win[0][:, :, 0], order, axis=1), np.take_along_axis(win[0][:, :, 1], order, axis=1),
                 *(np.take_along_axis(x, order, axis=1) for x in win[1:])), m
 
     @staticmethod
@@ -362,7 +364,8 @@ class BatchWindowEstimator:
                v_prior: FloatArray, t: FloatArray, fit_v: BoolArray) -> tuple[FloatArray, FloatArray, FloatArray,
                                                                               FloatArray, IntArray]:
         """Gauss-Newton of P problems at once (``WindowEstimator._solve`` per row, its branches as masks);
-        ``win`` compacted (:meth:`_compact`). Returns (s, v, cost, J, rows per problem)."""
+        ``win``: the padded windows (X (P, M, 2), D, T, Wt), compacted here (:meth:`_compact`). Returns
+        (s, v, cost, J, rows per problem)."""
         p = self.params
         win, m = self._compact(win)
         n_p = len(s0)
@@ -370,8 +373,8 @@ class BatchWindowEstimator:
         wv2 = 1.0 / (p.sigma_v_mps * p.sigma_v_mps)
         cost = np.full(n_p, np.inf)
         n = np.full(n_p, np.inf)
-        J = np.zeros((*win[0].shape[:2], 4))
-        r = np.zeros(win[1].shape)
+        J = np.zeros((*win[2].shape, 4))
+        r = np.zeros(win[2].shape)
         active = np.ones(n_p, dtype=bool)
 
         def evaluate(rows: IntArray) -> None:
