@@ -504,7 +504,7 @@ def _main(argv: list[str] | None = None) -> int:
             return _run_sim(with_shards(cfg, shards=args.shards), args)
         if args.command is None and (args.driver != "sitl" or args.driver_agents or args.mocap
                                      or args.ranging != "sensor") and not args.sitl:
-            parser.error("--driver, --driver-agents, --mocap and --ranging go with --sitl (a dry run: "
+            parser.error("--driver, --driver-agents and --mocap go with --sitl, as does --ranging (a dry run: "
                          "groundstation --sitl --driver tello)")
         if args.command == "fly" or (not args.sitl and args.config is not None):
             return _run_fly(cfg, args)
