@@ -557,7 +557,8 @@ class BatchWindowEstimator:
         fit_v = np.full(k_n, p.velocity) & (count >= 3)
         # --- Gauss-Newton, one flat batch of (team, start) problems
         pk, ps = np.nonzero(present)
-        win = (X.reshape(k_n, -1, 2)[pk], D.reshape(k_n, -1)[pk], T.reshape(k_n, -1)[pk], Wt.reshape(k_n, -1)[pk])
+        mw = w_n * a_n  # rows of a padded window
+        win = (X.reshape(k_n, mw, 2)[pk], D.reshape(k_n, mw)[pk], T.reshape(k_n, mw)[pk], Wt.reshape(k_n, mw)[pk])
         sol_s, sol_v, sol_c, sol_J, sol_m = self._solve(win, starts[pk, ps], v[pk], t[pk], fit_v[pk])
         cost = np.full((k_n, n_s), np.inf)
         cost[pk, ps] = sol_c
@@ -594,8 +595,8 @@ class BatchWindowEstimator:
         # empty ticks: the Jacobian at the propagated state over what is left of the window
         e_idx = np.flatnonzero(empty & (count > 0))
         if len(e_idx):
-            ewin, em = self._compact((X.reshape(k_n, -1, 2)[e_idx], D.reshape(k_n, -1)[e_idx],
-                                      T.reshape(k_n, -1)[e_idx], Wt.reshape(k_n, -1)[e_idx]))
+            ewin, em = self._compact((X.reshape(k_n, w_n * a_n, 2)[e_idx], D.reshape(k_n, w_n * a_n)[e_idx],
+                                      T.reshape(k_n, w_n * a_n)[e_idx], Wt.reshape(k_n, w_n * a_n)[e_idx]))
             _, eJ = self._residuals(*ewin, s_new[e_idx], v_new[e_idx], t[e_idx])
             info[e_idx] = self._gram2(eJ, em)
         mirror_keep = empty & has_m

@@ -143,6 +143,18 @@ def test_hypot_is_math_hypot() -> None:
     np.testing.assert_array_equal(got, want)
 
 
+def test_no_teams_and_default_times() -> None:
+    """An update of no team is a no-op; without ``t_s`` each team's clock advances by 1 s, as per team."""
+    batch = BatchWindowEstimator(WindowParams(), np.zeros((2, 2)), 2)
+    assert batch.update([], np.zeros((0, 2, 2)), np.zeros((0, 2))).position_m.shape == (0, 2)
+    per = WindowEstimator(WindowParams(), (0.0, 0.0))
+    x = np.array([[1.0, 0.0], [-1.0, 0.5]])
+    for k in range(5):
+        e = per.update(x + 0.1 * k, np.array([2.0, 2.5]))
+        same(e, batch.update([1], (x + 0.1 * k)[None], np.array([[2.0, 2.5]])), 0)
+    assert batch.t_s[1] == per.t_s == 4.0 and math.isnan(batch.t_s[0])
+
+
 def test_bad_shapes_are_named() -> None:
     batch = BatchWindowEstimator(WindowParams(), np.zeros((3, 2)), 2)
     with pytest.raises(ValueError, match="positions_m has shape"):
