@@ -1,8 +1,8 @@
 """The ``groundstation`` command line.
 
     groundstation --sitl                 dry run: the paper's scenario in the SITL world, lockstep, live view
-    groundstation --sitl --driver tello  the same, in real time, through the real Tello driver (or mavlink, px4)
-                                         against emulated vehicles on loopback
+    groundstation --sitl --driver tello  the same, in real time, through the real Tello driver (or mavlink, px4,
+                                         ardupilot) against emulated vehicles on loopback
     groundstation fly [--config FILE]    fly the config's vehicles: connect, pre-flight, take off, encircle, land
     groundstation --config FILE          the same as ``fly --config FILE``
     groundstation service --config FILE  the service alone
@@ -113,8 +113,9 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
                    help="factor of real time, or 'max' for lockstep as fast as possible (default: 1)")
     p.add_argument("--mode", choices=["lockstep", "realtime"],
                    help="service mode (default: service.mode, lockstep); --speed max implies lockstep")
-    p.add_argument("--estimator", choices=["paper", "window"],
-                   help="target estimator (default: estimator.kind): the paper's RLS TPE or the window estimator")
+    p.add_argument("--estimator", choices=["paper", "window", "track"],
+                   help="target estimator (default: estimator.kind): the paper's RLS TPE, the window estimator, or "
+                        "the tracking estimator (a turning-drift EKF with memory, docs/architecture.md)")
     p.add_argument("--range-noise", type=float, metavar="SIGMA_M",
                    help="SITL range noise standard deviation [m] (default: sim.range_noise_m)")
     p.add_argument("--dropout", type=float, metavar="P",
@@ -547,8 +548,8 @@ def _run_dry(cfg: Config, args: argparse.Namespace) -> int:
 
 
 def _run_driver_dry(cfg: Config, args: argparse.Namespace) -> int:
-    """``--sitl --driver tello|mavlink|px4``: the scenario flown through a real driver against emulated vehicles
-    (:mod:`groundstation.app.emulated`), in real time, as ``groundstation fly`` flies (phases, landing)."""
+    """``--sitl --driver tello|mavlink|px4|ardupilot``: the scenario flown through a real driver against emulated
+    vehicles (:mod:`groundstation.app.emulated`), in real time, as ``groundstation fly`` flies (phases, landing)."""
     from rich.console import Console
 
     from groundstation.app.emulated import prepare
@@ -556,7 +557,8 @@ def _run_driver_dry(cfg: Config, args: argparse.Namespace) -> int:
     from groundstation.app.liveview import print_summary
 
     if args.driver == "sitl":
-        raise ConfigError("--driver-agents, --mocap and --ranging need a real driver: --driver tello, mavlink or px4")
+        raise ConfigError("--driver-agents, --mocap and --ranging need a real driver: "
+                          "--driver tello, mavlink, px4 or ardupilot")
     if args.mode == "lockstep" or (args.speed is not None and args.speed != 1.0):
         raise ConfigError(f"--driver {args.driver} runs in real time at speed 1 (the emulated vehicles fly on the wall "
                           "clock): drop --mode lockstep and --speed")
