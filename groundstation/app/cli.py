@@ -145,11 +145,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --sitl: what flies the agents. sitl (default): the SITL link, lockstep. tello: the "
                         "real Tello driver (djitellopy) against emulated Tellos, each on its own 127.0.0.x; "
                         "mavlink: the real pymavlink driver against PX4-like emulated vehicles on 127.0.0.1 UDP "
-                        "ports; px4: the MAVSDK driver (px4+mavsdk://) against the same emulator, once it is "
-                        "built. A real driver runs in real time as `groundstation fly` does (connect, pre-flight, "
+                        "ports; px4: the MAVSDK driver (px4+mavsdk://) against the same emulator; ardupilot: the "
+                        "pymavlink driver's ArduPilot (GUIDED) path against emulated ArduCopters. A real driver "
+                        "runs in real time as `groundstation fly` does (connect, pre-flight, "
                         "take off, encircle for --duration, land), in the same SITL world (its target), with the "
                         "same live view, run folder and summary.json (see docs/drivers/tello.md, "
-                        "docs/drivers/px4.md)")
+                        "docs/drivers/px4.md, docs/drivers/ardupilot.md)")
     p.add_argument("--driver-agents", metavar="IDS",
                    help="with --driver: only these comma-separated agents go through that driver; the others stay "
                         "on the SITL link (a mixed team; default: every agent)")
