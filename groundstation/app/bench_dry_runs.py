@@ -14,10 +14,15 @@ measurement time on the service's clock (the range's ``t`` plus the clock offset
 service's owner; it patches :meth:`Service.step`'s source in this process and refuses to run when that source
 no longer has the three lines it patches.
 
+``--offline-cm``: no dry run; the offline loop (lockstep-equal, :mod:`groundstation.app.offline`; paper scenario,
+300 ticks, seed 0) with the world's ranges as they are and rounded to whole centimetres (the MAVLink
+DISTANCE_SENSOR's resolution), settled p95 |e_hat| and |e_s| of each.
+
 Run::
 
     .venv/bin/python -m groundstation.app.bench_dry_runs -- --sitl --driver px4 --headless --no-plots
     .venv/bin/python -m groundstation.app.bench_dry_runs --range-times -- --sitl --driver tello --mocap --headless
+    .venv/bin/python -m groundstation.app.bench_dry_runs --offline-cm
 """
 
 from __future__ import annotations
@@ -51,13 +56,50 @@ def _patch_range_times() -> None:
     svcmod.Service.step = ns["step"]  # type: ignore[method-assign]
 
 
+def offline_cm(steps: int = 300) -> dict[str, dict[str, float]]:
+    """Settled p95 |e_hat| / |e_s| [m] of the offline paper scenario with exact and with whole-cm ranges."""
+    import dataclasses
+
+    import numpy as np
+
+    import groundstation.sitl.world as world_mod
+    from groundstation.app.offline import simulate
+    from groundstation.config import paper_scenario
+    from groundstation.core.metrics import settled_mask
+
+    cfg = paper_scenario()
+    out: dict[str, dict[str, float]] = {}
+    sense = world_mod.SimWorld.sense
+
+    def sense_cm(self: Any, agent_id: str) -> list[Any]:
+        return [dataclasses.replace(r, range_m=round(r.range_m * 100.0) / 100.0) if r.range_m is not None else r
+                for r in sense(self, agent_id)]
+
+    for name in ("exact", "whole_cm"):
+        if name == "whole_cm":
+            world_mod.SimWorld.sense = sense_cm  # type: ignore[method-assign]
+        try:
+            tr = simulate(cfg, steps)["target"]
+        finally:
+            world_mod.SimWorld.sense = sense  # type: ignore[method-assign]
+        m = settled_mask(np.arange(steps), tr.jumps)
+        out[name] = {"est_p95_m": float(np.nanpercentile(tr.est_err_m[m], 95)),
+                     "as_p95_m": float(np.nanpercentile(tr.as_err_m[m], 95))}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bench_dry_runs", description=__doc__.split("\n\n")[0])
     ap.add_argument("--range-times", action="store_true",
                     help="experiment: the service tells the estimator each range's measurement time")
+    ap.add_argument("--offline-cm", action="store_true",
+                    help="no dry run: the offline scenario with exact and whole-centimetre ranges")
     ap.add_argument("args", nargs=argparse.REMAINDER, help="after --: the groundstation arguments")
     opts = ap.parse_args(argv)
     gs_args = opts.args[1:] if opts.args[:1] == ["--"] else opts.args
+    if opts.offline_cm:
+        print(json.dumps(offline_cm()))
+        return 0
     if not gs_args:
         ap.error("give the groundstation arguments after --, e.g. -- --sitl --driver px4 --headless")
     import groundstation.app.run as run
