@@ -1,21 +1,29 @@
-"""kill -9 of the service mid-flight against a real PX4 SITL (SIH) flown by the pymavlink driver (issue 9, part 5).
+"""kill -9 of the service mid-flight against a real PX4 SITL (SIH) flown by the pymavlink driver or the MAVSDK
+driver (issue 9, part 5).
 
 Everything runs inside one ``unshare -n`` namespace with only ``lo`` up (PX4 binds 0.0.0.0): PX4 instance
 :data:`INSTANCE` (system id INSTANCE + 1, offboard link to 127.0.0.1:14540 + INSTANCE), ``groundstation
 service`` as a subprocess (real time, signed with a key from ``groundstation keygen``) and, in the client process
-(this file run as a script), the drivers: a ``mavlink+udpin://`` link, connect, arm, take off, then the host's own
-loop. The team is one agent around a virtual target (the service computes its range). Once the service flies the
-vehicle, it is killed -9; measured on the host clock: the time to the first zero set-point (the driver's
-stream) and to PX4's own report of landing (EXTENDED_SYS_STATE), and whether any command was flown after.
+(this file run as a script), the drivers: a ``mavlink+udpin://`` link (``pymavlink``) or a
+``px4+mavsdk://udpin://`` one (``mavsdk``), connect, arm, take off, then the host's own loop. The team is one agent
+around a virtual target (the service computes its range). Once the service flies the vehicle, it is killed -9;
+measured on the host clock: the time to the first zero set-point the driver streams (pymavlink: its own stream's
+command; MAVSDK: the set-point libmavsdk re-sends at 20 Hz by itself) and to PX4's own report of landing
+(EXTENDED_SYS_STATE's landed state, or AUTO_LAND in its heartbeat, read raw from the driver: its ``status()`` says
+LANDING as soon as the driver commands it, ``land_commanded_s``), and whether a non-zero set-point was streamed
+after. MAVSDK also: when its stream stopped, and whether it was still on in any sample after PX4 was seen landing
+(it must not be). Both: PX4's horizontal speed (the host's odometry) at the fault and 1 s after it.
 
-:func:`px4_kill9` (the runner's ``px4`` fault) unpacks ``../shared/px4-sitl/px4-sitl-sih.tar.xz`` (or uses
-``GS_PX4_SITL_DIR``) and runs it; it raises :class:`UnavailableError` when there is no PX4 or no ``unshare -n``.
+:func:`px4_kill9` (the runner's ``px4`` and ``px4-mavsdk`` faults; ``driver``: :data:`DRIVERS`) unpacks
+``../shared/px4-sitl/px4-sitl-sih.tar.xz`` (or uses ``GS_PX4_SITL_DIR``) and runs it; it raises
+:class:`UnavailableError` when there is no PX4, no ``unshare -n``, or (``mavsdk``) no MAVSDK driver.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import shutil
 import signal
@@ -24,7 +32,7 @@ import sys
 import tarfile
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from faults.harness import Result
@@ -32,6 +40,8 @@ if TYPE_CHECKING:
 ROOT = Path(__file__).resolve().parents[2]
 TARBALL = ROOT.parent / "shared" / "px4-sitl" / "px4-sitl-sih.tar.xz"
 INSTANCE = 2
+DRIVERS: tuple[str, ...] = ("pymavlink", "mavsdk")
+"""What flies the vehicle: ``pymavlink`` (``drivers/mavlink.py``) or ``mavsdk`` (``drivers/px4_mavsdk.py``)."""
 
 
 class UnavailableError(RuntimeError):
@@ -51,9 +61,17 @@ def _px4_dir(tmp: Path) -> Path:
     return tmp / "px4-sitl"
 
 
-def px4_kill9(tmp: Path, seed: int = 0) -> Result:
+def px4_kill9(tmp: Path, seed: int = 0, driver: str = "pymavlink") -> Result:
     from faults.harness import Result
 
+    if driver not in DRIVERS:
+        raise ValueError(f"driver {driver!r}: expected one of {', '.join(DRIVERS)}")
+    if driver == "mavsdk":
+        from groundstation.app.emulated import px4_unavailable
+
+        why = px4_unavailable()
+        if why is not None:
+            raise UnavailableError(f"the MAVSDK driver cannot load here: {why}")
     if shutil.which("unshare") is None or shutil.which("ip") is None:
         raise UnavailableError("needs unshare and ip (a loopback-only network namespace)")
     probe = subprocess.run(["unshare", "-n", "true"], capture_output=True, text=True)
@@ -64,12 +82,12 @@ def px4_kill9(tmp: Path, seed: int = 0) -> Result:
     script = (f"ip link set lo up\n"
               f"PX4_PARAM_SDLOG_BACKEND=0 {d / 'run.sh'} {INSTANCE} {work} > {tmp / 'px4.log'} 2>&1 & p0=$!\n"
               f"sleep 1\n"
-              f"timeout 120 {sys.executable} {Path(__file__).resolve()} {tmp}; rc=$?\n"
+              f"timeout 120 {sys.executable} {Path(__file__).resolve()} {tmp} {driver}; rc=$?\n"
               f"kill -INT $p0; wait $p0\n"
               f"exit $rc\n")
     res = subprocess.run(["unshare", "-n", "bash", "-c", script], capture_output=True, text=True, timeout=180,
                          cwd=ROOT)
-    r = Result("service kill -9, real PX4 SITL (pymavlink driver)")
+    r = Result(f"service kill -9, real PX4 SITL ({'MAVSDK' if driver == 'mavsdk' else 'pymavlink'} driver)")
     line = next((ln for ln in res.stdout.splitlines() if ln.startswith("PX4RESULT ")), None)
     if line is None:
         r.check(False, f"no result (status {res.returncode}): {res.stdout[-1500:]} {res.stderr[-1500:]}")
@@ -85,7 +103,7 @@ def px4_kill9(tmp: Path, seed: int = 0) -> Result:
 # --------------------------------------------------------------------------- the client, inside the namespace
 
 
-def _client(tmp: Path) -> dict[str, object]:
+def _client(tmp: Path, driver: str) -> dict[str, object]:
     sys.path.insert(0, str(ROOT / "tests"))
     from faults import harness as h
     from groundstation.app.launcher import Stack
@@ -98,7 +116,8 @@ def _client(tmp: Path) -> dict[str, object]:
     base = paper_scenario()
     motion = dataclasses.replace(base.targets[0].motion, jumps_enabled=False, initial_m=(0.0, 0.0))
     cfg = base.replace(
-        links=(LinkConfig("px4", f"mavlink+udpin://127.0.0.1:{14540 + INSTANCE}"),),
+        links=(LinkConfig("px4", f"px4+mavsdk://udpin://127.0.0.1:{14540 + INSTANCE}" if driver == "mavsdk"
+                          else f"mavlink+udpin://127.0.0.1:{14540 + INSTANCE}"),),
         agents=(AgentConfig("p1", link="px4", vehicle={"system_id": INSTANCE + 1},
                             frame=FrameParams(origin_m=(0.0, 0.0, 0.0), convention="ned"),
                             initial_position_m=(0.0, 0.0)),),
@@ -124,8 +143,22 @@ def _client(tmp: Path) -> dict[str, object]:
         v = host.vehicle("p1")
 
         def moving() -> bool:
+            if driver == "mavsdk":  # the set-point libmavsdk re-sends at 20 Hz (None: its stream stopped)
+                sp = v._sent  # type: ignore[attr-defined]
+                return sp is not None and (sp[0], sp[1]) != (0.0, 0.0)
             c = v._cmd  # type: ignore[attr-defined]  # the set-point the driver streams (None: zero)
             return c is not None and (c.vx_mps, c.vy_mps) != (0.0, 0.0) and time.monotonic() < c.valid_until_s
+
+        def streaming() -> bool:
+            return driver != "mavsdk" or v._sent is not None  # type: ignore[attr-defined]
+
+        speeds: list[tuple[float, float]] = []
+
+        def on_odom(kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:  # the host's odom [world]
+            speeds.append((time.monotonic(), math.hypot(float(msg["vx"]), float(msg["vy"]))))
+
+        assert stack.drv_bus is not None
+        stack.drv_bus.subscribe(stack.drv_bus.keys.odom("p1"), on_odom)
 
         end = time.monotonic() + 20.0
         while not moving() and time.monotonic() < end:
@@ -138,34 +171,73 @@ def _client(tmp: Path) -> dict[str, object]:
         t0 = time.monotonic()
         svc.signal(signal.SIGKILL)
         end = t0 + h.LAND_AFTER_S + 10.0
+        stream_stop: float | None = None
+        t_cmd: float | None = None  # the driver's landing (its status says LANDING as soon as it commands it)
+        streamed_landing = 0  # samples in which MAVSDK's stream was still on after PX4 was seen landing
+        changes: list[tuple[float, str]] = []  # (s after the fault, what the driver and PX4 said), when it changed
+
+        def px4_landing() -> bool:  # PX4's own word: EXTENDED_SYS_STATE's landed state, or AUTO_LAND in the heartbeat
+            return (v._landed in (LandedState.LANDING, LandedState.ON_GROUND)  # type: ignore[attr-defined]
+                    or v.mode == "auto.land")  # type: ignore[attr-defined]
+
+        def note_state(now: float) -> None:
+            st = (f"{getattr(v, '_state', '')} streaming={streaming()} px4 "
+                  f"{v._landed.name} {v.mode}")  # type: ignore[attr-defined]
+            if not changes or changes[-1][1] != st:
+                changes.append((round(now - t0, 3), st))
+
         while time.monotonic() < end:
             now = time.monotonic()
             if t["hold"] is None and not moving():
                 t["hold"] = now - t0
             elif t["hold"] is not None and moving():
                 flown += 1
-            if v.status().landed_state in (LandedState.LANDING, LandedState.ON_GROUND):
+            if t_cmd is None and v.status().landed_state in (LandedState.LANDING, LandedState.ON_GROUND):
+                t_cmd = now - t0
+            landing = px4_landing()
+            on = streaming()  # read after PX4's state: on now means on after PX4 was seen landing
+            if stream_stop is None and not on:
+                stream_stop = now - t0
+            note_state(now)
+            if landing:
                 t["land"] = now - t0
+                streamed_landing += on
                 break
             time.sleep(0.005)
+        more: dict[str, object] = {"land_commanded_s": None if t_cmd is None else round(t_cmd, 3)}
         if t["land"] is None:
             notes.append("PX4 never reported landing")
         down = time.monotonic() + 30.0
-        while v.status().landed_state is not LandedState.ON_GROUND and time.monotonic() < down:
-            time.sleep(0.1)
+        while v._landed is not LandedState.ON_GROUND and time.monotonic() < down:  # type: ignore[attr-defined]
+            streamed_landing += streaming()
+            note_state(time.monotonic())
+            time.sleep(0.02)
+        note_state(time.monotonic())
+        if driver == "mavsdk":
+            more["stream_stopped_s"] = None if stream_stop is None else round(stream_stop, 3)
+            more["streamed_while_landing"] = streamed_landing
+            if stream_stop is None or streamed_landing:
+                notes.append(f"MAVSDK's stream not stopped before PX4 reported landing (stopped {stream_stop} s; "
+                             f"{streamed_landing} samples streaming while landing): {changes[:30]}")
+        more["changes"] = changes[:30]
         touchdown = time.monotonic() - t0
         if t["hold"] is not None and t["hold"] > h.TTL_S + h.SLACK_S:
             notes.append(f"hold after {t['hold']:.3f} s")
-        if t["land"] is not None and t["land"] > h.LAND_AFTER_S + h.TTL_S + 1.0:  # PX4's landed state: 5 Hz
+        if t["land"] is not None and t["land"] > h.LAND_AFTER_S + h.TTL_S + 1.0:  # landed state 5 Hz, mode 1 Hz
             notes.append(f"PX4 reported landing after {t['land']:.3f} s")
         if flown:
             notes.append(f"{flown} samples flew after the hold")
+        after = [sp for at, sp in speeds if at >= t0 + 1.0]
+        more["speed_1s_after_mps"] = round(after[0], 3) if after else None
+        before = [sp for at, sp in speeds if t0 - 0.5 <= at < t0]
+        more["speed_at_fault_mps"] = round(before[-1], 3) if before else None
         return {"hold_s": t["hold"], "land_s": t["land"], "touchdown_s": round(touchdown, 2),
-                "flown_after_hold": flown, "notes": notes}
+                "flown_after_hold": flown, "notes": notes, **more}
     finally:
         stack.close("px4 fault scenario over")
         svc.kill()
 
 
 if __name__ == "__main__":
-    print("PX4RESULT " + json.dumps(_client(Path(sys.argv[1]))), flush=True)
+    print("PX4RESULT " + json.dumps(_client(Path(sys.argv[1]), sys.argv[2] if len(sys.argv) > 2 else "pymavlink")),
+          flush=True)

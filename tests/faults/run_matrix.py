@@ -2,6 +2,7 @@
 
     .venv/bin/python tests/faults/run_matrix.py --runs 10          # from the repository's root
     .venv/bin/python tests/faults/run_matrix.py --runs 3 --only kill9,bus
+    .venv/bin/python tests/faults/run_matrix.py --runs 3 --only px4,px4-mavsdk   # the real PX4 SITL
 
 Each run uses its own seed (0 .. N-1: the proxy's faults and the SITL world) and its own ports; everything is
 on 127.0.0.1. Columns: the worst time over all runs and vehicles from the fault to a hold and to the start of
@@ -44,13 +45,21 @@ SCENARIOS: dict[str, Scenario] = {
     "tello-stall": lambda tmp, seed: links.tello_link(seed, faults=Faults(), cycles=3, stall_s=0.5),
     "mavlink-stall": lambda tmp, seed: links.mavlink_link(seed, faults=Faults(), cycles=3, stall_s=0.5),
     "px4": lambda tmp, seed: px4.px4_kill9(tmp, seed),
+    "px4-mavsdk": lambda tmp, seed: px4.px4_kill9(tmp, seed, driver="mavsdk"),
 }
-DEFAULT = [n for n in SCENARIOS if n != "px4"]
-"""The real PX4 SITL takes about a core and half a minute per run: only with ``--only px4``."""
+DEFAULT = [n for n in SCENARIOS if not n.startswith("px4")]
+"""The real PX4 SITL takes about a core and half a minute per run: only with ``--only px4`` or ``px4-mavsdk``."""
 
 
 def _fmt(x: float | None) -> str:
     return "–" if x is None else f"{x:.2f} s"
+
+
+def _span(xs: list[float | None], unit: str = " s") -> str:
+    have = [x for x in xs if x is not None]
+    missing = len(xs) - len(have)
+    text = f"{min(have):.2f} to {max(have):.2f}{unit}" if have else "never"
+    return text + (f" ({missing} run(s): never)" if missing and have else "")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -100,6 +109,11 @@ def main(argv: list[str] | None = None) -> int:
             extra = (f"set-points reaching the vehicle after the fault: zero {sum(x.get('zero', 0) for x in sp)}, "
                      f"stale {sum(x.get('stale', 0) for x in sp)}, after the landing began "
                      f"{sum(x.get('after_landing', 0) for x in sp)}")
+        if name == "px4-mavsdk":
+            stops = [r.extra.get("stream_stopped_s") for r in results]
+            spd = [r.extra.get("speed_1s_after_mps") for r in results]
+            extra = (f"MAVSDK's stream stopped {_span(stops)} after the fault; PX4's speed 1 s after it "
+                     f"{_span(spd, ' m/s')}")
         if name.endswith("-stall"):
             n_stale = sum(r.extra.get("replayed_after_return", 0) for r in results)
             lasted = max(r.extra.get("replay_lasted_s", 0.0) for r in results)

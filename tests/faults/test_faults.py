@@ -104,20 +104,26 @@ def test_a_lossy_mavlink_link_holds_at_every_deadline_and_lands() -> None:
 
 
 @pytest.mark.slow
-def test_service_kill9_against_a_real_px4(tmp_path: Path) -> None:
-    """Opt-in (GS_FAULTS_PX4=1): about 16 s and most of a core for PX4; tests/faults/run_matrix.py --only px4."""
+@pytest.mark.parametrize("driver", ["pymavlink", "mavsdk"])
+def test_service_kill9_against_a_real_px4(tmp_path: Path, driver: str) -> None:
+    """Opt-in (GS_FAULTS_PX4=1): about 20 s each and most of a core for PX4; tests/faults/run_matrix.py --only
+    px4,px4-mavsdk. With MAVSDK, its stream (which re-sends the last set-point by itself) must stop before PX4
+    reports the landing."""
     import os
 
     from faults import px4
 
     if os.environ.get("GS_FAULTS_PX4") != "1":
-        pytest.skip("set GS_FAULTS_PX4=1 (a real PX4 SITL: about 16 s and most of a core)")
+        pytest.skip("set GS_FAULTS_PX4=1 (a real PX4 SITL: about 20 s and most of a core)")
     try:
-        r = px4.px4_kill9(tmp_path)
+        r = px4.px4_kill9(tmp_path, driver=driver)
     except px4.UnavailableError as exc:
         pytest.skip(str(exc))
     _ok(r)
     assert r.hold_s is not None and r.hold_s <= h.TTL_S and r.bad == 0
+    if driver == "mavsdk":
+        assert r.extra["stream_stopped_s"] is not None and r.land_s is not None
+        assert r.extra["stream_stopped_s"] <= r.land_s
 
 
 def test_a_restarted_service_flies_only_after_groundstation_control_resume(tmp_path: Path) -> None:
