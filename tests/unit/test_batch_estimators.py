@@ -143,6 +143,25 @@ def test_hypot_is_math_hypot() -> None:
     np.testing.assert_array_equal(got, want)
 
 
+def test_padding_to_a_larger_team_changes_nothing() -> None:
+    """Teams of 2 in a batch of 4-agent rows (the missing agents NaN, as a service with room for
+    outside agents would pass them): the per-team results, to the last bit."""
+    n, steps = 6, 60
+    pos, rng, s0 = scenario(11, n, steps)
+    pad_pos = np.concatenate([pos, np.full((steps, n, 2, 2), np.nan)], axis=2)
+    pad_rng = np.concatenate([rng, np.full((steps, n, 2), np.nan)], axis=2)
+    per = [WindowEstimator(WindowParams(), tuple(s0[i])) for i in range(n)]
+    tpe = [PaperTpe(TpeParams(), tuple(s0[i])) for i in range(n)]
+    batch = BatchWindowEstimator(WindowParams(), s0, 4)
+    btpe = BatchPaperTpe(TpeParams(), s0, 4)
+    for k in range(steps):
+        b = batch.update(np.arange(n), pad_pos[k], pad_rng[k], k * DT, 0.01)
+        bt = btpe.update(np.arange(n), pad_pos[k], pad_rng[k])
+        for i in range(n):
+            same(per[i].update(pos[k, i], rng[k, i], k * DT, 0.01), b, i)
+            same(tpe[i].update(pos[k, i], rng[k, i]), bt, i)
+
+
 def test_no_teams_and_default_times() -> None:
     """An update of no team is a no-op; without ``t_s`` each team's clock advances by 1 s, as per team."""
     batch = BatchWindowEstimator(WindowParams(), np.zeros((2, 2)), 2)
