@@ -43,6 +43,7 @@ from typing import TYPE_CHECKING, Any
 from groundstation.app.recorder import Recorder
 from groundstation.bus import Bus
 from groundstation.config import Config, ConfigError, ZenohSettings
+from groundstation.core.estimators import TAKES_RANGE_TIMES
 from groundstation.drivers.fleet import Fleet
 from groundstation.drivers.sitl_runner import SimRunner
 from groundstation.service.service import Service
@@ -223,6 +224,8 @@ class Stack:
             svc_side: Any = self.svc_bus
             if self.record:
                 self.recorder = Recorder(self.svc_bus, {t.id: list(t.agents) for t in cfg.targets})
+                if cfg.estimator.kind in TAKES_RANGE_TIMES:  # the real-time service gives them each range's time:
+                    self.recorder.estimate_pairing = "published"  # an estimate is of the target when it is published
                 self.recorder.start(wired=self.role == "all")
                 if self.role == "all":  # the service's own publications reach the recorder in-process
                     svc_side = TapBus(self.svc_bus, self.recorder.on_local)

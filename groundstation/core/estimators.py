@@ -18,6 +18,10 @@ ESTIMATORS = (*BASE_ESTIMATORS, "track")
 
 AnyEstimator = PaperTpe | WindowEstimator | TrackEstimator
 
+TAKES_RANGE_TIMES = frozenset({"window", "track"})
+"""The kinds whose ``update`` takes each range's measurement time (``range_t_s``) and estimates the target
+at the update's own time; the paper's TPE has no time (its estimate is of where its ranges put the target)."""
+
 
 def make_estimator(kind: str, tpe: TpeParams, window: WindowParams, initial_estimate_m: tuple[float, float],
                    track: TrackParams | None = None) -> AnyEstimator:
