@@ -396,15 +396,24 @@ class BatchWindowEstimator:
             evaluate(a_idx)
             step = np.zeros((len(a_idx), 4))
             ok = np.ones(len(a_idx), dtype=bool)
-            for mm, g_idx in self._groups(m[a_idx], fit_v[a_idx]):
+            fa = fit_v[a_idx]
+            H_all = np.zeros((len(a_idx), 4, 4))
+            g_all = np.zeros((len(a_idx), 4))
+            for mm, g_idx in self._groups(m[a_idx], fa):  # the sums: per row count (BLAS over m rows)
                 q = a_idx[g_idx]
-                fv = bool(fit_v[q[0]])
-                size = 4 if fv else 2
+                size = 4 if fa[g_idx[0]] else 2
                 Jq, rq = J[q, :mm][:, :, :size], r[q, :mm]  # the per-team layout: a view into rows of 4
                 Jt = np.swapaxes(Jq, 1, 2)
-                H = np.matmul(Jt, Jq)
-                g = np.matmul(Jt, rq[:, :, None])[:, :, 0]
+                H_all[g_idx, :size, :size] = np.matmul(Jt, Jq)
+                g_all[g_idx, :size] = np.matmul(Jt, rq[:, :, None])[:, :, 0]
+            for fv, size in ((True, 4), (False, 2)):  # the solves: one LAPACK call per matrix, in one batch
+                g_idx = np.flatnonzero(fa == fv)
+                if not len(g_idx):
+                    continue
+                H = H_all[g_idx, :size, :size]
+                g = g_all[g_idx, :size]
                 if fv:  # the normal equations with the prior on v: residual (v_prior - v) / sigma_v
+                    q = a_idx[g_idx]
                     H[:, 2, 2] += wv2
                     H[:, 3, 3] += wv2
                     g[:, 2:] += wv2 * (v[q] - v_prior[q])
