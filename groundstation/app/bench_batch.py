@@ -43,8 +43,10 @@ def _loop_s(cfg: Config, steps: int, batched: bool, reps: int) -> tuple[float, d
     return best, out
 
 
-def _estimator_s(cfg: Config, traces: dict[str, TargetTrace], steps: int, reps: int) -> tuple[float, float]:
-    """(per team, batched) seconds to replay the run's positions and ranges through the estimators."""
+def _estimator_s(cfg: Config, traces: dict[str, TargetTrace], steps: int, reps: int
+                 ) -> tuple[float, float, BatchWindowEstimator | BatchPaperTpe]:
+    """(per team, batched) seconds to replay the run's positions and ranges through the estimators, and
+    the last batched estimator (its counts of the rare branches)."""
     ids = [t.id for t in cfg.targets]
     pos = np.stack([traces[i].agents_m for i in ids], axis=1)  # (steps, teams, 2, 2)
     rng = np.stack([traces[i].ranges_m for i in ids], axis=1)  # (steps, teams, 2)
@@ -65,7 +67,7 @@ def _estimator_s(cfg: Config, traces: dict[str, TargetTrace], steps: int, reps: 
         for k in range(steps):
             batch.update(rows, pos[k], rng[k], k * cfg.dt_s, cfg.sim.range_noise_m)
         bat_best = min(bat_best, time.perf_counter() - t0)
-    return per_best, bat_best
+    return per_best, bat_best, batch
 
 
 def _same(a: dict[str, TargetTrace], b: dict[str, TargetTrace]) -> bool:
@@ -85,7 +87,7 @@ def run(agents: Sequence[int], steps: int, reps: int, kind: str) -> list[dict[st
         n_ag = sum(len(t.agents) for t in cfg.targets)
         loop_per, tr_per = _loop_s(cfg, steps, False, reps)
         loop_bat, tr_bat = _loop_s(cfg, steps, True, reps)
-        est_per, est_bat = _estimator_s(cfg, tr_per, steps, reps)
+        est_per, est_bat, batch = _estimator_s(cfg, tr_per, steps, reps)
         k = 1e6 / (n_ag * steps)
         row = {"agents": n_ag, "loop_per_team_us": loop_per * k, "loop_batched_us": loop_bat * k,
                "est_per_team_us": est_per * k, "est_batched_us": est_bat * k, "same": float(_same(tr_per, tr_bat))}
@@ -93,6 +95,10 @@ def run(agents: Sequence[int], steps: int, reps: int, kind: str) -> list[dict[st
         print(f"{n_ag:>6} | {row['loop_per_team_us']:>13.1f} | {row['loop_batched_us']:>12.1f} | "
               f"{row['est_per_team_us']:>18.1f} | {row['est_batched_us']:>17.1f} | "
               f"{est_per / est_bat:>14.1f}x | {'yes' if row['same'] else 'NO'}", flush=True)
+        if isinstance(batch, BatchWindowEstimator):
+            updates = len(cfg.targets) * steps
+            print(f"{'':>6}   rare branches: several starts in {batch.multi_start_teams} of {updates} team updates "
+                  f"({100.0 * batch.multi_start_teams / updates:.0f} %), per-problem solves {batch.fallbacks}")
     return rows
 
 
