@@ -40,6 +40,9 @@ if TYPE_CHECKING:
 ROOT = Path(__file__).resolve().parents[2]
 TARBALL = ROOT.parent / "shared" / "px4-sitl" / "px4-sitl-sih.tar.xz"
 INSTANCE = 2
+FAULTS = ("kill9", "sigstop")
+SIGSTOP_S = 1.2
+"""How long ``fault = "sigstop"`` keeps the service stopped [s] (longer than ``failsafe.service_lost_after_s``)."""
 DRIVERS: tuple[str, ...] = ("pymavlink", "mavsdk")
 """What flies the vehicle: ``pymavlink`` (``drivers/mavlink.py``) or ``mavsdk`` (``drivers/px4_mavsdk.py``)."""
 
@@ -61,11 +64,15 @@ def _px4_dir(tmp: Path) -> Path:
     return tmp / "px4-sitl"
 
 
-def px4_kill9(tmp: Path, seed: int = 0, driver: str = "pymavlink") -> Result:
+def px4_kill9(tmp: Path, seed: int = 0, driver: str = "pymavlink", fault: str = "kill9") -> Result:
+    """The service killed -9 (``fault = "kill9"``) or stopped for :data:`SIGSTOP_S` and continued (``"sigstop"``)
+    mid-flight, the vehicle a real PX4 flown by ``driver``; measured inside the namespace (module docstring)."""
     from faults.harness import Result
 
     if driver not in DRIVERS:
         raise ValueError(f"driver {driver!r}: expected one of {', '.join(DRIVERS)}")
+    if fault not in FAULTS:
+        raise ValueError(f"fault {fault!r}: expected one of {', '.join(FAULTS)}")
     if driver == "mavsdk":
         from groundstation.app.emulated import px4_unavailable
 
@@ -82,12 +89,13 @@ def px4_kill9(tmp: Path, seed: int = 0, driver: str = "pymavlink") -> Result:
     script = (f"ip link set lo up\n"
               f"PX4_PARAM_SDLOG_BACKEND=0 {d / 'run.sh'} {INSTANCE} {work} > {tmp / 'px4.log'} 2>&1 & p0=$!\n"
               f"sleep 1\n"
-              f"timeout 120 {sys.executable} {Path(__file__).resolve()} {tmp} {driver}; rc=$?\n"
+              f"timeout 120 {sys.executable} {Path(__file__).resolve()} {tmp} {driver} {fault}; rc=$?\n"
               f"kill -INT $p0; wait $p0\n"
               f"exit $rc\n")
     res = subprocess.run(["unshare", "-n", "bash", "-c", script], capture_output=True, text=True, timeout=180,
                          cwd=ROOT)
-    r = Result(f"service kill -9, real PX4 SITL ({'MAVSDK' if driver == 'mavsdk' else 'pymavlink'} driver)")
+    what = "service kill -9" if fault == "kill9" else f"service SIGSTOP {SIGSTOP_S:g} s, then SIGCONT"
+    r = Result(f"{what}, real PX4 SITL ({'MAVSDK' if driver == 'mavsdk' else 'pymavlink'} driver)")
     line = next((ln for ln in res.stdout.splitlines() if ln.startswith("PX4RESULT ")), None)
     if line is None:
         r.check(False, f"no result (status {res.returncode}): {res.stdout[-1500:]} {res.stderr[-1500:]}")
@@ -103,7 +111,7 @@ def px4_kill9(tmp: Path, seed: int = 0, driver: str = "pymavlink") -> Result:
 # --------------------------------------------------------------------------- the client, inside the namespace
 
 
-def _client(tmp: Path, driver: str) -> dict[str, object]:
+def _client(tmp: Path, driver: str, fault: str = "kill9") -> dict[str, object]:
     sys.path.insert(0, str(ROOT / "tests"))
     from faults import harness as h
     from groundstation.app.launcher import Stack
@@ -169,7 +177,8 @@ def _client(tmp: Path, driver: str) -> dict[str, object]:
                          f"service said: {svc.text[-600:]!r})")
         time.sleep(1.0)
         t0 = time.monotonic()
-        svc.signal(signal.SIGKILL)
+        svc.signal(signal.SIGKILL if fault == "kill9" else signal.SIGSTOP)
+        resumed = fault == "kill9"  # a SIGSTOPped service is continued SIGSTOP_S later: its commands must not fly
         end = t0 + h.LAND_AFTER_S + 10.0
         stream_stop: float | None = None
         t_cmd: float | None = None  # the driver's landing (its status says LANDING as soon as it commands it)
@@ -188,6 +197,9 @@ def _client(tmp: Path, driver: str) -> dict[str, object]:
 
         while time.monotonic() < end:
             now = time.monotonic()
+            if not resumed and now - t0 >= SIGSTOP_S:
+                svc.signal(signal.SIGCONT)
+                resumed = True
             if t["hold"] is None and not moving():
                 t["hold"] = now - t0
             elif t["hold"] is not None and moving():
@@ -239,5 +251,5 @@ def _client(tmp: Path, driver: str) -> dict[str, object]:
 
 
 if __name__ == "__main__":
-    print("PX4RESULT " + json.dumps(_client(Path(sys.argv[1]), sys.argv[2] if len(sys.argv) > 2 else "pymavlink")),
-          flush=True)
+    print("PX4RESULT " + json.dumps(_client(Path(sys.argv[1]), sys.argv[2] if len(sys.argv) > 2 else "pymavlink",
+                                             sys.argv[3] if len(sys.argv) > 3 else "kill9")), flush=True)

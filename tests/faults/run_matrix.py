@@ -3,6 +3,7 @@
     .venv/bin/python tests/faults/run_matrix.py --runs 10          # from the repository's root
     .venv/bin/python tests/faults/run_matrix.py --runs 3 --only kill9,bus
     .venv/bin/python tests/faults/run_matrix.py --runs 3 --only px4,px4-mavsdk   # the real PX4 SITL
+    .venv/bin/python tests/faults/run_matrix.py --runs 3 --only px4-sigstop,px4-mavsdk-sigstop
 
 Each run uses its own seed (0 .. N-1: the proxy's faults and the SITL world) and its own ports; everything is
 on 127.0.0.1. Columns: the worst time over all runs and vehicles from the fault to a hold and to the start of
@@ -46,6 +47,8 @@ SCENARIOS: dict[str, Scenario] = {
     "mavlink-stall": lambda tmp, seed: links.mavlink_link(seed, faults=Faults(), cycles=3, stall_s=0.5),
     "px4": lambda tmp, seed: px4.px4_kill9(tmp, seed),
     "px4-mavsdk": lambda tmp, seed: px4.px4_kill9(tmp, seed, driver="mavsdk"),
+    "px4-sigstop": lambda tmp, seed: px4.px4_kill9(tmp, seed, fault="sigstop"),
+    "px4-mavsdk-sigstop": lambda tmp, seed: px4.px4_kill9(tmp, seed, driver="mavsdk", fault="sigstop"),
 }
 DEFAULT = [n for n in SCENARIOS if not n.startswith("px4")]
 """The real PX4 SITL takes about a core and half a minute per run: only with ``--only px4`` or ``px4-mavsdk``."""
@@ -109,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
             extra = (f"set-points reaching the vehicle after the fault: zero {sum(x.get('zero', 0) for x in sp)}, "
                      f"stale {sum(x.get('stale', 0) for x in sp)}, after the landing began "
                      f"{sum(x.get('after_landing', 0) for x in sp)}")
-        if name == "px4-mavsdk":
+        if name in ("px4-mavsdk", "px4-mavsdk-sigstop"):
             stops = [r.extra.get("stream_stopped_s") for r in results]
             spd = [r.extra.get("speed_1s_after_mps") for r in results]
             extra = (f"MAVSDK's stream stopped {_span(stops)} after the fault; PX4's speed 1 s after it "

@@ -104,11 +104,13 @@ def test_a_lossy_mavlink_link_holds_at_every_deadline_and_lands() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("fault", ["kill9", "sigstop"])
 @pytest.mark.parametrize("driver", ["pymavlink", "mavsdk"])
-def test_service_kill9_against_a_real_px4(tmp_path: Path, driver: str) -> None:
+def test_service_kill9_or_sigstop_against_a_real_px4(tmp_path: Path, driver: str, fault: str) -> None:
     """Opt-in (GS_FAULTS_PX4=1): about 20 s each and most of a core for PX4; tests/faults/run_matrix.py --only
-    px4,px4-mavsdk. With MAVSDK, its stream (which re-sends the last set-point by itself) must stop before PX4
-    reports the landing."""
+    px4,px4-mavsdk,px4-sigstop,px4-mavsdk-sigstop. kill -9 takes the service's token: a hold at once; SIGSTOP
+    leaves it: the last command runs out (``ttl_s``) and the continued service's commands are not flown. With
+    MAVSDK, its stream (which re-sends the last set-point by itself) must stop before PX4 reports the landing."""
     import os
 
     from faults import px4
@@ -116,11 +118,12 @@ def test_service_kill9_against_a_real_px4(tmp_path: Path, driver: str) -> None:
     if os.environ.get("GS_FAULTS_PX4") != "1":
         pytest.skip("set GS_FAULTS_PX4=1 (a real PX4 SITL: about 20 s and most of a core)")
     try:
-        r = px4.px4_kill9(tmp_path, driver=driver)
+        r = px4.px4_kill9(tmp_path, driver=driver, fault=fault)
     except px4.UnavailableError as exc:
         pytest.skip(str(exc))
     _ok(r)
-    assert r.hold_s is not None and r.hold_s <= h.TTL_S and r.bad == 0
+    bound_s = h.TTL_S if fault == "kill9" else h.TTL_S + h.SLACK_S
+    assert r.hold_s is not None and r.hold_s <= bound_s and r.bad == 0
     if driver == "mavsdk":
         assert r.extra["stream_stopped_s"] is not None and r.land_s is not None
         assert r.extra["stream_stopped_s"] <= r.land_s
