@@ -243,3 +243,232 @@ def test_the_mavsdk_driver_holds_and_lands_a_real_px4_while_mavsdk_resends(tmp_p
     # PX4's own log: one activation during the stop, and one more each time it took OFFBOARD back when MAVSDK's
     # re-sending resumed with the process and then lost it again when the driver stopped that stream
     print(out, "PX4 failsafe activations:", px4_log.count("Failsafe activated"))  # the figures (pytest -s)
+
+
+LAT0_DEG = 47.397742
+"""SIH's default home latitude (SIH_LOC_LAT0): every instance starts there unless told otherwise."""
+LON0_DEG = 8.545594
+"""SIH's default home longitude (SIH_LOC_LON0)."""
+A2_EAST_M = 5.0
+"""Instance 1 starts this far east of instance 0 (its SIH home longitude moved by PX4_HOME_LON)."""
+
+TWO_PX4_TOML = """\
+# Two PX4 SITL (SIH) instances flown by `groundstation fly` around a virtual target
+# (tests/integration/test_px4_sitl.py writes it; docs/drivers/px4.md). World: x east, y north, z up.
+# a1: instance 0 (system id 1), pymavlink; a2: instance 1 (system id 2), MAVSDK, started {east:g} m east of
+# instance 0 (PX4_HOME_LON): each local NED frame's origin is its own start, so a2's is at [{east:g}, 0, 0].
+dt_s = 0.1
+
+[service]
+mode = "realtime"
+
+[failsafe]
+land_after_s = 3.0
+
+[controller]
+radius_m = 2.0
+omega_rad_per_tick = 0.05   # 0.5 rad/s: 1 m/s on the circle (the default 1.3 rad/s saturates PX4's tracking)
+alpha = -0.15               # the radial gain per tick: the default -0.85 (8.5 /s) oscillates with PX4's ~0.4 s response
+
+[limits]
+altitude_m = 2.0            # PX4's take-off is to MIS_TAKEOFF_ALT, which the drivers set to this
+max_axis_speed_mps = 3.0
+
+[flight]
+on_failure = "abort"
+connect_timeout_s = 30.0
+preflight_timeout_s = 20.0  # the estimator's local position is ready 3-5 s after PX4 starts
+takeoff_timeout_s = 45.0    # arm retries until PX4 allows it, take-off, the OFFBOARD entry
+land_timeout_s = 40.0
+
+[[links]]
+id = "px4a"
+uri = "mavlink+udpin://127.0.0.1:14540"
+
+[[links]]
+id = "px4b"
+uri = "px4+mavsdk://udpin://127.0.0.1:14541"
+
+[[agents]]
+id = "a1"
+link = "px4a"
+initial_position_m = [0.0, 0.0]
+frame = {{ origin_m = [0.0, 0.0, 0.0], yaw_rad = 0.0, convention = "ned" }}
+vehicle = {{ system_id = 1 }}
+
+[[agents]]
+id = "a2"
+link = "px4b"
+initial_position_m = [{east:g}, 0.0]
+frame = {{ origin_m = [{east:g}, 0.0, 0.0], yaw_rad = 0.0, convention = "ned" }}
+vehicle = {{ system_id = 2 }}
+
+[[targets]]
+id = "target"
+virtual = true
+agents = ["a1", "a2"]
+initial_estimate_m = [{half:g}, 1.0]
+
+[targets.motion]
+initial_m = [{half:g}, 2.0]
+jumps_enabled = false       # drift only: the settled error is then the encirclement's, not a jump's recovery
+"""
+
+
+RADIUS_M = 2.0
+"""controller.radius_m of the config: the circle's radius around the target [m]."""
+ALTITUDE_M = 2.0
+"""limits.altitude_m of the config [m]."""
+RADIUS_ERR_BOUND_M = 1.0
+"""The bound on the settled p95 of | distance to the target's truth - RADIUS_M | [m]."""
+
+
+GROUND_OFFSET_MAX_M = 0.05
+"""The largest NED z on the ground of instance 0's local frame (its origin that far above the ground) with which
+the pymavlink driver's take-off completes (see the two-PX4 test below) [m]."""
+
+GROUND_PROBE = r'''
+import json, sys, time
+from pymavlink import mavutil
+# each instance's LOCAL_POSITION_NED z on the ground [m, NED] once settled (the mean of its last 1 s of 6 s read):
+# > 0 where the local origin is above the ground. Exit 3 when instance 0's is over the bound (argv[1]).
+ms = {i: mavutil.mavlink_connection(f"udpin:127.0.0.1:{14540 + i}") for i in (0, 1)}
+zs = {i: [] for i in ms}
+t0 = time.monotonic()
+while time.monotonic() - t0 < 6.0:
+    for i, m in ms.items():
+        msg = m.recv_match(type="LOCAL_POSITION_NED", blocking=False)
+        if msg is not None:
+            zs[i].append((time.monotonic(), msg.z))
+    time.sleep(0.002)
+for m in ms.values():
+    m.close()
+end = time.monotonic()
+last = {i: [v for t, v in s if t > end - 1.0] or [float("nan")] for i, s in zs.items()}
+z = {i: round(sum(v) / len(v), 3) for i, v in last.items()}
+print("GROUNDZ " + json.dumps(z), flush=True)
+sys.exit(0 if z[0] <= float(sys.argv[1]) else 3)
+'''
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    import csv
+
+    with path.open() as fh:
+        return list(csv.DictReader(fh))
+
+
+def _p95(xs: list[float]) -> float:
+    xs = sorted(xs)
+    return xs[int(0.95 * (len(xs) - 1))]
+
+
+def encirclement(run: Path, radius_m: float, altitude_m: float) -> dict[str, dict[str, float]]:
+    """Per agent, from a run folder (``ticks.csv``, ``agents.csv``): the encirclement's figures.
+
+    The encirclement is the longest run of ticks with every agent within 0.3 m of ``altitude_m`` (take-off and
+    landing excluded; world z up [m]); settled: its second half. ``encircle_s``: its length [s];
+    ``swept_turns``: the angle the agent swept around the target's truth over it [turns]; ``radius_err_p95_m``,
+    ``radius_err_max_m``: | horizontal distance to the target's truth - ``radius_m`` | over the settled half [m];
+    ``as_err_p95_m``: ticks.csv's encirclement error over that half [m]; ``after_m``: the largest horizontal distance
+    from the agent's position at the encirclement's end in the ticks after it (the landing) [m]."""
+    import math
+
+    trows = {}
+    for r in _rows(run / "ticks.csv"):
+        if r["target_x_m"] not in ("", "nan"):
+            trows[int(r["tick"])] = r
+    pos: dict[str, dict[int, tuple[float, float, float]]] = {}
+    for r in _rows(run / "agents.csv"):
+        if r["x_m"] not in ("", "nan"):
+            pos.setdefault(r["agent"], {})[int(r["tick"])] = (float(r["x_m"]), float(r["y_m"]), float(r["z_m"]))
+    ids = sorted(pos)
+    at = sorted(k for k in trows if all(k in pos[a] and abs(pos[a][k][2] - altitude_m) < 0.3 for a in ids))
+    best: list[int] = []
+    cur: list[int] = []
+    for k in at:
+        cur = [*cur, k] if cur and k == cur[-1] + 1 else [k]
+        if len(cur) > len(best):
+            best = cur
+    assert len(best) > 20, f"no encirclement at {altitude_m} m in {run}"
+    dt_s = float(trows[best[-1]]["t_s"]) - float(trows[best[0]]["t_s"])
+    settled = best[len(best) // 2:]
+    out: dict[str, dict[str, float]] = {}
+    for a in ids:
+        def rel(k: int, a: str = a) -> tuple[float, float]:
+            return (pos[a][k][0] - float(trows[k]["target_x_m"]), pos[a][k][1] - float(trows[k]["target_y_m"]))
+
+        ang = [math.atan2(y, x) for x, y in map(rel, best)]
+        swept = abs(sum(math.remainder(b - c, math.tau) for b, c in zip(ang[1:], ang[:-1], strict=False)))
+        err = [abs(math.hypot(*rel(k)) - radius_m) for k in settled]
+        end = pos[a][best[-1]]
+        after = [math.hypot(p[0] - end[0], p[1] - end[1]) for k, p in pos[a].items() if k > best[-1]]
+        out[a] = {"encircle_s": round(dt_s, 1), "swept_turns": round(swept / math.tau, 2),
+                  "radius_err_p95_m": round(_p95(err), 3), "radius_err_max_m": round(max(err), 3),
+                  "after_m": round(max(after, default=0.0), 2)}
+    as_err = [float(trows[k]["as_err_m"]) for k in settled if trows[k]["as_err_m"] not in ("", "nan")]
+    for f in out.values():
+        f["as_err_p95_m"] = round(_p95(as_err), 3) if as_err else math.nan
+    return out
+
+
+def test_groundstation_fly_encircles_a_virtual_target_with_two_real_px4s(tmp_path: Path) -> None:
+    """Instances 0 and 1 at once, one agent each: a1 by pymavlink, a2 by MAVSDK, through ``groundstation fly``."""
+    import json
+    import math
+
+    pytest.importorskip("mavsdk")
+    pytest.importorskip("pymavlink")
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        pytest.skip("needs unshare and ip (a loopback-only network namespace)")
+    probe = subprocess.run(["unshare", "-n", "true"], capture_output=True, text=True)
+    if probe.returncode != 0:
+        pytest.skip(f"unshare -n not allowed here: {probe.stderr.strip()}")
+    d = px4_dir(tmp_path)
+    cfg = tmp_path / "px4-two-sitl.toml"
+    cfg.write_text(TWO_PX4_TOML.format(east=A2_EAST_M, half=A2_EAST_M / 2))
+    lon1 = LON0_DEG + math.degrees(A2_EAST_M / (6378137.0 * math.cos(math.radians(LAT0_DEG))))
+    out = tmp_path / "run"
+    probe = tmp_path / "ground_probe.py"
+    probe.write_text(GROUND_PROBE)
+    # COM_OBL_RC_ACT 5 (Hold) on both: without RC the default (RTL) lands at once this close to home
+    params = "PX4_PARAM_SDLOG_BACKEND=0 PX4_PARAM_COM_OBL_RC_ACT=5"
+    script = (f"ip link set lo up\n"
+              f"{params} PX4_HOME_LON={lon1:.7f} {d / 'run.sh'} 1 {tmp_path / 'w1'} > {tmp_path / 'px4-1.log'} 2>&1 "
+              f"& p1=$!\n"
+              f"for boot in 1 2 3 4; do\n"
+              f"  {params} {d / 'run.sh'} 0 {tmp_path / 'w0'} > {tmp_path / 'px4-0.log'} 2>&1 & p0=$!\n"
+              f"  timeout 20 {sys.executable} {probe} {GROUND_OFFSET_MAX_M} && break\n"
+              f"  [ $boot = 4 ] && {{ kill -INT $p0 $p1; wait; exit 7; }}\n"
+              f"  kill -INT $p0; wait $p0; rm -rf {tmp_path / 'w0'}\n"
+              f"done\n"
+              f"timeout 170 {sys.executable} -m groundstation fly --config {cfg} --duration 15 --headless "
+              f"--out {out} > {tmp_path / 'fly.log'} 2>&1; rc=$?\n"
+              f"kill -INT $p0 $p1; wait $p0 $p1\n"
+              f"exit $rc\n")
+    res = subprocess.run(["unshare", "-n", "bash", "-c", script], capture_output=True, text=True, timeout=220,
+                         cwd=ROOT)
+    fly_log = tmp_path / "fly.log"
+    text = re.sub(r"\x1b\[[0-9;]*m", "", (fly_log.read_text(errors="replace") if fly_log.exists() else "")
+                  + res.stdout + res.stderr)
+    boots = [json.loads(m) for m in re.findall(r"GROUNDZ (.*)", res.stdout)]
+    print("ground z (local NED) [m] of instances 0 and 1 at each boot of instance 0:", boots)
+    assert res.returncode != 7, f"instance 0's local origin over {GROUND_OFFSET_MAX_M} m above the ground: {boots}"
+    assert res.returncode == 0, text[-5000:]
+    summary = json.loads((out / "summary.json").read_text())
+    ok = {(p["agent_id"], p["phase"]) for p in summary["phases"] if p["ok"]}
+    for a in ("a1", "a2"):  # each vehicle: connected, passed pre-flight, took off (the OFFBOARD entry included)
+        for ph in ("connect", "preflight", "takeoff"):
+            assert (a, ph) in ok, (a, ph, summary["phases"])
+    assert summary["final_state"] == {"a1": "landed", "a2": "landed"}, summary["final_state"]
+    for i in (0, 1):  # PX4's own word: OFFBOARD entered, and the landing it detected
+        log = re.sub(r"\x1b\[[0-9;]*m", "", (tmp_path / f"px4-{i}.log").read_text(errors="replace"))
+        assert "Landing detected" in log or "Disarmed by landing" in log, (i, log[-2000:])
+
+    figures = encirclement(out, radius_m=RADIUS_M, altitude_m=ALTITUDE_M)
+    print("two PX4s:", figures, "wall_s", round(summary["wall_s"], 1))
+    for a in ("a1", "a2"):
+        f = figures[a]
+        assert f["encircle_s"] > 10.0, (a, figures)  # 15 s asked, both at flight altitude
+        assert f["swept_turns"] > 0.5, (a, figures)
+        assert f["radius_err_p95_m"] < RADIUS_ERR_BOUND_M, (a, figures)
