@@ -268,7 +268,7 @@ land_after_s = 3.0
 [controller]
 radius_m = 2.0
 omega_rad_per_tick = 0.05   # 0.5 rad/s: 1 m/s on the circle (the default 1.3 rad/s saturates PX4's tracking)
-alpha = -0.15               # the radial gain per tick: the default -0.85 (8.5 /s) oscillates with PX4's ~0.4 s response
+alpha = -0.3                # the radial gain per tick: the default -0.85 (8.5 /s) oscillates with PX4's ~0.4 s response
 
 [limits]
 altitude_m = 2.0            # PX4's take-off is to MIS_TAKEOFF_ALT, which the drivers set to this
@@ -317,8 +317,6 @@ jumps_enabled = false       # drift only: the settled error is then the encircle
 
 RADIUS_M = 2.0
 """controller.radius_m of the config: the circle's radius around the target [m]."""
-ALTITUDE_M = 2.0
-"""limits.altitude_m of the config [m]."""
 RADIUS_ERR_BOUND_M = 1.0
 """The bound on the settled p95 of | distance to the target's truth - RADIUS_M | [m]."""
 
@@ -351,6 +349,37 @@ sys.exit(0 if z[0] <= float(sys.argv[1]) else 3)
 '''
 
 
+GCS_MONITOR = r'''
+import json, sys, time
+from pymavlink import mavutil
+# PX4's own word, from its GCS link (every instance sends it to 127.0.0.1:14550): per system id, each change of
+# (armed, main mode, sub mode, landed state), one JSON line each, until killed
+m = mavutil.mavlink_connection("udpin:127.0.0.1:14550")
+state = {}
+with open(sys.argv[1], "w") as fh:
+    while True:
+        msg = m.recv_match(type=["HEARTBEAT", "EXTENDED_SYS_STATE"], blocking=True, timeout=1.0)
+        if msg is None:
+            continue
+        sid = msg.get_srcSystem()
+        s = dict(state.get(sid, {"armed": None, "main": None, "sub": None, "landed": None}))
+        if msg.get_type() == "HEARTBEAT":
+            if msg.get_srcComponent() != 1:
+                continue
+            s.update(armed=bool(msg.base_mode & 128), main=(msg.custom_mode >> 16) & 0xFF, sub=msg.custom_mode >> 24)
+        else:
+            s["landed"] = msg.landed_state
+        if s != state.get(sid):
+            state[sid] = s
+            fh.write(json.dumps({"t": round(time.monotonic(), 3), "sysid": sid, **s}) + "\n")
+            fh.flush()
+'''
+PX4_OFFBOARD = 6
+"""PX4's main mode OFFBOARD (custom_mode >> 16)."""
+PX4_AUTO, PX4_LAND = 4, 6
+"""PX4's main mode AUTO and its sub mode LAND (custom_mode >> 24)."""
+
+
 def _rows(path: Path) -> list[dict[str, str]]:
     import csv
 
@@ -363,11 +392,11 @@ def _p95(xs: list[float]) -> float:
     return xs[int(0.95 * (len(xs) - 1))]
 
 
-def encirclement(run: Path, radius_m: float, altitude_m: float) -> dict[str, dict[str, float]]:
+def encirclement(run: Path, radius_m: float, window_s: tuple[float, float]) -> dict[str, dict[str, float]]:
     """Per agent, from a run folder (``ticks.csv``, ``agents.csv``): the encirclement's figures.
 
-    The encirclement is the longest run of ticks with every agent within 0.3 m of ``altitude_m`` (take-off and
-    landing excluded; world z up [m]); settled: its second half. ``encircle_s``: its length [s];
+    window_s: the encirclement (from both vehicles in OFFBOARD to the first landing, as PX4 reported them; host
+    monotonic clock [s], that of the tables' ``t_s``); settled: its second half. ``encircle_s``: its length [s];
     ``swept_turns``: the angle the agent swept around the target's truth over it [turns]; ``radius_err_p95_m``,
     ``radius_err_max_m``: | horizontal distance to the target's truth - ``radius_m`` | over the settled half [m];
     ``as_err_p95_m``: ticks.csv's encirclement error over that half [m]; ``after_m``: the largest horizontal distance
@@ -383,14 +412,9 @@ def encirclement(run: Path, radius_m: float, altitude_m: float) -> dict[str, dic
         if r["x_m"] not in ("", "nan"):
             pos.setdefault(r["agent"], {})[int(r["tick"])] = (float(r["x_m"]), float(r["y_m"]), float(r["z_m"]))
     ids = sorted(pos)
-    at = sorted(k for k in trows if all(k in pos[a] and abs(pos[a][k][2] - altitude_m) < 0.3 for a in ids))
-    best: list[int] = []
-    cur: list[int] = []
-    for k in at:
-        cur = [*cur, k] if cur and k == cur[-1] + 1 else [k]
-        if len(cur) > len(best):
-            best = cur
-    assert len(best) > 20, f"no encirclement at {altitude_m} m in {run}"
+    best = sorted(k for k in trows if window_s[0] <= float(trows[k]["t_s"]) <= window_s[1]
+                  and all(k in pos[a] for a in ids))
+    assert len(best) > 20, f"no encirclement in {window_s} in {run}"
     dt_s = float(trows[best[-1]]["t_s"]) - float(trows[best[0]]["t_s"])
     settled = best[len(best) // 2:]
     out: dict[str, dict[str, float]] = {}
@@ -431,6 +455,8 @@ def test_groundstation_fly_encircles_a_virtual_target_with_two_real_px4s(tmp_pat
     out = tmp_path / "run"
     probe = tmp_path / "ground_probe.py"
     probe.write_text(GROUND_PROBE)
+    monitor = tmp_path / "gcs_monitor.py"
+    monitor.write_text(GCS_MONITOR)
     # COM_OBL_RC_ACT 5 (Hold) on both: without RC the default (RTL) lands at once this close to home
     params = "PX4_PARAM_SDLOG_BACKEND=0 PX4_PARAM_COM_OBL_RC_ACT=5"
     script = (f"ip link set lo up\n"
@@ -442,11 +468,12 @@ def test_groundstation_fly_encircles_a_virtual_target_with_two_real_px4s(tmp_pat
               f"  [ $boot = 4 ] && {{ kill -INT $p0 $p1; wait; exit 7; }}\n"
               f"  kill -INT $p0; wait $p0; rm -rf {tmp_path / 'w0'}\n"
               f"done\n"
+              f"{sys.executable} {monitor} {tmp_path / 'px4-states.jsonl'} & pm=$!\n"
               f"timeout 170 {sys.executable} -m groundstation fly --config {cfg} --duration 15 --headless "
               f"--out {out} > {tmp_path / 'fly.log'} 2>&1; rc=$?\n"
-              f"kill -INT $p0 $p1; wait $p0 $p1\n"
+              f"kill $pm; kill -INT $p0 $p1; wait $p0 $p1\n"
               f"exit $rc\n")
-    res = subprocess.run(["unshare", "-n", "bash", "-c", script], capture_output=True, text=True, timeout=220,
+    res = subprocess.run(["unshare", "-n", "bash", "-c", script], capture_output=True, text=True, timeout=240,
                          cwd=ROOT)
     fly_log = tmp_path / "fly.log"
     text = re.sub(r"\x1b\[[0-9;]*m", "", (fly_log.read_text(errors="replace") if fly_log.exists() else "")
@@ -454,6 +481,9 @@ def test_groundstation_fly_encircles_a_virtual_target_with_two_real_px4s(tmp_pat
     boots = [json.loads(m) for m in re.findall(r"GROUNDZ (.*)", res.stdout)]
     print("ground z (local NED) [m] of instances 0 and 1 at each boot of instance 0:", boots)
     assert res.returncode != 7, f"instance 0's local origin over {GROUND_OFFSET_MAX_M} m above the ground: {boots}"
+    states = [json.loads(ln) for ln in (tmp_path / "px4-states.jsonl").read_text().splitlines()]
+    print("PX4 states (sysid, armed, main, sub, landed):",
+          [(s["sysid"], s["armed"], s["main"], s["sub"], s["landed"]) for s in states])
     assert res.returncode == 0, text[-5000:]
     summary = json.loads((out / "summary.json").read_text())
     ok = {(p["agent_id"], p["phase"]) for p in summary["phases"] if p["ok"]}
@@ -461,11 +491,14 @@ def test_groundstation_fly_encircles_a_virtual_target_with_two_real_px4s(tmp_pat
         for ph in ("connect", "preflight", "takeoff"):
             assert (a, ph) in ok, (a, ph, summary["phases"])
     assert summary["final_state"] == {"a1": "landed", "a2": "landed"}, summary["final_state"]
-    for i in (0, 1):  # PX4's own word: OFFBOARD entered, and the landing it detected
-        log = re.sub(r"\x1b\[[0-9;]*m", "", (tmp_path / f"px4-{i}.log").read_text(errors="replace"))
-        assert "Landing detected" in log or "Disarmed by landing" in log, (i, log[-2000:])
+    for sid in (1, 2):  # PX4's own word: armed in OFFBOARD, then on the ground (landed state 1; the disarm by
+        mine = [s for s in states if s["sysid"] == sid]  # landing may come after fly ends, ~2 s later)
+        assert any(s["armed"] and s["main"] == PX4_OFFBOARD for s in mine), (sid, mine)
+        assert mine and mine[-1]["landed"] == 1, (sid, mine)
 
-    figures = encirclement(out, radius_m=RADIUS_M, altitude_m=ALTITUDE_M)
+    offboard = max(min(s["t"] for s in states if s["sysid"] == sid and s["main"] == PX4_OFFBOARD) for sid in (1, 2))
+    landing = min(s["t"] for s in states if s["main"] == PX4_AUTO and s["sub"] == PX4_LAND and s["t"] > offboard)
+    figures = encirclement(out, RADIUS_M, (offboard, landing))
     print("two PX4s:", figures, "wall_s", round(summary["wall_s"], 1))
     for a in ("a1", "a2"):
         f = figures[a]
