@@ -14,6 +14,10 @@ One PX4 instance and the driver run in the same ``unshare -n`` namespace with on
   stream, and PX4 must end out of OFFBOARD and stay there while the service keeps commanding;
   ``resume_offboard``; then the dead-man: commands stop while MAVSDK keeps re-sending, the vehicle slows to a
   hover after the deadline and lands ``land_after_s`` later.
+- Both at once through ``groundstation fly`` (a subprocess in the namespace): instances 0 and 1, agent a1 by
+  pymavlink and a2 by MAVSDK around a virtual target for 15 s; PX4's own mode and landed state read from its GCS
+  link (127.0.0.1:14550) by a passive listener; the encirclement judged from the run folder over PX4's
+  OFFBOARD-to-LAND span.
 
 Where it comes from: ``GS_PX4_SITL_DIR`` (a folder with ``run.sh`` as in the shared build, e.g. a
 user's own), else the shared tarball ``../shared/px4-sitl/px4-sitl-sih.tar.xz`` unpacked into a
@@ -437,7 +441,13 @@ def encirclement(run: Path, radius_m: float, window_s: tuple[float, float]) -> d
 
 
 def test_groundstation_fly_encircles_a_virtual_target_with_two_real_px4s(tmp_path: Path) -> None:
-    """Instances 0 and 1 at once, one agent each: a1 by pymavlink, a2 by MAVSDK, through ``groundstation fly``."""
+    """Instances 0 and 1 at once, one agent each: a1 by pymavlink, a2 by MAVSDK, through ``groundstation fly``.
+
+    Frames: SIH starts every instance at SIH_LOC_LAT0/LON0; instance 1 starts :data:`A2_EAST_M` east of it
+    (``PX4_HOME_LON``), and each local NED origin is where its instance starts, so a2's ``origin_m`` is there.
+    Instance 0 is re-booted until its local origin is at most :data:`GROUND_OFFSET_MAX_M` above the ground: the
+    pymavlink driver's take-off waits for the *local* altitude within 0.1 m, while PX4 climbs to MIS_TAKEOFF_ALT
+    above home, and SIH's ground z differs by up to about 0.55 m from boot to boot (docs/drivers/px4.md)."""
     import json
     import math
 
