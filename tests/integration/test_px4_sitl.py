@@ -359,13 +359,18 @@ from pymavlink import mavutil
 # PX4's own word, from its GCS link (every instance sends it to 127.0.0.1:14550): per system id, each change of
 # (armed, main mode, sub mode, landed state), one JSON line each, until killed
 m = mavutil.mavlink_connection("udpin:127.0.0.1:14550")
-state = {}
+state, fixes = {}, {}
 with open(sys.argv[1], "w") as fh:
     while True:
-        msg = m.recv_match(type=["HEARTBEAT", "EXTENDED_SYS_STATE"], blocking=True, timeout=1.0)
+        msg = m.recv_match(type=["HEARTBEAT", "EXTENDED_SYS_STATE", "GLOBAL_POSITION_INT"], blocking=True, timeout=1.0)
         if msg is None:
             continue
         sid = msg.get_srcSystem()
+        if msg.get_type() == "GLOBAL_POSITION_INT":  # the first fix: where the vehicle stands [deg]
+            if sid not in fixes and msg.lat != 0:
+                fixes[sid] = (msg.lat * 1e-7, msg.lon * 1e-7)
+                fh.write(json.dumps({"t": round(time.monotonic(), 3), "sysid": sid, "fix": fixes[sid]}) + "\n")
+            continue
         s = dict(state.get(sid, {"armed": None, "main": None, "sub": None, "landed": None}))
         if msg.get_type() == "HEARTBEAT":
             if msg.get_srcComponent() != 1:
@@ -491,10 +496,18 @@ def test_groundstation_fly_encircles_a_virtual_target_with_two_real_px4s(tmp_pat
     boots = [json.loads(m) for m in re.findall(r"GROUNDZ (.*)", res.stdout)]
     print("ground z (local NED) [m] of instances 0 and 1 at each boot of instance 0:", boots)
     assert res.returncode != 7, f"instance 0's local origin over {GROUND_OFFSET_MAX_M} m above the ground: {boots}"
-    states = [json.loads(ln) for ln in (tmp_path / "px4-states.jsonl").read_text().splitlines()]
+    lines = [json.loads(ln) for ln in (tmp_path / "px4-states.jsonl").read_text().splitlines()]
+    states = [s for s in lines if "fix" not in s]
+    fix = {s["sysid"]: s["fix"] for s in lines if "fix" in s}
+    if len(fix) == 2:  # where instance 1 stands from instance 0, by their first GNSS fixes [m east, m north]
+        r_m = 6378137.0
+        east_m = math.radians(fix[2][1] - fix[1][1]) * r_m * math.cos(math.radians(fix[1][0]))
+        north_m = math.radians(fix[2][0] - fix[1][0]) * r_m
+        print(f"instance 1 from instance 0: {east_m:.2f} m east, {north_m:.2f} m north")
     print("PX4 states (sysid, armed, main, sub, landed):",
           [(s["sysid"], s["armed"], s["main"], s["sub"], s["landed"]) for s in states])
     assert res.returncode == 0, text[-5000:]
+    assert len(fix) == 2 and abs(east_m - A2_EAST_M) < 1.0 and abs(north_m) < 1.0, fix  # the frames agree
     summary = json.loads((out / "summary.json").read_text())
     ok = {(p["agent_id"], p["phase"]) for p in summary["phases"] if p["ok"]}
     for a in ("a1", "a2"):  # each vehicle: connected, passed pre-flight, took off (the OFFBOARD entry included)
