@@ -452,7 +452,7 @@ def test_groundstation_fly_encircles_a_virtual_target_with_two_real_px4s(tmp_pat
     (``PX4_HOME_LON``), and each local NED origin is where its instance starts, so a2's ``origin_m`` is there.
     Instance 0 is re-booted until its local origin is at most :data:`GROUND_OFFSET_MAX_M` above the ground: the
     pymavlink driver's take-off waits for the *local* altitude within 0.1 m, while PX4 climbs to MIS_TAKEOFF_ALT
-    above home, and SIH's ground z differs by up to about 0.55 m from boot to boot (docs/drivers/px4.md)."""
+    above home, and SIH's ground z differs by up to about 0.66 m from boot to boot (docs/drivers/px4.md)."""
     import json
     import math
 
@@ -460,9 +460,9 @@ def test_groundstation_fly_encircles_a_virtual_target_with_two_real_px4s(tmp_pat
     pytest.importorskip("pymavlink")
     if shutil.which("unshare") is None or shutil.which("ip") is None:
         pytest.skip("needs unshare and ip (a loopback-only network namespace)")
-    probe = subprocess.run(["unshare", "-n", "true"], capture_output=True, text=True)
-    if probe.returncode != 0:
-        pytest.skip(f"unshare -n not allowed here: {probe.stderr.strip()}")
+    ns = subprocess.run(["unshare", "-n", "true"], capture_output=True, text=True)
+    if ns.returncode != 0:
+        pytest.skip(f"unshare -n not allowed here: {ns.stderr.strip()}")
     d = px4_dir(tmp_path)
     cfg = tmp_path / "px4-two-sitl.toml"
     cfg.write_text(TWO_PX4_TOML.format(east=A2_EAST_M, half=A2_EAST_M / 2))
@@ -525,6 +525,6 @@ def test_groundstation_fly_encircles_a_virtual_target_with_two_real_px4s(tmp_pat
     print("two PX4s:", figures, "wall_s", round(summary["wall_s"], 1))
     for a in ("a1", "a2"):
         f = figures[a]
-        assert f["encircle_s"] > 10.0, (a, figures)  # 15 s asked, both at flight altitude
+        assert f["encircle_s"] > 10.0, (a, figures)  # 15 s asked: both in OFFBOARD that long
         assert f["swept_turns"] > 0.5, (a, figures)
         assert f["radius_err_p95_m"] < RADIUS_ERR_BOUND_M, (a, figures)
