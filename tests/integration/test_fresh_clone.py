@@ -5,7 +5,7 @@ uncommitted, or a set-up step done by hand, fails here) into ``tmp_path`` and ru
 of README.md's "Quick start" code blocks, parsed from README so that this test follows README:
 the dry run (``groundstation --sitl``, 30 s of real time, no TTY so the live view goes headless)
 and the tests (``make test``, which installs the dev and hardware extras and runs ruff and the
-unit, protocol and packaging tests in the clone; the outer suite runs the rest). The inner
+packaging and layering tests in the clone; the outer suite runs the rest). The inner
 ``make test`` would run this file again: ``GS_IN_FRESH_CLONE=1`` skips it there. pip's cache is
 used as usual, so a warm machine installs without downloading.
 """
@@ -63,11 +63,13 @@ def _env(tmp: Path) -> dict[str, str]:
     tmp.mkdir(parents=True, exist_ok=True)
     env["TMPDIR"] = str(tmp)  # the inner runs' temporary files (pytest's too) stay under tmp_path
     env[GUARD] = "1"
-    # The inner `make test` runs as written (ruff over the whole clone, then pytest), but pytest
-    # selects the unit and protocol levels and the packaging checks (what the install put in the
-    # venv): the outer suite runs everything else, and the point here is that the two commands set
-    # up a clean clone. (The whole non-slow suite twice more took 2 x 210 s, over half of CI's time.)
-    env["PYTEST_ADDOPTS"] = "-m 'not slow' -k 'unit or protocol or test_packaging'"
+    # The inner `make test` runs as written (the install, ruff over the whole clone, then pytest), but
+    # pytest selects the packaging checks (what the install put in the venv: extras, entry point, the
+    # opencv stand-in) and the layering check (import-linter, a dev extra, on the installed tree): the
+    # outer suite, itself on a clean checkout in CI, runs everything else, and the point here is that
+    # the two commands set up a clean clone. (The whole non-slow suite twice more took 2 x 210 s, over
+    # half of CI's time; the unit and protocol levels 2 x 80 s.)
+    env["PYTEST_ADDOPTS"] = "-m 'not slow' -k 'test_packaging or test_layering'"
     return env
 
 
