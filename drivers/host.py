@@ -27,6 +27,7 @@ several shards; a further session, or another session for an agent already bound
 from __future__ import annotations
 
 import logging
+import math
 import secrets
 import threading
 import time
@@ -76,6 +77,12 @@ class PhaseResult:
     duration_s: float
 
 
+HOLD_SETTLE_S = 2.0
+"""``land_all``: the longest wait between the hold and the landing for a vehicle still moving [s]."""
+SETTLED_MPS = 0.5
+"""``land_all``: slow enough to start the landing [m/s, horizontal]."""
+
+
 @dataclass
 class _Slot:
     vehicle: Vehicle
@@ -93,6 +100,9 @@ class _Slot:
     last_status: VehicleStatus | None = None
     landing_on_its_own: bool = False
     """A landing the host did not order was reported (a ``failsafe_vehicle_landing`` event went out)."""
+    speed_mps: float | None = None
+    """Horizontal speed of the latest odometry [m/s, world frame], and when it came [s, ``time.monotonic``]."""
+    speed_wall_s: float = -1e18
 
 
 class DriverHost:
@@ -427,6 +437,8 @@ class DriverHost:
                     s.vehicle.hold()
                 except DriverError as exc:
                     log.warning("%s: hold before landing failed: %s", s.vehicle.agent_id, exc)
+                else:
+                    self._settle(s, min(HOLD_SETTLE_S, timeout_s / 4))
                 log.info("%s: landing (%s)", s.vehicle.agent_id, reason)
                 s.vehicle.land()
             deadline = time.monotonic() + timeout_s
@@ -436,6 +448,18 @@ class DriverHost:
                 time.sleep(0.02)
 
         return self._parallel("land", one, timeout_s, ids)
+
+    @staticmethod
+    def _settle(s: _Slot, max_s: float) -> None:
+        """After the hold, wait (at most ``max_s``) while fresh odometry shows the vehicle still moving faster than
+        :data:`SETTLED_MPS`: an autopilot's landing from speed flies on (a real PX4 went 15-25 m from 5 m/s when
+        LAND followed the hold at once). No fresh odometry (a stopped world, a silent link): no wait."""
+        end = time.monotonic() + max_s
+        while time.monotonic() < end:
+            fresh = time.monotonic() - s.speed_wall_s < 0.5
+            if not fresh or s.speed_mps is None or s.speed_mps <= SETTLED_MPS:
+                return
+            time.sleep(0.02)
 
     def emergency_stop_all(self, reason: str, ids: Iterable[str] | None = None) -> dict[str, PhaseResult]:
         """Cut the motors of every vehicle at once (an operator's kill switch: the vehicles fall)."""
@@ -465,6 +489,7 @@ class DriverHost:
         f = slot.frame
         p = f.position_to_world(odom.position_m)
         v = f.velocity_to_world(odom.velocity_mps)
+        slot.speed_mps, slot.speed_wall_s = math.hypot(v[0], v[1]), time.monotonic()
         with self._pub_lock:
             msg: dict[str, Any] = {
                 "v": 1, "t": odom.t_s, "seq": self._next_seq(slot, "odom"), "frame": "world",
