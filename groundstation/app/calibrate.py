@@ -54,16 +54,20 @@ def _say(text: str) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run ``groundstation calibrate``; 0 when the file is written, 2 when the input is refused."""
-    from groundstation.vision.calibration import (
-        CalibrationRefusedError,
-        CharucoPattern,
-        ChessboardPattern,
-        calibrate,
-        find_views,
-        write_intrinsics,
-    )
-    from groundstation.vision.markers import MarkerConfigError
-    from groundstation.vision.sources import FrameSourceError, ImageFolderSource, open_source
+    try:
+        from groundstation.vision.calibration import (
+            CalibrationRefusedError,
+            CharucoPattern,
+            ChessboardPattern,
+            calibrate,
+            find_views,
+            write_intrinsics,
+        )
+        from groundstation.vision.markers import MarkerConfigError
+        from groundstation.vision.sources import FrameSourceError, ImageFolderSource, open_source
+    except ModuleNotFoundError as exc:  # the core install has no OpenCV
+        _say(f"groundstation calibrate: needs OpenCV ({exc.name} is not installed): pip install -e '.[camera]'")
+        return 2
 
     try:
         if args.pattern == "chessboard":

@@ -35,3 +35,18 @@ def test_tello_without_a_subcommand_says_which() -> None:
 def test_calibrate_refuses_an_empty_folder(tmp_path: Path) -> None:
     r = _gs("calibrate", "--images", str(tmp_path), "--out", str(tmp_path / "cam.json"))
     assert r.returncode == 2 and "no images" in r.stderr and not (tmp_path / "cam.json").exists(), r
+
+
+def test_calibrate_without_opencv_says_which_extra(monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    """The core install (README's dry-run command) has no OpenCV: a clear message, exit 2, no traceback."""
+    import argparse
+
+    from groundstation.app import calibrate
+
+    for name in [m for m in sys.modules if m == "cv2" or m.startswith("groundstation.vision")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "cv2", None)  # import cv2 now raises ModuleNotFoundError
+    p = argparse.ArgumentParser()
+    calibrate.add_parser(p.add_subparsers(dest="command"))
+    assert calibrate.main(p.parse_args(["calibrate", "--images", ".", "--out", "x.json"])) == 2
+    assert "pip install -e '.[camera]'" in capsys.readouterr().err
