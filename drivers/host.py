@@ -707,6 +707,7 @@ class DriverHost:
         with self._lock:
             now = self.clock()
             for slot in slots:
+                was_lost = slot.gate.lost is not None
                 if alive:
                     slot.gate.service_back()
                 else:
@@ -714,7 +715,7 @@ class DriverHost:
                 if slot.flight_armed:
                     if not slot.gate.landed:
                         aid = slot.vehicle.agent_id
-                        if not alive:
+                        if not alive and not was_lost:  # once per loss: the command gap may have told it first
                             self._failsafe_event(aid, "failsafe_service_lost", f"{whose} liveliness token is "
                                                  f"gone: holding, landing in {self.land_after_s:g} s unless an "
                                                  "operator resumes")

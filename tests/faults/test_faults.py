@@ -100,7 +100,10 @@ def test_a_lossy_mavlink_link_holds_at_every_deadline_and_lands() -> None:
     pytest.importorskip("pymavlink")
     r = links.mavlink_link(cycles=3)
     _ok(r)
-    assert r.land_s is not None and r.land_s <= links.LAND_AFTER_S + 0.3
+    # the link re-sends NAV_LAND every 0.5 s until the vehicle is seen landing: with 20 % loss each way the
+    # first one (or its effect's report) is lost in about a third of the runs (measured: 2.12 s and 2.62 s
+    # in two CI runs, 2.20 s worst of 10 in the matrix), so the bound is land_after_s plus two re-sends
+    assert r.land_s is not None and r.land_s <= links.LAND_AFTER_S + 2 * 0.5 + 0.3
 
 
 @pytest.mark.slow
