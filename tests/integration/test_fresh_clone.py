@@ -18,7 +18,10 @@ import re
 import shutil
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -110,27 +113,54 @@ def _check_tests(clone: Path, out: str) -> None:
     assert (clone / ".venv" / ".installed-dev-hardware").is_file()
 
 
-@INNER
-@pytest.mark.slow
-@pytest.mark.timeout(900)
-@pytest.mark.parametrize("order", ["as-written", "reversed"])
-def test_readme_quick_start_on_a_fresh_clone(order: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+ORDERS = ("as-written", "reversed")
+
+
+def _quick_start(order: str, base: Path, say: Callable[[str, str], None]) -> None:
+    """README's two commands on a fresh clone under ``base``, in ``order``; raises on the first failure."""
     dry, tests = split_commands()
     steps = [("dry run", dry, _check_dry_run), ("tests", tests, _check_tests)]
     if order == "reversed":
         steps.reverse()
-    clone = tmp_path / "clone"
+    clone = base / "clone"
     t0 = time.monotonic()
-    sha = _clone(clone)
-    env = _env(tmp_path / "tmp")
-    def say(msg: str) -> None:
-        with capsys.disabled():
-            print(f"\n[fresh clone {sha[:10]}, {order}] {msg}", end="", flush=True)
-
-    say(f"cloned in {time.monotonic() - t0:.1f} s")
+    _clone(clone)
+    env = _env(base / "tmp")
+    say(order, f"cloned in {time.monotonic() - t0:.1f} s")
     for i, (what, cmd, check) in enumerate(steps):
-        took, out = _run(cmd, clone, env, tmp_path / f"{i}-{what.replace(' ', '-')}.log")
+        took, out = _run(cmd, clone, env, base / f"{i}-{what.replace(' ', '-')}.log")
         check(clone, out)
-        say(f"{what}: {took:.0f} s")
-    say(f"total {time.monotonic() - t0:.0f} s\n")
+        say(order, f"{what}: {took:.0f} s")
+    say(order, f"total {time.monotonic() - t0:.0f} s")
     shutil.rmtree(clone, ignore_errors=True)  # ~0.7 GB of venv; kept when the test fails
+
+
+@INNER
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_readme_quick_start_on_a_fresh_clone_in_both_orders(tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """Both orders at once, each in its own clone and venv (two threads: the commands mostly wait on pip and
+    on the dry run's 30 s of real time, so together they take about as long as one; each dry run's service
+    takes a free loopback port when the other holds 7447)."""
+    sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short=10", "HEAD"], capture_output=True,
+                         text=True).stdout.strip()
+    if not sha:
+        pytest.skip(f"{ROOT} is not a git checkout")
+    lock = threading.Lock()
+
+    def say(order: str, msg: str) -> None:
+        with lock, capsys.disabled():
+            print(f"\n[fresh clone {sha}, {order}] {msg}", end="", flush=True)
+
+    with ThreadPoolExecutor(max_workers=len(ORDERS)) as pool:
+        futures = {order: pool.submit(_quick_start, order, tmp_path / order, say) for order in ORDERS}
+        failures = []
+        for order, fut in futures.items():
+            try:
+                fut.result()
+            except BaseException as exc:  # noqa: BLE001 - report both orders' failures, not the first only
+                failures.append(f"{order}: {exc}")
+    with capsys.disabled():
+        print(flush=True)
+    assert not failures, "\n\n".join(failures)
