@@ -538,21 +538,7 @@ class MavlinkVehicle(OffboardSetpointVehicle):
                                  max(0.3, end - time.monotonic()))
         if res != mavlink.MAV_RESULT_ACCEPTED:
             raise DriverError(f"{self._name()}: take-off refused (result {res})")
-        t_cmd = time.monotonic()
-        seen_takeoff = [False]
-
-        def climbed() -> bool:  # in the air at the altitude, or PX4 says its take-off is done (loiter after takeoff)
-            # PX4 climbs to MIS_TAKEOFF_ALT above home, but SIH's local z = 0 is off the ground by a different
-            # amount each boot (-0.66 to +0.55 m measured over 28 boots): a vehicle hovering done can read
-            # less than the altitude, so its loiter after AUTO_TAKEOFF counts too (as in drivers/px4_mavsdk.py)
-            if self.mode == "auto.takeoff":
-                seen_takeoff[0] = True
-            if self._landed is not LandedState.IN_AIR or self.mode == "auto.land":
-                return False
-            up = -self._z_ned
-            return up >= altitude_m - 0.1 or (up >= 0.5 * altitude_m and self.mode == "auto.loiter"
-                                              and (seen_takeoff[0] or time.monotonic() - t_cmd > 3.0))
-
+        climbed = self._takeoff_done(altitude_m, time.monotonic())
         if not self._wait(climbed, max(0.0, end - time.monotonic())):
             raise DriverError(f"{self._name()}: take-off did not finish within {timeout_s:.1f} s "
                               f"(mode {self.mode}, {self._landed})")

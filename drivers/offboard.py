@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 from groundstation.drivers.base import (
@@ -63,6 +64,7 @@ class OffboardSetpointVehicle(Vehicle):
     _battery_pct: float | None
     _detail: Any
     _connected: bool
+    _z_ned: float
 
     def _need(self) -> None:  # pragma: no cover - every subclass has its own
         raise NotImplementedError
@@ -81,6 +83,24 @@ class OffboardSetpointVehicle(Vehicle):
     @property
     def armed(self) -> bool:  # pragma: no cover - every subclass has its own
         raise NotImplementedError
+
+    def _takeoff_done(self, altitude_m: float, commanded_wall_s: float) -> Callable[[], bool]:
+        """The test that a PX4 take-off commanded at ``commanded_wall_s`` [s, ``time.monotonic``] is done: in the
+        air (not landing) at ``altitude_m`` less 0.1 m of local height, or loitering after AUTO_TAKEOFF above half of
+        it. PX4 climbs to MIS_TAKEOFF_ALT above home, but SIH's local z = 0 sits off the ground by a different amount
+        each boot (-0.66 to +0.55 m measured over 28 boots), so a vehicle hovering done can read under the altitude."""
+        seen_takeoff = [False]
+
+        def done() -> bool:
+            if self.mode == "auto.takeoff":
+                seen_takeoff[0] = True
+            if self._landed is not LandedState.IN_AIR or self.mode == "auto.land":
+                return False
+            up = -self._z_ned
+            return up >= altitude_m - 0.1 or (up >= 0.5 * altitude_m and self.mode == "auto.loiter"
+                                              and (seen_takeoff[0] or time.monotonic() - commanded_wall_s > 3.0))
+
+        return done
 
     def command(self, cmd: VelocityCommand) -> None:
         self._need()

@@ -631,17 +631,7 @@ class Px4MavsdkVehicle(OffboardSetpointVehicle):
                        f"{self._name()}: set_takeoff_altitude")
         t_cmd = time.monotonic()
         self._link.run(self._action.takeoff(), max(0.3, end - time.monotonic()), f"{self._name()}: takeoff")
-        seen_takeoff = [False]
-
-        def climbed() -> bool:  # in the air at the altitude, or PX4 says its take-off is done (loiter after takeoff)
-            if self.mode == "auto.takeoff":
-                seen_takeoff[0] = True
-            if self._landed is not LandedState.IN_AIR or self.mode == "auto.land":
-                return False
-            up = -self._z_ned
-            return up >= altitude_m - 0.1 or (up >= 0.5 * altitude_m and self.mode == "auto.loiter"
-                                              and (seen_takeoff[0] or time.monotonic() - t_cmd > 3.0))
-
+        climbed = self._takeoff_done(altitude_m, t_cmd)
         if not self._wait(climbed, max(0.0, end - time.monotonic())):
             raise DriverError(f"{self._name()}: take-off did not finish within {timeout_s:.1f} s "
                               f"(mode {self.mode}, {self._landed}, {-self._z_ned:.2f} m up of {altitude_m:.2f} m)")
