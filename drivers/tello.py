@@ -24,9 +24,13 @@ Nothing above this module sees djitellopy. What it does and how this driver wrap
 
 Control: the link's rc thread sends ``rc a b c d`` to every flying vehicle with a valid command at
 ``rc_rate_hz`` (default 20 Hz), each converted from the current native (take-off frame) velocity with
-the vehicle's heading **at sending time** (the last state's yaw) and a yaw rate towards the yaw
-set-point (``yaw_gain_per_s`` x error, at most ``max_yaw_rate_rad_s``), scaled by ``mps_per_rc_unit``
-and clamped to -100..100. The same thread is the watchdog: it wakes at the earliest deadline, sends
+the vehicle's heading **at sending time** (the last state's yaw) and a yaw rate that tracks the yaw
+set-point (:class:`YawSetpoint`, :func:`yaw_rate_command`): the set-point's own rate of change (a least-squares
+slope over the commands of the last ``YAW_FF_WINDOW_S``) as feed-forward, plus ``yaw_gain_per_s`` x the error to
+the set-point carried on at that rate to the sending instant, at most ``max_yaw_rate_rad_s``; scaled by
+``mps_per_rc_unit`` and clamped to -100..100. (A P loop alone trails a set-point turning at w by w / gain: the
+service turns a circling agent at about 75 deg/s, so gain 4 trailed by ~20 deg, more with the set-point's 10 Hz
+steps; docs/ranging.md.) The same thread is the watchdog: it wakes at the earliest deadline, sends
 ``rc 0 0 0 0`` at once, then keeps sending it at the stream's rate while the vehicle holds (a lost zero
 or a late, reordered rc from before the deadline would otherwise leave the drone flying its last
 velocity: the Tello SDK's rc has no sequence number), and sends ``land`` ``land_after_s`` later if no
@@ -127,6 +131,81 @@ AIRBORNE_MIN_M = 0.2
 POSITION_SOURCES = ("dead_reckoning", "mission_pad", "external")
 """A Tello vehicle's ``position_source`` choices (see the module docstring)."""
 EXTERNAL_POSE_SEGMENT = "mocap"
+YAW_FF_WINDOW_S = 0.35
+"""The yaw feed-forward is the set-point's rate of change fitted over the commands of this last span [s] (3-4
+commands at the service's 10 Hz: one late command's arrival jitter moves it little)."""
+YAW_FF_GAP_S = 0.5
+"""Yaw set-points further apart than this [s] do not make a rate (a hold, a pause in the commands): the history
+starts again."""
+YAW_EXTRAPOLATE_MAX_S = 0.25
+"""The set-point is carried on at its rate for at most this long after its command arrived [s] (a command's
+``ttl_s``: after it the vehicle holds anyway)."""
+
+
+@dataclass
+class YawSetpoint:
+    """A moving yaw set-point [rad, ccw, the vehicle's native frame] built from the commands' yaws and their
+    arrival times [s, any one clock]: where it is at an instant and how fast it turns. Pure (times are
+    arguments); the Tello link keeps one per vehicle under its lock.
+
+    history: (arrival [s], unwrapped yaw [rad]) of the commands within ``YAW_FF_WINDOW_S`` of the last one.
+    frozen: the set-point no longer moves (a hold, or a command that keeps the heading): rate 0.
+    """
+
+    history: deque[tuple[float, float]]
+    frozen: bool = False
+
+    @classmethod
+    def fixed(cls, yaw_rad: float, t_s: float) -> YawSetpoint:
+        """A set-point that stays at ``yaw_rad`` (set at ``t_s``)."""
+        return cls(deque([(t_s, yaw_rad)]), frozen=True)
+
+    def update(self, t_s: float, yaw_rad: float) -> None:
+        """A command's yaw arrived at ``t_s``."""
+        h = self.history
+        if h and (self.frozen or not (0.0 <= t_s - h[-1][0] <= YAW_FF_GAP_S)):
+            h.clear()
+        last = h[-1][1] if h else yaw_rad
+        h.append((t_s, last + wrap_angle(yaw_rad - last)))  # unwrapped: the rate never sees a 2 pi step
+        while len(h) > 2 and t_s - h[0][0] > YAW_FF_WINDOW_S:
+            h.popleft()
+        self.frozen = False
+
+    def freeze(self, t_s: float) -> None:
+        """From ``t_s`` the set-point stays where it is then (at most ``YAW_EXTRAPOLATE_MAX_S`` on from the last
+        yaw): a hold, a command without a yaw."""
+        if not self.frozen:
+            y = self.at(t_s)
+            self.history = deque([(t_s, y)])
+            self.frozen = True
+
+    def rate_rad_s(self) -> float:
+        """The set-point's rate of change [rad/s, ccw]: the least-squares slope of the history (0 with fewer than
+        two yaws, or frozen)."""
+        h = self.history
+        if self.frozen or len(h) < 2:
+            return 0.0
+        tm = sum(t for t, _ in h) / len(h)
+        ym = sum(y for _, y in h) / len(h)
+        stt = sum((t - tm) ** 2 for t, _ in h)
+        if stt <= 1e-9:
+            return 0.0
+        return sum((t - tm) * (y - ym) for t, y in h) / stt
+
+    def at(self, t_s: float) -> float:
+        """The set-point at ``t_s`` [rad, wrapped]: the last yaw carried on at :meth:`rate_rad_s` for the time since
+        it arrived (0 .. ``YAW_EXTRAPOLATE_MAX_S``)."""
+        t0, y0 = self.history[-1]
+        dt = min(max(0.0, t_s - t0), YAW_EXTRAPOLATE_MAX_S)
+        return wrap_angle(y0 + self.rate_rad_s() * dt)
+
+
+def yaw_rate_command(setpoint_rad: float, feedforward_rad_s: float, heading_rad: float, gain_per_s: float,
+                     max_rate_rad_s: float) -> float:
+    """The yaw rate to fly [rad/s, ccw]: the set-point's own rate plus ``gain_per_s`` x the heading error
+    (``setpoint_rad - heading_rad``, wrapped), clamped to +-``max_rate_rad_s``. Angles [rad, ccw, one frame]."""
+    rate = feedforward_rad_s + gain_per_s * wrap_angle(setpoint_rad - heading_rad)
+    return max(-max_rate_rad_s, min(max_rate_rad_s, rate))
 
 
 def external_pose_key(prefix: str, agent_id: str) -> str:
@@ -282,7 +361,7 @@ class TelloVehicle(Vehicle):
         self._flight_s = 0.0
         self._landed = LandedState.UNKNOWN
         self._cmd: VelocityCommand | None = None
-        self._yaw_sp: float | None = None
+        self._yaw_sp: YawSetpoint | None = None
         self._climb_to_m: float | None = None
         self._hold_since_s: float | None = None
         self._watchdog_landed = False
@@ -472,7 +551,7 @@ class TelloVehicle(Vehicle):
             raise
         with self._link.lock:
             self._climb_to_m = altitude_m
-            self._yaw_sp = self._yaw_now()
+            self._yaw_sp = YawSetpoint.fixed(self._yaw_now(), self._clock())
         self._link.wake()
         while time.monotonic() - t0 < timeout_s:
             with self._link.lock:
@@ -539,8 +618,14 @@ class TelloVehicle(Vehicle):
             self._cmd = VelocityCommand(vx, vy, vz, cmd.yaw_rad, cmd.valid_until_s)
             self._hold_since_s = None
             self._watchdog_landed = False
-            if cmd.yaw_rad is not None:
-                self._yaw_sp = cmd.yaw_rad
+            now = self._clock()
+            if cmd.yaw_rad is None:
+                if self._yaw_sp is not None:
+                    self._yaw_sp.freeze(now)  # "keep the heading": it stops turning where it is
+            elif self._yaw_sp is None:
+                self._yaw_sp = YawSetpoint(deque([(now, cmd.yaw_rad)]))
+            else:
+                self._yaw_sp.update(now, cmd.yaw_rad)
             rc = self._rc_now()
         self._send_rc(rc)  # at once: the stream carries on from here
         self._link.wake()
@@ -551,6 +636,8 @@ class TelloVehicle(Vehicle):
             self._cmd = None
             if self._hold_since_s is None:
                 self._hold_since_s = self._clock()
+            if self._yaw_sp is not None:
+                self._yaw_sp.freeze(self._clock())
             flying = self._landed is LandedState.IN_AIR
             if flying:
                 self._stop_sends = STOP_REPEATS - 1
@@ -602,9 +689,10 @@ class TelloVehicle(Vehicle):
         o = self._link.options
         heading = self._yaw_now()
         rate = 0.0
-        if self._yaw_sp is not None:
-            rate = o.yaw_gain_per_s * wrap_angle(self._yaw_sp - heading)
-            rate = max(-self.limits.max_yaw_rate_rad_s, min(self.limits.max_yaw_rate_rad_s, rate))
+        sp = self._yaw_sp
+        if sp is not None:
+            rate = yaw_rate_command(sp.at(self._clock()), sp.rate_rad_s(), heading, o.yaw_gain_per_s,
+                                    self.limits.max_yaw_rate_rad_s)
         if self._climb_to_m is not None:
             h = self._state.height_m if self._state is not None else 0.0
             w = self.limits.max_vertical_speed_mps

@@ -1,0 +1,121 @@
+"""The Tello driver's heading loop (drivers/tello.py: YawSetpoint, yaw_rate_command): pure, times as arguments.
+
+The service sends a yaw set-point with each command (about 10 Hz) that turns with the formation (about 75 deg/s on
+the default scenario); the driver turns it into a yaw rate at its rc rate (20 Hz). A P loop alone trails a set-point
+turning at w by w / gain; the feed-forward (the set-point's fitted rate) and the set-point carried on to the sending
+instant take that away. Checked here in a closed loop that integrates the flown rate like the emulator does.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections import deque
+
+import pytest
+
+from groundstation.core.frames import wrap_angle
+from groundstation.drivers.tello import (
+    YAW_EXTRAPOLATE_MAX_S,
+    YAW_FF_GAP_S,
+    YawSetpoint,
+    yaw_rate_command,
+)
+
+MAX_RATE = math.radians(90.0)
+GAIN = 4.0
+
+
+def _fly(omega_rad_s: float, *, feedforward: bool, seconds: float = 10.0, cmd_hz: float = 10.0,
+         rc_hz: float = 20.0, max_rate: float = MAX_RATE) -> list[float]:
+    """A heading that follows a set-point turning at ``omega_rad_s``, sent at ``cmd_hz`` and flown at ``rc_hz`` (the
+    rate held between rc sends): the heading error [rad] at each rc send of the last half."""
+    sp: YawSetpoint | None = None
+    heading, t = 0.0, 0.0
+    next_cmd = 0.0
+    errs: list[float] = []
+    dt = 1.0 / rc_hz
+    while t < seconds:
+        if t >= next_cmd - 1e-9:
+            yaw = wrap_angle(omega_rad_s * t)
+            if sp is None:
+                sp = YawSetpoint(deque([(t, yaw)]))
+            else:
+                sp.update(t, yaw)
+            next_cmd += 1.0 / cmd_hz
+        assert sp is not None
+        if feedforward:
+            rate = yaw_rate_command(sp.at(t), sp.rate_rad_s(), heading, GAIN, max_rate)
+        else:  # the loop before: P on the last command's yaw
+            rate = yaw_rate_command(sp.history[-1][1], 0.0, heading, GAIN, max_rate)
+        if t > seconds / 2:
+            errs.append(wrap_angle(omega_rad_s * t - heading))
+        heading = wrap_angle(heading + rate * dt)
+        t += dt
+    return errs
+
+
+def test_p_loop_alone_trails_a_turning_setpoint_by_rate_over_gain() -> None:
+    omega = math.radians(75.0)
+    errs = _fly(omega, feedforward=False)
+    # omega / gain = 18.75 deg, plus the 10 Hz set-point's steps: what the dry run measured (a median 25 deg)
+    assert math.degrees(statistics.median(errs)) == pytest.approx(math.degrees(omega / GAIN) + 3.75, abs=3.0)
+
+
+@pytest.mark.parametrize("omega_deg_s", [-80.0, -30.0, 10.0, 75.0])
+def test_feedforward_tracks_a_turning_setpoint_within_a_degree(omega_deg_s: float) -> None:
+    errs = _fly(math.radians(omega_deg_s), feedforward=True)
+    assert max(abs(math.degrees(e)) for e in errs) < 1.0, max(abs(math.degrees(e)) for e in errs)
+
+
+def test_a_setpoint_faster_than_the_rate_limit_is_flown_at_the_limit() -> None:
+    errs = _fly(math.radians(120.0), feedforward=True, seconds=4.0)
+    growth = (errs[-1] - errs[0]) / (len(errs) - 1) * 20.0  # rad/s the heading falls behind
+    assert growth == pytest.approx(math.radians(30.0), rel=0.05)
+
+
+def test_rate_is_the_fitted_slope_across_the_wrap() -> None:
+    sp = YawSetpoint(deque([(0.0, math.radians(170.0))]))
+    for i, deg in enumerate((-170.0, -150.0, -130.0), start=1):  # +20 deg per 0.1 s through +-180
+        sp.update(0.1 * i, math.radians(deg))
+    assert math.degrees(sp.rate_rad_s()) == pytest.approx(200.0, rel=1e-6)
+    assert math.degrees(sp.at(0.35)) == pytest.approx(-120.0, abs=1e-6)  # carried on 0.05 s
+    # carried on at most YAW_EXTRAPOLATE_MAX_S (the command's ttl), never backwards
+    assert math.degrees(sp.at(10.0)) == pytest.approx(-130.0 + 200.0 * YAW_EXTRAPOLATE_MAX_S, abs=1e-6)
+    assert math.degrees(sp.at(0.0)) == pytest.approx(-130.0, abs=1e-6)
+
+
+def test_the_fit_forgets_old_commands_and_a_pause() -> None:
+    sp = YawSetpoint(deque([(0.0, 0.0)]))
+    for i in range(1, 11):  # 10 deg/s for a second
+        sp.update(0.1 * i, math.radians(10.0 * i))
+    for i in range(11, 21):  # then it stops turning
+        sp.update(0.1 * i, math.radians(100.0))
+    assert sp.rate_rad_s() == pytest.approx(0.0, abs=1e-9)
+    assert len(sp.history) <= 5
+    sp.update(2.0 + YAW_FF_GAP_S + 0.1, math.radians(160.0))  # after a pause: no rate from across it
+    assert sp.rate_rad_s() == 0.0 and len(sp.history) == 1
+    sp.update(2.0 + YAW_FF_GAP_S + 0.1, math.radians(170.0))  # two at the same instant: no rate either
+    assert sp.rate_rad_s() == 0.0
+
+
+def test_freeze_stops_the_setpoint_where_it_is() -> None:
+    sp = YawSetpoint(deque([(0.0, 0.0)]))
+    sp.update(0.1, 0.1)
+    sp.update(0.2, 0.2)  # 1 rad/s
+    sp.freeze(0.3)  # a hold: the set-point stays at 0.3 rad, it does not turn on
+    assert sp.frozen and sp.rate_rad_s() == 0.0
+    assert sp.at(0.3) == pytest.approx(0.3) and sp.at(5.0) == pytest.approx(0.3)
+    sp.update(0.4, 0.5)  # the next command starts a new history (no rate from the frozen point)
+    assert not sp.frozen and sp.rate_rad_s() == 0.0 and sp.at(0.5) == pytest.approx(0.5)
+    fixed = YawSetpoint.fixed(-1.0, 3.0)
+    assert fixed.at(9.0) == -1.0 and fixed.rate_rad_s() == 0.0
+
+
+def test_yaw_rate_command_clamps_and_takes_the_short_way() -> None:
+    assert yaw_rate_command(0.0, 0.0, 0.1, GAIN, MAX_RATE) == pytest.approx(-0.4)
+    assert yaw_rate_command(0.0, 0.5, 0.0, GAIN, MAX_RATE) == pytest.approx(0.5)
+    assert yaw_rate_command(math.radians(179.0), 0.0, math.radians(-179.0), GAIN, MAX_RATE) == pytest.approx(
+        -GAIN * math.radians(2.0))  # across +-180: 2 deg clockwise, not 358 anticlockwise
+    assert yaw_rate_command(3.0, 2.0, 0.0, GAIN, MAX_RATE) == MAX_RATE
+    assert yaw_rate_command(-3.0, -2.0, 0.0, GAIN, MAX_RATE) == -MAX_RATE
