@@ -197,6 +197,10 @@ class ServiceConfig:
         service before it advances anyway (the agents then run out their last command).
     ranges_lost_hold_s: a team with fewer than two usable ranges to its target for this long
         stops circling the aging estimate and holds position until ranges return [s] (0: never).
+    search_yaw_rate_rad_s: while it holds for want of ranges, each agent turns in place to look for
+        the target (a camera's field of view): it faces the estimate, then sweeps round at this rate
+        [rad/s, counter-clockwise; negative: clockwise]; an agent with a fresh range of its own keeps its
+        heading. 0: a plain hold (the heading kept).
     on_agent_lost: what the rest of a team does when one of its agents leaves (liveliness token
         gone, or silent for ``drop_after_s``): ``respace`` (carry on, evenly re-spaced) or ``hold``
         (hold position until an operator's ``control`` ``resume`` or ``start``, or the agent returns).
@@ -214,6 +218,7 @@ class ServiceConfig:
     drop_after_s: float = 2.0
     lockstep_timeout_s: float = 2.0
     ranges_lost_hold_s: float = 3.0
+    search_yaw_rate_rad_s: float = 0.0
     admit_agents: tuple[str, ...] = ()
     max_unknown_agents: int = 16
     max_clock_lead_s: float = 1.0
@@ -770,6 +775,8 @@ def check_ranges(cfg: Config) -> Config:
     _in_range("failsafe.service_lost_after_s", cfg.failsafe.service_lost_after_s, 0.0, cfg.failsafe.land_after_s,
               "s (at most failsafe.land_after_s)", lo_open=True)
     _in_range("service.ranges_lost_hold_s", cfg.service.ranges_lost_hold_s, 0.0, MAX_WAIT_S, "s (0: never)")
+    _in_range("service.search_yaw_rate_rad_s", cfg.service.search_yaw_rate_rad_s, -math.pi, math.pi,
+              "rad/s (0: a plain hold)")
     _require(cfg.service.on_agent_lost in ("respace", "hold"), "service.on_agent_lost", "must be 'respace' or 'hold'",
              cfg.service.on_agent_lost)
     _in_range("failsafe.land_below_battery_pct", cfg.failsafe.land_below_battery_pct, 0.0, 100.0, "% (0: off)")
