@@ -83,6 +83,7 @@ from groundstation.core.estimator import Estimate
 from groundstation.core.estimators import AnyEstimator
 from groundstation.core.estimators import make_estimator as core_make_estimator
 from groundstation.core.plausibility import POSITION_REANCHORED, AgentGate, PlausibilityLimits, Verdict
+from groundstation.core.search import SearchState, search_yaw
 from groundstation.core.timealign import PoseHistory
 from groundstation.core.virtual_target import VirtualTarget
 from groundstation.profiling import PROFILE, perf_ns
@@ -167,6 +168,8 @@ class Team:
     lost_hold: set[str] = field(default_factory=set)
     """``service.on_agent_lost = "hold"``: the agents whose loss holds the team (until an operator
     resumes or they fly in it again); empty: the team flies."""
+    search: dict[str, SearchState] = field(default_factory=dict)
+    """While it holds for want of ranges (``service.search_yaw_rate_rad_s``): each agent's search."""
 
     @cached_property
     def takes_range_times(self) -> bool:
@@ -758,17 +761,22 @@ class Service:
                     team.ranges_lost = lost
                     at = label if label >= 0 else None
                     if lost:
+                        looks = " and turns to look for it" if cfg.service.search_yaw_rate_rad_s else ""
                         self._event(f"target {tid!r}: fewer than two ranges for over {hold_s:g} s: the team holds "
-                                    "position until ranges return", "failsafe_ranges_lost", level="warning",
+                                    f"position{looks} until ranges return", "failsafe_ranges_lost", level="warning",
                                     target=tid, tick=at)
                     else:
                         self._event(f"target {tid!r}: ranges are back: the team circles again",
                                     "failsafe_ranges_back", target=tid, tick=at)
                 if lost or team.lost_hold:
+                    search = lost and not team.lost_hold and cfg.service.search_yaw_rate_rad_s != 0.0
                     for tr in active:
-                        out.append(("cmd", keys.cmd(tr.id), self._hold_cmd(tr.id, now, label if label >= 0 else None)))
+                        hold = self._hold_cmd(tr.id, now, label if label >= 0 else None)
+                        out.append(("cmd", keys.cmd(tr.id), self._search_cmd(team, tr, hold, s_hat, now, tick)
+                                    if search else hold))
                     team.k = k
                     continue
+                team.search.clear()
                 for tr, f, yaw in zip(active, tc.commands, tc.yaw_rad, strict=True):
                     self._last_velocity[tr.id] = (f.vx_mps, f.vy_mps, f.vz_mps)
                     out.append(("cmd", keys.cmd(tr.id), {
@@ -835,6 +843,22 @@ class Service:
         return {"v": 1, "t": now, "seq": self._seq_for(self.bus.keys.cmd(agent_id)), "mode": mode,
                 "vx": 0.0, "vy": 0.0, "vz": 0.0, "yaw": None, "ttl_s": self.cfg.service.cmd_ttl_s,
                 **({"tick": tick} if tick is not None else {})}
+
+    def _search_cmd(self, team: Team, tr: AgentTrack, hold: dict[str, Any], s_hat: np.ndarray, now: float,
+                    tick: int | None) -> dict[str, Any]:
+        """``hold`` (from :meth:`_hold_cmd`) as a searching hold: a ``velocity`` command of zero velocity with the
+        yaw of :func:`groundstation.core.search.search_yaw` (face the estimate ``s_hat`` [m, world], then sweep;
+        the heading kept while the agent's own range is fresh). Zero velocity is what every driver's hold flies,
+        and a vehicle without yaw control just holds."""
+        odom = tr.odom
+        assert odom is not None  # an active agent
+        got = tr.ranges.get(team.target.id)
+        sees = got is not None and (got[0].get("tick") == tick if tick is not None
+                                    else now - got[1] <= self.cfg.service.stale_after_s)
+        bearing = math.atan2(float(s_hat[1]) - odom["y"], float(s_hat[0]) - odom["x"])
+        yaw, team.search[tr.id] = search_yaw(team.search.get(tr.id), now, float(odom["yaw"]), bearing, sees,
+                                             self.cfg.service.search_yaw_rate_rad_s)
+        return {**hold, "mode": "velocity", "yaw": yaw}
 
     def _drop_silent(self, now: float) -> None:
         with self._lock:
