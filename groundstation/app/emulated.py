@@ -92,6 +92,9 @@ RANGING: tuple[str, ...] = ("sensor", "vision")
 PX4_SCHEME = "px4+mavsdk"
 TELLO_MPS_PER_RC_UNIT = 0.05
 """rc 100 = 5 m/s for the emulated Tellos (see the module docstring: the scenario needs about 2.6 m/s)."""
+VISION_SEARCH_YAW_RATE_RAD_S = 0.6
+"""``service.search_yaw_rate_rad_s`` of a ``--ranging vision`` dry run whose config sets none [rad/s]: a full turn
+in about 10 s, the +-35 deg field of view passing a marker in about 2 s (30 frames at 15 fps)."""
 TELLO_IP_BASE = 2
 """The first emulated Tello answers from 127.0.0.<TELLO_IP_BASE>, the next from the address after it."""
 CAPTURE_LOG = 30 * 3600
@@ -568,10 +571,10 @@ def prepare(cfg: Config, driver: str, agent_ids: list[str] | None = None,
         emu = Emulation(driver, cfg, starts, targets, {"link": port}, system_ids=sysids)
     agents = tuple(agent(a) if a.id in starts else a for a in cfg.agents)
     service = dataclasses.replace(cfg.service, mode="realtime")
-    if ranging == "vision":
-        # a camera team searches by circling its last estimate while it faces it: held still (the failsafe for
-        # ranges lost, service.ranges_lost_hold_s) a drone facing away from the marker would never see it again
-        service = dataclasses.replace(service, ranges_lost_hold_s=0.0)
+    if ranging == "vision" and service.search_yaw_rate_rad_s == 0.0:
+        # a camera team that lost its marker (service.ranges_lost_hold_s) must look for it: held still facing away
+        # it would never see it again. It holds position and turns (the config's own rate, if it sets one)
+        service = dataclasses.replace(service, search_yaw_rate_rad_s=VISION_SEARCH_YAW_RATE_RAD_S)
     new = cfg.replace(links=(*cfg.links, link), agents=agents, service=service)
     emu.cfg = new
     from groundstation.drivers.registry import check_links

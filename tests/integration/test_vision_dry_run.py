@@ -26,6 +26,7 @@ The config errors of ``--ranging`` are checked without sockets at the end.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import statistics
@@ -36,7 +37,7 @@ from typing import Any
 
 import pytest
 
-from groundstation.app.emulated import prepare, ranging_settings
+from groundstation.app.emulated import VISION_SEARCH_YAW_RATE_RAD_S, prepare, ranging_settings
 from groundstation.bus import free_loopback_port
 from groundstation.config import ConfigError, paper_scenario
 
@@ -125,7 +126,12 @@ def test_ranging_option_errors() -> None:
     assert emu.ranging == "sensor" and emu.ranging_settings is None
     new, emu = prepare(cfg, "tello", ranging="vision")
     assert emu.ranging == "vision" and emu.ranging_settings is not None
-    assert new.service.ranges_lost_hold_s == 0.0  # a camera team circles its estimate to find the marker again
+    # the ranges-lost failsafe stays on, and a camera team that lost its marker holds and turns to find it again
+    assert new.service.ranges_lost_hold_s == cfg.service.ranges_lost_hold_s > 0
+    assert new.service.search_yaw_rate_rad_s == VISION_SEARCH_YAW_RATE_RAD_S
+    own = cfg.replace(service=dataclasses.replace(cfg.service, search_yaw_rate_rad_s=-0.3))
+    assert prepare(own, "tello", ranging="vision")[0].service.search_yaw_rate_rad_s == -0.3  # the config's own
+    assert prepare(cfg, "tello", ranging="sensor")[0].service.search_yaw_rate_rad_s == 0.0
 
 
 def test_vision_refuses_a_tello_without_the_port_command() -> None:
