@@ -82,6 +82,7 @@ import numpy as np
 from groundstation.config import AgentConfig, Config, ConfigError, LinkConfig
 from groundstation.core.frames import FrameParams
 from groundstation.drivers.ardupilot_params import RECOMMENDED as ARDUPILOT_RECOMMENDED
+from groundstation.drivers.base import VehicleLimits
 
 log = logging.getLogger("groundstation.app.emulated")
 
@@ -92,9 +93,10 @@ RANGING: tuple[str, ...] = ("sensor", "vision")
 PX4_SCHEME = "px4+mavsdk"
 TELLO_MPS_PER_RC_UNIT = 0.05
 """rc 100 = 5 m/s for the emulated Tellos (see the module docstring: the scenario needs about 2.6 m/s)."""
-VISION_SEARCH_YAW_RATE_RAD_S = 0.6
+VISION_SEARCH_YAW_RATE_RAD_S = 1.2
 """``service.search_yaw_rate_rad_s`` of a ``--ranging vision`` dry run whose config sets none [rad/s]: a full turn
-in about 10 s, the +-35 deg field of view passing a marker in about 2 s (30 frames at 15 fps)."""
+in about 5 s (below the Tello driver's 90 deg/s yaw-rate limit), the +-35 deg field of view passing a marker in
+about 1 s (15 frames at 15 fps)."""
 TELLO_IP_BASE = 2
 """The first emulated Tello answers from 127.0.0.<TELLO_IP_BASE>, the next from the address after it."""
 CAPTURE_LOG = 30 * 3600
@@ -571,11 +573,19 @@ def prepare(cfg: Config, driver: str, agent_ids: list[str] | None = None,
         emu = Emulation(driver, cfg, starts, targets, {"link": port}, system_ids=sysids)
     agents = tuple(agent(a) if a.id in starts else a for a in cfg.agents)
     service = dataclasses.replace(cfg.service, mode="realtime")
-    if ranging == "vision" and service.search_yaw_rate_rad_s == 0.0:
-        # a camera team that lost its marker (service.ranges_lost_hold_s) must look for it: held still facing away
-        # it would never see it again. It holds position and turns (the config's own rate, if it sets one)
-        service = dataclasses.replace(service, search_yaw_rate_rad_s=VISION_SEARCH_YAW_RATE_RAD_S)
-    new = cfg.replace(links=(*cfg.links, link), agents=agents, service=service)
+    controller = cfg.controller
+    if ranging == "vision":
+        if service.search_yaw_rate_rad_s == 0.0:
+            # a camera team that lost its marker (service.ranges_lost_hold_s) must look for it: held still facing
+            # away it would never see it again. It holds position and turns (the config's own rate, if it sets one)
+            service = dataclasses.replace(service, search_yaw_rate_rad_s=VISION_SEARCH_YAW_RATE_RAD_S)
+        # a camera sees only where the drone faces: the formation must not turn faster than a Tello can yaw, or the
+        # heading trails the bearing to the target out of the field of view (the excitation boost doubles the
+        # default's 75 deg/s while the estimate is poor, which is when the camera is needed most)
+        turn_max = VehicleLimits().max_yaw_rate_rad_s * cfg.dt_s - abs(controller.omega_rad_per_tick)
+        if controller.excitation_boost_rad_per_tick > max(0.0, turn_max):
+            controller = dataclasses.replace(controller, excitation_boost_rad_per_tick=max(0.0, turn_max))
+    new = cfg.replace(links=(*cfg.links, link), agents=agents, service=service, controller=controller)
     emu.cfg = new
     from groundstation.drivers.registry import check_links
 

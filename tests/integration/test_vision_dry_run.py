@@ -28,6 +28,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -132,6 +133,10 @@ def test_ranging_option_errors() -> None:
     own = cfg.replace(service=dataclasses.replace(cfg.service, search_yaw_rate_rad_s=-0.3))
     assert prepare(own, "tello", ranging="vision")[0].service.search_yaw_rate_rad_s == -0.3  # the config's own
     assert prepare(cfg, "tello", ranging="sensor")[0].service.search_yaw_rate_rad_s == 0.0
+    # the formation never turns faster than a Tello yaws (90 deg/s): the excitation boost is capped at the rest
+    turn = new.controller.omega_rad_per_tick + new.controller.excitation_boost_rad_per_tick
+    assert turn == pytest.approx(math.radians(90.0) * cfg.dt_s) and new.controller.excitation_boost_rad_per_tick > 0
+    assert prepare(cfg, "tello", ranging="sensor")[0].controller == cfg.controller
 
 
 def test_vision_refuses_a_tello_without_the_port_command() -> None:
