@@ -5,8 +5,11 @@ vehicle held facing away from the target would never range it again, so while it
 (zero velocity, yaw only):
 
 1. **face** the estimate (the bearing from the agent to the team's estimate), until its heading is within
-   ``FACE_TOL_RAD`` of it or ``FACE_MAX_S`` has passed (a vehicle that cannot yaw never gets there);
-2. **sweep**: from that bearing, round at ``rate_rad_s`` (counter-clockwise when positive), on and on;
+   ``FACE_TOL_RAD`` of it or ``FACE_MAX_S`` has passed (a vehicle that cannot yaw never gets there); an estimate
+   that holds no information yet (a team that never ranged) is not faced: the sweep starts from the heading;
+2. **sweep**: from that bearing, round at ``rate_rad_s`` (counter-clockwise when positive), on and on (the service
+   turns a team's agents alternately both ways, so that two of them side by side cover the circle in half the
+   time);
 3. **look**: an agent with a fresh range of its own keeps the heading it had when that range came (the target
    is in its picture), until its ranges stop; it then faces the estimate again.
 
@@ -36,17 +39,22 @@ class SearchState:
     yaw0_rad: float
 
 
-def search_yaw(state: SearchState | None, now_s: float, heading_rad: float, bearing_rad: float, sees_target: bool,
-               rate_rad_s: float) -> tuple[float, SearchState]:
+def search_yaw(state: SearchState | None, now_s: float, heading_rad: float, bearing_rad: float | None,
+               sees_target: bool, rate_rad_s: float) -> tuple[float, SearchState]:
     """The yaw set-point [rad, world] of a searching agent now, and its next state.
 
     state: the agent's search so far (None: it starts now). heading_rad: its heading [rad, world].
-    bearing_rad: from it to the team's estimate [rad, world]. sees_target: it has a fresh range of its own.
-    rate_rad_s: the sweep's rate [rad/s, ccw]."""
+    bearing_rad: from it to the team's estimate [rad, world]; None: the estimate holds no information (the sweep
+    starts from the heading). sees_target: it has a fresh range of its own. rate_rad_s: the sweep's rate
+    [rad/s, ccw]."""
     if sees_target:
         if state is None or state.phase != "look":
             state = SearchState("look", now_s, wrap_angle(heading_rad))
         return state.yaw0_rad, state
+    if bearing_rad is None:
+        if state is None or state.phase != "sweep":
+            state = SearchState("sweep", now_s, wrap_angle(heading_rad))
+        return wrap_angle(state.yaw0_rad + rate_rad_s * (now_s - state.t0_s)), state
     if state is None or state.phase == "look":
         state = SearchState("face", now_s, bearing_rad)
     if state.phase == "face":

@@ -79,7 +79,7 @@ from groundstation.bus import Bus, shard_token
 from groundstation.config import Config, TargetConfig, owned_teams
 from groundstation.core import admission
 from groundstation.core.encircle import BoostState, team_commands
-from groundstation.core.estimator import Estimate
+from groundstation.core.estimator import Estimate, EstimateHealth
 from groundstation.core.estimators import AnyEstimator
 from groundstation.core.estimators import make_estimator as core_make_estimator
 from groundstation.core.plausibility import POSITION_REANCHORED, AgentGate, PlausibilityLimits, Verdict
@@ -770,9 +770,9 @@ class Service:
                                     "failsafe_ranges_back", target=tid, tick=at)
                 if lost or team.lost_hold:
                     search = lost and not team.lost_hold and cfg.service.search_yaw_rate_rad_s != 0.0
-                    for tr in active:
+                    for i, tr in enumerate(active):
                         hold = self._hold_cmd(tr.id, now, label if label >= 0 else None)
-                        out.append(("cmd", keys.cmd(tr.id), self._search_cmd(team, tr, hold, s_hat, now, tick)
+                        out.append(("cmd", keys.cmd(tr.id), self._search_cmd(team, tr, hold, est, i, now, tick)
                                     if search else hold))
                     team.k = k
                     continue
@@ -844,20 +844,23 @@ class Service:
                 "vx": 0.0, "vy": 0.0, "vz": 0.0, "yaw": None, "ttl_s": self.cfg.service.cmd_ttl_s,
                 **({"tick": tick} if tick is not None else {})}
 
-    def _search_cmd(self, team: Team, tr: AgentTrack, hold: dict[str, Any], s_hat: np.ndarray, now: float,
+    def _search_cmd(self, team: Team, tr: AgentTrack, hold: dict[str, Any], est: Estimate, i: int, now: float,
                     tick: int | None) -> dict[str, Any]:
         """``hold`` (from :meth:`_hold_cmd`) as a searching hold: a ``velocity`` command of zero velocity with the
-        yaw of :func:`groundstation.core.search.search_yaw` (face the estimate ``s_hat`` [m, world], then sweep;
-        the heading kept while the agent's own range is fresh). Zero velocity is what every driver's hold flies,
-        and a vehicle without yaw control just holds."""
+        yaw of :func:`groundstation.core.search.search_yaw` (face the estimate ``est``, unless it holds no
+        information yet, then sweep, the ``i``-th active agent of the team the other way round from the one before
+        it; the heading kept while the agent's own range is fresh). Zero velocity is what every driver's hold
+        flies, and a vehicle without yaw control just holds."""
         odom = tr.odom
         assert odom is not None  # an active agent
         got = tr.ranges.get(team.target.id)
         sees = got is not None and (got[0].get("tick") == tick if tick is not None
                                     else now - got[1] <= self.cfg.service.stale_after_s)
-        bearing = math.atan2(float(s_hat[1]) - odom["y"], float(s_hat[0]) - odom["x"])
-        yaw, team.search[tr.id] = search_yaw(team.search.get(tr.id), now, float(odom["yaw"]), bearing, sees,
-                                             self.cfg.service.search_yaw_rate_rad_s)
+        s_hat = est.position_m
+        bearing = None if est.health is EstimateHealth.NO_DATA else math.atan2(
+            float(s_hat[1]) - odom["y"], float(s_hat[0]) - odom["x"])
+        rate = self.cfg.service.search_yaw_rate_rad_s * (-1.0 if i % 2 else 1.0)
+        yaw, team.search[tr.id] = search_yaw(team.search.get(tr.id), now, float(odom["yaw"]), bearing, sees, rate)
         return {**hold, "mode": "velocity", "yaw": yaw}
 
     def _drop_silent(self, now: float) -> None:

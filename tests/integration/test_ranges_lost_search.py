@@ -1,8 +1,9 @@
 """A team that holds for want of ranges searches (``service.search_yaw_rate_rad_s``): over the bus, in lockstep.
 
 Every range lost from tick 0 (dropout probability 1): for ``ranges_lost_hold_s`` the team circles its aging
-estimate; then each agent holds position (zero velocity, the SITL vehicles stand still) and turns: it faces the
-estimate, then sweeps round at the configured rate. Without the option the hold is the plain ``hold``
+estimate; then each agent holds position (zero velocity, the SITL vehicles stand still) and turns: it sweeps round
+at the configured rate from its heading (an estimate without information is not faced; the facing is checked in
+tests/unit/test_search.py), the second agent the other way round. Without the option the hold is the plain ``hold``
 (test_failsafe.py).
 """
 
@@ -48,14 +49,14 @@ def test_a_team_without_ranges_holds_position_and_sweeps_its_heading(tmp_path: P
         search = ms[first:end]
         assert all(m["vx"] == m["vy"] == m["vz"] == 0.0 and m["yaw"] is not None for m in search)
         steps = [wrap_angle(b["yaw"] - c["yaw"]) for c, b in itertools.pairwise(search)]
-        # it faces the estimate first (the SITL vehicle circling it faces it already: the sweep starts at once)
+        # the team never ranged: its estimate holds no information, so the sweep starts from the heading at once
         k0 = search[0]["tick"]
-        est = next(r for r in ticks if int(r["tick"]) == k0)
+        assert all(r["health"] == "no_data" for r in ticks if r["est_x_m"])
         me = next(r for r in rows if r["agent"] == a and int(r["tick"]) == k0)
-        bearing = math.atan2(float(est["est_y_m"]) - float(me["y_m"]), float(est["est_x_m"]) - float(me["x_m"]))
-        assert abs(wrap_angle(search[0]["yaw"] - bearing)) < 0.05, (search[0]["yaw"], bearing)
-        # then it sweeps at RATE
-        sweep = [i for i, s in enumerate(steps) if abs(s - RATE * DT) < 1e-6]
+        assert abs(wrap_angle(search[0]["yaw"] - float(me["yaw_rad"]))) < 0.15, (search[0]["yaw"], me["yaw_rad"])
+        # and goes on at RATE, the second agent the other way round
+        rate = RATE if a == "a1" else -RATE
+        sweep = [i for i, s in enumerate(steps) if abs(s - rate * DT) < 1e-6]
         assert sweep and len(sweep) == len(steps) - sweep[0], steps  # once sweeping, on and on
         assert len(sweep) >= 40, len(sweep)
         # the vehicle stands still and turns (its odometry, from the SITL world)
@@ -64,4 +65,4 @@ def test_a_team_without_ranges_holds_position_and_sweeps_its_heading(tmp_path: P
         x0, y0 = float(tail[0]["x_m"]), float(tail[0]["y_m"])
         assert all(math.dist((float(r["x_m"]), float(r["y_m"])), (x0, y0)) < 0.02 for r in tail), a
         turned = sum(wrap_angle(float(q["yaw_rad"]) - float(p["yaw_rad"])) for p, q in itertools.pairwise(tail))
-        assert abs(turned / (DT * (len(tail) - 1)) - RATE) < 0.1, turned
+        assert abs(turned / (DT * (len(tail) - 1)) - rate) < 0.1, turned

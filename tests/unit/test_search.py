@@ -44,3 +44,13 @@ def test_an_agent_that_ranges_keeps_its_heading_then_faces_the_estimate_again() 
     assert yaw == pytest.approx(1.2)  # the heading of its first sight, not the one it drifted to
     yaw, st = search_yaw(st, 3.0, heading_rad=1.25, bearing_rad=0.3, sees_target=False, rate_rad_s=RATE)
     assert st == SearchState("face", 3.0, 0.3) and yaw == pytest.approx(0.3)
+
+
+def test_an_estimate_without_information_is_not_faced() -> None:
+    yaw, st = search_yaw(None, 5.0, heading_rad=2.0, bearing_rad=None, sees_target=False, rate_rad_s=-RATE)
+    assert st == SearchState("sweep", 5.0, 2.0) and yaw == pytest.approx(2.0)
+    yaw, st = search_yaw(st, 6.0, heading_rad=1.5, bearing_rad=None, sees_target=False, rate_rad_s=-RATE)
+    assert yaw == pytest.approx(2.0 - RATE) and st.t0_s == 5.0
+    # once the estimate is informed, a sweep under way goes on (it started from the heading, not the estimate)
+    yaw, st = search_yaw(st, 7.0, heading_rad=1.0, bearing_rad=0.0, sees_target=False, rate_rad_s=-RATE)
+    assert st.phase == "sweep" and yaw == pytest.approx(2.0 - 2 * RATE)
