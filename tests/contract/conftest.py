@@ -2,12 +2,14 @@
 
 Which factories the suite runs against: ``GS_CONTRACT_FACTORIES`` (unset or ``shipped``: the drivers
 the project ships, :data:`contract.factories.SHIPPED`; ``mutants``: the deliberately wrong drivers of
-``mutants.py``; ``all``; or a comma-separated list of names). ``test_mutants_are_caught.py`` runs the
-suite against the mutants in a subprocess and checks that every one of them fails.
+``mutants.py``; ``all``; or a comma-separated list of names, which may also name the opt-in emulator
+factories of :data:`OPT_IN`: ``tello``, ``mavlink``, ``mavsdk``, ``ardupilot``). ``test_mutants_are_caught.py``
+runs the suite against the mutants in a subprocess and checks that every one of them fails.
 """
 
 from __future__ import annotations
 
+import importlib
 import os
 from collections.abc import Iterator
 
@@ -17,6 +19,21 @@ from contract.factories import FACTORIES_ENV, LAND_AFTER_S, SHIPPED, Env, Factor
 from contract.mutants import MUTANTS
 
 ALL_FACTORIES: dict[str, Factory] = {**SHIPPED, **{name: m.factory for name, m in MUTANTS.items()}}
+
+OPT_IN: dict[str, str] = {
+    "tello": "contract.factories_tello:tello_factory",
+    "mavlink": "contract.factories_mavlink:mavlink_factory",
+    "mavsdk": "contract.factories_mavsdk:mavsdk_factory",
+    "ardupilot": "contract.factories_ardupilot:ardupilot_factory",
+}
+"""Emulator factories on the wall clock, run only when ``GS_CONTRACT_FACTORIES`` names them (minutes each, over
+the suite's budget in one process; ``all`` does not include them): name -> ``module:function``, imported then."""
+
+
+def _opt_in(name: str) -> Factory:
+    module, func = OPT_IN[name].split(":")
+    factory: Factory = getattr(importlib.import_module(module), func)
+    return factory
 
 
 def selected_factories() -> list[str]:
@@ -29,9 +46,13 @@ def selected_factories() -> list[str]:
     if sel == "all":
         return sorted(ALL_FACTORIES)
     names = [s.strip() for s in sel.split(",") if s.strip()]
-    unknown = [s for s in names if s not in ALL_FACTORIES]
+    unknown = [s for s in names if s not in ALL_FACTORIES and s not in OPT_IN]
     if unknown:
-        raise pytest.UsageError(f"{FACTORIES_ENV}: unknown factories {unknown} (known: {sorted(ALL_FACTORIES)})")
+        raise pytest.UsageError(f"{FACTORIES_ENV}: unknown factories {unknown} "
+                                f"(known: {sorted(ALL_FACTORIES)}, opt-in: {sorted(OPT_IN)})")
+    for name in names:
+        if name not in ALL_FACTORIES:
+            ALL_FACTORIES[name] = _opt_in(name)
     return names
 
 

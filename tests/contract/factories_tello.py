@@ -16,8 +16,10 @@ Each step ends once every vehicle's odometry of a fresh state packet is in (:met
 step ends, and at 10 Hz a packet's phase would otherwise move that by up to 16 % (the speed checks at 2 % and
 5 % failed by it under load).
 
-Not in ``factories.SHIPPED`` (issue 7): all 58 checks pass, in 234 s of wall time on this 2-core machine under
-load (about 4.7), over the suite's time budget. Where the time goes: the suite's own real-time windows
+Not in ``factories.SHIPPED`` (issue 7): all 58 checks pass, in 234 s of wall time in one process on this 2-core
+machine, over the suite's time budget; ``GS_CONTRACT_FACTORIES=tello`` selects it (``conftest.OPT_IN``), and
+``test_tello_contract.py`` runs it in the default run in 10 subprocesses at once (about 32 s).
+Where the time goes in one process: the suite's own real-time windows
 (most checks take off first, about 1 s here; the two watchdog checks wait ``land_after_s`` 3 s plus the landing,
 about 9.5 s each; the four headings 8.2 s each; the yaw set-points 5.6 s each). Before this factory's changes:
 56 of 58 in 280 s (the 100 ms reply polls of djitellopy on every acknowledged command, a 0.8 s emulated take-off to
@@ -67,9 +69,10 @@ EMULATOR_TAKEOFF_HEIGHT_M = 1.4
 (0.1 m to the suite's 1.5 m, 1.1 m to its 2.5 m): a short climb, still through the driver's rc climb."""
 
 
-STATE_ARRIVAL_S = 0.08
+STATE_ARRIVAL_S = 0.15
 """A step waits at most this long after the emulator sent a state string for every vehicle's odometry of it [s]
-(loopback delivery, djitellopy's receive thread, the link's 5 ms poll: a few ms unloaded)."""
+(loopback delivery, djitellopy's receive thread, the link's 5 ms poll: a few ms unloaded; 0.08 s was once too
+short at load 12 with the suite in 10 processes, and the step saw no new odometry). Only a late state waits it."""
 
 
 class PushClock:
@@ -124,7 +127,10 @@ class TelloHarness:
         self.command_latency_s = 0.15
         self.pos_tol_m = 0.2
         self.yaw_tol_rad = 0.06
-        self.stamp_tol_s = 0.03
+        # a state's odometry is stamped on arrival and pushed after the link's 5 ms poll: a few ms, but 48 ms was
+        # seen once at load 8 with the suite in 10 processes; under a state period (0.1 s), so a push stamped
+        # with the previous packet's time still fails
+        self.stamp_tol_s = 0.08
         self.call_s = 0.2
         self.lifecycle_timeout_s = 5.0
 
