@@ -150,10 +150,13 @@ class YawSetpoint:
 
     history: (arrival [s], unwrapped yaw [rad]) of the commands within ``YAW_FF_WINDOW_S`` of the last one.
     frozen: the set-point no longer moves (a hold, or a command that keeps the heading): rate 0.
+    turn: the way the heading last turned to close on it (+1 ccw, -1 cw, 0 not yet): :func:`heading_error`'s
+    hysteresis.
     """
 
     history: deque[tuple[float, float]]
     frozen: bool = False
+    turn: float = 0.0
 
     @classmethod
     def fixed(cls, yaw_rad: float, t_s: float) -> YawSetpoint:
@@ -200,11 +203,38 @@ class YawSetpoint:
         return wrap_angle(y0 + self.rate_rad_s() * dt)
 
 
+TURN_HYSTERESIS = 1.5
+"""The heading keeps the way it turns unless the other way would close on the set-point this many times sooner."""
+
+
+def heading_error(setpoint_rad: float, heading_rad: float, feedforward_rad_s: float, max_rate_rad_s: float,
+                  turn: float = 0.0) -> float:
+    """The heading error to close [rad]: ``setpoint_rad - heading_rad`` the short way round (wrapped into
+    (-pi, pi]) or the long way (that less 2 pi towards the other side), whichever closes sooner at
+    ``max_rate_rad_s`` while the set-point turns at ``feedforward_rad_s``. A set-point turning nearly as fast as the
+    vehicle can is caught up only slowly from behind (a 60 deg gap at 80 deg/s against 90 deg/s: 6 s) and met
+    much sooner head on (300 deg at 170 deg/s: 1.8 s). ``turn``: the way chosen last (+1 ccw, -1 cw, 0 none); it is
+    kept unless the other way is ``TURN_HYSTERESIS`` times sooner. Angles [rad, ccw, one frame]."""
+    short = wrap_angle(setpoint_rad - heading_rad)
+    if short == 0.0:
+        return 0.0
+    long = short - math.copysign(math.tau, short)
+
+    def time_s(e: float) -> float:  # the gap closes at max - w (chasing it) or max + w (meeting it)
+        closing = max_rate_rad_s - math.copysign(1.0, e) * feedforward_rad_s
+        return abs(e) / closing if closing > 1e-9 else math.inf
+
+    keep, other = (long, short) if turn != 0.0 and math.copysign(1.0, long) == turn else (short, long)
+    return other if time_s(other) * TURN_HYSTERESIS < time_s(keep) else keep
+
+
 def yaw_rate_command(setpoint_rad: float, feedforward_rad_s: float, heading_rad: float, gain_per_s: float,
-                     max_rate_rad_s: float) -> float:
+                     max_rate_rad_s: float, turn: float = 0.0) -> float:
     """The yaw rate to fly [rad/s, ccw]: the set-point's own rate plus ``gain_per_s`` x the heading error
-    (``setpoint_rad - heading_rad``, wrapped), clamped to +-``max_rate_rad_s``. Angles [rad, ccw, one frame]."""
-    rate = feedforward_rad_s + gain_per_s * wrap_angle(setpoint_rad - heading_rad)
+    (:func:`heading_error`: the short way round, or the long way when that meets a fast set-point sooner),
+    clamped to +-``max_rate_rad_s``. Angles [rad, ccw, one frame]."""
+    e = heading_error(setpoint_rad, heading_rad, feedforward_rad_s, max_rate_rad_s, turn)
+    rate = feedforward_rad_s + gain_per_s * e
     return max(-max_rate_rad_s, min(max_rate_rad_s, rate))
 
 
@@ -236,6 +266,9 @@ class TelloLinkOptions:
     velocity_resolution_mps: the state's velocity step (whole dm/s: 0.1) [m/s]; 0: take it as it is.
     range_sigma_m: the 1-sigma of ranges read from ``rng_<target>`` state fields [m] (not a Tello's: the
     emulator's stand-in for a range sensor on the drone; a plain Tello sends none, and pushes no ranges).
+    yaw_lead_s: the yaw set-point is carried on at its rate this much beyond the sending instant [s]: the age of a
+    command's yaw when it arrives (the service computed it from odometry a state, a bus hop and up to a service
+    period old), in 0..0.2.
     """
 
     command_port: int = 8889
@@ -261,6 +294,7 @@ class TelloLinkOptions:
     response_lag_s: float = 0.15
     velocity_resolution_mps: float = 0.1
     range_sigma_m: float = 0.05
+    yaw_lead_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("command_port", "local_command_port", "state_port"):
@@ -288,6 +322,8 @@ class TelloLinkOptions:
             raise ValueError(f"response_lag_s must be in 0..5, got {self.response_lag_s!r}")
         if not (math.isfinite(self.velocity_resolution_mps) and 0 <= self.velocity_resolution_mps <= 1.0):
             raise ValueError(f"velocity_resolution_mps must be in 0..1, got {self.velocity_resolution_mps!r}")
+        if not (math.isfinite(self.yaw_lead_s) and 0 <= self.yaw_lead_s <= 0.2):
+            raise ValueError(f"yaw_lead_s must be in 0..0.2, got {self.yaw_lead_s!r}")
         if not (math.isfinite(self.command_gap_s) and 0 <= self.command_gap_s <= 1.0):
             raise ValueError(f"command_gap_s must be in 0..1, got {self.command_gap_s!r}")
         if not (math.isfinite(self.external_timeout_s) and 0 < self.external_timeout_s <= 10):
@@ -691,8 +727,10 @@ class TelloVehicle(Vehicle):
         rate = 0.0
         sp = self._yaw_sp
         if sp is not None:
-            rate = yaw_rate_command(sp.at(self._clock()), sp.rate_rad_s(), heading, o.yaw_gain_per_s,
-                                    self.limits.max_yaw_rate_rad_s)
+            target, ff, w = sp.at(self._clock() + o.yaw_lead_s), sp.rate_rad_s(), self.limits.max_yaw_rate_rad_s
+            e = heading_error(target, heading, ff, w, sp.turn)
+            sp.turn = math.copysign(1.0, e) if e != 0.0 else sp.turn
+            rate = yaw_rate_command(target, ff, heading, o.yaw_gain_per_s, w, sp.turn)
         if self._climb_to_m is not None:
             h = self._state.height_m if self._state is not None else 0.0
             w = self.limits.max_vertical_speed_mps

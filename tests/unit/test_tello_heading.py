@@ -19,6 +19,7 @@ from groundstation.drivers.tello import (
     YAW_EXTRAPOLATE_MAX_S,
     YAW_FF_GAP_S,
     YawSetpoint,
+    heading_error,
     yaw_rate_command,
 )
 
@@ -27,11 +28,12 @@ GAIN = 4.0
 
 
 def _fly(omega_rad_s: float, *, feedforward: bool, seconds: float = 10.0, cmd_hz: float = 10.0,
-         rc_hz: float = 20.0, max_rate: float = MAX_RATE) -> list[float]:
+         rc_hz: float = 20.0, max_rate: float = MAX_RATE, heading0: float = 0.0, every: bool = False) -> list[float]:
     """A heading that follows a set-point turning at ``omega_rad_s``, sent at ``cmd_hz`` and flown at ``rc_hz`` (the
-    rate held between rc sends): the heading error [rad] at each rc send of the last half."""
+    rate held between rc sends), from ``heading0``: the heading error [rad] at each rc send of the last half (or of
+    the whole flight: ``every``), the driver's way (drivers/tello.py ``_rc_now``)."""
     sp: YawSetpoint | None = None
-    heading, t = 0.0, 0.0
+    heading, t = heading0, 0.0
     next_cmd = 0.0
     errs: list[float] = []
     dt = 1.0 / rc_hz
@@ -45,10 +47,13 @@ def _fly(omega_rad_s: float, *, feedforward: bool, seconds: float = 10.0, cmd_hz
             next_cmd += 1.0 / cmd_hz
         assert sp is not None
         if feedforward:
-            rate = yaw_rate_command(sp.at(t), sp.rate_rad_s(), heading, GAIN, max_rate)
-        else:  # the loop before: P on the last command's yaw
-            rate = yaw_rate_command(sp.history[-1][1], 0.0, heading, GAIN, max_rate)
-        if t > seconds / 2:
+            target, ff = sp.at(t), sp.rate_rad_s()
+            e = heading_error(target, heading, ff, max_rate, sp.turn)
+            sp.turn = math.copysign(1.0, e) if e != 0.0 else sp.turn
+            rate = yaw_rate_command(target, ff, heading, GAIN, max_rate, sp.turn)
+        else:  # the loop before: P on the last command's yaw, the short way round
+            rate = max(-max_rate, min(max_rate, GAIN * wrap_angle(sp.history[-1][1] - heading)))
+        if every or t > seconds / 2:
             errs.append(wrap_angle(omega_rad_s * t - heading))
         heading = wrap_angle(heading + rate * dt)
         t += dt
@@ -68,10 +73,13 @@ def test_feedforward_tracks_a_turning_setpoint_within_a_degree(omega_deg_s: floa
     assert max(abs(math.degrees(e)) for e in errs) < 1.0, max(abs(math.degrees(e)) for e in errs)
 
 
-def test_a_setpoint_faster_than_the_rate_limit_is_flown_at_the_limit() -> None:
-    errs = _fly(math.radians(120.0), feedforward=True, seconds=4.0)
-    growth = (errs[-1] - errs[0]) / (len(errs) - 1) * 20.0  # rad/s the heading falls behind
-    assert growth == pytest.approx(math.radians(30.0), rel=0.05)
+def test_a_setpoint_faster_than_the_rate_limit_is_met_again_and_again() -> None:
+    # 120 deg/s against 90: chased, it would fall behind by 30 deg/s for ever; met head on (210 deg/s) it passes
+    # through the camera's +-35 deg again and again
+    errs = _fly(math.radians(120.0), feedforward=True, seconds=20.0)
+    share = sum(abs(e) <= math.radians(35.0) for e in errs) / len(errs)
+    assert 0.2 <= share <= 0.6, share  # measured 0.4 (chased: 0 after the first second)
+    assert sum(abs(e) <= math.radians(35.0) for e in errs[-40:]) > 0  # within the last 2 s, again
 
 
 def test_rate_is_the_fitted_slope_across_the_wrap() -> None:
@@ -117,5 +125,40 @@ def test_yaw_rate_command_clamps_and_takes_the_short_way() -> None:
     assert yaw_rate_command(0.0, 0.5, 0.0, GAIN, MAX_RATE) == pytest.approx(0.5)
     assert yaw_rate_command(math.radians(179.0), 0.0, math.radians(-179.0), GAIN, MAX_RATE) == pytest.approx(
         -GAIN * math.radians(2.0))  # across +-180: 2 deg clockwise, not 358 anticlockwise
-    assert yaw_rate_command(3.0, 2.0, 0.0, GAIN, MAX_RATE) == MAX_RATE
-    assert yaw_rate_command(-3.0, -2.0, 0.0, GAIN, MAX_RATE) == -MAX_RATE
+    assert yaw_rate_command(1.0, 0.3, 0.0, GAIN, MAX_RATE) == MAX_RATE
+    assert yaw_rate_command(-1.0, -0.3, 0.0, GAIN, MAX_RATE) == -MAX_RATE
+
+
+def test_a_fast_setpoint_far_behind_is_met_head_on() -> None:
+    w = math.radians(80.0)
+    # 60 deg behind a set-point turning clockwise at 80 deg/s: chasing it closes at 10 deg/s (6 s), meeting it
+    # head on at 170 deg/s (300 deg in 1.8 s)
+    e = heading_error(-math.radians(60.0), 0.0, -w, MAX_RATE)
+    assert math.degrees(e) == pytest.approx(300.0)
+    assert yaw_rate_command(-math.radians(60.0), -w, 0.0, GAIN, MAX_RATE) == MAX_RATE  # turning ccw, head on
+    # a near one is chased; a still set-point is reached the short way; a slow one too
+    assert math.degrees(heading_error(-math.radians(10.0), 0.0, -w, MAX_RATE)) == pytest.approx(-10.0)
+    assert math.degrees(heading_error(-math.radians(170.0), 0.0, 0.0, MAX_RATE)) == pytest.approx(-170.0)
+    assert math.degrees(heading_error(-math.radians(60.0), 0.0, -math.radians(20.0), MAX_RATE)) == pytest.approx(-60)
+    # a set-point faster than the vehicle cannot be caught from behind at all: always head on
+    assert heading_error(-0.1, 0.0, -math.radians(120.0), MAX_RATE) > math.pi
+    assert heading_error(0.0, 0.0, 1.0, MAX_RATE) == 0.0
+
+
+def test_the_way_round_is_kept_until_the_other_is_clearly_sooner() -> None:
+    w = math.radians(80.0)
+    # 20 deg behind: chasing takes 2.0 s, head on 340/170 = 2.0 s: either way, so the way it turns already is kept
+    e0 = -math.radians(20.0)
+    assert heading_error(e0, 0.0, -w, MAX_RATE, turn=-1.0) == pytest.approx(e0)
+    assert heading_error(e0, 0.0, -w, MAX_RATE, turn=+1.0) == pytest.approx(e0 + math.tau)
+    assert heading_error(e0, 0.0, -w, MAX_RATE, turn=0.0) == pytest.approx(e0)  # none yet: the short way
+
+
+def test_starting_far_off_a_fast_setpoint_is_caught_within_two_seconds() -> None:
+    omega = math.radians(75.0)
+    errs = _fly(omega, feedforward=True, seconds=6.0, heading0=-math.radians(120.0), every=True)
+    caught = next(i for i, e in enumerate(errs) if abs(e) < math.radians(5.0)) / 20.0
+    assert caught < 2.0, caught  # head on: 240 deg at 165 deg/s (chasing from behind would take 8 s)
+    assert max(abs(e) for e in errs[int(20 * (caught + 1.0)):]) < math.radians(1.0)  # and then it tracks
+    slow = _fly(omega, feedforward=False, seconds=6.0, heading0=-math.radians(120.0), every=True)
+    assert min(abs(e) for e in slow) > math.radians(15.0)  # the P loop alone: never within rate / gain
