@@ -7,8 +7,8 @@ Runs ``groundstation --sitl --driver tello --ranging vision|sensor [--mocap] --d
 * ``est_p95_m`` / ``as_p95_m``: the settled p95 ``|e_hat|`` and ``|e_s|`` (``summary.json``, docs/metrics.md);
 * ``range_share``: per agent, the share of its ticks with a range (``agents.csv``'s ``range_m``);
 * ``heading_est_deg`` / ``heading_true_deg``: per agent, the median and 10th / 90th percentiles of its heading
-  less the bearing to the estimate / to the true target, over the last 60 % of the ticks with an estimate
-  (meaningful on ``--mocap``, where the odometry's yaw is the truth); ``in_view``: the share of those ticks with
+  less the bearing to the estimate / to the true target, over the last 60 % of the encircle phase's ticks with an
+  estimate (meaningful on ``--mocap``, where the odometry's yaw is the truth); ``in_view``: the share of those ticks with
   the true target within 30 deg of its heading (the camera sees +-35 deg);
 * ``not_recovered``: jumps the estimate never recovered from (``recovery_ticks`` null); ``ranges_lost``: the
   ranges-lost failsafe's events (the team held and searched);
@@ -55,14 +55,16 @@ def score(run_dir: Path) -> dict[str, Any]:
         if r["est_x_m"]:
             ticks[int(r["tick"])] = (float(r["est_x_m"]), float(r["est_y_m"]), float(r["target_x_m"]),
                                      float(r["target_y_m"]))
-    first_settled = sorted(ticks)[int(0.4 * len(ticks))] if ticks else 0
+    k0, k1 = s.get("scored_ticks") or [0, 1 << 62]  # the encircle phase (docs/metrics.md)
+    flown = sorted(k for k in ticks if k0 <= k < k1)
+    first_settled = flown[int(0.4 * len(flown))] if flown else k1
     per: dict[str, dict[str, list[float] | int]] = {}
     for r in csv.DictReader((run_dir / "agents.csv").open()):
         a = per.setdefault(r["agent"], {"est": [], "true": [], "ticks": 0, "ranged": 0})
         a["ticks"] += 1  # type: ignore[operator]
         a["ranged"] += 1 if r["range_m"] else 0  # type: ignore[operator]
         k = int(r["tick"])
-        if k < first_settled or k not in ticks or not r["yaw_rad"]:
+        if not first_settled <= k < k1 or k not in ticks or not r["yaw_rad"]:
             continue
         ex, ey, tx, ty = ticks[k]
         x, y, yaw = float(r["x_m"]), float(r["y_m"]), float(r["yaw_rad"])
