@@ -8,8 +8,8 @@ Runs ``groundstation --sitl --driver tello --ranging vision|sensor [--mocap] --d
 * ``range_share``: per agent, the share of its ticks with a range (``agents.csv``'s ``range_m``);
 * ``heading_est_deg`` / ``heading_true_deg``: per agent, the median and 10th / 90th percentiles of its heading
   less the bearing to the estimate / to the true target, over the last 60 % of the encircle phase's ticks with an
-  estimate (meaningful on ``--mocap``, where the odometry's yaw is the truth); ``in_view``: the share of those ticks with
-  the true target within 30 deg of its heading (the camera sees +-35 deg);
+  estimate (meaningful on ``--mocap``, where the odometry's yaw is the truth); ``in_view``: the share of those ticks
+  with the true target within 30 deg of its heading (the camera sees +-35 deg);
 * ``not_recovered``: jumps the estimate never recovered from (``recovery_ticks`` null); ``ranges_lost``: the
   ranges-lost failsafe's events (the team held and searched);
 * the load average (``os.getloadavg``) before each run.
