@@ -182,7 +182,8 @@ def acl_config(settings: ZenohSettings) -> dict[str, Any]:
               [f"{p}/alive/agent/{aid}" for aid in sorted(aids)])
     grant("sim", list(a.sim), [f"{p}/clock", f"{p}/sim/**"], [f"{p}/alive/sim"])
     grant("operators", list(a.operators), [f"{p}/control/request"], [])
-    everyone = [*a.service, *a.agents.values(), *a.sim, *a.operators, *a.observers]
+    grant("mocap", list(a.mocap), [f"{p}/mocap/*/odom"], [])
+    everyone = [*a.service, *a.agents.values(), *a.sim, *a.operators, *a.mocap, *a.observers]
     policies.insert(0, {"id": "everyone", "rules": ["read", "listen"],
                         "subjects": [subject(i) for i in dict.fromkeys(everyone)]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,

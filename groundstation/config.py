@@ -80,6 +80,8 @@ class AccessControlSettings:
         ``<p>/alive/agent/<id>``, for its own agents.
     sim: the SITL runner: ``<p>/clock``, ``<p>/sim/**``, ``<p>/alive/sim``.
     operators: ``<p>/control/request`` (``groundstation control``).
+    mocap: a motion-capture bridge: ``<p>/mocap/*/odom``, the external poses a Tello with
+        ``position_source = "external"`` flies on (docs/drivers/tello.md).
     observers: read only (every listed identity may read everything under ``<p>``).
     """
 
@@ -88,6 +90,7 @@ class AccessControlSettings:
     agents: dict[str, str] = field(default_factory=dict)
     sim: tuple[str, ...] = ()
     operators: tuple[str, ...] = ()
+    mocap: tuple[str, ...] = ()
     observers: tuple[str, ...] = ()
 
 
@@ -708,8 +711,11 @@ def check_zenoh_security(z: ZenohSettings) -> None:
                  "needs mutual TLS (zenoh.tls) or zenoh.users_file: the rules match the identity a session "
                  "authenticated with", a.enabled)
         _require(bool(a.service), "zenoh.access_control.service", "must name the service's identity", a.service)
+        _require(not z.batch, "zenoh.batch", "must be false with zenoh.access_control: the router checks the key a "
+                 "batch is put on, not its items' keys, so the generated rules allow no batches (docs/protocol.md, "
+                 "Batches); every batch would be denied and the vehicles would hold, then land", z.batch)
     seen: dict[str, str] = {}
-    for role in ("service", "sim", "operators", "observers"):
+    for role in ("service", "sim", "operators", "mocap", "observers"):
         for i, ident in enumerate(getattr(a, role)):
             where = f"zenoh.access_control.{role}[{i}]"
             _require(bool(ident) and ident.strip() == ident and ":" not in ident, where,

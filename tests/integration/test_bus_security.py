@@ -23,6 +23,7 @@ and the config side: listening beyond loopback without authentication is refused
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -92,7 +93,7 @@ class Pki:
                 "private_key": str(self.dir / f"{who}.key")}
 
 
-NAMES = ("router", "service", "a1", "a2", "obs")
+NAMES = ("router", "service", "a1", "a2", "obs", "mocap")
 
 
 @pytest.fixture(scope="module")
@@ -340,6 +341,34 @@ def test_acl_observers_and_unlisted_identities_publish_nothing(pki: Pki, router:
     assert unlisted_got == [], "an identity in no role reads nothing"
 
 
+def test_acl_only_the_mocap_identity_puts_external_poses(pki: Pki, router: Callable[..., str],
+                                                        sessions: Sessions) -> None:
+    """``<p>/mocap/<agent>/odom`` (a Tello's external pose) crosses from the ``mocap`` identity, not from an
+    agent's host nor an observer."""
+    ep = router("tls", tls=pki.tls("router"), access_control={**ACL, "mocap": ["mocap"]})
+    key = f"{KEYS.prefix}/mocap/a1/odom"
+    a1 = sessions.open(client(ep, tls=pki.tls("a1")), "a1")  # the Tello host that flies on the poses
+    got: list[float] = []
+    a1.session.declare_subscriber(key, lambda sample: got.append(json.loads(sample.payload.to_bytes())["t"]))
+    others = [sessions.open(client(ep, tls=pki.tls(n)), n) for n in ("a2", "obs")]
+    mocap = sessions.open(client(ep, tls=pki.tls("mocap")), "mocap")
+    deadline, t = time.monotonic() + CROSS_S, 100.0
+    while time.monotonic() < deadline and not got:
+        for i, bus in enumerate(others):
+            bus.put_raw(key, json.dumps(_odom(1.0 + i)).encode())
+        mocap.put_raw(key, json.dumps(_odom(t)).encode())
+        t += 1.0
+        time.sleep(0.05)
+    assert got, "the mocap bridge's pose should cross"
+    time.sleep(NOT_CROSS_S)
+    assert min(got) >= 100.0, f"a pose from an agent's host or an observer crossed: {got}"
+
+
+def test_acl_refuses_batches_at_load_time() -> None:
+    with pytest.raises(ConfigError, match=r"zenoh\.batch: .*allow no batches"):
+        settings(users_file="/nonexistent/users.txt", access_control=ACL, batch=True)
+
+
 def test_acl_config_shape() -> None:
     """Default deny; subjects by common name with mutual TLS, by user name with a users file, both with both."""
     z = settings(users_file="/nonexistent/users.txt", access_control=ACL)
@@ -349,6 +378,11 @@ def test_acl_config_shape() -> None:
     puts = {r["id"]: r["key_exprs"] for r in acl["rules"] if r["messages"] == ["put"]}
     assert "gs/agent/*/cmd" in puts["service/put"]
     assert not any("cmd" in k for rid, ks in puts.items() if rid != "service/put" for k in ks)
+    assert not any("batch" in k for ks in puts.values() for k in ks), "no role may put a batch"
+    acl = acl_config(settings(users_file="/nonexistent/users.txt", access_control={**ACL, "mocap": ["mc"]}))
+    puts = {r["id"]: r["key_exprs"] for r in acl["rules"] if r["messages"] == ["put"]}
+    assert puts["mocap/put"] == ["gs/mocap/*/odom"]
+    assert not any("mocap" in k for rid, ks in puts.items() if rid != "mocap/put" for k in ks)
 
 
 # --------------------------------------------------------------------------- config and CLI
