@@ -61,6 +61,7 @@ waiting for its reply); link health (state age, rc sent) in ``detail``.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import threading
@@ -132,8 +133,10 @@ POSITION_SOURCES = ("dead_reckoning", "mission_pad", "external")
 """A Tello vehicle's ``position_source`` choices (see the module docstring)."""
 EXTERNAL_POSE_SEGMENT = "mocap"
 YAW_FF_WINDOW_S = 0.35
-"""The yaw feed-forward is the set-point's rate of change fitted over the commands of this last span [s] (3-4
-commands at the service's 10 Hz: one late command's arrival jitter moves it little)."""
+"""The yaw feed-forward is the set-point's rate of change over the commands of this last span [s] (3-4 commands at
+the service's 10 Hz: the median of their 2-3 slopes)."""
+YAW_FF_MIN_DT_S = 0.02
+"""Two yaws closer in time than this [s] (a burst of late commands) make no slope of the feed-forward."""
 YAW_FF_GAP_S = 0.5
 """Yaw set-points further apart than this [s] do not make a rate (a hold, a pause in the commands): the history
 starts again."""
@@ -183,17 +186,18 @@ class YawSetpoint:
             self.frozen = True
 
     def rate_rad_s(self) -> float:
-        """The set-point's rate of change [rad/s, ccw]: the least-squares slope of the history (0 with fewer than
-        two yaws, or frozen)."""
+        """The set-point's rate of change [rad/s, ccw]: the median of the slopes between consecutive yaws of the
+        history at least ``YAW_FF_MIN_DT_S`` apart (one step of the set-point, an estimate that jumped, moves the
+        median little; 0 with none, or frozen)."""
         h = self.history
         if self.frozen or len(h) < 2:
             return 0.0
-        tm = sum(t for t, _ in h) / len(h)
-        ym = sum(y for _, y in h) / len(h)
-        stt = sum((t - tm) ** 2 for t, _ in h)
-        if stt <= 1e-9:
+        slopes = sorted((y1 - y0) / (t1 - t0) for (t0, y0), (t1, y1) in itertools.pairwise(h)
+                        if t1 - t0 >= YAW_FF_MIN_DT_S)
+        if not slopes:
             return 0.0
-        return sum((t - tm) * (y - ym) for t, y in h) / stt
+        n = len(slopes)
+        return slopes[n // 2] if n % 2 else 0.5 * (slopes[n // 2 - 1] + slopes[n // 2])
 
     def at(self, t_s: float) -> float:
         """The set-point at ``t_s`` [rad, wrapped]: the last yaw carried on at :meth:`rate_rad_s` for the time since
@@ -205,6 +209,10 @@ class YawSetpoint:
 
 TURN_HYSTERESIS = 1.5
 """The heading keeps the way it turns unless the other way would close on the set-point this many times sooner."""
+LONG_WAY_MIN_RAD = math.radians(60.0)
+"""The long way round is considered only for an error beyond this [rad]: nearer, the target is in or by the
+camera's +-35 deg, and chasing it (even if it slowly gains) keeps it in sight longer than a turn the other way."""
+"""The heading keeps the way it turns unless the other way would close on the set-point this many times sooner."""
 
 
 def heading_error(setpoint_rad: float, heading_rad: float, feedforward_rad_s: float, max_rate_rad_s: float,
@@ -213,8 +221,9 @@ def heading_error(setpoint_rad: float, heading_rad: float, feedforward_rad_s: fl
     (-pi, pi]) or the long way (that less 2 pi towards the other side), whichever closes sooner at
     ``max_rate_rad_s`` while the set-point turns at ``feedforward_rad_s``. A set-point turning nearly as fast as the
     vehicle can is caught up only slowly from behind (a 60 deg gap at 80 deg/s against 90 deg/s: 6 s) and met
-    much sooner head on (300 deg at 170 deg/s: 1.8 s). ``turn``: the way chosen last (+1 ccw, -1 cw, 0 none); it is
-    kept unless the other way is ``TURN_HYSTERESIS`` times sooner. Angles [rad, ccw, one frame]."""
+    much sooner head on (300 deg at 170 deg/s: 1.8 s). Only for an error beyond ``LONG_WAY_MIN_RAD``; ``turn``: the
+    way chosen last (+1 ccw, -1 cw, 0 none), kept unless the other way is ``TURN_HYSTERESIS`` times sooner. Angles
+    [rad, ccw, one frame]."""
     short = wrap_angle(setpoint_rad - heading_rad)
     if short == 0.0:
         return 0.0
@@ -224,6 +233,8 @@ def heading_error(setpoint_rad: float, heading_rad: float, feedforward_rad_s: fl
         closing = max_rate_rad_s - math.copysign(1.0, e) * feedforward_rad_s
         return abs(e) / closing if closing > 1e-9 else math.inf
 
+    if abs(short) <= LONG_WAY_MIN_RAD:
+        return short
     keep, other = (long, short) if turn != 0.0 and math.copysign(1.0, long) == turn else (short, long)
     return other if time_s(other) * TURN_HYSTERESIS < time_s(keep) else keep
 

@@ -82,7 +82,7 @@ def test_a_setpoint_faster_than_the_rate_limit_is_met_again_and_again() -> None:
     assert sum(abs(e) <= math.radians(35.0) for e in errs[-40:]) > 0  # within the last 2 s, again
 
 
-def test_rate_is_the_fitted_slope_across_the_wrap() -> None:
+def test_rate_is_the_slope_across_the_wrap() -> None:
     sp = YawSetpoint(deque([(0.0, math.radians(170.0))]))
     for i, deg in enumerate((-170.0, -150.0, -130.0), start=1):  # +20 deg per 0.1 s through +-180
         sp.update(0.1 * i, math.radians(deg))
@@ -91,6 +91,15 @@ def test_rate_is_the_fitted_slope_across_the_wrap() -> None:
     # carried on at most YAW_EXTRAPOLATE_MAX_S (the command's ttl), never backwards
     assert math.degrees(sp.at(10.0)) == pytest.approx(-130.0 + 200.0 * YAW_EXTRAPOLATE_MAX_S, abs=1e-6)
     assert math.degrees(sp.at(0.0)) == pytest.approx(-130.0, abs=1e-6)
+
+
+def test_one_step_of_the_setpoint_hardly_moves_the_rate() -> None:
+    sp = YawSetpoint(deque([(0.0, 0.0)]))
+    for i, deg in enumerate((7.5, 15.0, 82.5), start=1):  # 75 deg/s, then the estimate jumps: a 60 deg step
+        sp.update(0.1 * i, math.radians(deg))
+    assert math.degrees(sp.rate_rad_s()) == pytest.approx(75.0)  # the median of 75, 75, 675
+    sp.update(0.3 + 0.005, math.radians(83.0))  # a late command right behind it makes no slope
+    assert math.degrees(sp.rate_rad_s()) == pytest.approx(75.0)
 
 
 def test_the_fit_forgets_old_commands_and_a_pause() -> None:
@@ -131,27 +140,32 @@ def test_yaw_rate_command_clamps_and_takes_the_short_way() -> None:
 
 def test_a_fast_setpoint_far_behind_is_met_head_on() -> None:
     w = math.radians(80.0)
-    # 60 deg behind a set-point turning clockwise at 80 deg/s: chasing it closes at 10 deg/s (6 s), meeting it
-    # head on at 170 deg/s (300 deg in 1.8 s)
-    e = heading_error(-math.radians(60.0), 0.0, -w, MAX_RATE)
-    assert math.degrees(e) == pytest.approx(300.0)
-    assert yaw_rate_command(-math.radians(60.0), -w, 0.0, GAIN, MAX_RATE) == MAX_RATE  # turning ccw, head on
+    # 70 deg behind a set-point turning clockwise at 80 deg/s: chasing it closes at 10 deg/s (7 s), meeting it
+    # head on at 170 deg/s (290 deg in 1.7 s)
+    e = heading_error(-math.radians(70.0), 0.0, -w, MAX_RATE)
+    assert math.degrees(e) == pytest.approx(290.0)
+    assert yaw_rate_command(-math.radians(70.0), -w, 0.0, GAIN, MAX_RATE) == MAX_RATE  # turning ccw, head on
     # a near one is chased; a still set-point is reached the short way; a slow one too
     assert math.degrees(heading_error(-math.radians(10.0), 0.0, -w, MAX_RATE)) == pytest.approx(-10.0)
     assert math.degrees(heading_error(-math.radians(170.0), 0.0, 0.0, MAX_RATE)) == pytest.approx(-170.0)
     assert math.degrees(heading_error(-math.radians(60.0), 0.0, -math.radians(20.0), MAX_RATE)) == pytest.approx(-60)
-    # a set-point faster than the vehicle cannot be caught from behind at all: always head on
-    assert heading_error(-0.1, 0.0, -math.radians(120.0), MAX_RATE) > math.pi
+    # a set-point faster than the vehicle cannot be caught from behind at all: head on, once it is beyond 60 deg
+    assert heading_error(-math.radians(70.0), 0.0, -math.radians(120.0), MAX_RATE) > math.pi
+    # nearer, the target is in or by the camera's field of view: chased, even when it slowly gains
+    assert heading_error(-math.radians(30.0), 0.0, -math.radians(120.0), MAX_RATE) == pytest.approx(-math.radians(30))
     assert heading_error(0.0, 0.0, 1.0, MAX_RATE) == 0.0
 
 
 def test_the_way_round_is_kept_until_the_other_is_clearly_sooner() -> None:
     w = math.radians(80.0)
-    # 20 deg behind: chasing takes 2.0 s, head on 340/170 = 2.0 s: either way, so the way it turns already is kept
-    e0 = -math.radians(20.0)
+    # 65 deg behind a set-point turning at 30 deg/s: chasing takes 65/60 = 1.08 s, head on 295/120 = 2.46 s; the
+    # head-on way already under way is kept (it is not 1.5 times slower), none yet or chasing: chased
+    e0, w = -math.radians(65.0), math.radians(30.0)
     assert heading_error(e0, 0.0, -w, MAX_RATE, turn=-1.0) == pytest.approx(e0)
+    assert heading_error(e0, 0.0, -w, MAX_RATE, turn=0.0) == pytest.approx(e0)
+    w = math.radians(50.0)  # chasing 65/40 = 1.6 s, head on 295/140 = 2.1 s: a head-on turn is kept (not 1.5 x)
     assert heading_error(e0, 0.0, -w, MAX_RATE, turn=+1.0) == pytest.approx(e0 + math.tau)
-    assert heading_error(e0, 0.0, -w, MAX_RATE, turn=0.0) == pytest.approx(e0)  # none yet: the short way
+    assert heading_error(e0, 0.0, -w, MAX_RATE, turn=-1.0) == pytest.approx(e0)
 
 
 def test_starting_far_off_a_fast_setpoint_is_caught_within_two_seconds() -> None:
