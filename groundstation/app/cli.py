@@ -28,7 +28,7 @@ from pathlib import Path
 
 from groundstation.app.emulated import DRIVERS, RANGING
 from groundstation.app.shards import parse_shard, with_shards
-from groundstation.config import Config, ConfigError, check, load, paper_scenario
+from groundstation.config import Config, ConfigError, check, load, owned_teams, paper_scenario
 from groundstation.wire.protocol import CONTROL_ACTIONS
 
 EPILOG = """examples:
@@ -642,9 +642,13 @@ def _run_service(cfg: Config) -> int:
         hint = "" if cfg.service.mode == "realtime" else (
             "; lockstep: agents are answered on the SITL clock (`groundstation sim`), outside agents need"
             " --mode realtime")
-        print(f"service: {cfg.service.mode} on {', '.join(cfg.zenoh.listen)}, "
-              f"{sum(len(t.agents) for t in cfg.targets)} configured agent(s), targets "
-              f"{', '.join(t.id + (' (virtual)' if t.virtual else '') for t in cfg.targets)}{hint} "
+        owned = set(owned_teams(cfg))
+        mine = [t for t in cfg.targets if t.id in owned]
+        shard = (f" (shard {cfg.service.shard}/{cfg.service.shards}: {len(mine)} of {len(cfg.targets)} teams)"
+                 if cfg.service.shards > 1 else "")
+        print(f"service: {cfg.service.mode} on {', '.join(cfg.zenoh.listen)}{shard}, "
+              f"{sum(len(t.agents) for t in mine)} configured agent(s), targets "
+              f"{', '.join(t.id + (' (virtual)' if t.virtual else '') for t in mine)}{hint} "
               "(Ctrl-C to stop: agents hold, then land)", file=sys.stderr, flush=True)
         th = stack.start_service()
         while th.is_alive():  # not th.join(): a Ctrl-C inside Thread.join() can leave the thread marked stopped

@@ -130,8 +130,9 @@ def test_four_shards_fly_the_trajectories_of_one_service(tmp_path: Path) -> None
                   for i in range(SHARDS - 1)]
         procs.extend(shards)
         sim = Proc("sim", "sim", "--config", str(swarm_toml), "--steps", str(STEPS), "--speed", "max")
-        for sh in shards:
+        for i, sh in enumerate(shards):  # each shard says what it owns: one of the four teams, two agents
             sh.wait_for("service: lockstep")
+            assert sh.saw(f"(shard {i}/{SHARDS}: 1 of {SHARDS} teams), 2 configured agent(s)"), sh.lines[:3]
         sim.wait_for("sim: waiting for the service")
         time.sleep(1.0)  # the world is up and waits for the last shard (without that, its team's ticks time out)
         assert sim.p.poll() is None and not sim.saw("sim: 8 agent(s)")
