@@ -103,6 +103,29 @@ CAPTURE_LOG = 30 * 3600
 """Frames' capture records kept per camera (an hour at 30 fps)."""
 START_YAW_RAD = math.pi / 2
 """Every emulated vehicle stands heading north (world yaw, counter-clockwise from east) [rad]."""
+TELLO_COMMAND_LATENCY_S = 0.04
+"""From a tick's ranges to its command acting on an emulated Tello [s], as measured on loopback: the service's step
+and the bus hop (a few ms), the wait for the driver's next rc (20 Hz: 25 ms on average), UDP and the emulator's
+100 Hz physics step (5 ms on average)."""
+TELLO_RESPONSE_LAG_S = 0.15
+"""The emulated Tello's velocity response time constant [s] (``TelloEmulatorOptions.response_lag_s``)."""
+HORIZON_MARGIN_S = 0.01
+"""The predictive horizon stays this much below one tick (the config refuses a horizon of ``dt_s`` or more)."""
+
+
+def tello_lag_compensation(controller: Any, dt_s: float) -> Any:
+    """The controller of an all-Tello ``--driver tello`` dry run whose config does not choose the predictive DASC
+    itself: the predictive DASC (docs/architecture.md, a Smith predictor of the agents by their last command and a
+    feed-forward of the target's estimated velocity) with the emulated Tellos' command latency and as much of their
+    0.15 s response lag as a horizon below one tick allows (``dt_s`` 0.1: 0.04 + 0.05 s). A config with
+    ``controller.predictive = true`` keeps its own horizon. ``controller``: the config's ``DascParams``; ``dt_s``:
+    one tick [s]."""
+    c = controller
+    if c.predictive:
+        return c
+    latency = min(TELLO_COMMAND_LATENCY_S, max(0.0, dt_s - HORIZON_MARGIN_S))
+    lag = max(0.0, min(TELLO_RESPONSE_LAG_S, dt_s - latency - HORIZON_MARGIN_S))
+    return dataclasses.replace(c, predictive=True, command_latency_s=round(latency, 6), response_lag_s=round(lag, 6))
 
 
 def px4_unavailable() -> str | None:
@@ -436,6 +459,10 @@ class Emulation:
                                "external_ranges": self.range_source.published if self.range_source is not None else 0}
         if self.driver == "tello":
             out["ranging"] = self.ranging
+            out["position_source"] = self.position_source
+            c = self.cfg.controller
+            out["controller"] = {"predictive": c.predictive, "command_latency_s": c.command_latency_s,
+                                 "response_lag_s": c.response_lag_s}
         if self.vision:
             out["vision_ranges"] = {aid: {**v.report(), **self.range_errors(aid)} for aid, v in self.vision.items()}
             out["video_fps"] = self.ranging_settings.video_fps
@@ -490,13 +517,16 @@ def ranging_settings(cfg: Config, agent_ids: list[str] | None = None) -> Any:
 
 
 def prepare(cfg: Config, driver: str, agent_ids: list[str] | None = None,
-            mocap: bool = False, ranging: str = "sensor") -> tuple[Config, Emulation]:
+            mocap: bool = False, ranging: str = "sensor", lag_compensation: bool = True) -> tuple[Config, Emulation]:
     """The config flown through ``driver`` against emulators, and the :class:`Emulation` to start.
 
     agent_ids: the ``sitl://`` agents to emulate (None: all of them); the others stay on ``sitl://`` (a
     mixed team). mocap: emulated Tellos fly on a motion-capture bridge's poses instead of dead reckoning.
     ranging: ``sensor`` (the external range source) or ``vision`` (camera ranges, Tello only; the ``[ranging]``
     table validated here).
+    lag_compensation: an all-Tello dry run on sensor ranges flies :func:`tello_lag_compensation`'s controller
+    (False: the config's, eq. 10 by default; a mixed team always flies the config's: its SITL agents have no such
+    latency; so does ``--ranging vision``, whose camera figures were measured with eq. 10).
     Raises ConfigError: an unknown driver, an agent that is not a ``sitl://`` one, or a
     driver not available (``px4`` before the MAVSDK driver exists, a missing extra)."""
     if driver not in DRIVERS or driver == "sitl":
@@ -585,6 +615,8 @@ def prepare(cfg: Config, driver: str, agent_ids: list[str] | None = None,
         turn_max = VehicleLimits().max_yaw_rate_rad_s * cfg.dt_s - abs(controller.omega_rad_per_tick)
         if controller.excitation_boost_rad_per_tick > max(0.0, turn_max):
             controller = dataclasses.replace(controller, excitation_boost_rad_per_tick=max(0.0, turn_max))
+    if driver == "tello" and lag_compensation and ranging == "sensor" and set(wanted) == {a.id for a in cfg.agents}:
+        controller = tello_lag_compensation(controller, cfg.dt_s)
     new = cfg.replace(links=(*cfg.links, link), agents=agents, service=service, controller=controller)
     emu.cfg = new
     from groundstation.drivers.registry import check_links
