@@ -155,9 +155,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --driver: only these comma-separated agents go through that driver; the others stay "
                         "on the SITL link (a mixed team; default: every agent)")
     p.add_argument("--mocap", action="store_true",
-                   help="with --driver tello: a motion-capture bridge publishes each emulated drone's true pose on "
-                        "<prefix>/mocap/<agent>/odom at 50 Hz and the driver flies on it (vehicle.position_source = "
-                        "'external') instead of dead reckoning")
+                   help="with --driver tello (its default position source): a motion-capture bridge publishes each "
+                        "emulated drone's true pose on <prefix>/mocap/<agent>/odom at 50 Hz and the driver flies on it "
+                        "(vehicle.position_source = 'external'), as in a lab with motion capture")
+    p.add_argument("--dead-reckoning", action="store_true",
+                   help="with --driver tello: the driver dead-reckons from the state's whole-dm/s velocities instead "
+                        "(a Tello without motion capture or mission pads; its drift is its own figure, "
+                        "docs/drivers/tello.md)")
     p.add_argument("--ranging", choices=list(RANGING), default="sensor",
                    help="with --driver tello: sensor (default): an external range source publishes the true "
                         "distances; vision: each emulated Tello streams its SITL camera view as H.264, djitellopy "
@@ -504,9 +508,10 @@ def _main(argv: list[str] | None = None) -> int:
             return _run_service(with_shards(cfg, shard=args.shard))
         if args.command == "sim":
             return _run_sim(with_shards(cfg, shards=args.shards), args)
-        if args.command is None and (args.driver != "sitl" or args.driver_agents or args.mocap
+        if args.command is None and (args.driver != "sitl" or args.driver_agents or args.mocap or args.dead_reckoning
                                      or args.ranging != "sensor") and not args.sitl:
-            parser.error("--driver, --driver-agents and --mocap go with --sitl, as does --ranging (a dry run: "
+            parser.error("--driver, --driver-agents and --mocap go with --sitl, as do --dead-reckoning and --ranging "
+                         "(a dry run: "
                          "groundstation --sitl --driver tello)")
         if args.command == "fly" or (not args.sitl and args.config is not None):
             return _run_fly(cfg, args)
@@ -530,7 +535,7 @@ def _run_dry(cfg: Config, args: argparse.Namespace) -> int:
               "(fly real vehicles with `groundstation fly --config FILE`)", file=sys.stderr)
         return 2
     cfg = resolve_dry_run_endpoint(cfg)
-    if args.driver != "sitl" or args.driver_agents or args.mocap or args.ranging != "sensor":
+    if args.driver != "sitl" or args.driver_agents or args.mocap or args.dead_reckoning or args.ranging != "sensor":
         return _run_driver_dry(cfg, args)
     out = args.out or default_run_dir()
     opts = RunOptions(steps=cfg.sim.steps, speed=args.speed or 1.0, out_dir=out, summary_json=args.summary_json,
@@ -572,7 +577,10 @@ def _run_driver_dry(cfg: Config, args: argparse.Namespace) -> int:
         duration = cfg.sim.steps * cfg.dt_s
     if not (math.isfinite(duration) and duration > 0):
         raise ConfigError(f"--duration must be a number of seconds > 0 with --driver, got {duration}")
-    cfg, emulation = prepare(cfg, args.driver, agents, mocap=args.mocap, ranging=args.ranging)
+    if args.dead_reckoning and (args.mocap or args.driver != "tello"):
+        raise ConfigError("--dead-reckoning: only for --driver tello, and not with --mocap (one position source)")
+    mocap = args.mocap or (args.driver == "tello" and not args.dead_reckoning)  # a dry run's world knows the poses
+    cfg, emulation = prepare(cfg, args.driver, agents, mocap=mocap, ranging=args.ranging)
     out = args.out or Path("runs") / time.strftime(f"sitl-{args.driver}-%Y%m%d-%H%M%S")
     console = Console(stderr=False)
     # (headless too: it says what answers on loopback)
