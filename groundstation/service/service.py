@@ -83,7 +83,7 @@ from groundstation.core.estimator import Estimate, EstimateHealth
 from groundstation.core.estimators import AnyEstimator
 from groundstation.core.estimators import make_estimator as core_make_estimator
 from groundstation.core.plausibility import POSITION_REANCHORED, AgentGate, PlausibilityLimits, Verdict
-from groundstation.core.search import SearchState, search_yaw
+from groundstation.core.search import SearchState, search_yaw, sighting
 from groundstation.core.timealign import PoseHistory
 from groundstation.core.virtual_target import VirtualTarget
 from groundstation.profiling import PROFILE, perf_ns
@@ -770,9 +770,10 @@ class Service:
                                     "failsafe_ranges_back", target=tid, tick=at)
                 if lost or team.lost_hold:
                     search = lost and not team.lost_hold and cfg.service.search_yaw_rate_rad_s != 0.0
+                    seen = self._sightings(team, active, now, tick) if search else {}
                     for i, tr in enumerate(active):
                         hold = self._hold_cmd(tr.id, now, label if label >= 0 else None)
-                        out.append(("cmd", keys.cmd(tr.id), self._search_cmd(team, tr, hold, est, i, now, tick)
+                        out.append(("cmd", keys.cmd(tr.id), self._search_cmd(team, tr, hold, est, i, seen, now)
                                     if search else hold))
                     team.k = k
                     continue
@@ -844,23 +845,40 @@ class Service:
                 "vx": 0.0, "vy": 0.0, "vz": 0.0, "yaw": None, "ttl_s": self.cfg.service.cmd_ttl_s,
                 **({"tick": tick} if tick is not None else {})}
 
-    def _search_cmd(self, team: Team, tr: AgentTrack, hold: dict[str, Any], est: Estimate, i: int, now: float,
-                    tick: int | None) -> dict[str, Any]:
+    def _sightings(self, team: Team, active: list[AgentTrack], now: float,
+                   tick: int | None) -> dict[str, tuple[float, float]]:
+        """Per agent of ``active`` with a fresh range of its own to the team's target (lockstep: of ``tick``; real
+        time: within ``service.stale_after_s``), where it sees it: :func:`groundstation.core.search.sighting`."""
+        out: dict[str, tuple[float, float]] = {}
+        for tr in active:
+            got = tr.ranges.get(team.target.id)
+            if tr.odom is None or got is None or not (got[0].get("tick") == tick if tick is not None
+                                                      else now - got[1] <= self.cfg.service.stale_after_s):
+                continue
+            out[tr.id] = sighting((float(tr.odom["x"]), float(tr.odom["y"])), float(tr.odom["yaw"]),
+                                  float(got[0]["range_m"]))
+        return out
+
+    def _search_cmd(self, team: Team, tr: AgentTrack, hold: dict[str, Any], est: Estimate, i: int,
+                    seen: dict[str, tuple[float, float]], now: float) -> dict[str, Any]:
         """``hold`` (from :meth:`_hold_cmd`) as a searching hold: a ``velocity`` command of zero velocity with the
-        yaw of :func:`groundstation.core.search.search_yaw` (face the estimate ``est``, unless it holds no
-        information yet, then sweep, the ``i``-th active agent of the team the other way round from the one before
-        it; the heading kept while the agent's own range is fresh). Zero velocity is what every driver's hold
-        flies, and a vehicle without yaw control just holds."""
+        yaw of :func:`groundstation.core.search.search_yaw`: the heading kept while the agent's own range is fresh
+        (it is in ``seen``, the team's sightings); else facing another agent's sighting (the nearest), or the
+        estimate ``est`` (unless it holds no information yet), then sweeping, the ``i``-th active agent of the team
+        the other way round from the one before it. Zero velocity is what every driver's hold flies, and a vehicle
+        without yaw control just holds."""
         odom = tr.odom
         assert odom is not None  # an active agent
-        got = tr.ranges.get(team.target.id)
-        sees = got is not None and (got[0].get("tick") == tick if tick is not None
-                                    else now - got[1] <= self.cfg.service.stale_after_s)
+        x, y = float(odom["x"]), float(odom["y"])
         s_hat = est.position_m
-        bearing = None if est.health is EstimateHealth.NO_DATA else math.atan2(
-            float(s_hat[1]) - odom["y"], float(s_hat[0]) - odom["x"])
+        bearing = None if est.health is EstimateHealth.NO_DATA else math.atan2(float(s_hat[1]) - y,
+                                                                                float(s_hat[0]) - x)
+        others = [p for a, p in seen.items() if a != tr.id]
+        sight = min(others, key=lambda p: math.dist(p, (x, y)), default=None)
         rate = self.cfg.service.search_yaw_rate_rad_s * (-1.0 if i % 2 else 1.0)
-        yaw, team.search[tr.id] = search_yaw(team.search.get(tr.id), now, float(odom["yaw"]), bearing, sees, rate)
+        yaw, team.search[tr.id] = search_yaw(
+            team.search.get(tr.id), now, float(odom["yaw"]), bearing, tr.id in seen, rate,
+            None if sight is None else math.atan2(sight[1] - y, sight[0] - x))
         return {**hold, "mode": "velocity", "yaw": yaw}
 
     def _drop_silent(self, now: float) -> None:

@@ -133,10 +133,15 @@ def test_ranging_option_errors() -> None:
     own = cfg.replace(service=dataclasses.replace(cfg.service, search_yaw_rate_rad_s=-0.3))
     assert prepare(own, "tello", ranging="vision")[0].service.search_yaw_rate_rad_s == -0.3  # the config's own
     assert prepare(cfg, "tello", ranging="sensor")[0].service.search_yaw_rate_rad_s == 0.0
-    # the formation never turns faster than a Tello yaws (90 deg/s): the excitation boost is capped at the rest
-    turn = new.controller.omega_rad_per_tick + new.controller.excitation_boost_rad_per_tick
-    assert turn == pytest.approx(math.radians(90.0) * cfg.dt_s) and new.controller.excitation_boost_rad_per_tick > 0
-    assert prepare(cfg, "tello", ranging="sensor")[0].controller == cfg.controller
+    # the formation never turns faster than 85 % of a Tello's 90 deg/s yaw: the default's 75 deg/s leaves the boost
+    # (75 deg/s more) 1.5 deg/s
+    slow = cfg.replace(controller=dataclasses.replace(cfg.controller, omega_rad_per_tick=0.05))
+    for c in (cfg, slow):
+        turn = prepare(c, "tello", ranging="vision")[0].controller
+        assert turn.omega_rad_per_tick + turn.excitation_boost_rad_per_tick == pytest.approx(
+            0.85 * math.radians(90.0) * cfg.dt_s)
+    assert prepare(cfg, "tello", ranging="sensor")[0].controller.excitation_boost_rad_per_tick == (
+        cfg.controller.excitation_boost_rad_per_tick)
 
 
 def test_vision_refuses_a_tello_without_the_port_command() -> None:

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from groundstation.core.search import FACE_MAX_S, FACE_TOL_RAD, SearchState, search_yaw
+from groundstation.core.search import FACE_MAX_S, FACE_TOL_RAD, SearchState, search_yaw, sighting
 
 RATE = 0.6
 
@@ -54,3 +54,19 @@ def test_an_estimate_without_information_is_not_faced() -> None:
     # once the estimate is informed, a sweep under way goes on (it started from the heading, not the estimate)
     yaw, st = search_yaw(st, 7.0, heading_rad=1.0, bearing_rad=0.0, sees_target=False, rate_rad_s=-RATE)
     assert st.phase == "sweep" and yaw == pytest.approx(2.0 - 2 * RATE)
+
+
+def test_the_others_face_a_sighting_then_sweep_round_it() -> None:
+    assert sighting((1.0, 2.0), math.pi / 2, 3.0) == pytest.approx((1.0, 5.0))
+    st = SearchState("sweep", 0.0, 0.0)
+    yaw, st = search_yaw(st, 1.0, heading_rad=2.0, bearing_rad=0.5, sees_target=False, rate_rad_s=RATE,
+                         sighting_rad=-1.0)
+    assert yaw == pytest.approx(-1.0) and st == SearchState("sight", 1.0, -1.0)
+    yaw, st = search_yaw(st, 2.0, 2.0, 0.5, False, RATE, sighting_rad=-0.9)  # it follows the sighting as it moves
+    assert yaw == pytest.approx(-0.9)
+    yaw, st = search_yaw(st, 1.0 + FACE_MAX_S + 1.0, 2.0, 0.5, False, RATE, sighting_rad=-0.9)
+    assert yaw == pytest.approx(-0.9 + RATE)  # in vain for FACE_MAX_S: it sweeps round it
+    yaw, st = search_yaw(st, 7.0, 2.0, 0.5, False, RATE)  # the other lost it too: face the estimate again
+    assert st == SearchState("face", 7.0, 0.5) and yaw == pytest.approx(0.5)
+    yaw, st = search_yaw(st, 7.5, 2.0, 0.5, True, RATE, sighting_rad=-0.9)  # its own range comes first
+    assert st.phase == "look" and yaw == pytest.approx(2.0)
