@@ -277,9 +277,6 @@ class TelloLinkOptions:
     velocity_resolution_mps: the state's velocity step (whole dm/s: 0.1) [m/s]; 0: take it as it is.
     range_sigma_m: the 1-sigma of ranges read from ``rng_<target>`` state fields [m] (not a Tello's: the
     emulator's stand-in for a range sensor on the drone; a plain Tello sends none, and pushes no ranges).
-    yaw_lead_s: the yaw set-point is carried on at its rate this much beyond the sending instant [s]: the age of a
-    command's yaw when it arrives (the service computed it from odometry a state, a bus hop and up to a service
-    period old), in 0..0.2.
     """
 
     command_port: int = 8889
@@ -305,7 +302,6 @@ class TelloLinkOptions:
     response_lag_s: float = 0.15
     velocity_resolution_mps: float = 0.1
     range_sigma_m: float = 0.05
-    yaw_lead_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("command_port", "local_command_port", "state_port"):
@@ -333,8 +329,6 @@ class TelloLinkOptions:
             raise ValueError(f"response_lag_s must be in 0..5, got {self.response_lag_s!r}")
         if not (math.isfinite(self.velocity_resolution_mps) and 0 <= self.velocity_resolution_mps <= 1.0):
             raise ValueError(f"velocity_resolution_mps must be in 0..1, got {self.velocity_resolution_mps!r}")
-        if not (math.isfinite(self.yaw_lead_s) and 0 <= self.yaw_lead_s <= 0.2):
-            raise ValueError(f"yaw_lead_s must be in 0..0.2, got {self.yaw_lead_s!r}")
         if not (math.isfinite(self.command_gap_s) and 0 <= self.command_gap_s <= 1.0):
             raise ValueError(f"command_gap_s must be in 0..1, got {self.command_gap_s!r}")
         if not (math.isfinite(self.external_timeout_s) and 0 < self.external_timeout_s <= 10):
@@ -738,7 +732,7 @@ class TelloVehicle(Vehicle):
         rate = 0.0
         sp = self._yaw_sp
         if sp is not None:
-            target, ff, w = sp.at(self._clock() + o.yaw_lead_s), sp.rate_rad_s(), self.limits.max_yaw_rate_rad_s
+            target, ff, w = sp.at(self._clock()), sp.rate_rad_s(), self.limits.max_yaw_rate_rad_s
             e = heading_error(target, heading, ff, w, sp.turn)
             sp.turn = math.copysign(1.0, e) if e != 0.0 else sp.turn
             rate = yaw_rate_command(target, ff, heading, o.yaw_gain_per_s, w, sp.turn)

@@ -1,7 +1,8 @@
 """Benchmark: the Tello vision dry run, several runs (issue 13 part 6): does the team keep the target?
 
-Runs ``groundstation --sitl --driver tello --ranging vision|sensor [--mocap] --duration D --headless --no-plots``
-``--runs`` times (each in its own process and run folder, one after another) and scores each run from its
+Runs ``groundstation --sitl --driver tello --ranging vision|sensor --mocap|--dead-reckoning --duration D --headless``
+``--no-plots`` ``--runs`` times (each in its own process and run folder, on a free loopback port, one after another)
+and scores each run from its
 ``summary.json``, ``ticks.csv`` and ``agents.csv``:
 
 * ``est_p95_m`` / ``as_p95_m``: the settled p95 ``|e_hat|`` and ``|e_s|`` (``summary.json``, docs/metrics.md);
@@ -17,9 +18,9 @@ Runs ``groundstation --sitl --driver tello --ranging vision|sensor [--mocap] --d
 It prints one JSON line per run, then one with the runs' figures side by side. Loopback only (the dry run's own).
 Run::
 
-    .venv/bin/python -m groundstation.app.bench_vision_dry_run --runs 3 --mocap
-    .venv/bin/python -m groundstation.app.bench_vision_dry_run --runs 3 --duration 30
-    .venv/bin/python -m groundstation.app.bench_vision_dry_run --runs 2 --ranging sensor --mocap
+    .venv/bin/python -m groundstation.app.bench_vision_dry_run --runs 3
+    .venv/bin/python -m groundstation.app.bench_vision_dry_run --runs 3 --dead-reckoning
+    .venv/bin/python -m groundstation.app.bench_vision_dry_run --runs 2 --ranging sensor --duration 20
 """
 
 from __future__ import annotations
@@ -94,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", type=int, default=3)
     p.add_argument("--duration", type=float, default=30.0, help="each run's encircling time [s]")
     p.add_argument("--ranging", choices=("vision", "sensor"), default="vision")
-    p.add_argument("--mocap", action="store_true", help="the Tellos fly on motion-capture poses")
+    p.add_argument("--dead-reckoning", action="store_true",
+                   help="the Tellos fly on dead reckoning (default: the motion-capture bridge's poses, --mocap)")
     p.add_argument("--config", help="a config file (default: the built-in default scenario)")
     p.add_argument("--out", help="where the run folders go (default: a temporary folder)")
     p.add_argument("extra", nargs="*", help="further arguments of the dry run (after --)")
@@ -112,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         load = os.getloadavg()[0]
         cmd = [sys.executable, "-m", "groundstation", "--sitl", "--driver", "tello", "--ranging", a.ranging,
                "--duration", str(a.duration), "--headless", "--no-plots", "--out", str(out),
-               "--config", str(config), *(["--mocap"] if a.mocap else []), *a.extra]
+               "--config", str(config), "--dead-reckoning" if a.dead_reckoning else "--mocap", *a.extra]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=a.duration * 4 + 120)
         if proc.returncode != 0:
             print(json.dumps({"run": i, "error": proc.returncode, "tail": proc.stderr[-500:]}), flush=True)
@@ -121,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
         print(json.dumps(row), flush=True)
     if rows:
-        print(json.dumps({"ranging": a.ranging, "mocap": a.mocap, "runs": len(rows), "out": str(base),
+        print(json.dumps({"ranging": a.ranging, "position": "dead_reckoning" if a.dead_reckoning else "mocap",
+                          "runs": len(rows), "out": str(base),
                           "est_p95_m": [r["est_p95_m"] for r in rows], "as_p95_m": [r["as_p95_m"] for r in rows],
                           "not_recovered": [r["not_recovered"] for r in rows],
                           "ranges_lost": [r["ranges_lost"] for r in rows],
