@@ -907,9 +907,14 @@ def check(cfg: Config) -> Config:
     _require(-2 < c.alpha < 0, "controller.alpha", "must be in (-2, 0) for the loop to converge", c.alpha)
     _require(c.radius_m > 0, "controller.radius_m", "must be > 0", c.radius_m)
     _require(c.max_step_m > 0, "controller.max_step_m", "must be > 0 (inf disables it)", c.max_step_m)
-    _require(c.command_latency_s + c.response_lag_s < cfg.dt_s, "controller.command_latency_s",
-             "plus controller.response_lag_s must be below dt_s (the predictive controller predicts the agents "
-             "with their last command only)", c.command_latency_s + c.response_lag_s)
+    if c.lag_from_velocity:
+        _require(c.command_latency_s < cfg.dt_s, "controller.command_latency_s", "must be below dt_s with "
+                 "controller.lag_from_velocity (the last command covers the latency; the measured velocity the lag)",
+                 c.command_latency_s)
+    else:
+        _require(c.command_latency_s + c.response_lag_s < cfg.dt_s, "controller.command_latency_s",
+                 "plus controller.response_lag_s must be below dt_s (the predictive controller predicts the agents "
+                 "with their last command only)", c.command_latency_s + c.response_lag_s)
     lim = cfg.limits
     for name in ("max_axis_speed_mps", "max_horizontal_speed_mps", "max_vertical_speed_mps"):
         v = getattr(lim, name)

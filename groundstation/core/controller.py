@@ -70,6 +70,10 @@ class DascParams:
         the estimate's ranges to the instant the command starts acting (0 in lockstep).
     response_lag_s: the agents' first-order velocity response time [s] the predictive
         controller assumes (the mean delay of a first-order response).
+    lag_from_velocity: predictive only: predict agent i as ``x_i + command_latency_s c_i +
+        response_lag_s v_i`` with ``v_i`` its measured velocity (the exact Smith predictor of a
+        first-order lag behind a latency below one tick, see :func:`predictive_raw`) instead of
+        ``x_i + (command_latency_s + response_lag_s) c_i``; False (the default) changes nothing.
     """
 
     alpha: float = -0.85
@@ -81,6 +85,7 @@ class DascParams:
     predictive: bool = False
     command_latency_s: float = 0.0
     response_lag_s: float = 0.0
+    lag_from_velocity: bool = False
 
     @property
     def horizon_s(self) -> float:
@@ -127,18 +132,32 @@ def dasc_raw(k: int | float, positions_m: FloatArray, s_hat_m: FloatArray, param
 
 def predictive_raw(k: int | float, positions_m: FloatArray, s_hat_m: FloatArray, velocity_mps: FloatArray,
                    params: DascParams, dt_s: float,
-                   agent_velocity_mps: FloatArray | None = None) -> tuple[FloatArray, FloatArray]:
+                   agent_velocity_mps: FloatArray | None = None,
+                   measured_velocity_mps: FloatArray | None = None) -> tuple[FloatArray, FloatArray]:
     """The predictive DASC before saturation: (N, 2) displacement [m/tick] and the aim point [m].
 
     velocity_mps: the target's estimated velocity [m/s, world xy]. agent_velocity_mps: (N, 2) each
     agent's last commanded velocity [m/s] (None: the agents are taken to be where they are at the
     instant the command acts). ``dt_s``: one tick [s]. See the module docstring.
+
+    measured_velocity_mps: (N, 2) each agent's measured velocity [m/s, world xy]; used only with
+    ``params.lag_from_velocity``: agent i is then predicted as ``x_i + L c_i + tau v_i`` (L =
+    ``command_latency_s``, tau = ``response_lag_s``, c_i its last command, v_i its measured velocity).
+    For a first-order lag ``tau v' = c - v`` behind a latency ``L < dt_s`` this is exact:
+    ``d(x + tau v)/dt = c`` (the command in force), so over one tick ``x + tau v`` moves by
+    ``L c(k-1) + (dt - L) c(k)`` and the prediction by ``dt c(k)``: the latency- and lag-free plant
+    ``x^p(k+1) = x^p(k) + u(k)`` for any tau (a horizon of a whole tick or more included).
     """
     x = np.asarray(positions_m, dtype=float).reshape(-1, 2)
     v = np.asarray(velocity_mps, dtype=float).reshape(1, 2)
     lam = params.horizon_s
     aim = np.asarray(s_hat_m, dtype=float).reshape(1, 2) + v * lam
-    if agent_velocity_mps is not None and lam > 0.0:
+    if params.lag_from_velocity and measured_velocity_mps is not None:
+        c = np.zeros_like(x) if agent_velocity_mps is None else \
+            np.asarray(agent_velocity_mps, dtype=float).reshape(-1, 2)
+        meas = np.asarray(measured_velocity_mps, dtype=float).reshape(-1, 2)
+        x = x + c * params.command_latency_s + meas * params.response_lag_s
+    elif agent_velocity_mps is not None and lam > 0.0:
         x = x + np.asarray(agent_velocity_mps, dtype=float).reshape(-1, 2) * lam
     offsets = formation_offsets(k, x.shape[0], params)
     return params.alpha * (x - aim + offsets) + v * dt_s, aim.reshape(2)
@@ -154,7 +173,7 @@ def saturate(displacement_m: FloatArray, max_step_m: float) -> FloatArray:
 def dasc_step(
     k: int | float, positions_m: FloatArray, s_hat_m: FloatArray, params: DascParams,
     velocity_mps: FloatArray | None = None, dt_s: float | None = None,
-    agent_velocity_mps: FloatArray | None = None,
+    agent_velocity_mps: FloatArray | None = None, measured_velocity_mps: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Saturated displacement (N, 2) [m/tick] and facing yaw (N,) [rad] for tick ``k``.
 
@@ -163,7 +182,8 @@ def dasc_step(
     """
     if params.predictive and velocity_mps is not None and dt_s is not None and bool(
             np.all(np.isfinite(velocity_mps))):
-        raw, aim = predictive_raw(k, positions_m, s_hat_m, velocity_mps, params, dt_s, agent_velocity_mps)
+        raw, aim = predictive_raw(k, positions_m, s_hat_m, velocity_mps, params, dt_s, agent_velocity_mps,
+                                  measured_velocity_mps)
         return saturate(raw, params.max_step_m), facing_yaw(positions_m, aim)
     u = saturate(dasc_raw(k, positions_m, s_hat_m, params), params.max_step_m)
     return u, facing_yaw(positions_m, s_hat_m)

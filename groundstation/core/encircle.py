@@ -66,12 +66,16 @@ def team_commands(k: int, positions_m: NDArray[np.float64], altitudes_m: list[fl
                   health: EstimateHealth, boost: BoostState, controller: DascParams,
                   limits: SafetyLimits | list[SafetyLimits], step_s: float,
                   previous_mps: list[tuple[float, float, float] | None] | None = None,
-                  velocity_mps: NDArray[np.float64] | None = None) -> TeamCommands:
+                  velocity_mps: NDArray[np.float64] | None = None,
+                  measured_mps: list[tuple[float, float] | None] | None = None) -> TeamCommands:
     """Commands of tick ``k`` for a team at ``positions_m`` (N, 2) [m] and ``altitudes_m`` (N) [m, world z].
 
     limits: the central limits, or one per agent (per-agent ``limits`` tighten the central ones).
     previous_mps: each agent's last commanded velocity [m/s, world] (for ``max_accel_mps2``, and the
         predictive controller's agent prediction; None: at rest).
+    measured_mps: each agent's measured velocity [m/s, world xy] (its odometry's), used only with
+        ``controller.predictive`` and ``controller.lag_from_velocity``; an agent without one is taken
+        to fly its last command.
     velocity_mps: the estimate's target velocity [m/s, world xy] (``Estimate.velocity_mps``); used only
         with ``controller.predictive`` (None, or eq. (10): ignored).
     Order: acceleration limit, then :func:`filter_velocity` (speeds, box geofence), then minimum
@@ -90,7 +94,12 @@ def team_commands(k: int, positions_m: NDArray[np.float64], altitudes_m: list[fl
     if controller.predictive and velocity_mps is not None:
         agent_v = None if previous_mps is None else np.array(
             [(0.0, 0.0) if p is None else (p[0], p[1]) for p in previous_mps], dtype=float).reshape(-1, 2)
-        u, yaw = dasc_step(k, positions_m, s_hat_m, params, velocity_mps, step_s, agent_v)
+        measured = None
+        if controller.lag_from_velocity and measured_mps is not None:
+            fallback = agent_v if agent_v is not None else np.zeros((len(measured_mps), 2))
+            measured = np.array([fallback[i] if m is None else m for i, m in enumerate(measured_mps)],
+                                dtype=float).reshape(-1, 2)
+        u, yaw = dasc_step(k, positions_m, s_hat_m, params, velocity_mps, step_s, agent_v, measured)
     else:
         u, yaw = dasc_step(k, positions_m, s_hat_m, params)
     v = displacement_to_velocity(u, step_s)

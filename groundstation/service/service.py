@@ -747,7 +747,9 @@ class Service:
                 tc = team_commands(k, pos, [float(tr.odom["z"]) for tr in active],  # type: ignore[index]
                                    s_hat, est.health, team.boost, cfg.controller,
                                    [self._limits.get(tr.id, cfg.limits) for tr in active], step_s,
-                                   [self._last_velocity.get(tr.id) for tr in active], est.velocity_mps)
+                                   [self._last_velocity.get(tr.id) for tr in active], est.velocity_mps,
+                                   [(float(tr.odom["vx"]), float(tr.odom["vy"])) for tr in active]  # type: ignore[index]
+                                   if cfg.controller.lag_from_velocity else None)
                 if tc.boost_changed is not None:
                     at = label if label >= 0 else None
                     if tc.boost_changed:
