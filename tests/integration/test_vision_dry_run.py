@@ -7,18 +7,19 @@ reckoning's drift would hide what the camera costs). The run encircles the targe
 scored against the true distance at their stamps (``summary.json``'s ``vision_ranges``, from the emulator's own
 record of every frame's capture time and true pose).
 
-The target drifts without its jumps here: a jump (up to 2.1 m at the 2 m radius) can throw it out of both cameras'
-+-35 degree field of view, and the team then circles a stale estimate until the target drifts back into a picture,
-which in a 15 s run decides the outcome (with the jumps, 2 of 5 such runs ended with a median error over 0.5 m;
-docs/ranging.md and docs/benchmarks.md give what the jumps cost over 30 s runs).
+The default scenario, the target's jumps included (up to 2.1 m at the 2 m radius: one can throw it out of both
+cameras' +-35 deg field of view). What keeps it in view: the driver's heading loop (the set-point's rate fed
+forward; tests/unit/test_tello_heading.py), a formation that turns no faster than a Tello can yaw, and the search of
+a team whose ranges are lost (hold, face the estimate or another agent's sighting, sweep; tests/unit/test_search.py).
 
-The bounds: the estimate converges on camera ranges alone, its median error over the settled part of the run (the
-last 60 % of the ticks with an estimate) within 1.0 m and at least 25 % of those ticks within 0.3 m, against a
-starting error of 2-4 m (measured on the drifting target, 10 runs: median 0.035-0.16 m in 9, 0.58 m in one, which
-lost the target for a while; 59-76 % within 0.3 m); the ranges' median error within the pipeline's
-2 % + 2 cm at 2 m and at least half of them within 2 % + 2 cm of the true distance at their stamps (measured 67-100 %:
-the rest are the stamps' error times the range's rate of change while the formation turns, up to 2 m/s: the video's
-lag grows when the machine is loaded, and the stamps subtract a fixed 1/fps + 20 ms).
+The bounds, over the last 60 % of the encircle phase's ticks with an estimate: the median |e_hat| within
+``TAIL_MEDIAN_M`` and at least ``TAIL_WITHIN_0_3_M`` of those ticks within 0.3 m, against a start 4-6 m off (the team
+takes off and finds the target first); at least half of the jumps it could recover from recovered; each camera
+ranging in at least ``RANGED_SHARE`` of its frames. Measured: ``BOUNDS_MEASURED``; 30 s runs in docs/benchmarks.md.
+The ranges: their median error within the pipeline's 2 % + 2 cm at 2 m and at least half of
+them within 2 % + 2 cm of the true distance at their stamps (the rest are the stamps' error times the range's rate
+of change while the formation turns, up to 2 m/s: the video's lag grows when the machine is loaded, and the stamps
+subtract a fixed 1/fps + 20 ms).
 
 The config errors of ``--ranging`` are checked without sockets at the end.
 """
@@ -45,8 +46,13 @@ from groundstation.config import ConfigError, paper_scenario
 EXE = [sys.executable, "-m", "groundstation"]
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
-SETTLED_EST_MEDIAN_M = 1.0
-SETTLED_SHARE_WITHIN_0_3_M = 0.25
+TAIL_MEDIAN_M = 0.5
+TAIL_WITHIN_0_3_M = 0.4
+RANGED_SHARE = 0.25
+BOUNDS_MEASURED = """20 s runs, 2026-12-15, load 3.3-7.9 (4 bench runs, groundstation.app.bench_vision_dry_run --runs 4
+--duration 20, and this test 3 times, passed, 29 s each): tail median |e_hat| 0.056-0.184 m, 66-82 % of the tail
+within 0.3 m, each camera ranging 45-63 % of its frames, 4 or 5 of the 5 judged jumps recovered, the ranges'
+median error 4-28 mm and 74-97 % within 2 % + 2 cm (the worse figures at the higher loads)."""
 
 
 @pytest.fixture(scope="module")
@@ -58,16 +64,6 @@ def config_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-@pytest.fixture(scope="module")
-def drift_only_file(config_file: Path) -> Path:
-    """The same, the target drifting without its jumps (see the module docstring)."""
-    text = config_file.read_text()
-    assert "jumps_enabled = true" in text
-    path = config_file.with_name("drift.toml")
-    path.write_text(text.replace("jumps_enabled = true", "jumps_enabled = false"))
-    return path
-
-
 def _dry_run(config: Path, out: Path, *flags: str, timeout_s: float = 120.0) -> tuple[dict[str, Any], str]:
     p = subprocess.run([*EXE, "--sitl", "--config", str(config), "--headless", "--no-plots", "--out", str(out), *flags],
                        capture_output=True, text=True, timeout=timeout_s, env=ENV)
@@ -76,11 +72,12 @@ def _dry_run(config: Path, out: Path, *flags: str, timeout_s: float = 120.0) -> 
 
 
 @pytest.mark.slow
-def test_vision_dry_run_encircles_on_camera_ranges(drift_only_file: Path, tmp_path: Path) -> None:
+def test_vision_dry_run_keeps_the_jumping_target_on_camera_ranges(config_file: Path, tmp_path: Path) -> None:
     pytest.importorskip("av")
     pytest.importorskip("djitellopy")
-    summary, _ = _dry_run(drift_only_file, tmp_path / "run", "--driver", "tello", "--ranging", "vision", "--mocap",
-                          "--duration", "15")
+    assert "jumps_enabled = true" in config_file.read_text()  # the default scenario, jumps and all
+    summary, _ = _dry_run(config_file, tmp_path / "run", "--driver", "tello", "--ranging", "vision", "--mocap",
+                          "--duration", "20")
     assert summary["driver"] == "tello" and summary["ranging"] == "vision"
     assert summary["external_ranges"] == 0  # no simulated range source: only the camera's
     assert set(summary["final_state"].values()) == {"landed"}, summary["final_state"]
@@ -91,20 +88,23 @@ def test_vision_dry_run_encircles_on_camera_ranges(drift_only_file: Path, tmp_pa
     assert vr["a1"]["video_port"] != vr["a2"]["video_port"]  # each drone streams to its own port
     for aid, v in vr.items():
         assert "error" not in v, (aid, v)
-        assert v["frames"] > 100, (aid, v)  # 15 fps decoded and ranged (the encircling alone is 15 s)
-        # the marker is seen only part of the time, and nothing is published for the other frames (a drone whose
-        # heading trails the bearing beyond the field of view sees little: measured 11 to 160 ranges per drone)
-        assert 5 <= v["ranges"] < v["frames"], (aid, v)
+        assert v["frames"] > 150, (aid, v)  # 15 fps decoded and ranged (the encircling alone is 20 s)
+        # the marker is in the picture much of the time, and nothing is published for the other frames
+        assert RANGED_SHARE * v["frames"] <= v["ranges"] < v["frames"], (aid, v)
         assert v["scored"] >= 0.9 * v["ranges"], (aid, v)  # the stamps fall among the frames' capture times
         assert v["err_p50_m"] <= 0.02 * 2.0 + 0.02, (aid, v)
         assert v["within_2pct_2cm"] >= 0.5, (aid, v)
-    assert sum(v["ranges"] for v in vr.values()) >= 40, vr  # measured 88-283 for the two
-    # encircled: over the last 60 % of the ticks with an estimate, its median error and the share within 0.3 m
-    rows = [r for r in csv.DictReader((tmp_path / "run" / "ticks.csv").open()) if r["est_err_m"]]
+    # it keeps the target: over the last 60 % of the encircle phase's ticks with an estimate, the median error and
+    # the share within 0.3 m; and the estimate recovers from the jumps (null: never; "too_close_to_end": not judged)
+    k0, k1 = summary["scored_ticks"]
+    rows = [r for r in csv.DictReader((tmp_path / "run" / "ticks.csv").open())
+            if r["est_err_m"] and k0 <= int(r["tick"]) < k1]
     tail = [float(r["est_err_m"]) for r in rows[int(0.4 * len(rows)):]]
-    assert len(tail) >= 30, len(tail)
-    assert statistics.median(tail) <= SETTLED_EST_MEDIAN_M, sorted(tail)
-    assert sum(e <= 0.3 for e in tail) >= SETTLED_SHARE_WITHIN_0_3_M * len(tail), sorted(tail)
+    assert len(tail) >= 60, len(tail)
+    assert statistics.median(tail) <= TAIL_MEDIAN_M, sorted(tail)
+    assert sum(e <= 0.3 for e in tail) >= TAIL_WITHIN_0_3_M * len(tail), sorted(tail)
+    judged = [r for r in summary["recovery_ticks"] if r != "too_close_to_end"]
+    assert sum(r is not None for r in judged) >= 0.5 * len(judged), summary["recovery_ticks"]
 
 
 def test_ranging_option_errors() -> None:
