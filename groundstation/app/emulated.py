@@ -110,22 +110,22 @@ emulator's 100 Hz physics step (5 ms on average); not measured end to end (docs/
 TELLO_RESPONSE_LAG_S = 0.15
 """The emulated Tello's velocity response time constant [s] (``TelloEmulatorOptions.response_lag_s``)."""
 HORIZON_MARGIN_S = 0.01
-"""The predictive horizon stays this much below one tick (the config refuses a horizon of ``dt_s`` or more)."""
+"""The command latency stays this much below one tick (the config refuses ``command_latency_s >= dt_s``)."""
 
 
 def tello_lag_compensation(controller: Any, dt_s: float) -> Any:
     """The controller of an all-Tello ``--driver tello`` dry run whose config does not choose the predictive DASC
-    itself: the predictive DASC (docs/architecture.md, a Smith predictor of the agents by their last command and a
-    feed-forward of the target's estimated velocity) with the emulated Tellos' command latency and as much of their
-    0.15 s response lag as a horizon below one tick allows (``dt_s`` 0.1: 0.04 + 0.05 s). A config with
-    ``controller.predictive = true`` keeps its own horizon. ``controller``: the config's ``DascParams``; ``dt_s``:
-    one tick [s]."""
+    itself: the predictive DASC (docs/architecture.md: the target aimed at where it will be, its estimated velocity
+    fed forward) with ``lag_from_velocity``, each agent predicted over the emulated Tellos' command latency by its
+    last command and over their 0.15 s response lag by its measured velocity (the exact Smith predictor of a
+    first-order lag). A config with ``controller.predictive = true`` keeps its own. ``controller``: the config's
+    ``DascParams``; ``dt_s``: one tick [s]."""
     c = controller
     if c.predictive:
         return c
     latency = min(TELLO_COMMAND_LATENCY_S, max(0.0, dt_s - HORIZON_MARGIN_S))
-    lag = max(0.0, min(TELLO_RESPONSE_LAG_S, dt_s - latency - HORIZON_MARGIN_S))
-    return dataclasses.replace(c, predictive=True, command_latency_s=round(latency, 6), response_lag_s=round(lag, 6))
+    return dataclasses.replace(c, predictive=True, command_latency_s=round(latency, 6),
+                               response_lag_s=TELLO_RESPONSE_LAG_S, lag_from_velocity=True)
 
 
 def px4_unavailable() -> str | None:
@@ -462,7 +462,7 @@ class Emulation:
             out["position_source"] = self.position_source
             c = self.cfg.controller
             out["controller"] = {"predictive": c.predictive, "command_latency_s": c.command_latency_s,
-                                 "response_lag_s": c.response_lag_s}
+                                 "response_lag_s": c.response_lag_s, "lag_from_velocity": c.lag_from_velocity}
         if self.vision:
             out["vision_ranges"] = {aid: {**v.report(), **self.range_errors(aid)} for aid, v in self.vision.items()}
             out["video_fps"] = self.ranging_settings.video_fps
