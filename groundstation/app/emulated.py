@@ -97,6 +97,9 @@ VISION_SEARCH_YAW_RATE_RAD_S = 1.2
 """``service.search_yaw_rate_rad_s`` of a ``--ranging vision`` dry run whose config sets none [rad/s]: a full turn
 in about 5 s (below the Tello driver's 90 deg/s yaw-rate limit), the +-35 deg field of view passing a marker in
 about 1 s (15 frames at 15 fps)."""
+VISION_YAW_HEADROOM = 0.85
+"""With ``--ranging vision`` the formation turns (``omega`` + the excitation boost) at most this share of a Tello's
+yaw-rate limit (``VehicleLimits.max_yaw_rate_rad_s``): the heading needs the rest to catch up with it."""
 TELLO_IP_BASE = 2
 """The first emulated Tello answers from 127.0.0.<TELLO_IP_BASE>, the next from the address after it."""
 CAPTURE_LOG = 30 * 3600
@@ -609,10 +612,12 @@ def prepare(cfg: Config, driver: str, agent_ids: list[str] | None = None,
             # a camera team that lost its marker (service.ranges_lost_hold_s) must look for it: held still facing
             # away it would never see it again. It holds position and turns (the config's own rate, if it sets one)
             service = dataclasses.replace(service, search_yaw_rate_rad_s=VISION_SEARCH_YAW_RATE_RAD_S)
-        # a camera sees only where the drone faces: the formation must not turn faster than a Tello can yaw, or the
-        # heading trails the bearing to the target out of the field of view (the excitation boost doubles the
-        # default's 75 deg/s while the estimate is poor, which is when the camera is needed most)
-        turn_max = VehicleLimits().max_yaw_rate_rad_s * cfg.dt_s - abs(controller.omega_rad_per_tick)
+        # a camera sees only where the drone faces: the formation must not turn faster than a Tello can yaw (with
+        # VISION_YAW_HEADROOM to spare, to catch up), or the heading trails the bearing to the target out of the field
+        # of view (the excitation boost doubles the default's 75 deg/s while the estimate is poor, which is when the
+        # camera is needed most; the default's headroom leaves it none)
+        yaw_per_tick = VISION_YAW_HEADROOM * VehicleLimits().max_yaw_rate_rad_s * cfg.dt_s
+        turn_max = yaw_per_tick - abs(controller.omega_rad_per_tick)
         if controller.excitation_boost_rad_per_tick > max(0.0, turn_max):
             controller = dataclasses.replace(controller, excitation_boost_rad_per_tick=max(0.0, turn_max))
     if driver == "tello" and lag_compensation and ranging == "sensor" and set(wanted) == {a.id for a in cfg.agents}:
