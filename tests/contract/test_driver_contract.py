@@ -212,12 +212,20 @@ def timed(fn: Callable[[], Any]) -> float:
 
 
 def velocity_over(h: Harness, fvs: list[FramedVehicle], seconds: float, each: Callable[[], None]) -> list[Vec3]:
-    """Each vehicle's mean world velocity [m/s] over the next ``seconds``, from its world odometry."""
-    p0 = [fv.position() for fv in fvs]
-    t0 = h.clock()
+    """Each vehicle's mean world velocity [m/s] over the next ``seconds``, from its world odometry: the
+    displacement between its latest odometry now and then over their stamps' difference (not the host clock's,
+    which would count the odometries' different ages: a state 0.1 s old at the start and fresh at the end reads
+    20 % fast over 0.5 s)."""
+    od0 = [fv.world_odometry() for fv in fvs]
+    assert all(od is not None for od in od0), "no odometry pushed yet"
     h.advance(seconds, each)
-    dt = h.clock() - t0
-    return [tuple(c / dt for c in sub(fv.position(), p)) for fv, p in zip(fvs, p0, strict=True)]  # type: ignore[misc]
+    out: list[Vec3] = []
+    for fv, a in zip(fvs, od0, strict=True):
+        b = fv.world_odometry()
+        assert a is not None and b is not None and b.t_s > a.t_s, f"{fv.agent_id}: no new odometry in {seconds} s"
+        dt = b.t_s - a.t_s
+        out.append(tuple(c / dt for c in sub(b.position_m, a.position_m)))  # type: ignore[arg-type]
+    return out
 
 
 # --------------------------------------------------------------------------- part 1: lifecycle and status
