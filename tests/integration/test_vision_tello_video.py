@@ -29,8 +29,15 @@ def test_two_emulated_tellos_video_is_decoded_and_ranged() -> None:
         # the lag is real and bounded: capture -> arrival in TelloVideoSource
         assert 0.0 < d["lag_p50_ms"] < 1000.0, d
         assert d["range_p50_ms"] >= d["lag_p50_ms"], d
-        # the default compensation (one frame interval + 20 ms) puts the stamps on the capture times (measured:
-        # -4 ms p50; the bound leaves room for a loaded machine's longer lag)
+        # each stamp is the frame's arrival less the fixed compensation (one frame interval + 20 ms)
+        comp_ms = r["latency_s"] * 1e3
+        assert d["stamp_err_p50_ms"] == pytest.approx(d["lag_p50_ms"] - comp_ms, abs=15.0), (comp_ms, d)
+        if d["lag_p50_ms"] > comp_ms + 60.0:
+            # a machine too busy to decode in time (seen: 230 ms late with two other test workers and three
+            # other sessions on two cores): the fixed compensation cannot know it, and the pairing below
+            # measures the machine, not the code
+            continue
+        # on a machine that keeps up, that puts the stamps on the capture times (measured: -4 ms p50)
         assert abs(d["stamp_err_p50_ms"]) < 50.0, d
         # so the range paired with the odometry at its stamp (as the service does) fits (measured 0.7-1.4 cm);
         # stamped at its arrival it would be off by the speed times the lag (0.6 m/s x 87 ms = 5 cm)
