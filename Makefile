@@ -23,9 +23,11 @@ $(STAMP): pyproject.toml setup.py
 
 venv: $(STAMP)
 
+# Two workers (pytest-xdist): most tests wait on real time, so two at once nearly halve the wall time on two
+# cores. Tests that must not overlap (the real PX4's instances) share an xdist_group and run on one worker.
 test: venv
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup tests
 
 lint: venv
 	$(BIN)/ruff check .

@@ -43,6 +43,9 @@ EXTRAS: dict[str, list[str]] = {
     "camera": ["opencv-python-headless>=4.8"],
 }
 EXTRAS["hardware"] = sorted({req for reqs in EXTRAS.values() for req in reqs})
-EXTRAS["dev"] = ["pytest>=8", "pytest-timeout>=2.2", "ruff>=0.5", "import-linter>=2.1", "hypothesis>=6,<7"]
+# pytest-xdist: `make test` runs the suite on two workers (-n 2): most integration tests wait on real time
+# (flights, timeouts, a PX4 booting), so two at once nearly halve the wall time on two cores.
+EXTRAS["dev"] = ["pytest>=8", "pytest-timeout>=2.2", "pytest-xdist>=3.5", "ruff>=0.5", "import-linter>=2.1",
+                 "hypothesis>=6,<7"]
 
 setup(extras_require=EXTRAS)

@@ -107,6 +107,7 @@ def test_a_lossy_mavlink_link_holds_at_every_deadline_and_lands() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("px4")  # one worker for every real PX4 (its fixed bus port 7447 too)
 @pytest.mark.parametrize("fault", ["kill9", "sigstop"])
 @pytest.mark.parametrize("driver", ["pymavlink", "mavsdk"])
 def test_service_kill9_or_sigstop_against_a_real_px4(tmp_path: Path, driver: str, fault: str) -> None:

@@ -36,7 +36,8 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.slow
+# one worker for every real PX4 (pytest-xdist): PX4 locks /tmp/px4_lock-<instance> across network namespaces
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("px4")]
 
 ROOT = Path(__file__).resolve().parents[2]
 TARBALL = ROOT.parent / "shared" / "px4-sitl" / "px4-sitl-sih.tar.xz"
