@@ -14,6 +14,10 @@ measurement time on the service's clock (the range's ``t`` plus the clock offset
 service's owner; it patches :meth:`Service.step`'s source in this process and refuses to run when that source
 no longer has the three lines it patches.
 
+``--no-lag-compensation``: an all-Tello ``--driver tello`` dry run flies the config's controller (eq. 10 by default)
+instead of :func:`groundstation.app.emulated.tello_lag_compensation`'s predictive DASC (the comparison of
+docs/benchmarks.md's dry-run table).
+
 ``--offline-cm``: no dry run; the offline loop (lockstep-equal, :mod:`groundstation.app.offline`; paper scenario,
 300 ticks, seed 0) with the world's ranges as they are and rounded to whole centimetres (the MAVLink
 DISTANCE_SENSOR's resolution), settled p95 |e_hat| and |e_s| of each.
@@ -22,6 +26,7 @@ Run::
 
     .venv/bin/python -m groundstation.app.bench_dry_runs -- --sitl --driver px4 --headless --no-plots
     .venv/bin/python -m groundstation.app.bench_dry_runs --range-times -- --sitl --driver tello --mocap --headless
+    .venv/bin/python -m groundstation.app.bench_dry_runs --no-lag-compensation -- --sitl --driver tello --headless
     .venv/bin/python -m groundstation.app.bench_dry_runs --offline-cm
 """
 
@@ -92,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bench_dry_runs", description=__doc__.split("\n\n")[0])
     ap.add_argument("--range-times", action="store_true",
                     help="experiment: the service tells the estimator each range's measurement time")
+    ap.add_argument("--no-lag-compensation", action="store_true",
+                    help="--driver tello: fly the config's controller, not the Tello lag compensation")
     ap.add_argument("--offline-cm", action="store_true",
                     help="no dry run: the offline scenario with exact and whole-centimetre ranges")
     ap.add_argument("args", nargs=argparse.REMAINDER, help="after --: the groundstation arguments")
@@ -106,6 +113,12 @@ def main(argv: list[str] | None = None) -> int:
 
     if opts.range_times:
         _patch_range_times()
+    if opts.no_lag_compensation:
+        import functools
+
+        import groundstation.app.emulated as emulated
+
+        emulated.prepare = functools.partial(emulated.prepare, lag_compensation=False)  # type: ignore[assignment]
     build = run.build_summary
     result: dict[str, Any] = {}
 
@@ -120,7 +133,8 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             recorder.estimate_pairing = prev
         result.update(est_p95_m=est, as_p95_m=summary["as_error_m"].get("settled_p95"),
-                      settled_ticks=summary.get("settled_ticks"), range_times=opts.range_times)
+                      settled_ticks=summary.get("settled_ticks"), range_times=opts.range_times,
+                      controller=summary.get("controller"), position_source=summary.get("position_source"))
         return summary
 
     run.build_summary = scored  # type: ignore[assignment]
