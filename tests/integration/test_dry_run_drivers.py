@@ -9,10 +9,13 @@ docs/benchmarks.md) by a stated factor, and against the error the encirclement s
 escapes during the take-off): the figures of full 30 s runs, and what each part costs, are in docs/benchmarks.md
 ("Dry runs through the real drivers").
 
-Factors: MAVLink and MAVSDK 4 (measured 2-3x in full runs); a Tello on dead reckoning 40 (measured 5-29x: the
-drift of integrating whole-dm/s velocities from 10 Hz state packets dominates and varies from run to run; this only
-checks that the encirclement converges from its ~6 m start); a Tello on a motion-capture bridge's poses
-(``--mocap``) in a mixed team 8 (measured 2-3.6x alone: its 0.15 s response lag).
+Factors: MAVLink and MAVSDK 4 (measured 2-3x in full runs); the Tellos as the dry run flies them by default (on a
+motion-capture bridge's poses, the predictive DASC with the Tellos' latency and lag:
+``emulated.tello_lag_compensation``) 4 (measured 1.2-1.7x in full runs); a Tello on a motion-capture bridge's poses
+in a mixed team (eq. 10: the SITL agent has no latency to compensate) 8 (measured 2-3.6x alone without the
+compensation: its 0.15 s response lag). Dead reckoning (``--dead-reckoning``: its drift, from integrating
+whole-dm/s velocities, is its own figure in docs/benchmarks.md) is flown by the Ctrl-C test, which checks the
+landing only.
 
 ``prepare`` (the config rewriting) is tested without sockets at the end.
 """
@@ -20,6 +23,7 @@ checks that the encirclement converges from its ~6 m start); a Tello on a motion
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -34,7 +38,7 @@ import pytest
 
 from groundstation.app.emulated import PX4_SCHEME, prepare, px4_available
 from groundstation.bus import free_loopback_port
-from groundstation.config import ConfigError, paper_scenario
+from groundstation.config import ConfigError, check, paper_scenario
 
 EXE = [sys.executable, "-m", "groundstation"]
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -71,19 +75,21 @@ def _check_landed(summary: dict[str, Any], emulated: set[str]) -> None:
 
 @pytest.mark.slow
 def test_tello_dry_run_encircles_through_djitellopy(config_file: Path, tmp_path: Path) -> None:
-    """12 s of encirclement through the real Tello driver on dead reckoning: ranges from the external range source,
-    settled p95 |e_hat| within 60x and |e_s| within 40x the lockstep figures (converging from the ~6 m start)."""
+    """12 s of encirclement through the real Tello driver as ``--driver tello`` flies by default (motion-capture
+    poses, the lag compensation): ranges from the external range source, settled p95 |e_hat| and |e_s| within 4x
+    the lockstep figures (issue 7's 2x is measured over 30 s runs in docs/benchmarks.md, not here)."""
     summary, out = _dry_run(config_file, tmp_path / "run", "--driver", "tello", "--duration", "12")
     assert "tello driver" in out and "127.0.0.2" in out
     assert summary["driver"] == "tello"
+    assert summary["position_source"] == "mocap" and summary["mocap_poses"] > 300  # 50 Hz
+    assert summary["controller"] == {"predictive": True, "command_latency_s": 0.04, "response_lag_s": 0.15,
+                                     "lag_from_velocity": True}
     _check_landed(summary, {"a1", "a2"})
     assert {st["address"] for st in summary["emulated"].values()} == {"127.0.0.2", "127.0.0.3"}
     assert summary["external_ranges"] > 100  # 10 Hz per flying drone
     assert summary["settled_ticks"] >= 20
-    # dead reckoning's drift decides |e_hat| (0.11-0.62 m p95 over runs, once 0.84 m+ in 5 runs): the bound checks
-    # convergence from the ~6 m start, a fifth of it; issue 7's 2x is measured in docs/benchmarks.md, not here
-    assert summary["estimation_error_m"]["settled_p95"] <= 60 * LOCKSTEP_EST_P95_M, summary["estimation_error_m"]
-    assert summary["as_error_m"]["settled_p95"] <= 40 * LOCKSTEP_AS_P95_M, summary["as_error_m"]
+    assert summary["estimation_error_m"]["settled_p95"] <= 4 * LOCKSTEP_EST_P95_M, summary["estimation_error_m"]
+    assert summary["as_error_m"]["settled_p95"] <= 4 * LOCKSTEP_AS_P95_M, summary["as_error_m"]
     assert summary["rejected_by_reason"] == {}
     # the external ranges are the simulated sensor's: the true horizontal distance of the tick they are filed under
     target = {r["tick"]: (float(r["target_x_m"]), float(r["target_y_m"]))
@@ -128,6 +134,7 @@ def test_a_mixed_team_of_an_emulated_tello_and_a_sitl_agent_encircles(config_fil
     land, and the team settles within 8x the lockstep figures."""
     summary, _ = _dry_run(config_file, tmp_path / "run", "--driver", "tello", "--driver-agents", "a1", "--mocap",
                           "--duration", "12")
+    assert summary["controller"]["predictive"] is False  # no lag compensation for a team with a SITL agent
     _check_landed(summary, {"a1"})
     assert summary["mocap_poses"] > 300  # 50 Hz
     assert summary["emulated"]["a1"]["address"] == "127.0.0.2"
@@ -140,8 +147,8 @@ def test_a_mixed_team_of_an_emulated_tello_and_a_sitl_agent_encircles(config_fil
 @pytest.mark.slow
 def test_ctrl_c_during_a_tello_dry_run_lands_the_emulated_drones(config_file: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
-    p = subprocess.Popen([*EXE, "--sitl", "--config", str(config_file), "--driver", "tello", "--duration", "60",
-                          "--headless", "--no-plots", "--out", str(out)],
+    p = subprocess.Popen([*EXE, "--sitl", "--config", str(config_file), "--driver", "tello", "--dead-reckoning",
+                          "--duration", "60", "--headless", "--no-plots", "--out", str(out)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
     try:
         deadline = time.monotonic() + 40.0
@@ -161,6 +168,7 @@ def test_ctrl_c_during_a_tello_dry_run_lands_the_emulated_drones(config_file: Pa
     assert "landing every vehicle" in seen + rest, seen + rest + err
     summary = json.loads((out / "summary.json").read_text())
     assert summary["end_reason"].startswith("interrupted")
+    assert summary["position_source"] == "dead_reckoning" and "mocap_poses" not in summary
     _check_landed(summary, {"a1", "a2"})
 
 
@@ -175,6 +183,15 @@ def test_prepare_flies_the_sitl_agents_through_the_driver_on_loopback() -> None:
     assert (a1.vehicle, a2.vehicle) == ({"ip": "127.0.0.2"}, {"ip": "127.0.0.3"})
     assert a1.frame.origin_m == (*cfg.agent("a1").initial_position_m, 0.0)  # type: ignore[union-attr]
     assert emu.targets == {"a1": "target", "a2": "target"}
+    # an all-Tello team flies the predictive DASC with the Tellos' latency and lag (the lag from measured velocity);
+    # eq. 10 when asked, in a mixed team, and with camera ranges; a config's own predictive controller is kept
+    c = new.controller
+    assert (c.predictive, c.command_latency_s, c.response_lag_s, c.lag_from_velocity) == (True, 0.04, 0.15, True)
+    check(new)  # valid: with lag_from_velocity only the latency must be below a tick
+    assert prepare(cfg, "tello", lag_compensation=False)[0].controller == cfg.controller
+    assert prepare(cfg, "tello", ["a1"])[0].controller == cfg.controller
+    own = cfg.replace(controller=dataclasses.replace(cfg.controller, predictive=True, command_latency_s=0.02))
+    assert prepare(own, "tello")[0].controller == own.controller
     new, emu = prepare(cfg, "mavlink", ["a2"])
     a1, a2 = new.agent("a1"), new.agent("a2")
     assert a1 is not None and a2 is not None and a1.link == "sitl"
@@ -204,6 +221,9 @@ def test_prepare_refuses_what_it_cannot_fly() -> None:
 def test_driver_needs_sitl_and_real_time(config_file: Path) -> None:
     p = subprocess.run([*EXE, "--driver", "tello"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "--driver, --driver-agents and --mocap go with --sitl" in p.stderr
+    p = subprocess.run([*EXE, "--sitl", "--config", str(config_file), "--driver", "mavlink", "--dead-reckoning"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "--dead-reckoning: only for --driver tello" in p.stderr
     p = subprocess.run([*EXE, "--sitl", "--config", str(config_file), "--driver", "mavlink", "--mode", "lockstep"],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "runs in real time" in p.stderr
