@@ -155,9 +155,13 @@ class TelloHarness:
         while time.monotonic() < deadline:
             if sent and sent[-1] >= t_from:
                 t_sent = sent[-1]
-                # then every vehicle that pushes odometry has pushed this state's (bounded: a silent one)
+                # then every vehicle sent this state has pushed its odometry (bounded: a silent one), its first one
+                # after connect included (waiting only on those that had pushed before missed it at load 15)
                 until = t_sent + STATE_ARRIVAL_S
-                while time.monotonic() < until and any(t < t_sent for t in self.pushes.last_push.values()):
+                expect = [aid for aid, d in self.emulator.drones.items()
+                          if d.state_sent_t and d.state_sent_t[-1] >= t_from]
+                while time.monotonic() < until and any(self.pushes.last_push.get(aid, -math.inf) < t_sent
+                                                       for aid in expect):
                     time.sleep(0.001)
                 return
             time.sleep(0.002)
