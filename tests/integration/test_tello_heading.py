@@ -3,8 +3,9 @@
 The service turns a circling agent's yaw set-point at the formation's rate (about 75 deg/s on the default
 scenario) in 10 Hz steps; before the feed-forward the driver's P loop (gain 4/s) trailed such a set-point by
 rate / gain plus half a step (about 25 deg at 75 deg/s, more than half the camera's +-35 deg field of view).
-Here a set-point turning at 60 deg/s is followed to within a few degrees of the emulator's true heading, and a
-hold stops the turn where the set-point was (the feed-forward does not carry it on).
+Here a set-point turning at 75 deg/s (the default scenario's formation) is followed to within a few degrees of the
+emulator's true heading (the P loop alone: 17 deg behind at 60 deg/s), and a hold stops the turn where the set-point
+was (the feed-forward does not carry it on).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from groundstation.sitl.tello_emulator import TelloEmulator, TelloEmulatorOption
 from groundstation.sitl.world import SimVehicle
 
 LIMITS = VehicleLimits(max_axis_speed_mps=1.0, max_horizontal_speed_mps=1.2, max_vertical_speed_mps=0.5)
-RATE_RAD_S = math.radians(60.0)
+RATE_RAD_S = math.radians(75.0)
 
 
 class _Sink:
@@ -64,8 +65,8 @@ def test_a_turning_yaw_setpoint_is_tracked_and_a_hold_stops_the_turn() -> None:
         # measured at the command's instant: the set-point it carries is the newest, so the heading is at most
         # one rc period (50 ms, 3 deg) behind plus the state's and the loop's lags
         assert len(errs) >= 12, errs
-        assert abs(statistics.median(errs)) <= 4.0, errs
-        assert max(abs(e) for e in errs) <= 10.0, errs
+        assert abs(statistics.median(errs)) <= 3.0, errs  # measured 0.1 deg at load 13
+        assert max(abs(e) for e in errs) <= 8.0, errs  # measured 0.7 deg
         v.hold()
         time.sleep(0.6)
         y1 = emu.truth("d0")[3]
