@@ -25,10 +25,11 @@ Nothing above this module sees djitellopy. What it does and how this driver wrap
 Control: the link's rc thread sends ``rc a b c d`` to every flying vehicle with a valid command at
 ``rc_rate_hz`` (default 20 Hz), each converted from the current native (take-off frame) velocity with
 the vehicle's heading **at sending time** (the last state's yaw) and a yaw rate that tracks the yaw
-set-point (:class:`YawSetpoint`, :func:`yaw_rate_command`): the set-point's own rate of change (a least-squares
-slope over the commands of the last ``YAW_FF_WINDOW_S``) as feed-forward, plus ``yaw_gain_per_s`` x the error to
-the set-point carried on at that rate to the sending instant, at most ``max_yaw_rate_rad_s``; scaled by
-``mps_per_rc_unit`` and clamped to -100..100. (A P loop alone trails a set-point turning at w by w / gain: the
+set-point (:class:`YawSetpoint`, :func:`yaw_rate_command`): the set-point's own rate of change (the median slope
+over the commands of the last ``YAW_FF_WINDOW_S``) as feed-forward, plus ``yaw_gain_per_s`` x the error to the
+set-point carried on at that rate to the sending instant (:func:`heading_error`: the short way round, or the long
+way when that meets a fast set-point more than ``LONG_WAY_MIN_RAD`` off sooner), at most ``max_yaw_rate_rad_s``;
+scaled by ``mps_per_rc_unit`` and clamped to -100..100. (A P loop alone trails a set-point turning at w by w / gain: the
 service turns a circling agent at about 75 deg/s, so gain 4 trailed by ~20 deg, more with the set-point's 10 Hz
 steps; docs/ranging.md.) The same thread is the watchdog: it wakes at the earliest deadline, sends
 ``rc 0 0 0 0`` at once, then keeps sending it at the stream's rate while the vehicle holds (a lost zero
