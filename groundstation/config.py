@@ -202,8 +202,9 @@ class ServiceConfig:
         stops circling the aging estimate and holds position until ranges return [s] (0: never).
     search_yaw_rate_rad_s: while it holds for want of ranges, each agent turns in place to look for
         the target (a camera's field of view): it faces the estimate, then sweeps round at this rate
-        [rad/s, counter-clockwise; negative: clockwise]; an agent with a fresh range of its own keeps its
-        heading. 0: a plain hold (the heading kept).
+        [rad/s, counter-clockwise; negative: clockwise; the team's agents alternately both ways]; an agent
+        with a fresh range of its own keeps its heading, and the others face its sighting
+        (groundstation/core/search.py). 0: a plain hold (the heading kept).
     on_agent_lost: what the rest of a team does when one of its agents leaves (liveliness token
         gone, or silent for ``drop_after_s``): ``respace`` (carry on, evenly re-spaced) or ``hold``
         (hold position until an operator's ``control`` ``resume`` or ``start``, or the agent returns).
