@@ -11,11 +11,11 @@ escapes during the take-off): the figures of full 30 s runs, and what each part 
 
 Factors: MAVLink and MAVSDK 4 (measured 2-3x in full runs); the Tellos as the dry run flies them by default (on a
 motion-capture bridge's poses, the predictive DASC with the Tellos' latency and lag:
-``emulated.tello_lag_compensation``) 4 (measured 1.3-2.5x in full runs, median 1.8x / 1.3x); a Tello on a motion-capture bridge's poses
-in a mixed team (eq. 10: the SITL agent has no latency to compensate) 8 (measured 2-3.6x alone without the
-compensation: its 0.15 s response lag). Dead reckoning (``--dead-reckoning``: its drift, from integrating
-whole-dm/s velocities, is its own figure in docs/benchmarks.md) is flown by the Ctrl-C test, which checks the
-landing only.
+``emulated.tello_lag_compensation``) 4 (measured 1.3-2.5x in full runs, median 1.8x / 1.3x); a Tello on a
+motion-capture bridge's poses in a mixed team (eq. 10: the SITL agent has no latency to compensate) 8 (measured
+2-3.6x alone without the compensation: its 0.15 s response lag). Dead reckoning (``--dead-reckoning``: its drift,
+from integrating whole-dm/s velocities, is its own figure in docs/benchmarks.md) is flown by the Ctrl-C test, which
+checks the landing only.
 
 ``prepare`` (the config rewriting) is tested without sockets at the end.
 """
