@@ -185,6 +185,14 @@ class BatchPaperTpe:
         self.updates = np.zeros(self.n_teams, dtype=np.int64)
         self._pairs = list(combinations(range(n_agents), 2))
 
+    def widen(self, n_agents: int) -> None:
+        """Room for ``n_agents`` agents per team (a team that grew: an outside agent joined). The RLS keeps
+        no per-agent state, and the added agents' pairs carry nothing until they have ranges: the results
+        stay the per-team ones (the added columns are the padding of a smaller team)."""
+        if n_agents > self.n_agents:
+            self.n_agents = n_agents
+            self._pairs = list(combinations(range(n_agents), 2))
+
     def update(self, team_indices: IntArray | list[int], positions_m: FloatArray, ranges_m: FloatArray,
                t_s: float | FloatArray | None = None, sigma_m: float | FloatArray | None = None) -> BatchEstimate:
         """One RLS step of the teams ``team_indices`` (K, unique): positions (K, A, 2) [m], ranges (K, A) [m]
@@ -304,6 +312,19 @@ class BatchWindowEstimator:
         self.tpe = BatchPaperTpe(tpe or TpeParams(), s0, n_agents)
         self.fallbacks = 0
         self.multi_start_teams = 0
+
+    def widen(self, n_agents: int) -> None:
+        """Room for ``n_agents`` agents per team (a team that grew: an outside agent joined): the windows get
+        weightless slots for the added agents, the padding of a smaller team, so the results stay the
+        per-team ones (the sums run over the weighted rows only, in window order)."""
+        if n_agents <= self.n_agents:
+            return
+        extra = n_agents - self.n_agents
+        self._X = np.concatenate([self._X, np.zeros((*self._X.shape[:2], extra, 2))], axis=2)
+        self._D, self._T, self._Wt = (np.concatenate([x, np.zeros((*x.shape[:2], extra))], axis=2)
+                                      for x in (self._D, self._T, self._Wt))
+        self.n_agents = n_agents
+        self.tpe.widen(n_agents)
 
     def mirror_m(self, team: int) -> FloatArray | None:
         """While team ``team`` is ambiguous, its other (mirror-image) solution [m, world xy]; else None."""
@@ -594,9 +615,12 @@ class BatchWindowEstimator:
             new_mirror = np.where(amb[:, None], sol_s[qs], new_mirror)
             decided |= distinct
         # --- the new state
-        bsafe = np.where(any_v, best, 0)
-        s_new = np.where(any_v[:, None], sol_s[bsafe], s_pred)
-        v_new = np.where(any_v[:, None], sol_v[bsafe], v)
+        if len(pk):
+            bsafe = np.where(any_v, best, 0)
+            s_new = np.where(any_v[:, None], sol_s[bsafe], s_pred)
+            v_new = np.where(any_v[:, None], sol_v[bsafe], v)
+        else:  # every team's tick is empty (no problem to solve): all propagate
+            s_new, v_new = s_pred.copy(), v.copy()
         info = np.zeros((k_n, 2, 2))
         if any_v.any():
             vi = np.flatnonzero(any_v)
@@ -628,3 +652,59 @@ class BatchWindowEstimator:
         pairs = np.where(any_v, np.maximum(nv - 1, 0), 0)
         return BatchEstimate(idx, shown, cov, info, min_eig, health, pairs, valid & any_v[:, None],
                              v_new.copy() if p.velocity else None)
+
+
+class BatchTeamView:
+    """One team (row ``row``) of a batched estimator with the per-team estimators' interface (``name``,
+    ``jumps_detected``, ``update``): what a caller that steps one team at a time sees of it. ``update``
+    here is a batch of one (slower than the per-team estimator; a service updates its teams together
+    through the batch itself). Same arguments as :meth:`WindowEstimator.update` (``range_t_s`` for the
+    window estimator only, as the per-team ones)."""
+
+    def __init__(self, batch: BatchWindowEstimator | BatchPaperTpe, row: int) -> None:
+        if not 0 <= row < batch.n_teams:
+            raise ValueError(f"row {row} is not a team of the batch (0 to {batch.n_teams - 1})")
+        self.batch = batch
+        self.row = row
+        self.name = batch.name
+        self.takes_range_times = isinstance(batch, BatchWindowEstimator)
+        """The window estimator takes each range's measurement time; the paper's TPE has no time."""
+
+    @property
+    def jumps_detected(self) -> int:
+        """Jumps the team's estimator detected so far (the paper's TPE detects none: 0)."""
+        jd = getattr(self.batch, "jumps_detected", None)
+        return 0 if jd is None else int(jd[self.row])
+
+    def pack(self, positions_m: FloatArray, ranges_m: FloatArray, range_t_s: FloatArray | None = None
+             ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+        """This team's (n, 2) positions [m], (n,) ranges [m] and range times [s] as the batch's (A, 2), (A,)
+        and (A,) rows (NaN padded; the batch widened first if n > A)."""
+        pos = np.asarray(positions_m, dtype=float).reshape(-1, 2)
+        rng = np.asarray(ranges_m, dtype=float).reshape(-1)
+        n = len(rng)
+        if pos.shape[0] != n:
+            raise ValueError(f"{pos.shape[0]} positions but {n} ranges")
+        self.batch.widen(n)
+        a_n = self.batch.n_agents
+        p = np.full((a_n, 2), np.nan)
+        r = np.full(a_n, np.nan)
+        p[:n], r[:n] = pos, rng
+        rt = None
+        if range_t_s is not None:
+            rt = np.full(a_n, np.nan)
+            rt[:n] = np.asarray(range_t_s, dtype=float).reshape(-1)
+        return p, r, rt
+
+    def update(self, positions_m: FloatArray, ranges_m: FloatArray, t_s: float | None = None,
+               sigma_m: float | None = None, range_t_s: FloatArray | None = None) -> Estimate:
+        """One tick of this team alone: the per-team ``update``'s arguments and result."""
+        if range_t_s is not None and not self.takes_range_times:
+            raise TypeError("the paper's TPE takes no range times (range_t_s)")
+        p, r, rt = self.pack(positions_m, ranges_m, range_t_s)
+        if isinstance(self.batch, BatchWindowEstimator):
+            out = self.batch.update([self.row], p[None], r[None], t_s, sigma_m,
+                                    range_t_s=None if rt is None else rt[None])
+        else:
+            out = self.batch.update([self.row], p[None], r[None], t_s, sigma_m)
+        return out.estimate(0)

@@ -78,6 +78,7 @@ import numpy as np
 from groundstation.bus import Bus, shard_token
 from groundstation.config import Config, TargetConfig, owned_teams
 from groundstation.core import admission
+from groundstation.core.batch_window import BatchPaperTpe, BatchTeamView, BatchWindowEstimator
 from groundstation.core.encircle import BoostState, team_commands
 from groundstation.core.estimator import Estimate
 from groundstation.core.estimators import AnyEstimator
@@ -103,6 +104,12 @@ REASON_EVENT: dict[str, str] = {
 
 MAX_REFUSED_REPORTED = 16
 """Refused outside agents reported by id (an event, a log line); further ones are only counted."""
+
+BATCH_MIN_TEAMS: dict[str, int] = {"window": 6, "paper": 16}
+"""From how many teams a service updates their estimators in one vectorized call
+(:mod:`groundstation.core.batch_window`) by default: the batch costs a fixed ~1.5 ms (window) / ~0.3 ms (paper)
+a call, a per-team update ~0.4 ms / ~0.03 ms; the batch is faster from about 6 / 12 teams
+(``docs/benchmarks.md``, Estimators batched). The results are the same either way, to the last bit."""
 
 
 @dataclass
@@ -147,7 +154,7 @@ class Team:
 
     target: TargetConfig
     members: list[str]
-    estimator: AnyEstimator
+    estimator: AnyEstimator | BatchTeamView
     estimate: Estimate | None = None
     k: int = 0
     boost: BoostState = field(default_factory=BoostState)
@@ -168,11 +175,40 @@ class Team:
     """``service.on_agent_lost = "hold"``: the agents whose loss holds the team (until an operator
     resumes or they fly in it again); empty: the team flies."""
 
+    batch_row: int | None = None
+    """The team's row in the service's batched estimator (its ``estimator`` is then a
+    :class:`~groundstation.core.batch_window.BatchTeamView` of that row); None: updated on its own."""
+
     @cached_property
     def takes_range_times(self) -> bool:
         """The estimator takes each range's measurement time (``range_t_s``: the window and track
         estimators; the paper's TPE has no notion of time)."""
+        if isinstance(self.estimator, BatchTeamView):
+            return self.estimator.takes_range_times
         return "range_t_s" in inspect.signature(self.estimator.update).parameters
+
+
+@dataclass
+class _TeamStep:
+    """One team's part of a step, between its gathering (active agents, ranges) and its commands."""
+
+    team: Team
+    active: list[AgentTrack]
+    pos: np.ndarray
+    """(n, 2) the active agents' latest positions [m, world xy]."""
+    out: list[tuple[str, str, dict[str, Any]]]
+    """The team's messages of the step (appended to in order)."""
+    label: int
+    tick_field: dict[str, int]
+    pos_at_range: np.ndarray | None = None
+    """(n, 2) each agent where it was when its range was taken [m] (a batched update's input)."""
+    rng: np.ndarray | None = None
+    """(n,) ranges [m], NaN: none."""
+    sigma_m: float = 0.0
+    range_t_s: np.ndarray | None = None
+    """(n,) each range's measurement time [s, service clock], or None (all at the step's time)."""
+    batched: bool = False
+    """Its estimator update is due and goes in the step's one batched call."""
 
 
 def make_estimator(cfg: Config, target: TargetConfig) -> AnyEstimator:
@@ -182,9 +218,15 @@ def make_estimator(cfg: Config, target: TargetConfig) -> AnyEstimator:
 
 
 class Service:
-    """The TPE/DASC service on one bus session. ``clock()`` is in seconds."""
+    """The TPE/DASC service on one bus session. ``clock()`` is in seconds.
 
-    def __init__(self, cfg: Config, bus: Bus, clock: Callable[[], float] = time.monotonic) -> None:
+    batch_estimators: update the teams' estimators in one vectorized call per step (the ``window`` and
+    ``paper`` estimators; :mod:`groundstation.core.batch_window`: the same results as team by team, to the
+    last bit); None (the default): from :data:`BATCH_MIN_TEAMS` teams on, where it is the faster.
+    """
+
+    def __init__(self, cfg: Config, bus: Bus, clock: Callable[[], float] = time.monotonic,
+                 batch_estimators: bool | None = None) -> None:
         self.cfg = cfg
         self.bus = bus
         self.clock = clock
@@ -225,6 +267,8 @@ class Service:
                 if t.virtual else None)
             for aid in t.agents:
                 self.agents[aid].team = t.id
+        self._batch: BatchWindowEstimator | BatchPaperTpe | None = self._make_batch(batch_estimators)
+        """Every team's estimator state as one batch (None: each team has its own estimator)."""
         self._clock_q: queue.Queue[dict[str, Any]] = queue.Queue()
         self._odom_cond = threading.Condition(self._lock)
         self._odom_since_step: set[str] = set()
@@ -246,6 +290,51 @@ class Service:
         self._shut = False
         self._t0: float | None = None  # real time: the service-clock instant of virtual tick 0
         self._control_replay = ReplayGuard()
+
+    def _make_batch(self, wanted: bool | None) -> BatchWindowEstimator | BatchPaperTpe | None:
+        """The batched estimator of every team (rows in team order), each team's ``estimator`` a view of its
+        row; None when not wanted or the estimator has no batch form (``track``)."""
+        e = self.cfg.estimator
+        if wanted is False or e.kind not in BATCH_MIN_TEAMS or not self.teams:
+            return None
+        if wanted is None and len(self.teams) < BATCH_MIN_TEAMS[e.kind]:
+            return None
+        s0 = np.array([t.target.initial_estimate_m for t in self.teams.values()], dtype=float).reshape(-1, 2)
+        n_agents = max(2, *(len(t.members) for t in self.teams.values()))
+        batch: BatchWindowEstimator | BatchPaperTpe = (BatchWindowEstimator(e.window, s0, n_agents, tpe=e)
+                                                       if e.kind == "window" else BatchPaperTpe(e, s0, n_agents))
+        for row, team in enumerate(self.teams.values()):
+            team.estimator = BatchTeamView(batch, row)
+            team.batch_row = row
+        return batch
+
+    def _batch_update(self, steps: list[_TeamStep], now: float) -> None:
+        """The estimator updates of ``steps`` (teams of the batch, each due) in one call; as each team's own
+        update with the same arguments (its active agents' positions at their ranges, ranges, the step's
+        time, the largest range sigma, the range times when its estimator takes them)."""
+        batch = self._batch
+        assert batch is not None
+        batch.widen(max(len(p.active) for p in steps))  # (a team an outside agent joined)
+        a_n = batch.n_agents
+        k_n = len(steps)
+        pos = np.full((k_n, a_n, 2), np.nan)
+        rng = np.full((k_n, a_n), np.nan)
+        rt = np.full((k_n, a_n), np.nan) if any(p.range_t_s is not None for p in steps) else None
+        for i, p in enumerate(steps):
+            n = len(p.active)
+            pos[i, :n] = p.pos_at_range
+            rng[i, :n] = p.rng
+            if rt is not None and p.range_t_s is not None:
+                rt[i, :n] = p.range_t_s  # (NaN: at the step's time, as a team given no range times)
+        rows = [p.team.batch_row for p in steps]
+        sigma = np.array([p.sigma_m for p in steps])
+        if isinstance(batch, BatchWindowEstimator):
+            res = batch.update(rows, pos, rng, now, sigma, range_t_s=rt)
+        else:
+            res = batch.update(rows, pos, rng, now, sigma)
+        for i, p in enumerate(steps):
+            est = p.team.estimate = res.estimate(i)
+            p.team.estimate_agents = [p.active[j].id for j in est.agents_used]
 
     def _new_track(self, agent_id: str, configured: bool) -> AgentTrack:
         return AgentTrack(agent_id, configured=configured, gate=AgentGate(self.plausibility))
@@ -612,7 +701,9 @@ class Service:
         cfg = self.cfg
         keys = self.bus.keys
         step_s = step_s or cfg.dt_s
-        out: list[tuple[str, str, dict[str, Any]]] = []
+        outs: list[list[tuple[str, str, dict[str, Any]]]] = []
+        """Each team's messages, in team order (the order of a team-by-team step)."""
+        plans: list[_TeamStep] = []
         prof = PROFILE.on
         if prof:
             t_step = perf_ns()
@@ -623,6 +714,8 @@ class Service:
             for team in self.teams.values():
                 tid = team.target.id
                 members = [self.agents[a] for a in team.members if a in self.agents]
+                out: list[tuple[str, str, dict[str, Any]]] = []
+                outs.append(out)
                 active = [tr for tr in members if self._active(tr, now, tick)]
                 for tr in members:
                     if tr.odom is not None and tr not in active and tr.alive:
@@ -712,7 +805,12 @@ class Service:
                 # a range is never counted twice
                 if int(np.count_nonzero(np.isfinite(rng))) >= 2 or team.ranged_s is None:
                     team.ranged_s = now  # (from the first step: a team that never ranged starts its clock)
-                if new_range or tick is not None or team.estimate is None:
+                due = bool(new_range or tick is not None or team.estimate is None)
+                if due and team.batch_row is not None and self._batch is not None:  # updated with the others below
+                    plans.append(_TeamStep(team, active, pos, out, label, tick_field, pos_at_range, rng, sigma,
+                                           range_t, batched=True))
+                    continue
+                if due:
                     if prof:
                         t_est = perf_ns()
                     if range_t is not None:
@@ -723,7 +821,18 @@ class Service:
                         est_ns += perf_ns() - t_est
                     # ids now: the indices refer to this step's list of active agents
                     team.estimate_agents = [active[i].id for i in team.estimate.agents_used]
+                plans.append(_TeamStep(team, active, pos, out, label, tick_field))
+            if any(p.batched for p in plans):
+                if prof:
+                    t_est = perf_ns()
+                self._batch_update([p for p in plans if p.batched], now)
+                if prof:
+                    est_ns += perf_ns() - t_est
+            for p in plans:  # the team's estimate is this step's: its events, estimate message and commands
+                team, active, pos, out, label, tick_field = p.team, p.active, p.pos, p.out, p.label, p.tick_field
+                tid = team.target.id
                 est = team.estimate
+                assert est is not None
                 detected = int(getattr(team.estimator, "jumps_detected", 0))
                 if detected > team.jumps_detected and (team.jump_event_k is None or k - team.jump_event_k >= 20):
                     team.jump_event_k = k  # at most one per 20 ticks (the paper's least jump interval)
@@ -777,6 +886,7 @@ class Service:
                         "ttl_s": cfg.service.cmd_ttl_s, **tick_field,
                     }))
                 team.k = k
+        out = [m for team_out in outs for m in team_out]
         if prof:
             PROFILE.add("estimate", est_ns, len(self.teams))
             PROFILE.add("control", perf_ns() - t_step - est_ns)

@@ -15,6 +15,7 @@ import pytest
 from groundstation.core.batch_window import (
     BatchEstimate,
     BatchPaperTpe,
+    BatchTeamView,
     BatchWindowEstimator,
     eig_pinv_2x2_batch,
     hypot,
@@ -180,3 +181,45 @@ def test_bad_shapes_are_named() -> None:
         batch.update([0, 1], np.zeros((2, 3, 2)), np.zeros((2, 2)), 0.0)
     with pytest.raises(ValueError, match="team_indices"):
         batch.update([0, 0], np.zeros((2, 2, 2)), np.zeros((2, 2)), 0.0)
+
+
+def test_widening_mid_run_and_ticks_with_no_range_at_all() -> None:
+    """A batch widened mid-run (an outside agent joined: three agents from then on) and steps where no
+    team has a range (every update propagates: no Gauss-Newton problem at all) give the per-team results;
+    a :class:`BatchTeamView` of a row is that team's per-team estimator."""
+    n, steps = 4, 60
+    pos, rng, s0 = scenario(12, n, steps, n_agents=3)
+    per = [WindowEstimator(WindowParams(), tuple(s0[i])) for i in range(n)]
+    tpe = [PaperTpe(TpeParams(), tuple(s0[i])) for i in range(n)]
+    batch = BatchWindowEstimator(WindowParams(), s0, 2)
+    btpe = BatchPaperTpe(TpeParams(), s0, 2)
+    views = [BatchTeamView(batch, i) for i in range(n)]
+    for k in range(steps):
+        a_n = 2 if k < 30 else 3
+        if k == 30:
+            batch.widen(3)
+            btpe.widen(3)
+            batch.widen(2)  # (narrowing is a no-op)
+        r = rng[k, :, :a_n].copy()
+        if k % 10 == 5:
+            r[:] = np.nan  # no team has a range this step
+        teams = np.arange(n - 1)  # the last team is stepped through its view, one at a time
+        b = batch.update(teams, pos[k, teams, :a_n], r[teams], k * DT, 0.01)
+        bt = btpe.update(teams, pos[k, teams, :a_n], r[teams])
+        for i in teams:
+            same(per[i].update(pos[k, i, :a_n], r[i], k * DT, 0.01), b, i)
+            same(tpe[i].update(pos[k, i, :a_n], r[i]), bt, i)
+        e = per[-1].update(pos[k, -1, :a_n], r[-1], k * DT, 0.01)
+        got = views[-1].update(pos[k, -1, :a_n], r[-1], k * DT, 0.01)
+        np.testing.assert_array_equal(got.position_m, e.position_m)
+        np.testing.assert_array_equal(got.information, e.information)
+        assert got.health is e.health and got.agents_used == e.agents_used
+    assert batch.n_agents == btpe.n_agents == 3
+    assert [views[i].jumps_detected for i in range(n)] == [e.jumps_detected for e in per]
+    assert views[0].name == "window" and views[0].takes_range_times
+    pview = BatchTeamView(btpe, 0)
+    assert pview.jumps_detected == 0 and not pview.takes_range_times
+    with pytest.raises(TypeError, match="range_t_s"):
+        pview.update(pos[0, 0], rng[0, 0], range_t_s=np.zeros(3))
+    with pytest.raises(ValueError, match="row 4"):
+        BatchTeamView(batch, 4)
