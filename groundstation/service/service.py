@@ -78,6 +78,8 @@ import numpy as np
 from groundstation.bus import Bus, shard_token
 from groundstation.config import Config, TargetConfig, owned_teams
 from groundstation.core import admission
+from groundstation.core.batch_control import batch_team_commands
+from groundstation.core.batch_control import supports as batch_control_supports
 from groundstation.core.batch_window import BatchPaperTpe, BatchTeamView, BatchWindowEstimator
 from groundstation.core.encircle import BoostState, team_commands
 from groundstation.core.estimator import Estimate
@@ -110,6 +112,13 @@ BATCH_MIN_TEAMS: dict[str, int] = {"window": 6, "paper": 16}
 (:mod:`groundstation.core.batch_window`) by default: the batch costs a fixed ~1.5 ms (window) / ~0.3 ms (paper)
 a call, a per-team update ~0.4 ms / ~0.03 ms; the batch is faster from about 6 / 12 teams
 (``docs/benchmarks.md``, Estimators batched). The results are the same either way, to the last bit."""
+
+BATCH_MIN_TEAMS_CONTROL = 4
+"""From how many teams of one size a step computes their commands in one numpy pass
+(:func:`groundstation.core.batch_control.batch_team_commands`, the same results as ``team_commands``
+to the last bit) when the controller and limits allow it (not predictive, no acceleration limit, no
+polygon geofence, the agents on the central limits): ~60 numpy operations a call against ~90 us a
+team for ``team_commands``."""
 
 
 @dataclass
@@ -220,13 +229,15 @@ def make_estimator(cfg: Config, target: TargetConfig) -> AnyEstimator:
 class Service:
     """The TPE/DASC service on one bus session. ``clock()`` is in seconds.
 
-    batch_estimators: update the teams' estimators in one vectorized call per step (the ``window`` and
-    ``paper`` estimators; :mod:`groundstation.core.batch_window`: the same results as team by team, to the
-    last bit); None (the default): from :data:`BATCH_MIN_TEAMS` teams on, where it is the faster.
+    batch: True: update the teams' estimators in one vectorized call per step (the ``window`` and
+    ``paper`` estimators; :mod:`groundstation.core.batch_window`) and compute their commands in one
+    (:mod:`groundstation.core.batch_control`, where the controller and limits allow it); False: team by
+    team; None (the default): batched from :data:`BATCH_MIN_TEAMS` / :data:`BATCH_MIN_TEAMS_CONTROL`
+    teams on, where that is the faster. The results are the same either way, to the last bit.
     """
 
     def __init__(self, cfg: Config, bus: Bus, clock: Callable[[], float] = time.monotonic,
-                 batch_estimators: bool | None = None) -> None:
+                 batch: bool | None = None) -> None:
         self.cfg = cfg
         self.bus = bus
         self.clock = clock
@@ -259,6 +270,8 @@ class Service:
         self.teams: dict[str, Team] = {}
         self._limits = {a.id: cfg.limits_for(a.id) for a in cfg.agents}
         """Per configured agent, the central limits tightened by its own (others: the central ones)."""
+        self._own_limits = frozenset(a for a, lim in self._limits.items() if lim != cfg.limits)
+        """The configured agents whose limits are not the central ones (their teams' commands: team by team)."""
         for i, t in enumerate(cfg.targets):  # (i: the target's place in the config, which seeds a virtual one)
             if t.id not in owned:
                 continue
@@ -267,7 +280,8 @@ class Service:
                 if t.virtual else None)
             for aid in t.agents:
                 self.agents[aid].team = t.id
-        self._batch: BatchWindowEstimator | BatchPaperTpe | None = self._make_batch(batch_estimators)
+        self._batch_mode = batch
+        self._batch: BatchWindowEstimator | BatchPaperTpe | None = self._make_batch(batch)
         """Every team's estimator state as one batch (None: each team has its own estimator)."""
         self._clock_q: queue.Queue[dict[str, Any]] = queue.Queue()
         self._odom_cond = threading.Condition(self._lock)
@@ -335,6 +349,37 @@ class Service:
         for i, p in enumerate(steps):
             est = p.team.estimate = res.estimate(i)
             p.team.estimate_agents = [p.active[j].id for j in est.agents_used]
+
+    def _batch_commands(self, plans: list[_TeamStep], k: int, step_s: float
+                        ) -> dict[int, tuple[list[tuple[float, float, float]], list[float], bool | None]]:
+        """The commands of the teams that can be batched (:func:`batch_team_commands`), by ``id`` of their
+        step: (velocities [m/s, world], yaws [rad], boost change), as ``team_commands`` gives them; the
+        teams of a size with fewer than :data:`BATCH_MIN_TEAMS_CONTROL` of them, or with an agent on its own
+        limits, are not in it (team by team)."""
+        cfg = self.cfg
+        least = 1 if self._batch_mode else BATCH_MIN_TEAMS_CONTROL
+        if (self._batch_mode is False or len(plans) < least
+                or not batch_control_supports(cfg.controller, cfg.limits, step_s)):
+            return {}
+        groups: dict[int, list[_TeamStep]] = {}
+        for p in plans:
+            if not any(tr.id in self._own_limits for tr in p.active):
+                groups.setdefault(len(p.active), []).append(p)
+        got: dict[int, tuple[list[tuple[float, float, float]], list[float], bool | None]] = {}
+        for n, group in groups.items():
+            if len(group) < least:
+                continue
+            ests = [p.team.estimate for p in group]
+            res = batch_team_commands(
+                k, np.array([p.pos for p in group]).reshape(len(group), n, 2),
+                np.array([[float(tr.odom["z"]) for tr in p.active] for p in group]).reshape(len(group), n),  # type: ignore[index]
+                np.array([e.position_m for e in ests]), [e.health for e in ests],  # type: ignore[union-attr]
+                [p.team.boost for p in group], cfg.controller, cfg.limits, step_s)
+            vel = res.velocity_mps.tolist()
+            yaw = res.yaw_rad.tolist()
+            for j, p in enumerate(group):
+                got[id(p)] = ([tuple(v) for v in vel[j]], yaw[j], res.boost_changed[j])  # type: ignore[misc]
+        return got
 
     def _new_track(self, agent_id: str, configured: bool) -> AgentTrack:
         return AgentTrack(agent_id, configured=configured, gate=AgentGate(self.plausibility))
@@ -828,6 +873,7 @@ class Service:
                 self._batch_update([p for p in plans if p.batched], now)
                 if prof:
                     est_ns += perf_ns() - t_est
+            batched_cmds = self._batch_commands(plans, k, step_s)
             for p in plans:  # the team's estimate is this step's: its events, estimate message and commands
                 team, active, pos, out, label, tick_field = p.team, p.active, p.pos, p.out, p.label, p.tick_field
                 tid = team.target.id
@@ -850,13 +896,19 @@ class Service:
                     "estimator": team.estimator.name,
                     **tick_field,
                 }))
-                tc = team_commands(k, pos, [float(tr.odom["z"]) for tr in active],  # type: ignore[index]
-                                   s_hat, est.health, team.boost, cfg.controller,
-                                   [self._limits.get(tr.id, cfg.limits) for tr in active], step_s,
-                                   [self._last_velocity.get(tr.id) for tr in active], est.velocity_mps)
-                if tc.boost_changed is not None:
+                got = batched_cmds.get(id(p))
+                if got is None:
+                    tc = team_commands(k, pos, [float(tr.odom["z"]) for tr in active],  # type: ignore[index]
+                                       s_hat, est.health, team.boost, cfg.controller,
+                                       [self._limits.get(tr.id, cfg.limits) for tr in active], step_s,
+                                       [self._last_velocity.get(tr.id) for tr in active], est.velocity_mps)
+                    velocities = [(f.vx_mps, f.vy_mps, f.vz_mps) for f in tc.commands]
+                    yaws, boost_changed = tc.yaw_rad, tc.boost_changed
+                else:
+                    velocities, yaws, boost_changed = got
+                if boost_changed is not None:
                     at = label if label >= 0 else None
-                    if tc.boost_changed:
+                    if boost_changed:
                         self._event(f"target {tid!r} {est.health.value}: turning the formation faster",
                                     f"estimate_{est.health.value}", level="warning", target=tid, tick=at)
                     else:
@@ -878,11 +930,11 @@ class Service:
                         out.append(("cmd", keys.cmd(tr.id), self._hold_cmd(tr.id, now, label if label >= 0 else None)))
                     team.k = k
                     continue
-                for tr, f, yaw in zip(active, tc.commands, tc.yaw_rad, strict=True):
-                    self._last_velocity[tr.id] = (f.vx_mps, f.vy_mps, f.vz_mps)
+                for tr, (vx, vy, vz), yaw in zip(active, velocities, yaws, strict=True):
+                    self._last_velocity[tr.id] = (vx, vy, vz)
                     out.append(("cmd", keys.cmd(tr.id), {
                         "v": 1, "t": now, "seq": self._seq_for(keys.cmd(tr.id)), "mode": "velocity",
-                        "vx": f.vx_mps, "vy": f.vy_mps, "vz": f.vz_mps, "yaw": float(yaw),
+                        "vx": vx, "vy": vy, "vz": vz, "yaw": float(yaw),
                         "ttl_s": cfg.service.cmd_ttl_s, **tick_field,
                     }))
                 team.k = k

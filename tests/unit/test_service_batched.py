@@ -1,5 +1,5 @@
 """The service with its teams' estimators batched (one vectorized call per step,
-``Service(batch_estimators=True)``) publishes exactly what it publishes team by team: every estimate,
+``Service(batch=True)``) publishes exactly what it publishes team by team: every estimate,
 command, virtual range, truth and event, to the last bit, in the same order.
 
 Closed loop without Zenoh (as tests/unit/test_service_inputs.py): a SITL world of 8 two-agent teams
@@ -55,7 +55,7 @@ def fly(cfg: Config, batched: bool) -> tuple[list[tuple[str, str, dict[str, Any]
         v.position_m[2] = cfg.limits.altitude_m
     bus = FakeBus()
     now = [0.0]
-    svc = Service(cfg, bus, clock=lambda: now[0], batch_estimators=batched)  # type: ignore[arg-type]
+    svc = Service(cfg, bus, clock=lambda: now[0], batch=batched)  # type: ignore[arg-type]
     assert (svc._batch is not None) == batched
     realtime = cfg.service.mode == "realtime"
     for a in world.vehicles:
@@ -113,10 +113,22 @@ def fly(cfg: Config, batched: bool) -> tuple[list[tuple[str, str, dict[str, Any]
 
 
 @pytest.mark.parametrize(("kind", "mode"), [("window", "lockstep"), ("paper", "lockstep"), ("window", "realtime")])
-def test_batched_service_publishes_what_the_per_team_service_does(kind: str, mode: str) -> None:
+def test_batched_service_publishes_what_the_per_team_service_does(kind: str, mode: str,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = scenario(kind, mode)
     per, svc_per = fly(cfg, batched=False)
+    import groundstation.service.service as svcmod
+
+    sizes: list[int] = []
+    batch_cmds = svcmod.batch_team_commands
+
+    def counted(*args: Any) -> Any:
+        sizes.append(len(args[5]))  # (the teams' boost states)
+        return batch_cmds(*args)
+
+    monkeypatch.setattr(svcmod, "batch_team_commands", counted)
     bat, svc_bat = fly(cfg, batched=True)
+    assert sizes and max(sizes) >= N_TEAMS - 2  # the commands were batched (the outsider's team of 3 apart)
     assert len(bat) == len(per)
     for a, b in zip(per, bat, strict=True):
         assert b == a  # kind, key and message: every float to the last bit
@@ -147,8 +159,8 @@ def test_batching_is_on_by_default_from_the_threshold_and_off_for_track() -> Non
     assert svc._batch is not None
     assert all(isinstance(t.estimator, BatchTeamView) and t.takes_range_times for t in svc.teams.values())
     track = many.replace(estimator=dataclasses.replace(many.estimator, kind="track"))
-    assert Service(track, FakeBus(), batch_estimators=True)._batch is None  # type: ignore[arg-type]
+    assert Service(track, FakeBus(), batch=True)._batch is None  # type: ignore[arg-type]
     paper = multi_team_scenario(2, 2)
     paper = paper.replace(estimator=dataclasses.replace(paper.estimator, kind="paper"))
-    svc = Service(paper, FakeBus(), batch_estimators=True)  # type: ignore[arg-type]
+    svc = Service(paper, FakeBus(), batch=True)  # type: ignore[arg-type]
     assert svc._batch is not None and not svc.teams["target0"].takes_range_times
