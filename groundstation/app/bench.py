@@ -78,6 +78,11 @@ class LatencyCase:
     goal_p99_ms: float
     split: bool = False
     """The world in its own process (as drivers are in a deployment) instead of a thread."""
+    batch: bool = False
+    """``zenoh.batch = true`` whatever ``--batch`` says (the scale cases)."""
+    probe_obs: bool = True
+    """Time the odometry's arrival at the service's session (a second subscriber there, which decodes every
+    telemetry message again: left out of the scale cases, where it would double the service's decoding)."""
 
     @property
     def agents(self) -> int:
@@ -88,6 +93,18 @@ LATENCY_CASES = (LatencyCase(1, 0.02, 50.0, 3.0), LatencyCase(1, 0.02, 50.0, 3.0
                  LatencyCase(32, 0.05, 20.0, 10.0), LatencyCase(32, 0.05, 20.0, 10.0, split=True))
 LATENCY_S = 10.0
 LATENCY_WARMUP_TICKS = 10
+SCALE_TEAMS = (1, 32, 128, 500)
+"""``groundstation bench scale``: 2, 64, 256 and 1000 agents (issue 10's goal: 1000 at 10 Hz, p99 < 20 ms)."""
+SCALE_RATE_HZ = 10.0
+SCALE_GOAL_P99_MS = 20.0
+
+
+def scale_cases(agents: Sequence[int] | None = None, rate_hz: float = SCALE_RATE_HZ) -> tuple[LatencyCase, ...]:
+    """The scale cases: two-agent teams (``agents`` / 2 of them), ticks of ``1 / rate_hz``, the world in its own
+    process, batches on."""
+    teams = SCALE_TEAMS if agents is None else tuple(max(1, a // 2) for a in agents)
+    return tuple(LatencyCase(t, 1.0 / rate_hz, rate_hz, SCALE_GOAL_P99_MS, split=True, batch=True, probe_obs=False)
+                 for t in teams)
 
 
 # --------------------------------------------------------------------------- machine
@@ -616,6 +633,10 @@ class LatencyResult:
     publish_span_ms: list[float] = field(default_factory=list)
     obs_in_ms: list[float] = field(default_factory=list)
     service_steps: int = 0
+    step_ms: list[float] = field(default_factory=list)
+    """The service's steps' durations [ms] (wall clock, in the service's process)."""
+    service_cpu_s: float | None = None
+    """CPU time of the service's process over the run (all its threads: Zenoh's, the decoding, the steps) [s]."""
 
     def q(self, pct: float) -> float:
         return _q(self.latencies_ms, pct)
@@ -679,7 +700,8 @@ def _world_process(cfg: Config, steps: int, conn: Any) -> None:
     conn.close()
 
 
-def _latency_run_split(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str | None]:
+def _latency_run_split(cfg: Config, steps: int, probe_obs: bool = True,
+                       timing: dict[str, Any] | None = None) -> tuple[_LatencyProbe, int, str | None]:
     """As :func:`_latency_run`, but the world runs in its own process (spawned), as drivers would
     in a deployment: no GIL shared between the world and the service. ``time.perf_counter`` is
     CLOCK_MONOTONIC on Linux, so the two processes' instants compare."""
@@ -696,9 +718,22 @@ def _latency_run_split(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str
     stack = Stack(cfg, speed=1.0, record=False, role="service").open()
     service, svc_bus, keys = stack.service, stack.svc_bus, stack.keys
     assert service is not None and svc_bus is not None
+    step_ms: list[float] = []
+    step = service.step
+
+    def timed_step(*args: Any, **kw: Any) -> Any:
+        t0 = time.perf_counter()
+        try:
+            return step(*args, **kw)
+        finally:
+            step_ms.append(1000.0 * (time.perf_counter() - t0))
+
+    service.step = timed_step  # type: ignore[method-assign]
+    cpu0 = time.process_time()
     try:
-        svc_bus.subscribe(f"{keys.prefix}/agent/*/odom", probe.on_odom_at_service)
-        svc_bus.subscribe(keys.all_batch_telemetry(), probe.on_odom_at_service, kinds=frozenset({"odom"}))
+        if probe_obs:
+            svc_bus.subscribe(f"{keys.prefix}/agent/*/odom", probe.on_odom_at_service)
+            svc_bus.subscribe(keys.all_batch_telemetry(), probe.on_odom_at_service, kinds=frozenset({"odom"}))
         proc = ctx.Process(target=_world_process, args=(cfg, steps, child), daemon=True)
         proc.start()
         try:
@@ -711,9 +746,12 @@ def _latency_run_split(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str
                     while time.monotonic() < deadline and not all(tr.alive for tr in service.agents.values()):
                         time.sleep(0.005)
                     stack.start_service()
+                    cpu0 = time.process_time()
                     parent.send("go")
                     if parent.poll(steps * cfg.dt_s + 60.0):
                         msg = parent.recv()
+                    if timing is not None:
+                        timing["cpu_s"] = time.process_time() - cpu0
                 if isinstance(msg, tuple):
                     probe.published, probe.publish_span_s, probe.arrived, failure = msg
                 elif failure is None:
@@ -724,20 +762,26 @@ def _latency_run_split(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str
                 proc.kill()
     finally:
         stack.close("benchmark ended")
+    if timing is not None:
+        timing["step_ms"] = step_ms
     return probe, service.ticks_done, failure
 
 
 def _latency_case(case: LatencyCase, duration_s: float, batch: bool = False) -> LatencyResult:
     cfg = multi_team_scenario(case.teams, 2) if case.teams > 1 else paper_scenario()
-    if batch:
+    if batch or case.batch:
         cfg = cfg.replace(zenoh=dataclasses.replace(cfg.zenoh, batch=True))
     steps = max(LATENCY_WARMUP_TICKS + 10, round(duration_s / case.dt_s))
     cfg = cfg.replace(dt_s=case.dt_s, service=dataclasses.replace(cfg.service, mode="realtime", rate_hz=case.rate_hz),
                       sim=dataclasses.replace(cfg.sim, steps=steps))
     res = LatencyResult(case=case, ticks=steps)
-    probe, svc_steps, failure = _latency_run_split(cfg, steps) if case.split else _latency_run(cfg, steps)
+    timing: dict[str, Any] = {}
+    probe, svc_steps, failure = (_latency_run_split(cfg, steps, case.probe_obs, timing) if case.split
+                                 else _latency_run(cfg, steps))
     res.failure = failure
     res.service_steps = svc_steps
+    res.step_ms = list(timing.get("step_ms", []))[LATENCY_WARMUP_TICKS:]
+    res.service_cpu_s = timing.get("cpu_s")
     agents = [a.id for a in cfg.agents]
     ticks = [k for k in probe.published if k >= LATENCY_WARMUP_TICKS and k < steps]  # tick `steps` is never answered
     res.expected = len(ticks) * len(agents)
@@ -795,6 +839,50 @@ def _print_latency(results: list[LatencyResult], duration_s: float, console: Con
             console.print(f"[red]failed[/]: {r.case.agents} agents at {r.case.rate_hz:g} Hz: {escape(r.failure)}")
 
 
+def bench_scale(cases: Sequence[LatencyCase], duration_s: float, console: Console, err: Console
+                ) -> list[LatencyResult]:
+    """Real time at ``rate_hz``, the SITL world in its own process, ``zenoh.batch`` on: answered share, latency
+    and the service's cost per tick for each size (issue 10's goal table)."""
+    results = []
+    with _Progress(err, "scale", len(cases)) as prog:
+        for case in cases:
+            r = _latency_case(case, duration_s)
+            results.append(r)
+            prog.advance(f"{case.agents} agents at {case.rate_hz:g} Hz: p99 {_fmt(r.q(99), 2)} ms")
+    _print_scale(results, duration_s, console)
+    return results
+
+
+def _print_scale(results: list[LatencyResult], duration_s: float, console: Console) -> None:
+    t = Table(title=escape(f"scale: real time, ~{duration_s:g} s per case, the world in its own process, "
+                           "zenoh.batch; tick-k odometry published -> tick-k command received [ms]"))
+    for col in ("agents", "rate", "samples", "answered", "p50", "p99", "max", "step p50", "step p99",
+                "service CPU ms/tick", "CPU us/agent/tick", "goal"):
+        t.add_column(escape(col), justify="left" if col == "goal" else "right")
+    for r in results:
+        c = r.case
+        answered = len(r.latencies_ms) / r.expected if r.expected else 0.0
+        ok = bool(r.latencies_ms) and answered >= 0.999 and r.q(99) < c.goal_p99_ms
+        goal = f"all answered, p99 < {c.goal_p99_ms:g} ms: {_yes(ok)}"
+        if r.failure:
+            goal = "[red]failed (see below)[/]; " + goal
+        cpu_tick = (1000.0 * r.service_cpu_s / r.service_steps if r.service_cpu_s is not None and r.service_steps
+                    else None)
+        t.add_row(str(c.agents), f"{c.rate_hz:g} Hz", str(len(r.latencies_ms)),
+                  f"{100 * answered:.1f} %" if r.expected else "-", _fmt(r.q(50), 2), _fmt(r.q(99), 2),
+                  _fmt(max(r.latencies_ms) if r.latencies_ms else None, 2), _fmt(_q(r.step_ms, 50), 2),
+                  _fmt(_q(r.step_ms, 99), 2), _fmt(cpu_tick, 2),
+                  _fmt(1000.0 * cpu_tick / c.agents if cpu_tick is not None else None, 1), goal)
+    console.print(t)
+    console.print(f"samples: one per agent per tick, ticks < {LATENCY_WARMUP_TICKS} left out as warm-up; step: the "
+                  "service's step (estimators, controller, messages built and published); service CPU: the service "
+                  "process's CPU time (Zenoh's threads, decoding, steps) over the run per service step. The "
+                  "machine's other load shows in every figure: read it with the load average below.")
+    for r in results:
+        if r.failure:
+            console.print(f"[red]failed[/]: {r.case.agents} agents at {r.case.rate_hz:g} Hz: {escape(r.failure)}")
+
+
 # --------------------------------------------------------------------------- main
 
 
@@ -810,7 +898,8 @@ def print_machine(console: Console) -> dict[str, str]:
 
 
 def run(which: Sequence[str], seeds: int = 50, quick: bool = False, speed_teams: Sequence[int] | None = None,
-        console: Console | None = None, profile: bool = False, batch: bool = False) -> dict[str, Any]:
+        console: Console | None = None, profile: bool = False, batch: bool = False,
+        scale_agents: Sequence[int] | None = None, scale_rate_hz: float = SCALE_RATE_HZ) -> dict[str, Any]:
     """Run the named benchmarks and print their tables; returns the results (``ok``: all were measured)."""
     console = console or Console()
     if not console.is_terminal:
@@ -822,11 +911,15 @@ def run(which: Sequence[str], seeds: int = 50, quick: bool = False, speed_teams:
     speed_steps, reps, lat_s = (60, 1, 2.0) if quick else (SPEED_STEPS, SPEED_REPS, LATENCY_S)
     flags = (f" --seeds {seeds}" if seeds != 50 else "") + (" --quick" if quick else "")
     flags += (" --profile" if profile else "") + (" --batch" if batch else "")
+    if "scale" in chosen:
+        flags += (f" --agents {','.join(str(a) for a in scale_agents)}" if scale_agents else "")
+        flags += (f" --rate {scale_rate_hz:g}" if scale_rate_hz != SCALE_RATE_HZ else "")
     console.print(escape(f"command: groundstation bench {' '.join(which)}{flags}"))
     console.print("settings: " + "; ".join(
         ([f"accuracy {n_seeds} seeds x {ACCURACY_STEPS} ticks"] if "accuracy" in chosen else [])
         + ([f"speed {speed_steps} ticks x {reps} run(s)"] if "speed" in chosen else [])
-        + ([f"latency ~{lat_s:g} s per case"] if "latency" in chosen else [])))
+        + ([f"latency ~{lat_s:g} s per case"] if "latency" in chosen else [])
+        + ([f"scale ~{lat_s:g} s per case"] if "scale" in chosen else [])))
     t0 = time.monotonic()
     if "wire" in chosen:
         out["wire"] = bench_wire(console, quick)
@@ -848,6 +941,10 @@ def run(which: Sequence[str], seeds: int = 50, quick: bool = False, speed_teams:
         lat = bench_latency(LATENCY_CASES, lat_s, console, err, batch)
         out["latency"] = lat
         out["ok"] &= all(r.failure is None for r in lat)
+    if "scale" in chosen:
+        sc = bench_scale(scale_cases(scale_agents, scale_rate_hz), lat_s, console, err)
+        out["scale"] = sc
+        out["ok"] &= all(r.failure is None for r in sc)
     try:
         load = "{:.2f} / {:.2f} / {:.2f}".format(*os.getloadavg())
     except OSError:
@@ -870,7 +967,8 @@ def main(args: argparse.Namespace) -> int:
     try:
         result = run(which, seeds=seeds, quick=bool(getattr(args, "quick", False)),
                      speed_teams=getattr(args, "speed_teams", None), profile=bool(getattr(args, "profile", False)),
-                     batch=bool(getattr(args, "batch", False)))
+                     batch=bool(getattr(args, "batch", False)), scale_agents=getattr(args, "scale_agents", None),
+                     scale_rate_hz=float(getattr(args, "scale_rate", None) or SCALE_RATE_HZ))
     except KeyboardInterrupt:
         print("groundstation bench: interrupted", file=sys.stderr)
         return 130
@@ -884,8 +982,8 @@ def _cli(argv: Sequence[str] | None = None) -> int:
                                 description="The benchmarks of `groundstation bench`, and `wire` (per-message "
                                             "encode/decode cost of the bus contract).")
     p.add_argument("which", nargs="*", default=["all"],
-                   choices=["all", "accuracy", "speed", "latency", "wire"], metavar="WHICH",
-                   help="any of: all (accuracy, speed, latency), accuracy, speed, latency, wire")
+                   choices=["all", "accuracy", "speed", "latency", "wire", "scale"], metavar="WHICH",
+                   help="any of: all (accuracy, speed, latency), accuracy, speed, latency, wire, scale")
     p.add_argument("--seeds", type=int, default=50)
     p.add_argument("--quick", action="store_true", help="fewer seeds and shorter runs (smoke test)")
     p.add_argument("--profile", action="store_true",
@@ -895,7 +993,17 @@ def _cli(argv: Sequence[str] | None = None) -> int:
                    help="speed, latency: with zenoh.batch = true (a telemetry and a command batch per host per tick)")
     p.add_argument("--teams", type=lambda v: tuple(int(x) for x in v.split(",")), default=None, dest="speed_teams",
                    help="speed: team counts, comma-separated (default 1,4,32: 2, 8 and 64 agents)")
+    add_scale_flags(p)
     return main(p.parse_args(argv))
+
+
+def add_scale_flags(p: argparse.ArgumentParser) -> None:
+    """``--agents`` and ``--rate`` of ``groundstation bench scale``."""
+    p.add_argument("--agents", type=lambda v: tuple(int(x) for x in v.split(",")), default=None, dest="scale_agents",
+                   metavar="N,N,...", help="scale: agent counts, comma-separated, in two-agent teams (default "
+                                           "2,64,256,1000)")
+    p.add_argument("--rate", type=float, default=None, dest="scale_rate", metavar="HZ",
+                   help=f"scale: the tick and service rate [Hz] (default {SCALE_RATE_HZ:g})")
 
 
 if __name__ == "__main__":

@@ -207,7 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Benchmarks: accuracy over seeds, lockstep speed, real-time loop latency.")
     b.add_argument("which", nargs="*", metavar="WHICH",
                    help="any of: all (default: accuracy, speed, latency), accuracy, speed, latency, "
-                        "estimators (paper TPE vs window estimator, ~10 min), wire (per-message encode/decode)")
+                        "estimators (paper TPE vs window estimator, ~10 min), wire (per-message encode/decode), "
+                        "scale (real time at 10 Hz, 2 to 1000 agents, the world in its own process)")
     b.add_argument("--seeds", type=_count, default=None,
                    help="seeds (default: 50 for accuracy, 100 for estimators)")
     b.add_argument("--ticks", type=_count, default=1000,
@@ -223,6 +224,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="speed, latency: with zenoh.batch = true (a telemetry and a command batch per host per tick)")
     b.add_argument("--teams", type=lambda v: tuple(int(x) for x in v.split(",")), default=None, dest="speed_teams",
                    metavar="N,N,...", help="speed: team counts, comma-separated (default 1,4,32: 2, 8 and 64 agents)")
+    b.add_argument("--agents", type=lambda v: tuple(int(x) for x in v.split(",")), default=None, dest="scale_agents",
+                   metavar="N,N,...", help="scale: agent counts, comma-separated, in two-agent teams (default "
+                                           "2,64,256,1000)")
+    b.add_argument("--rate", type=float, default=None, dest="scale_rate", metavar="HZ",
+                   help="scale: the tick and service rate [Hz] (default 10)")
     b.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     o = sub.add_parser("control", help="an operator's request on the bus: hold, resume, land, emergency_stop, "
                                        "takeoff, start",
@@ -468,10 +474,11 @@ def _main(argv: list[str] | None = None) -> int:
         if args.command == "bench":
             from groundstation.app.bench import main as bench_main
 
-            bad = [w for w in args.which if w not in ("all", "accuracy", "speed", "latency", "estimators", "wire")]
+            bad = [w for w in args.which
+                   if w not in ("all", "accuracy", "speed", "latency", "estimators", "wire", "scale")]
             if bad:
                 parser.error(f"bench: unknown benchmark {bad[0]!r} "
-                             "(choose from all, accuracy, speed, latency, estimators, wire)")
+                             "(choose from all, accuracy, speed, latency, estimators, wire, scale)")
             if "estimators" in args.which:
                 from groundstation.app.bench_estimators import main as est_main
 

@@ -196,7 +196,7 @@ class Recorder:
                 pass  # the bus still validates these (and counts what it rejects); their content comes in-process
 
             for key in (keys.truth(), keys.all_estimates(), f"{keys.prefix}/agent/*/cmd", keys.all_vranges(),
-                        keys.all_target_truths(), keys.all_batch_cmd()):
+                        keys.all_target_truths(), keys.all_batch_cmd(), keys.all_batch_estimates()):
                 self.bus.subscribe(key, ignored)
             self.bus.subscribe(f"{keys.prefix}/agent/*/range/*", outside)
             self.bus.subscribe(f"{keys.prefix}/agent/*/odom", outside)
@@ -214,6 +214,7 @@ class Recorder:
         # batches (docs/protocol.md): their items as if they had come alone
         self.bus.subscribe(keys.all_batch_telemetry(), self._on_msg, kinds=frozenset({"odom", "range"}))
         self.bus.subscribe(keys.all_batch_cmd(), self._on_msg)
+        self.bus.subscribe(keys.all_batch_estimates(), self._on_msg)
 
     def on_local(self, kind: str, key: str, msg: dict[str, Any]) -> None:
         """A message this process's own service, world or host just published (as a receiver would see it).
@@ -223,7 +224,7 @@ class Recorder:
                 clean = published_clean(kind, msg)
                 for item in (clean if clean is not None else validate(kind, msg))["items"]:
                     item_kind, ids = batch_item_kind(kind, item["key"])
-                    if item_kind in ("cmd", "range", "odom"):
+                    if item_kind in ("cmd", "range", "odom", "estimate", "target_truth", "vrange"):
                         self._on_msg(item_kind, ids, item["msg"], local=True)
             except ProtocolError:
                 pass  # the bus refused to publish it too

@@ -104,6 +104,11 @@ REASON_EVENT: dict[str, str] = {
 }
 """The event code published the first time an agent's input is rejected for a reason."""
 
+OBSERVER_KINDS = frozenset({"estimate", "target_truth", "vrange"})
+"""What a step publishes for observers: in one ``estimate_batch`` with ``zenoh.batch``."""
+OBSERVER_BATCH_ITEMS = 1024
+"""Items per ``estimate_batch`` at most (an estimate is ~300 bytes: ~0.3 MiB, under the 1 MiB of a batch)."""
+
 MAX_REFUSED_REPORTED = 16
 """Refused outside agents reported by id (an event, a log line); further ones are only counted."""
 
@@ -281,6 +286,8 @@ class Service:
             for aid in t.agents:
                 self.agents[aid].team = t.id
         self._batch_mode = batch
+        self._sid = f"shard-{sc.shard}" if sc.shards > 1 else "service"
+        """The id of this service's output batches (``<p>/batch/<sid>/estimate``)."""
         self._batch: BatchWindowEstimator | BatchPaperTpe | None = self._make_batch(batch)
         """Every team's estimator state as one batch (None: each team has its own estimator)."""
         self._clock_q: queue.Queue[dict[str, Any]] = queue.Queue()
@@ -973,6 +980,17 @@ class Service:
                 commanded.append(aid)
             except Exception:
                 log.exception("could not publish cmd on %s", key)
+        if cfg.zenoh.batch:  # the estimates, truths and virtual ranges as one batch (docs/protocol.md, Batches)
+            observed = [(k_, m) for kind, k_, m in rest if kind in OBSERVER_KINDS]
+            rest = [r for r in rest if r[0] not in OBSERVER_KINDS]
+            bkey = keys.batch_estimate(self._sid)
+            for i in range(0, len(observed), OBSERVER_BATCH_ITEMS):  # (chunks: far below the 1 MiB of a batch)
+                try:
+                    self.bus.publish("estimate_batch", bkey, {
+                        "v": 1, "t": now, "seq": self._seq_for(bkey),
+                        "items": [{"key": k_[skip:], "msg": m} for k_, m in observed[i:i + OBSERVER_BATCH_ITEMS]]})
+                except Exception:
+                    log.exception("could not publish the estimate batch on %s", bkey)
         for kind, key, msg in rest:
             try:
                 self.bus.publish(kind, key, msg)

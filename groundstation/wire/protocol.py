@@ -168,12 +168,20 @@ class Keys:
         """The service's commands of one step to one driver host's agents, as one batch."""
         return f"{self.prefix}/batch/{host}/cmd"
 
+    def batch_estimate(self, sid: str) -> str:
+        """A service's (``sid``: ``service``, or ``shard-<i>``) estimates, virtual targets' truths and virtual
+        ranges of one step, as one batch."""
+        return f"{self.prefix}/batch/{sid}/estimate"
+
     # wildcards
     def all_batch_telemetry(self) -> str:
         return f"{self.prefix}/batch/*/telemetry"
 
     def all_batch_cmd(self) -> str:
         return f"{self.prefix}/batch/*/cmd"
+
+    def all_batch_estimates(self) -> str:
+        return f"{self.prefix}/batch/*/estimate"
 
     def all_agents(self) -> str:
         return f"{self.prefix}/agent/**"
@@ -194,7 +202,8 @@ class Keys:
         """Split a concrete key into (kind, ids). Raises ProtocolError for keys outside the contract.
 
         kinds: odom, range, vrange, status, cmd, estimate, target_truth, clock, tick_done, truth,
-        event, control, control_ack, telemetry_batch, cmd_batch (ids: ``host``), alive_agent, alive_service,
+        event, control, control_ack, telemetry_batch, cmd_batch, estimate_batch (ids: ``host``), alive_agent,
+        alive_service,
         alive_sim.
         """
         pre = self.prefix + "/"
@@ -224,9 +233,9 @@ class Keys:
         if len(parts) == 3 and parts[0] == "target" and parts[2] in ("estimate", "truth"):
             check_id(parts[1], "target id in key " + repr(key))
             return ("estimate" if parts[2] == "estimate" else "target_truth"), {"target": parts[1]}
-        if len(parts) == 3 and parts[0] == "batch" and parts[2] in ("telemetry", "cmd"):
+        if len(parts) == 3 and parts[0] == "batch" and parts[2] in ("telemetry", "cmd", "estimate"):
             check_id(parts[1], "host id in key " + repr(key))
-            return ("telemetry_batch" if parts[2] == "telemetry" else "cmd_batch"), {"host": parts[1]}
+            return f"{parts[2]}_batch", {"host": parts[1]}
         if len(parts) == 3 and parts[:2] == ["alive", "agent"]:
             check_id(parts[2], "agent id in key " + repr(key))
             return "alive_agent", {"agent": parts[2]}
@@ -438,7 +447,8 @@ def _schema_of(kind: str, cls: type[msgspec.Struct]) -> dict[str, tuple[Check, b
 Schema = Mapping[str, tuple[Check, bool]]
 
 BATCH_KINDS: dict[str, frozenset[str]] = {"telemetry_batch": frozenset({"odom", "range", "status"}),
-                                          "cmd_batch": frozenset({"cmd"})}
+                                          "cmd_batch": frozenset({"cmd"}),
+                                          "estimate_batch": frozenset({"estimate", "target_truth", "vrange"})}
 """Batch kind -> the kinds its items may be (docs/protocol.md, Batches)."""
 MAX_BATCH_BYTES = 1024 * 1024
 """The size limit of a batch payload (each of its messages keeps the 16 KiB limit of a v1 payload)."""

@@ -262,6 +262,13 @@ class CmdBatch(_Base, kw_only=True):
     items: BatchItems
 
 
+class EstimateBatch(_Base, kw_only=True):
+    """``<p>/batch/<sid>/estimate``: a service's (or shard's) estimates, virtual targets' truths and virtual ranges
+    of one step, as items."""
+
+    items: BatchItems
+
+
 STRUCTS: dict[str, type[msgspec.Struct]] = {
     "odom": Odom,
     "range": Range,
@@ -278,6 +285,7 @@ STRUCTS: dict[str, type[msgspec.Struct]] = {
     "control_ack": ControlAck,
     "telemetry_batch": TelemetryBatch,
     "cmd_batch": CmdBatch,
+    "estimate_batch": EstimateBatch,
 }
 """Payload kind (as :meth:`groundstation.wire.protocol.Keys.classify` names it) -> its struct."""
 

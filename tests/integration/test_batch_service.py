@@ -19,8 +19,11 @@ from groundstation.config import multi_team_scenario
 from groundstation.service.service import BATCH_MIN_TEAMS, Service
 
 
-def test_lockstep_with_batched_estimators_equals_the_per_team_offline_loop(tmp_path: Path,
+@pytest.mark.parametrize("zenoh_batch", [False, True])
+def test_lockstep_with_batched_estimators_equals_the_per_team_offline_loop(tmp_path: Path, zenoh_batch: bool,
                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """zenoh_batch: telemetry, commands and the service's estimates as batches too (the recorder, wired in the
+    dry run's process, takes the estimate batch's items as single estimates)."""
     calls: list[int] = []
     batch_update = Service._batch_update
 
@@ -31,7 +34,8 @@ def test_lockstep_with_batched_estimators_equals_the_per_team_offline_loop(tmp_p
     monkeypatch.setattr(Service, "_batch_update", counted)
     n_teams = BATCH_MIN_TEAMS["window"]
     cfg = multi_team_scenario(n_teams, 2)
-    cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, seed=4, range_noise_m=0.05, dropout_probability=0.1))
+    cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, seed=4, range_noise_m=0.05, dropout_probability=0.1),
+                      zenoh=dataclasses.replace(cfg.zenoh, batch=zenoh_batch))
     steps = 80
     traces = simulate(cfg, steps)  # team by team
     run_sitl(with_loopback_port(cfg), RunOptions(steps=steps, speed=math.inf, headless=True, out_dir=tmp_path,

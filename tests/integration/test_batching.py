@@ -54,6 +54,15 @@ def lockstep_run(batch: bool, batch_agents: set[str] | None = None) -> dict[str,
                 seen_batches["telemetry" if kind in ("odom", "range", "status") else "cmd"] += 1
 
         stack.drv_bus.subscribe(stack.keys.all_batch_cmd(), count)
+        estimates: list[tuple[Any, ...]] = []
+
+        def on_estimate(kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+            with lock:  # (an observer's session: over the wire, single or in the service's estimate batch)
+                estimates.append((ids["target"], msg["tick"], msg["seq"], msg["x"], msg["y"], str(msg["cov"]),
+                                  msg["health"], ids.get("host")))
+
+        stack.drv_bus.subscribe(stack.keys.all_estimates(), on_estimate)
+        stack.drv_bus.subscribe(stack.keys.all_batch_estimates(), on_estimate)
         stack.svc_bus.subscribe(stack.keys.all_batch_telemetry(), count)  # type: ignore[union-attr]
         svc = stack.start_service()
         done = threading.Event()
@@ -62,6 +71,7 @@ def lockstep_run(batch: bool, batch_agents: set[str] | None = None) -> dict[str,
         assert svc.is_alive()
         time.sleep(0.2)
         return {"commands": sorted(c for c in got if c[1] is not None), "timeouts": runner.timeouts,
+                "estimates": sorted(e[:-1] for e in estimates), "estimate_hosts": {e[-1] for e in estimates},
                 "cmd_host": dict(service._cmd_host), "host_id": host.host_id,
                 "batches_published": host.batches_published, "seen": dict(seen_batches),
                 "rejected": stack.svc_bus.stats.rejected + stack.drv_bus.stats.rejected}  # type: ignore[union-attr]
@@ -89,6 +99,10 @@ def test_batched_gives_the_same_commands(single: dict[str, Any]) -> None:
     assert res["cmd_host"] == {a: res["host_id"] for a in ("t0a0", "t0a1", "t1a0", "t1a1")}
     assert res["seen"]["cmd"] >= 4 * (STEPS - 1)  # the commands came in batches
     assert res["commands"] == single["commands"]
+    # the estimates came in the service's estimate batch, one per step, and are the single run's
+    assert single["estimate_hosts"] == {None} and res["estimate_hosts"] == {"service"}
+    assert len(res["estimates"]) >= 2 * (STEPS - 1)
+    assert res["estimates"] == single["estimates"]
 
 
 def test_batched_and_single_mixed_in_one_run_give_the_same_commands(single: dict[str, Any]) -> None:

@@ -35,3 +35,17 @@ def test_the_mavlink_benchmark_runs_one_vehicle() -> None:
 
     r = run(1, 0.5, 2)
     assert r["vehicles"] == 1 and r["odom_median_hz"] > 0 and 0 < r["cmd_max_ms"] < 1000
+
+
+@pytest.mark.timeout(90)
+def test_quick_scale_bench_answers_two_agents(capsys: pytest.CaptureFixture[str]) -> None:
+    """``groundstation bench scale --quick --agents 2``: the world in its own process, batches on; the table has
+    the 2-agent row with its answered share and the service's cost per tick."""
+    args = argparse.Namespace(which=["scale"], seeds=5, quick=True, log_level="WARNING", scale_agents=(2,),
+                              scale_rate=10.0)
+    assert bench.main(args) == 0
+    out = capsys.readouterr().out
+    assert "scale: real time" in out and "command: groundstation bench scale --seeds 5 --quick --agents 2" in out
+    row = re.search(r"^\W*2\W+10 Hz\W+(\d+)\W+(\d+\.\d) %", out, re.MULTILINE)
+    assert row is not None, out
+    assert int(row.group(1)) > 0 and float(row.group(2)) > 50.0

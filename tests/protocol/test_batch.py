@@ -26,7 +26,8 @@ from groundstation.wire.protocol import (
 )
 
 ITEM_KEYS = {"odom": "agent/a1/odom", "range": "agent/a1/range/target", "status": "agent/a1/status",
-             "cmd": "agent/a1/cmd"}
+             "cmd": "agent/a1/cmd", "estimate": "target/t1/estimate", "target_truth": "target/t1/truth",
+             "vrange": "agent/a1/vrange/t1"}
 
 
 def alone(kind: str, payload: bytes) -> Any:
@@ -47,7 +48,9 @@ def in_batch(batch_kind: str, key: str, payload: bytes) -> Any:
 
 
 @pytest.mark.parametrize(("batch_kind", "kind"), [("telemetry_batch", "odom"), ("telemetry_batch", "range"),
-                                                  ("telemetry_batch", "status"), ("cmd_batch", "cmd")])
+                                                  ("telemetry_batch", "status"), ("cmd_batch", "cmd"),
+                                                  ("estimate_batch", "estimate"), ("estimate_batch", "target_truth"),
+                                                  ("estimate_batch", "vrange")])
 @fuzz(80)
 @given(data=st.data())
 def test_an_item_is_judged_as_the_message_alone(batch_kind: str, kind: str, data: st.DataObject) -> None:
@@ -64,6 +67,10 @@ def test_an_item_is_judged_as_the_message_alone(batch_kind: str, kind: str, data
     ("telemetry_batch", "agent/a1/vrange/t", "bad_key"),
     ("telemetry_batch", "clock", "bad_key"),
     ("cmd_batch", "agent/a1/odom", "bad_key"),
+    ("cmd_batch", "target/t1/estimate", "bad_key"),
+    ("estimate_batch", "agent/a1/cmd", "bad_key"),
+    ("estimate_batch", "agent/a1/range/t1", "bad_key"),
+    ("estimate_batch", "sim/truth", "bad_key"),
     ("telemetry_batch", "agent/a 1/odom", "bad_id"),
     ("telemetry_batch", "agent/a1/range/t*", "bad_id"),
     ("telemetry_batch", "/agent/a1/odom", "bad_key"),
@@ -74,7 +81,7 @@ def test_item_keys(batch_kind: str, key: str, reason: str) -> None:
     with pytest.raises(ProtocolError) as info:
         batch_item_kind(batch_kind, key)
     assert info.value.reason == reason
-    msg = FULL["cmd" if batch_kind == "cmd_batch" else "odom"]
+    msg = FULL[{"cmd_batch": "cmd", "estimate_batch": "estimate"}.get(batch_kind, "odom")]
     got = in_batch(batch_kind, key, json.dumps(msg).encode())
     assert got is not None and got[0] == reason
 

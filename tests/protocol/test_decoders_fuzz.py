@@ -82,6 +82,9 @@ FULL["telemetry_batch"] = {**COMMON, "items": [{"key": "agent/a1/odom", "msg": F
                                               {"key": "agent/a2/status", "msg": FULL["status"]}]}
 FULL["cmd_batch"] = {**COMMON, "items": [{"key": "agent/a1/cmd", "msg": FULL["cmd"]},
                                         {"key": "agent/a2/cmd", "msg": {**FULL["cmd"], "mode": "hold", "yaw": None}}]}
+FULL["estimate_batch"] = {**COMMON, "items": [{"key": "target/t1/estimate", "msg": FULL["estimate"]},
+                                             {"key": "target/t1/truth", "msg": FULL["target_truth"]},
+                                             {"key": "agent/a1/vrange/t1", "msg": FULL["vrange"]}]}
 """A valid message of each kind with its optional fields (a kind added to SCHEMAS needs one here)."""
 
 

@@ -64,6 +64,7 @@ SAMPLES: dict[str, dict[str, Any]] = {
 SAMPLES["telemetry_batch"] = {**COMMON, "items": [{"key": "agent/a1/odom", "msg": SAMPLES["odom"]},
                                                  {"key": "agent/a1/range/target", "msg": SAMPLES["range"]}]}
 SAMPLES["cmd_batch"] = {**COMMON, "items": [{"key": "agent/a1/cmd", "msg": SAMPLES["cmd"]}]}
+SAMPLES["estimate_batch"] = {**COMMON, "items": [{"key": "target/target/estimate", "msg": SAMPLES["estimate"]}]}
 
 KINDS = sorted(SCHEMAS)
 
