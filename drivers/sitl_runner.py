@@ -38,6 +38,38 @@ from groundstation.sitl.world import SimWorld
 
 log = logging.getLogger("groundstation.sitl")
 
+TRUTH_PART_ENTRIES = 150
+"""Targets plus agents per ``truth`` message at most (~75 bytes each: ~11 KiB of the 16 KiB limit); a larger
+world's truth of a tick goes in parts (docs/protocol.md, ``truth``)."""
+CLOCK_PART_AGENTS = 300
+"""Agents (with their ranges) per ``clock`` message at most (~35 bytes each: ~10 KiB)."""
+
+
+def truth_parts(truth: dict[str, Any]) -> list[dict[str, Any]]:
+    """A tick's truth (``SimWorld.truth()``) as the ``truth`` messages that carry it: one when it fits, else parts
+    with a share of the targets and agents each (``jumped`` in the first), ``parts`` in every one."""
+    entries = [("targets", k, v) for k, v in truth["targets"].items()] + [
+        ("agents", k, v) for k, v in truth["agents"].items()]
+    if len(entries) <= TRUTH_PART_ENTRIES:
+        return [truth]
+    chunks = [entries[i:i + TRUTH_PART_ENTRIES] for i in range(0, len(entries), TRUTH_PART_ENTRIES)]
+    out = []
+    for n, chunk in enumerate(chunks):
+        part: dict[str, Any] = {"tick": truth["tick"], "targets": {}, "agents": {},
+                                "jumped": truth["jumped"] if n == 0 else [], "parts": len(chunks)}
+        for field_, k, v in chunk:
+            part[field_][k] = v
+        out.append(part)
+    return out
+
+
+def clock_parts(agents: list[str], ranges: dict[str, list[str]]) -> list[dict[str, Any]]:
+    """The ``agents`` and ``ranges`` of a tick's clock as the clock messages' shares (one when they fit)."""
+    if len(agents) <= CLOCK_PART_AGENTS:
+        return [{"agents": agents, "ranges": ranges}]
+    chunks = [agents[i:i + CLOCK_PART_AGENTS] for i in range(0, len(agents), CLOCK_PART_AGENTS)]
+    return [{"agents": c, "ranges": {a: ranges[a] for a in c if a in ranges}, "parts": len(chunks)} for c in chunks]
+
 
 class SimRunner:
     """Runs a :class:`SimWorld` against the bus. Create, :meth:`start`, then run one of the loops.
@@ -67,6 +99,7 @@ class SimRunner:
         """Per tick: (the teams answered, the agents commanded, whether a tick_done without ``teams`` came)."""
         self._cond = threading.Condition()
         self._seq = 0
+        self._truth_seq = 0
         self.stop_event = threading.Event()
         self.timeouts = 0
         self._ticks_run: int | None = None
@@ -157,12 +190,15 @@ class SimRunner:
         truth = w.truth()
         if self.extra_truth is not None:
             truth["agents"] = {**truth["agents"], **self.extra_truth()}  # type: ignore[dict-item]
-        self.bus.publish("truth", keys.truth(), {"v": 1, "t": w.t_s, "seq": self._seq, **truth})
+        for part in truth_parts(truth):  # (seq: per message on the key)
+            self.bus.publish("truth", keys.truth(), {"v": 1, "t": w.t_s, "seq": self._truth_seq, **part})
+            self._truth_seq += 1
         # The clock names what was published for this tick: Zenoh orders samples per
         # subscriber, not across subscribers, so the service waits for exactly these.
-        self.bus.publish("clock", keys.clock(), {"v": 1, "t": w.t_s, "seq": self._seq, "tick": w.tick,
-                                                  "dt_s": w.dt_s, "agents": list(w.vehicles), "ranges": ranges})
-        self._seq += 1
+        for part in clock_parts(list(w.vehicles), ranges):
+            self.bus.publish("clock", keys.clock(), {"v": 1, "t": w.t_s, "seq": self._seq, "tick": w.tick,
+                                                      "dt_s": w.dt_s, **part})
+            self._seq += 1
         if self.on_published is not None:
             self.on_published(w.tick, t_pub)
 

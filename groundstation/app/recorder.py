@@ -259,6 +259,10 @@ class Recorder:
             if kind == "truth":
                 k = int(msg["tick"])
                 rec = self._ticks[k]
+                if msg.get("parts", 1) > 1 and rec.truth is not None:  # a part of a large world's truth: merged
+                    msg = {**rec.truth, "targets": {**rec.truth["targets"], **msg["targets"]},
+                           "agents": {**rec.truth["agents"], **msg["agents"]},
+                           "jumped": list(dict.fromkeys([*rec.truth["jumped"], *msg["jumped"]]))}
                 rec.truth = msg
                 rec.t_s = float(msg["t"])
                 if not math.isfinite(rec.rx_s):

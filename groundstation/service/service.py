@@ -1038,6 +1038,30 @@ class Service:
                     return False  # (a virtual target's range is computed in the step, not received)
         return True
 
+    def _whole_clock(self, msg: dict[str, Any]) -> dict[str, Any]:
+        """A tick's clock with all its ``parts`` (docs/protocol.md, ``clock``; they come one after the other): their
+        agents and ranges merged. A part missing after ``lockstep_timeout_s``, or a part of another tick in
+        its place (put back for the next round), ends the wait: the tick steps with what came."""
+        parts = int(msg.get("parts", 1))
+        if parts <= 1:
+            return msg
+        agents, ranges = list(msg["agents"]), dict(msg.get("ranges", {}))
+        deadline = time.monotonic() + self.cfg.service.lockstep_timeout_s
+        got = 1
+        while got < parts and not self.stop_event.is_set():
+            try:
+                nxt = self._clock_q.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                break
+            if nxt["tick"] != msg["tick"]:
+                with self._clock_q.mutex:  # (the next tick's: first in the queue again)
+                    self._clock_q.queue.appendleft(nxt)
+                break
+            agents.extend(nxt["agents"])
+            ranges.update(nxt.get("ranges", {}))
+            got += 1
+        return {**msg, "agents": agents, "ranges": ranges}
+
     def run_lockstep(self) -> None:
         """Answer clock ticks until :attr:`stop_event`; ends in :meth:`shutdown`."""
         try:
@@ -1049,6 +1073,7 @@ class Service:
                         self._forget_idle(self.clock())
                     self.flush_events()  # joins and leaves while no clock comes
                     continue
+                msg = self._whole_clock(msg)
                 tick = int(msg["tick"])
                 expected = [a for a in msg["agents"] if a in self.agents and self.agents[a].team]
                 announced = msg.get("ranges", {})

@@ -172,6 +172,7 @@ class Clock(_Base, kw_only=True):
     dt_s: Annotated[float, Meta(ge=1e-6, le=3600.0, description="s")]
     agents: IdList
     ranges: IdLists | UnsetType = UNSET
+    parts: Annotated[int, Meta(ge=1, le=1024, description="clock messages of this tick")] | UnsetType = UNSET
 
 
 class TickDone(_Base, kw_only=True):
@@ -190,6 +191,7 @@ class Truth(_Base, kw_only=True):
     targets: PointMap2
     agents: PointMap3
     jumped: IdList
+    parts: Annotated[int, Meta(ge=1, le=1024, description="truth messages of this tick")] | UnsetType = UNSET
 
 
 class TargetTruth(_Base, kw_only=True):

@@ -380,6 +380,7 @@ SCHEMAS: dict[str, Schema] = {
         "dt_s": (_number(1e-6, 3600.0), True),
         "agents": (_id_list(), True),
         "ranges": (_id_lists(), False),
+        "parts": (_integer(1, 1024), False),  # (optional, added within v1 for worlds too large for one message)
     },
     "tick_done": {**_COMMON, "tick": (_TICK, True), "agents": (_id_list(), False),
                   "teams": (_id_list(), False)},  # (optional, added within v1 for sharded services)
@@ -389,6 +390,7 @@ SCHEMAS: dict[str, Schema] = {
         "targets": (_point_map(), True),
         "agents": (_point_map(with_z=True), True),
         "jumped": (_id_list(), True),
+        "parts": (_integer(1, 1024), False),  # (optional, added within v1 for worlds too large for one message)
     },
     # a virtual target's true position s(tick), published by the service every step; jumped: the
     # displacement of this tick includes a jump (the paper's k_m); last_jump_tick: the latest k_m <= tick
