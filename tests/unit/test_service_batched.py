@@ -61,7 +61,7 @@ def fly(cfg: Config, batched: bool) -> tuple[list[tuple[str, str, dict[str, Any]
     for a in world.vehicles:
         svc._on_presence(f"gs/alive/agent/{a}", True)
     outsider, o_target, o_from = OUTSIDER
-    o_pos = np.array(cfg.targets[1].motion.initial_m) + np.array([0.0, -2.5])
+    o_pos = np.array(cfg.targets[min(1, len(cfg.targets) - 1)].motion.initial_m) + np.array([0.0, -2.5])
     seq = 0
     late: list[tuple[float, str, str, float]] = []  # real time: ranges sent 0.15 s after they were taken
     for k in range(STEPS):
@@ -164,3 +164,11 @@ def test_batching_is_on_by_default_from_the_threshold_and_off_for_track() -> Non
     paper = paper.replace(estimator=dataclasses.replace(paper.estimator, kind="paper"))
     svc = Service(paper, FakeBus(), batch=True)  # type: ignore[arg-type]
     assert svc._batch is not None and not svc.teams["target0"].takes_range_times
+
+
+def test_bench_service_step_prints_its_table(capsys: pytest.CaptureFixture[str]) -> None:
+    from groundstation.app import bench_service_step
+
+    assert bench_service_step.main(["--agents", "2", "12", "--steps", "6", "--skip", "2"]) == 0  # 0: same messages
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.split("|")[0].strip().isdigit()]
+    assert [int(r.split("|")[0]) for r in rows] == [2, 12] and all(r.rstrip().endswith("yes") for r in rows)
