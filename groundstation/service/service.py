@@ -118,12 +118,13 @@ BATCH_MIN_TEAMS: dict[str, int] = {"window": 6, "paper": 16}
 a call, a per-team update ~0.4 ms / ~0.03 ms; the batch is faster from about 6 / 12 teams
 (``docs/benchmarks.md``, Estimators batched). The results are the same either way, to the last bit."""
 
-BATCH_MIN_TEAMS_CONTROL = 4
+BATCH_MIN_TEAMS_CONTROL = 16
 """From how many teams of one size a step computes their commands in one numpy pass
 (:func:`groundstation.core.batch_control.batch_team_commands`, the same results as ``team_commands``
 to the last bit) when the controller and limits allow it (not predictive, no acceleration limit, no
-polygon geofence, the agents on the central limits): ~60 numpy operations a call against ~90 us a
-team for ``team_commands``."""
+polygon geofence, the agents on the central limits): measured, a batch call costs ~2.5-3 ms whatever
+the number of teams up to 32 (its exact ``math.hypot`` is ~40 numpy operations, five of them a call),
+``team_commands`` ~0.2 ms a two-agent team: the batch is the faster from ~16 teams."""
 
 
 @dataclass
