@@ -78,6 +78,9 @@ import numpy as np
 from groundstation.bus import Bus, shard_token
 from groundstation.config import Config, TargetConfig, owned_teams
 from groundstation.core import admission
+from groundstation.core.batch_control import batch_team_commands
+from groundstation.core.batch_control import supports as batch_control_supports
+from groundstation.core.batch_window import BatchPaperTpe, BatchTeamView, BatchWindowEstimator
 from groundstation.core.encircle import BoostState, team_commands
 from groundstation.core.estimator import Estimate, EstimateHealth
 from groundstation.core.estimators import AnyEstimator
@@ -102,8 +105,27 @@ REASON_EVENT: dict[str, str] = {
 }
 """The event code published the first time an agent's input is rejected for a reason."""
 
+OBSERVER_KINDS = frozenset({"estimate", "target_truth", "vrange"})
+"""What a step publishes for observers: in one ``estimate_batch`` with ``zenoh.batch``."""
+OBSERVER_BATCH_ITEMS = 1024
+"""Items per ``estimate_batch`` at most (an estimate is ~300 bytes: ~0.3 MiB, under the 1 MiB of a batch)."""
+
 MAX_REFUSED_REPORTED = 16
 """Refused outside agents reported by id (an event, a log line); further ones are only counted."""
+
+BATCH_MIN_TEAMS: dict[str, int] = {"window": 6, "paper": 16}
+"""From how many teams a service updates their estimators in one vectorized call
+(:mod:`groundstation.core.batch_window`) by default: the batch costs a fixed ~1.5 ms (window) / ~0.3 ms (paper)
+a call, a per-team update ~0.4 ms / ~0.03 ms; the batch is faster from about 6 / 12 teams
+(``docs/benchmarks.md``, Estimators batched). The results are the same either way, to the last bit."""
+
+BATCH_MIN_TEAMS_CONTROL = 16
+"""From how many teams of one size a step computes their commands in one numpy pass
+(:func:`groundstation.core.batch_control.batch_team_commands`, the same results as ``team_commands``
+to the last bit) when the controller and limits allow it (not predictive, no acceleration limit, no
+polygon geofence, the agents on the central limits): measured, a batch call costs ~2.5-3 ms whatever
+the number of teams up to 32 (its exact ``math.hypot`` is ~40 numpy operations, five of them a call),
+``team_commands`` ~0.2 ms a two-agent team: the batch is the faster from ~16 teams."""
 
 
 @dataclass
@@ -148,7 +170,7 @@ class Team:
 
     target: TargetConfig
     members: list[str]
-    estimator: AnyEstimator
+    estimator: AnyEstimator | BatchTeamView
     estimate: Estimate | None = None
     k: int = 0
     boost: BoostState = field(default_factory=BoostState)
@@ -171,11 +193,40 @@ class Team:
     search: dict[str, SearchState] = field(default_factory=dict)
     """While it holds for want of ranges (``service.search_yaw_rate_rad_s``): each agent's search."""
 
+    batch_row: int | None = None
+    """The team's row in the service's batched estimator (its ``estimator`` is then a
+    :class:`~groundstation.core.batch_window.BatchTeamView` of that row); None: updated on its own."""
+
     @cached_property
     def takes_range_times(self) -> bool:
         """The estimator takes each range's measurement time (``range_t_s``: the window and track
         estimators; the paper's TPE has no notion of time)."""
+        if isinstance(self.estimator, BatchTeamView):
+            return self.estimator.takes_range_times
         return "range_t_s" in inspect.signature(self.estimator.update).parameters
+
+
+@dataclass
+class _TeamStep:
+    """One team's part of a step, between its gathering (active agents, ranges) and its commands."""
+
+    team: Team
+    active: list[AgentTrack]
+    pos: np.ndarray
+    """(n, 2) the active agents' latest positions [m, world xy]."""
+    out: list[tuple[str, str, dict[str, Any]]]
+    """The team's messages of the step (appended to in order)."""
+    label: int
+    tick_field: dict[str, int]
+    pos_at_range: np.ndarray | None = None
+    """(n, 2) each agent where it was when its range was taken [m] (a batched update's input)."""
+    rng: np.ndarray | None = None
+    """(n,) ranges [m], NaN: none."""
+    sigma_m: float = 0.0
+    range_t_s: np.ndarray | None = None
+    """(n,) each range's measurement time [s, service clock], or None (all at the step's time)."""
+    batched: bool = False
+    """Its estimator update is due and goes in the step's one batched call."""
 
 
 def make_estimator(cfg: Config, target: TargetConfig) -> AnyEstimator:
@@ -185,9 +236,17 @@ def make_estimator(cfg: Config, target: TargetConfig) -> AnyEstimator:
 
 
 class Service:
-    """The TPE/DASC service on one bus session. ``clock()`` is in seconds."""
+    """The TPE/DASC service on one bus session. ``clock()`` is in seconds.
 
-    def __init__(self, cfg: Config, bus: Bus, clock: Callable[[], float] = time.monotonic) -> None:
+    batch: True: update the teams' estimators in one vectorized call per step (the ``window`` and
+    ``paper`` estimators; :mod:`groundstation.core.batch_window`) and compute their commands in one
+    (:mod:`groundstation.core.batch_control`, where the controller and limits allow it); False: team by
+    team; None (the default): batched from :data:`BATCH_MIN_TEAMS` / :data:`BATCH_MIN_TEAMS_CONTROL`
+    teams on, where that is the faster. The results are the same either way, to the last bit.
+    """
+
+    def __init__(self, cfg: Config, bus: Bus, clock: Callable[[], float] = time.monotonic,
+                 batch: bool | None = None) -> None:
         self.cfg = cfg
         self.bus = bus
         self.clock = clock
@@ -220,6 +279,8 @@ class Service:
         self.teams: dict[str, Team] = {}
         self._limits = {a.id: cfg.limits_for(a.id) for a in cfg.agents}
         """Per configured agent, the central limits tightened by its own (others: the central ones)."""
+        self._own_limits = frozenset(a for a, lim in self._limits.items() if lim != cfg.limits)
+        """The configured agents whose limits are not the central ones (their teams' commands: team by team)."""
         for i, t in enumerate(cfg.targets):  # (i: the target's place in the config, which seeds a virtual one)
             if t.id not in owned:
                 continue
@@ -228,6 +289,11 @@ class Service:
                 if t.virtual else None)
             for aid in t.agents:
                 self.agents[aid].team = t.id
+        self._batch_mode = batch
+        self._sid = f"shard-{sc.shard}" if sc.shards > 1 else "service"
+        """The id of this service's output batches (``<p>/batch/<sid>/estimate``)."""
+        self._batch: BatchWindowEstimator | BatchPaperTpe | None = self._make_batch(batch)
+        """Every team's estimator state as one batch (None: each team has its own estimator)."""
         self._clock_q: queue.Queue[dict[str, Any]] = queue.Queue()
         self._odom_cond = threading.Condition(self._lock)
         self._odom_since_step: set[str] = set()
@@ -249,6 +315,82 @@ class Service:
         self._shut = False
         self._t0: float | None = None  # real time: the service-clock instant of virtual tick 0
         self._control_replay = ReplayGuard()
+
+    def _make_batch(self, wanted: bool | None) -> BatchWindowEstimator | BatchPaperTpe | None:
+        """The batched estimator of every team (rows in team order), each team's ``estimator`` a view of its
+        row; None when not wanted or the estimator has no batch form (``track``)."""
+        e = self.cfg.estimator
+        if wanted is False or e.kind not in BATCH_MIN_TEAMS or not self.teams:
+            return None
+        if wanted is None and len(self.teams) < BATCH_MIN_TEAMS[e.kind]:
+            return None
+        s0 = np.array([t.target.initial_estimate_m for t in self.teams.values()], dtype=float).reshape(-1, 2)
+        n_agents = max(2, *(len(t.members) for t in self.teams.values()))
+        batch: BatchWindowEstimator | BatchPaperTpe = (BatchWindowEstimator(e.window, s0, n_agents, tpe=e)
+                                                       if e.kind == "window" else BatchPaperTpe(e, s0, n_agents))
+        for row, team in enumerate(self.teams.values()):
+            team.estimator = BatchTeamView(batch, row)
+            team.batch_row = row
+        return batch
+
+    def _batch_update(self, steps: list[_TeamStep], now: float) -> None:
+        """The estimator updates of ``steps`` (teams of the batch, each due) in one call; as each team's own
+        update with the same arguments (its active agents' positions at their ranges, ranges, the step's
+        time, the largest range sigma, the range times when its estimator takes them)."""
+        batch = self._batch
+        assert batch is not None
+        batch.widen(max(len(p.active) for p in steps))  # (a team an outside agent joined)
+        a_n = batch.n_agents
+        k_n = len(steps)
+        pos = np.full((k_n, a_n, 2), np.nan)
+        rng = np.full((k_n, a_n), np.nan)
+        rt = np.full((k_n, a_n), np.nan) if any(p.range_t_s is not None for p in steps) else None
+        for i, p in enumerate(steps):
+            n = len(p.active)
+            pos[i, :n] = p.pos_at_range
+            rng[i, :n] = p.rng
+            if rt is not None and p.range_t_s is not None:
+                rt[i, :n] = p.range_t_s  # (NaN: at the step's time, as a team given no range times)
+        rows = [p.team.batch_row for p in steps]
+        sigma = np.array([p.sigma_m for p in steps])
+        if isinstance(batch, BatchWindowEstimator):
+            res = batch.update(rows, pos, rng, now, sigma, range_t_s=rt)
+        else:
+            res = batch.update(rows, pos, rng, now, sigma)
+        for i, p in enumerate(steps):
+            est = p.team.estimate = res.estimate(i)
+            p.team.estimate_agents = [p.active[j].id for j in est.agents_used]
+
+    def _batch_commands(self, plans: list[_TeamStep], k: int, step_s: float
+                        ) -> dict[int, tuple[list[tuple[float, float, float]], list[float], bool | None]]:
+        """The commands of the teams that can be batched (:func:`batch_team_commands`), by ``id`` of their
+        step: (velocities [m/s, world], yaws [rad], boost change), as ``team_commands`` gives them; the
+        teams of a size with fewer than :data:`BATCH_MIN_TEAMS_CONTROL` of them, or with an agent on its own
+        limits, are not in it (team by team)."""
+        cfg = self.cfg
+        least = 1 if self._batch_mode else BATCH_MIN_TEAMS_CONTROL
+        if (self._batch_mode is False or len(plans) < least
+                or not batch_control_supports(cfg.controller, cfg.limits, step_s)):
+            return {}
+        groups: dict[int, list[_TeamStep]] = {}
+        for p in plans:
+            if not any(tr.id in self._own_limits for tr in p.active):
+                groups.setdefault(len(p.active), []).append(p)
+        got: dict[int, tuple[list[tuple[float, float, float]], list[float], bool | None]] = {}
+        for n, group in groups.items():
+            if len(group) < least:
+                continue
+            ests = [p.team.estimate for p in group]
+            res = batch_team_commands(
+                k, np.array([p.pos for p in group]).reshape(len(group), n, 2),
+                np.array([[float(tr.odom["z"]) for tr in p.active] for p in group]).reshape(len(group), n),  # type: ignore[index]
+                np.array([e.position_m for e in ests]), [e.health for e in ests],  # type: ignore[union-attr]
+                [p.team.boost for p in group], cfg.controller, cfg.limits, step_s)
+            vel = res.velocity_mps.tolist()
+            yaw = res.yaw_rad.tolist()
+            for j, p in enumerate(group):
+                got[id(p)] = ([tuple(v) for v in vel[j]], yaw[j], res.boost_changed[j])  # type: ignore[misc]
+        return got
 
     def _new_track(self, agent_id: str, configured: bool) -> AgentTrack:
         return AgentTrack(agent_id, configured=configured, gate=AgentGate(self.plausibility))
@@ -615,7 +757,9 @@ class Service:
         cfg = self.cfg
         keys = self.bus.keys
         step_s = step_s or cfg.dt_s
-        out: list[tuple[str, str, dict[str, Any]]] = []
+        outs: list[list[tuple[str, str, dict[str, Any]]]] = []
+        """Each team's messages, in team order (the order of a team-by-team step)."""
+        plans: list[_TeamStep] = []
         prof = PROFILE.on
         if prof:
             t_step = perf_ns()
@@ -626,6 +770,8 @@ class Service:
             for team in self.teams.values():
                 tid = team.target.id
                 members = [self.agents[a] for a in team.members if a in self.agents]
+                out: list[tuple[str, str, dict[str, Any]]] = []
+                outs.append(out)
                 active = [tr for tr in members if self._active(tr, now, tick)]
                 for tr in members:
                     if tr.odom is not None and tr not in active and tr.alive:
@@ -715,7 +861,12 @@ class Service:
                 # a range is never counted twice
                 if int(np.count_nonzero(np.isfinite(rng))) >= 2 or team.ranged_s is None:
                     team.ranged_s = now  # (from the first step: a team that never ranged starts its clock)
-                if new_range or tick is not None or team.estimate is None:
+                due = bool(new_range or tick is not None or team.estimate is None)
+                if due and team.batch_row is not None and self._batch is not None:  # updated with the others below
+                    plans.append(_TeamStep(team, active, pos, out, label, tick_field, pos_at_range, rng, sigma,
+                                           range_t, batched=True))
+                    continue
+                if due:
                     if prof:
                         t_est = perf_ns()
                     if range_t is not None:
@@ -726,7 +877,19 @@ class Service:
                         est_ns += perf_ns() - t_est
                     # ids now: the indices refer to this step's list of active agents
                     team.estimate_agents = [active[i].id for i in team.estimate.agents_used]
+                plans.append(_TeamStep(team, active, pos, out, label, tick_field))
+            if any(p.batched for p in plans):
+                if prof:
+                    t_est = perf_ns()
+                self._batch_update([p for p in plans if p.batched], now)
+                if prof:
+                    est_ns += perf_ns() - t_est
+            batched_cmds = self._batch_commands(plans, k, step_s)
+            for p in plans:  # the team's estimate is this step's: its events, estimate message and commands
+                team, active, pos, out, label, tick_field = p.team, p.active, p.pos, p.out, p.label, p.tick_field
+                tid = team.target.id
                 est = team.estimate
+                assert est is not None
                 detected = int(getattr(team.estimator, "jumps_detected", 0))
                 if detected > team.jumps_detected and (team.jump_event_k is None or k - team.jump_event_k >= 20):
                     team.jump_event_k = k  # at most one per 20 ticks (the paper's least jump interval)
@@ -744,15 +907,21 @@ class Service:
                     "estimator": team.estimator.name,
                     **tick_field,
                 }))
-                tc = team_commands(k, pos, [float(tr.odom["z"]) for tr in active],  # type: ignore[index]
-                                   s_hat, est.health, team.boost, cfg.controller,
-                                   [self._limits.get(tr.id, cfg.limits) for tr in active], step_s,
-                                   [self._last_velocity.get(tr.id) for tr in active], est.velocity_mps,
-                                   [(float(tr.odom["vx"]), float(tr.odom["vy"])) for tr in active]  # type: ignore[index]
-                                   if cfg.controller.lag_from_velocity else None)
-                if tc.boost_changed is not None:
+                got = batched_cmds.get(id(p))
+                if got is None:
+                    tc = team_commands(k, pos, [float(tr.odom["z"]) for tr in active],  # type: ignore[index]
+                                       s_hat, est.health, team.boost, cfg.controller,
+                                       [self._limits.get(tr.id, cfg.limits) for tr in active], step_s,
+                                       [self._last_velocity.get(tr.id) for tr in active], est.velocity_mps,
+                                       [(float(tr.odom["vx"]), float(tr.odom["vy"])) for tr in active]  # type: ignore[index]
+                                       if cfg.controller.lag_from_velocity else None)
+                    velocities = [(f.vx_mps, f.vy_mps, f.vz_mps) for f in tc.commands]
+                    yaws, boost_changed = tc.yaw_rad, tc.boost_changed
+                else:
+                    velocities, yaws, boost_changed = got
+                if boost_changed is not None:
                     at = label if label >= 0 else None
-                    if tc.boost_changed:
+                    if boost_changed:
                         self._event(f"target {tid!r} {est.health.value}: turning the formation faster",
                                     f"estimate_{est.health.value}", level="warning", target=tid, tick=at)
                     else:
@@ -780,14 +949,15 @@ class Service:
                     team.k = k
                     continue
                 team.search.clear()
-                for tr, f, yaw in zip(active, tc.commands, tc.yaw_rad, strict=True):
-                    self._last_velocity[tr.id] = (f.vx_mps, f.vy_mps, f.vz_mps)
+                for tr, (vx, vy, vz), yaw in zip(active, velocities, yaws, strict=True):
+                    self._last_velocity[tr.id] = (vx, vy, vz)
                     out.append(("cmd", keys.cmd(tr.id), {
                         "v": 1, "t": now, "seq": self._seq_for(keys.cmd(tr.id)), "mode": "velocity",
-                        "vx": f.vx_mps, "vy": f.vy_mps, "vz": f.vz_mps, "yaw": float(yaw),
+                        "vx": vx, "vy": vy, "vz": vz, "yaw": float(yaw),
                         "ttl_s": cfg.service.cmd_ttl_s, **tick_field,
                     }))
                 team.k = k
+        out = [m for team_out in outs for m in team_out]
         if prof:
             PROFILE.add("estimate", est_ns, len(self.teams))
             PROFILE.add("control", perf_ns() - t_step - est_ns)
@@ -822,6 +992,17 @@ class Service:
                 commanded.append(aid)
             except Exception:
                 log.exception("could not publish cmd on %s", key)
+        if cfg.zenoh.batch:  # the estimates, truths and virtual ranges as one batch (docs/protocol.md, Batches)
+            observed = [(k_, m) for kind, k_, m in rest if kind in OBSERVER_KINDS]
+            rest = [r for r in rest if r[0] not in OBSERVER_KINDS]
+            bkey = keys.batch_estimate(self._sid)
+            for i in range(0, len(observed), OBSERVER_BATCH_ITEMS):  # (chunks: far below the 1 MiB of a batch)
+                try:
+                    self.bus.publish("estimate_batch", bkey, {
+                        "v": 1, "t": now, "seq": self._seq_for(bkey),
+                        "items": [{"key": k_[skip:], "msg": m} for k_, m in observed[i:i + OBSERVER_BATCH_ITEMS]]})
+                except Exception:
+                    log.exception("could not publish the estimate batch on %s", bkey)
         for kind, key, msg in rest:
             try:
                 self.bus.publish(kind, key, msg)
@@ -905,6 +1086,30 @@ class Service:
                     return False  # (a virtual target's range is computed in the step, not received)
         return True
 
+    def _whole_clock(self, msg: dict[str, Any]) -> dict[str, Any]:
+        """A tick's clock with all its ``parts`` (docs/protocol.md, ``clock``; they come one after the other): their
+        agents and ranges merged. A part missing after ``lockstep_timeout_s``, or a part of another tick in
+        its place (put back for the next round), ends the wait: the tick steps with what came."""
+        parts = int(msg.get("parts", 1))
+        if parts <= 1:
+            return msg
+        agents, ranges = list(msg["agents"]), dict(msg.get("ranges", {}))
+        deadline = time.monotonic() + self.cfg.service.lockstep_timeout_s
+        got = 1
+        while got < parts and not self.stop_event.is_set():
+            try:
+                nxt = self._clock_q.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                break
+            if nxt["tick"] != msg["tick"]:
+                with self._clock_q.mutex:  # (the next tick's: first in the queue again)
+                    self._clock_q.queue.appendleft(nxt)
+                break
+            agents.extend(nxt["agents"])
+            ranges.update(nxt.get("ranges", {}))
+            got += 1
+        return {**msg, "agents": agents, "ranges": ranges}
+
     def run_lockstep(self) -> None:
         """Answer clock ticks until :attr:`stop_event`; ends in :meth:`shutdown`."""
         try:
@@ -916,6 +1121,7 @@ class Service:
                         self._forget_idle(self.clock())
                     self.flush_events()  # joins and leaves while no clock comes
                     continue
+                msg = self._whole_clock(msg)
                 tick = int(msg["tick"])
                 expected = [a for a in msg["agents"] if a in self.agents and self.agents[a].team]
                 announced = msg.get("ranges", {})

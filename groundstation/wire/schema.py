@@ -172,6 +172,7 @@ class Clock(_Base, kw_only=True):
     dt_s: Annotated[float, Meta(ge=1e-6, le=3600.0, description="s")]
     agents: IdList
     ranges: IdLists | UnsetType = UNSET
+    parts: Annotated[int, Meta(ge=1, le=1024, description="clock messages of this tick")] | UnsetType = UNSET
 
 
 class TickDone(_Base, kw_only=True):
@@ -190,6 +191,7 @@ class Truth(_Base, kw_only=True):
     targets: PointMap2
     agents: PointMap3
     jumped: IdList
+    parts: Annotated[int, Meta(ge=1, le=1024, description="truth messages of this tick")] | UnsetType = UNSET
 
 
 class TargetTruth(_Base, kw_only=True):
@@ -262,6 +264,13 @@ class CmdBatch(_Base, kw_only=True):
     items: BatchItems
 
 
+class EstimateBatch(_Base, kw_only=True):
+    """``<p>/batch/<sid>/estimate``: a service's (or shard's) estimates, virtual targets' truths and virtual ranges
+    of one step, as items."""
+
+    items: BatchItems
+
+
 STRUCTS: dict[str, type[msgspec.Struct]] = {
     "odom": Odom,
     "range": Range,
@@ -278,6 +287,7 @@ STRUCTS: dict[str, type[msgspec.Struct]] = {
     "control_ack": ControlAck,
     "telemetry_batch": TelemetryBatch,
     "cmd_batch": CmdBatch,
+    "estimate_batch": EstimateBatch,
 }
 """Payload kind (as :meth:`groundstation.wire.protocol.Keys.classify` names it) -> its struct."""
 
