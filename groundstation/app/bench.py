@@ -800,14 +800,21 @@ def _latency_case(case: LatencyCase, duration_s: float, batch: bool = False) -> 
     return res
 
 
-def bench_latency(cases: Sequence[LatencyCase], duration_s: float, console: Console,
-                  err: Console, batch: bool = False) -> list[LatencyResult]:
+def _run_latency_cases(name: str, cases: Sequence[LatencyCase], duration_s: float, err: Console,
+                       batch: bool) -> list[LatencyResult]:
+    """Each case through :func:`_latency_case`, with a progress line per case."""
     results = []
-    with _Progress(err, "latency", len(cases)) as prog:
+    with _Progress(err, name, len(cases)) as prog:
         for case in cases:
             r = _latency_case(case, duration_s, batch)
             results.append(r)
             prog.advance(f"{case.agents} agents at {case.rate_hz:g} Hz: p99 {_fmt(r.q(99), 2)} ms")
+    return results
+
+
+def bench_latency(cases: Sequence[LatencyCase], duration_s: float, console: Console,
+                  err: Console, batch: bool = False) -> list[LatencyResult]:
+    results = _run_latency_cases("latency", cases, duration_s, err, batch)
     _print_latency(results, duration_s, console)
     return results
 
@@ -843,12 +850,7 @@ def bench_scale(cases: Sequence[LatencyCase], duration_s: float, console: Consol
                 ) -> list[LatencyResult]:
     """Real time at ``rate_hz``, the SITL world in its own process, ``zenoh.batch`` on: answered share, latency
     and the service's cost per tick for each size (issue 10's goal table)."""
-    results = []
-    with _Progress(err, "scale", len(cases)) as prog:
-        for case in cases:
-            r = _latency_case(case, duration_s)
-            results.append(r)
-            prog.advance(f"{case.agents} agents at {case.rate_hz:g} Hz: p99 {_fmt(r.q(99), 2)} ms")
+    results = _run_latency_cases("scale", cases, duration_s, err, False)  # the cases batch themselves
     _print_scale(results, duration_s, console)
     return results
 

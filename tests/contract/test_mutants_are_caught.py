@@ -80,29 +80,41 @@ def parse(xml: Path, into: Results) -> None:
             into.failed[factory][short_name(case)] = why[0][:160] if why else ""
 
 
-def run_suite(factories: list[str], tmp: Path) -> Results:
-    """The contract suite against ``factories``, in ``PROCESSES`` subprocesses at once."""
-    groups = [factories[i::PROCESSES] for i in range(PROCESSES) if factories[i::PROCESSES]]
+def run_jobs(jobs: list[tuple[str, list[str]]], tmp: Path, timeout_s: float, extra: tuple[str, ...] = ()
+             ) -> tuple[Results, list[str]]:
+    """Run pytest subprocesses at once, one per job ``(factories, pytest args)`` (``factories`` in
+    ``GS_CONTRACT_FACTORIES``), each writing a JUnit report: their results merged, and each one's output.
+    A subprocess that does not finish within ``timeout_s`` is killed and fails the calling test."""
     procs = []
-    for i, group in enumerate(groups):
+    for i, (factories, args) in enumerate(jobs):
         xml = tmp / f"contract-{i}.xml"
         log = (tmp / f"contract-{i}.log").open("w")
-        env = {**os.environ, FACTORIES_ENV: ",".join(group)}
-        cmd = [sys.executable, "-m", "pytest", str(SUITE), "-q", "-p", "no:cacheprovider",
-               "-o", "junit_family=xunit1", f"--junitxml={xml}"]
-        procs.append((subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT), xml, log, group))
+        env = {**os.environ, FACTORIES_ENV: factories}
+        cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *extra,
+               "-o", "junit_family=xunit1", f"--junitxml={xml}", *args]
+        procs.append((subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT), xml, log,
+                      factories))
     results = Results()
-    for proc, xml, log, group in procs:
+    logs = []
+    for proc, xml, log, factories in procs:
         try:
-            rc = proc.wait(timeout=TIMEOUT_S)
+            rc = proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
             rc = -1
         log.close()
         out = Path(log.name).read_text()
-        assert rc in (0, 1) and xml.is_file(), f"the suite did not run for {group} (exit {rc}):\n{out[-3000:]}"
+        logs.append(out)
+        assert rc in (0, 1) and xml.is_file(), f"the suite did not run for {factories} (exit {rc}):\n{out[-3000:]}"
         parse(xml, results)
+    return results, logs
+
+
+def run_suite(factories: list[str], tmp: Path) -> Results:
+    """The contract suite against ``factories``, in ``PROCESSES`` subprocesses at once."""
+    groups = [factories[i::PROCESSES] for i in range(PROCESSES) if factories[i::PROCESSES]]
+    results, _logs = run_jobs([(",".join(g), [str(SUITE)]) for g in groups], tmp, TIMEOUT_S)
     return results
 
 

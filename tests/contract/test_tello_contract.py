@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 
 from contract.factories import FACTORIES_ENV
-from contract.test_mutants_are_caught import Results, parse
+from contract.test_mutants_are_caught import Results, run_jobs
 
 pytest.importorskip("djitellopy", reason="the tello extra (djitellopy) is not installed")
 
@@ -98,28 +98,8 @@ def run_sharded(factory: str, shards: int, tmp: Path, cost_s: dict[str, float]) 
     """The contract suite against ``factory`` in ``shards`` subprocesses at once: the results, how many tests were
     collected, and each subprocess's output."""
     ids = collect(factory)
-    procs = []
-    for i, share in enumerate(shares(ids, shards, cost_s)):
-        xml = tmp / f"{factory}-{i}.xml"
-        log = (tmp / f"{factory}-{i}.log").open("w")
-        env = {**os.environ, FACTORIES_ENV: factory}
-        cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--durations=5",
-               "-o", "junit_family=xunit1", f"--junitxml={xml}", *share]
-        procs.append((subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT), xml, log))
-    results = Results()
-    logs = []
-    for proc, xml, log in procs:
-        try:
-            rc = proc.wait(timeout=TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-            rc = -1
-        log.close()
-        out = Path(log.name).read_text()
-        logs.append(out)
-        assert rc in (0, 1) and xml.is_file(), f"shard {log.name} did not run (exit {rc}):\n{out[-3000:]}"
-        parse(xml, results)
+    jobs = [(factory, share) for share in shares(ids, shards, cost_s)]
+    results, logs = run_jobs(jobs, tmp, TIMEOUT_S, extra=("--durations=5",))
     return results, len(ids), logs
 
 
