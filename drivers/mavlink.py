@@ -74,7 +74,7 @@ from groundstation.drivers.mavlink_forward import MavlinkForwarder, parse_endpoi
 from groundstation.drivers.mavlink_signing import LinkSigning
 from groundstation.drivers.mavlink_transport import SCHEMES as TRANSPORT_SCHEMES
 from groundstation.drivers.mavlink_transport import PeerConnection, parse_uri
-from groundstation.drivers.offboard import OffboardSetpointVehicle, OffboardState
+from groundstation.drivers.offboard import OffboardSetpointVehicle, OffboardState, measured_rate_hz
 from groundstation.drivers.px4_params import PARAMS as PX4_PARAMS
 from groundstation.drivers.px4_params import judge as judge_param
 from groundstation.drivers.registry import register_link
@@ -464,14 +464,14 @@ class MavlinkVehicle(OffboardSetpointVehicle):
                          res)
             elif res != mavlink.MAV_RESULT_ACCEPTED:
                 raise DriverError(f"{self._name()}: SET_MESSAGE_INTERVAL {mid} refused (result {res})")
-        # check the rate arrives (over 0.5 s, after the change took effect)
+        # check the rate arrives (after the change took effect)
         time.sleep(0.05)
-        with self._link.lock:
-            n0, t0 = self._lpn_count, time.monotonic()
-        window = min(0.3, max(0.1, end - time.monotonic()))
-        time.sleep(window)
-        with self._link.lock:
-            hz = (self._lpn_count - n0) / (time.monotonic() - t0)
+
+        def positions() -> int:
+            with self._link.lock:
+                return self._lpn_count
+
+        hz = measured_rate_hz(positions, o.min_rate_fraction * o.telemetry_rate_hz, end)
         if hz < o.min_rate_fraction * o.telemetry_rate_hz:
             raise DriverError(f"{self._name()}: LOCAL_POSITION_NED arrives at {hz:.1f} Hz, "
                               f"{o.telemetry_rate_hz:.0f} Hz requested")

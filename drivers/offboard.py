@@ -147,3 +147,27 @@ class OffboardSetpointVehicle(Vehicle):
             if self._state == OffboardState.ACTIVE and self._cmd is None:
                 mode = f"{mode} (hold)"
             return VehicleStatus(landed, armed, ok, mode, auth, self._battery_pct, (), self._detail)
+
+
+RATE_CHECK_WINDOWS_S = (0.3, 1.0)
+"""The windows of :func:`measured_rate_hz` [s]: a quick look, then, only when it falls short, a longer one."""
+
+
+def measured_rate_hz(count: Callable[[], int], want_hz: float, deadline_s: float,
+                     clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep) -> float:
+    """The rate [Hz] at which a telemetry counter (``count()``, read under the caller's lock) grows: over
+    :data:`RATE_CHECK_WINDOWS_S`'s first window (at least 0.1 s, cut to ``deadline_s`` on ``clock``), and when
+    that falls short of ``want_hz``, over the second one too (if the deadline leaves room) and that figure. A link
+    at its rate passes in the first window; one whose first window caught a burst of late callbacks (a busy
+    machine, Python's GIL behind another thread) is judged over a second, not failed on 0.3 s of jitter."""
+    hz = 0.0
+    for i, window_s in enumerate(RATE_CHECK_WINDOWS_S):
+        left_s = deadline_s - clock()
+        if i and left_s < window_s:
+            break
+        n0, t0 = count(), clock()
+        sleep(min(window_s, max(0.1, left_s)))
+        hz = (count() - n0) / max(clock() - t0, 1e-9)
+        if hz >= want_hz:
+            break
+    return hz

@@ -94,7 +94,7 @@ from groundstation.drivers.base import (
     VelocityCommand,
     YawControl,
 )
-from groundstation.drivers.offboard import OffboardSetpointVehicle, OffboardState
+from groundstation.drivers.offboard import OffboardSetpointVehicle, OffboardState, measured_rate_hz
 from groundstation.drivers.px4_params import PARAMS as PX4_PARAMS
 from groundstation.drivers.px4_params import judge as judge_param
 from groundstation.drivers.registry import register_link
@@ -545,11 +545,12 @@ class Px4MavsdkVehicle(OffboardSetpointVehicle):
                     raise
                 log.info("%s: %s (telemetry at the vehicle's default rate)", self.agent_id, exc)
         time.sleep(0.05)
-        with self._link.lock:
-            n0, t0 = self._odom_count, time.monotonic()
-        time.sleep(min(0.3, max(0.1, end - time.monotonic())))
-        with self._link.lock:
-            hz = (self._odom_count - n0) / (time.monotonic() - t0)
+
+        def odometries() -> int:
+            with self._link.lock:
+                return self._odom_count
+
+        hz = measured_rate_hz(odometries, o.min_rate_fraction * o.telemetry_rate_hz, end)
         if hz < o.min_rate_fraction * o.telemetry_rate_hz:
             raise DriverError(f"{self._name()}: position_velocity_ned arrives at {hz:.1f} Hz, "
                               f"{o.telemetry_rate_hz:.0f} Hz requested")
