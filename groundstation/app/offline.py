@@ -62,10 +62,15 @@ def simulate(cfg: Config, steps: int | None = None, oracle: bool = False, range_
         (:mod:`groundstation.core.batch_window`: ``paper`` and ``window`` estimators, ranges on time;
         the same results to the last bit, ``tests/unit/test_batch_estimators.py``); the controller
         still runs team by team.
+    Raises ValueError for what it does not model: a ranges-lost search (``service.search_yaw_rate_rad_s``).
     """
     steps = cfg.sim.steps if steps is None else steps
     if not (range_latency_s >= 0.0 and math.isfinite(range_latency_s)):
         raise ValueError(f"range_latency_s must be a finite number >= 0, got {range_latency_s}")
+    if cfg.service.search_yaw_rate_rad_s and cfg.service.ranges_lost_hold_s > 0:
+        raise ValueError("service.search_yaw_rate_rad_s: the offline loop models the ranges-lost hold but not "
+                         "its search (groundstation/core/search.py); set it to 0 here, or run the service "
+                         "(groundstation --sitl) to see the search")
     world = build_world(cfg)
     for v in world.vehicles.values():  # take-off, as the SITL driver does it
         v.armed, v.flying = True, True

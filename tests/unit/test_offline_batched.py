@@ -50,6 +50,15 @@ def test_batched_simulate_refuses_what_it_does_not_batch() -> None:
         simulate(track, steps=2, batched=True)
 
 
+def test_simulate_refuses_the_search_it_does_not_model() -> None:
+    cfg = multi_team_scenario(1, 2)
+    searching = cfg.replace(service=dataclasses.replace(cfg.service, search_yaw_rate_rad_s=0.6))
+    with pytest.raises(ValueError, match="search_yaw_rate_rad_s"):
+        simulate(searching, steps=2)
+    no_hold = searching.replace(service=dataclasses.replace(searching.service, ranges_lost_hold_s=0.0))
+    assert simulate(no_hold, steps=2)  # no hold, so no search: nothing unmodelled
+
+
 def test_bench_batch_prints_its_table(capsys: pytest.CaptureFixture[str]) -> None:
     from groundstation.app import bench_batch
 
