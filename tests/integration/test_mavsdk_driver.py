@@ -231,9 +231,10 @@ def test_a_refused_offboard_switch_is_not_trusted_from_offboard_start(rig: Rig) 
         v.takeoff(1.0, 4.0)
     assert "offboard.start() succeeded" in str(err.value)  # its first ACK said ACCEPTED; the commander refused
     assert ap.mode == "auto.loiter" and v.status().landed_state is LandedState.IN_AIR
+    time.sleep(0.1)  # a set-point MAVSDK's thread sent as the stream stopped may still be on its way (seen once)
     n = rig.setpoints()
     time.sleep(0.3)
-    assert ap.received.count(SETPOINT) == n  # MAVSDK's stream was stopped after the failed entry
+    assert ap.received.count(SETPOINT) == n  # MAVSDK's stream was stopped after the failed entry (20 Hz: 6 more)
     fly(v, (1.0, 0.0, 0.0), 0.3)
     assert float(np.linalg.norm(rig.world.vehicles["v0"].velocity_mps)) == 0.0  # not ours: not flown
 
