@@ -8,12 +8,6 @@ default (``"time"``: the truth in force when its ranges were measured, docs/metr
 line: ``est_p95_m`` per pairing, ``as_p95_m`` (the same for all three: |e_s| pairs truths only) and
 ``settled_ticks``.
 
-``--range-times`` (an experiment, not the shipped service): the service tells its estimator each range's
-measurement time on the service's clock (the range's ``t`` plus the clock offset its plausibility gate learnt),
-``estimator.update(..., range_t_s=...)``, the change docs/architecture.md (Time alignment) leaves to the
-service's owner; it patches :meth:`Service.step`'s source in this process and refuses to run when that source
-no longer has the three lines it patches.
-
 ``--no-lag-compensation``: an all-Tello ``--driver tello`` dry run flies the config's controller (eq. 10 by default)
 instead of :func:`groundstation.app.emulated.tello_lag_compensation`'s predictive DASC (the comparison of
 docs/benchmarks.md's dry-run table).
@@ -25,7 +19,6 @@ DISTANCE_SENSOR's resolution), settled p95 |e_hat| and |e_s| of each.
 Run::
 
     .venv/bin/python -m groundstation.app.bench_dry_runs -- --sitl --driver px4 --headless --no-plots
-    .venv/bin/python -m groundstation.app.bench_dry_runs --range-times -- --sitl --driver tello --mocap --headless
     .venv/bin/python -m groundstation.app.bench_dry_runs --no-lag-compensation -- --sitl --driver tello --headless
     .venv/bin/python -m groundstation.app.bench_dry_runs --offline-cm
 """
@@ -33,32 +26,9 @@ Run::
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
-import re
 import sys
-import textwrap
 from typing import Any
-
-
-def _patch_range_times() -> None:
-    """Make :meth:`Service.step` pass each range's measurement time to the estimator (this process only)."""
-    import groundstation.service.service as svcmod
-
-    src = textwrap.dedent(inspect.getsource(svcmod.Service.step))
-    for pat, add in ((r"( *)rng = np\.full\(len\(active\), np\.nan\)\n", "rt = np.full(len(active), now)"),
-                     (r"( *)rng\[i\] = msg\[\"range_m\"\]\n", "rt[i] = msg['t'] + (tr.clock_offset_s or 0.0)")):
-        m = re.search(pat, src)
-        if m is None:
-            raise SystemExit(f"--range-times: Service.step no longer has the line {pat!r}; update this benchmark")
-        src = src[:m.end()] + m.group(1) + add + "\n" + src[m.end():]
-    call = "team.estimator.update(pos_at_range, rng, now, sigma)"
-    if src.count(call) != 1:
-        raise SystemExit(f"--range-times: Service.step no longer calls {call!r} once; update this benchmark")
-    src = src.replace(call, "team.estimator.update(pos_at_range, rng, now, sigma, range_t_s=rt)")
-    ns = dict(vars(svcmod))
-    exec(compile(src, svcmod.__file__, "exec"), ns)  # the service's own source with one call changed
-    svcmod.Service.step = ns["step"]  # type: ignore[method-assign]
 
 
 def offline_cm(steps: int = 300) -> dict[str, dict[str, float]]:
@@ -95,8 +65,6 @@ def offline_cm(steps: int = 300) -> dict[str, dict[str, float]]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bench_dry_runs", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--range-times", action="store_true",
-                    help="experiment: the service tells the estimator each range's measurement time")
     ap.add_argument("--no-lag-compensation", action="store_true",
                     help="--driver tello: fly the config's controller, not the Tello lag compensation")
     ap.add_argument("--offline-cm", action="store_true",
@@ -111,8 +79,6 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("give the groundstation arguments after --, e.g. -- --sitl --driver px4 --headless")
     import groundstation.app.run as run
 
-    if opts.range_times:
-        _patch_range_times()
     if opts.no_lag_compensation:
         import functools
 
@@ -133,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             recorder.estimate_pairing = prev
         result.update(est_p95_m=est, as_p95_m=summary["as_error_m"].get("settled_p95"),
-                      settled_ticks=summary.get("settled_ticks"), range_times=opts.range_times,
+                      settled_ticks=summary.get("settled_ticks"),
                       controller=summary.get("controller"), position_source=summary.get("position_source"))
         return summary
 
