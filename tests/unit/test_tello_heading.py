@@ -1,4 +1,4 @@
-"""The Tello driver's heading loop (drivers/tello.py: YawSetpoint, yaw_rate_command): pure, times as arguments.
+"""The Tello driver's heading loop (groundstation/core/yaw_tracking.py: YawSetpoint, yaw_rate_command): pure.
 
 The service sends a yaw set-point with each command (about 10 Hz) that turns with the formation (about 75 deg/s on
 the default scenario); the driver turns it into a yaw rate at its rc rate (20 Hz). A P loop alone trails a set-point
@@ -15,7 +15,7 @@ from collections import deque
 import pytest
 
 from groundstation.core.frames import wrap_angle
-from groundstation.drivers.tello import (
+from groundstation.core.yaw_tracking import (
     YAW_EXTRAPOLATE_MAX_S,
     YAW_FF_GAP_S,
     YawSetpoint,
