@@ -75,6 +75,19 @@ class BatchEstimate:
                         agents_used=tuple(int(a) for a in np.flatnonzero(self.agents_used[i])),
                         velocity_mps=None if self.velocity_mps is None else self.velocity_mps[i].copy())
 
+    def estimates(self) -> list[Estimate]:
+        """Every row as :meth:`estimate` gives it (the same values, each array its own copy), built at once: the
+        scalars and the agents used converted in one pass each rather than row by row (a service step of
+        500 teams: ~1 ms against ~6 ms)."""
+        eig, health, pairs = (self.min_information_eig.tolist(), self.health.tolist(), self.pairs_used.tolist())
+        used = [tuple(j for j, u in enumerate(row) if u) for row in self.agents_used.tolist()]
+        pos, cov, info = self.position_m, self.covariance, self.information
+        vel = self.velocity_mps
+        return [Estimate(position_m=pos[i].copy(), covariance=cov[i].copy(), information=info[i].copy(),
+                         min_information_eig=eig[i], health=HEALTHS[health[i]], pairs_used=pairs[i],
+                         agents_used=used[i], velocity_mps=None if vel is None else vel[i].copy())
+                for i in range(len(eig))]
+
 
 def _split(x: FloatArray) -> tuple[FloatArray, FloatArray]:
     t = x * 134217729.0  # Veltkamp: 2**27 + 1

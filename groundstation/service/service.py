@@ -357,8 +357,8 @@ class Service:
             res = batch.update(rows, pos, rng, now, sigma, range_t_s=rt)
         else:
             res = batch.update(rows, pos, rng, now, sigma)
-        for i, p in enumerate(steps):
-            est = p.team.estimate = res.estimate(i)
+        for p, est in zip(steps, res.estimates(), strict=True):
+            p.team.estimate = est
             p.team.estimate_agents = [p.active[j].id for j in est.agents_used]
 
     def _batch_commands(self, plans: list[_TeamStep], k: int, step_s: float
@@ -373,8 +373,9 @@ class Service:
                 or not batch_control_supports(cfg.controller, cfg.limits, step_s)):
             return {}
         groups: dict[int, list[_TeamStep]] = {}
+        own = self._own_limits
         for p in plans:
-            if not any(tr.id in self._own_limits for tr in p.active):
+            if not own or not any(tr.id in own for tr in p.active):
                 groups.setdefault(len(p.active), []).append(p)
         got: dict[int, tuple[list[tuple[float, float, float]], list[float], bool | None]] = {}
         for n, group in groups.items():
@@ -772,15 +773,16 @@ class Service:
                 members = [self.agents[a] for a in team.members if a in self.agents]
                 out: list[tuple[str, str, dict[str, Any]]] = []
                 outs.append(out)
-                active = [tr for tr in members if self._active(tr, now, tick)]
-                for tr in members:
-                    if tr.odom is not None and tr not in active and tr.alive:
+                is_active = [self._active(tr, now, tick) for tr in members]
+                active = [tr for tr, a in zip(members, is_active, strict=True) if a]
+                for tr, a in zip(members, is_active, strict=True):  # (a flag, not `tr in active`: a dataclass's
+                    if not a and tr.odom is not None and tr.alive:  # __eq__ compares every field)
                         out.append(("cmd", keys.cmd(tr.id), self._hold_cmd(tr.id, now, tick)))
                         if tr.id not in self._holding:
                             self._holding.add(tr.id)
                             self._event(f"agent {tr.id!r}: no fresh odometry, commanding hold", "failsafe_hold",
                                         level="warning", agent=tr.id, target=tid, tick=tick)
-                    elif tr in active and tr.id in self._holding:
+                    elif a and tr.id in self._holding:
                         self._holding.discard(tr.id)
                         self._event(f"agent {tr.id!r}: fresh odometry again, flying it again", "failsafe_resume",
                                     agent=tr.id, target=tid, tick=tick)
@@ -826,7 +828,9 @@ class Service:
                 range_t = np.full(len(active), now) if tick is None and team.takes_range_times else None
                 sigma = 0.0
                 new_range = False
-                trusted = self._trusted_estimate(team)
+                # (only a team with an outside agent checks ranges against its estimate)
+                trusted = (self._trusted_estimate(team) if team.virtual is None
+                           and not all(tr.configured for tr in active) else None)
                 for i, tr in enumerate(active):
                     got = tr.ranges.get(tid)
                     if got is None:

@@ -57,8 +57,19 @@ def scenario(seed: int, n_teams: int, steps: int, n_agents: int = 2) -> tuple[np
 
 
 def same(e: Estimate, b: BatchEstimate, i: int) -> None:
-    """Row i of the batch is the per-team estimate, to the last bit."""
-    got = b.estimate(i)
+    """Row i of the batch is the per-team estimate, to the last bit (as :meth:`BatchEstimate.estimate` and as
+    :meth:`BatchEstimate.estimates` give it)."""
+    same_as(e, b.estimate(i))
+    every = b.estimates()
+    assert len(every) == len(b.team_indices)
+    same_as(e, every[i])
+    assert type(every[i].min_information_eig) is float and type(every[i].pairs_used) is int
+    assert all(type(a) is int for a in every[i].agents_used)
+    assert not np.shares_memory(every[i].position_m, b.position_m)  # its own copy, as estimate(i)'s
+
+
+def same_as(e: Estimate, got: Estimate) -> None:
+    """``got`` is ``e``, to the last bit."""
     np.testing.assert_array_equal(got.position_m, e.position_m)
     np.testing.assert_array_equal(got.information, e.information)
     np.testing.assert_array_equal(got.covariance, e.covariance)
