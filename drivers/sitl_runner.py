@@ -97,6 +97,9 @@ class SimRunner:
         """The teams with a vehicle in this world: a tick is answered once every one of them is."""
         self._done: dict[int, tuple[set[str], list[str], bool]] = {}
         """Per tick: (the teams answered, the agents commanded, whether a tick_done without ``teams`` came)."""
+        self._parts_left: dict[int, dict[tuple[str, ...] | None, int]] = {}
+        """Per tick, per sender (its ``teams``; None: all teams) of a ``tick_done`` in ``parts``: the parts still
+        to come (the tick is not answered before they are: their agents' commands are to be waited for too)."""
         self._cond = threading.Condition()
         self._seq = 0
         self._truth_seq = 0
@@ -156,12 +159,18 @@ class SimRunner:
                 return  # late: that tick is over
             teams, agents, everyone = self._done.setdefault(tick, (set(), [], False))
             agents.extend(a for a in msg.get("agents", []) if a in self.world.vehicles)
+            parts = int(msg.get("parts", 1))
+            if parts > 1:  # (a large swarm's tick_done: its parts come one after the other)
+                sender = tuple(msg["teams"]) if "teams" in msg else None
+                left = self._parts_left.setdefault(tick, {})
+                left[sender] = left.get(sender, parts) - 1
             if "teams" in msg:
                 teams.update(msg["teams"])
             elif not everyone:
                 self._done[tick] = (teams, agents, True)
             for old in [t for t in self._done if t < tick - 8]:  # (bounded: a few ticks are in flight at most)
                 del self._done[old]
+                self._parts_left.pop(old, None)
             self._cond.notify_all()
 
     def _on_cmd_seen(self, agent_id: str, cmd: Command) -> None:
@@ -171,7 +180,9 @@ class SimRunner:
     def _covered(self, tick: int) -> bool:
         """The tick_done messages of ``tick`` answer for every team with a vehicle here."""
         rec = self._done.get(tick)
-        return rec is not None and (rec[2] or self._teams_here <= rec[0])
+        if rec is None or any(n > 0 for n in self._parts_left.get(tick, {}).values()):
+            return False
+        return rec[2] or self._teams_here <= rec[0]
 
     def _tick_answered(self, tick: int) -> bool:
         """The tick_done(tick) of every team arrived and so did the tick-``tick`` command of every agent they

@@ -229,6 +229,32 @@ class _TeamStep:
     """Its estimator update is due and goes in the step's one batched call."""
 
 
+TICK_DONE_PART_AGENTS = 1000
+"""Agents per ``tick_done`` message at most (the id lists' limit is 1024)."""
+TICK_DONE_PART_BYTES = 12 * 1024
+"""Bytes of agent ids (with their quotes and commas) per ``tick_done`` message at most (a message's limit: 16 KiB)."""
+
+
+def tick_done_parts(tick: int, commanded: list[str], teams: tuple[str, ...] | None) -> list[dict[str, Any]]:
+    """The ``tick_done`` fields of lockstep tick ``tick`` (without ``v``, ``t``, ``seq``): ``agents`` = the agents
+    commanded, in as many messages as :data:`TICK_DONE_PART_AGENTS` and :data:`TICK_DONE_PART_BYTES` need (each
+    then with ``parts``, the count, and the same ``teams``: a shard's own, None: every team); one message, as
+    before, for a swarm that fits."""
+    chunks: list[list[str]] = [[]]
+    size = 0
+    for a in commanded:
+        n = len(a.encode("utf-8")) + 3
+        if chunks[-1] and (len(chunks[-1]) >= TICK_DONE_PART_AGENTS or size + n > TICK_DONE_PART_BYTES):
+            chunks.append([])
+            size = 0
+        chunks[-1].append(a)
+        size += n
+    extra: dict[str, Any] = {} if teams is None else {"teams": list(teams)}  # a shard answers for its own teams
+    if len(chunks) > 1:
+        extra["parts"] = len(chunks)
+    return [{"tick": tick, "agents": c, **extra} for c in chunks]
+
+
 def make_estimator(cfg: Config, target: TargetConfig) -> AnyEstimator:
     """The estimator ``estimator.kind`` names, for one target."""
     e = cfg.estimator
@@ -1140,11 +1166,9 @@ class Service:
                 now = float(msg["t"])
                 try:
                     commanded = self.step(tick, now, tick)
-                    done: dict[str, Any] = {"v": 1, "t": now, "seq": self._seq_for(self.bus.keys.tick_done()),
-                                            "tick": tick, "agents": commanded}
-                    if self.owned_teams is not None:
-                        done["teams"] = list(self.owned_teams)  # a shard answers for its own teams only
-                    self.bus.publish("tick_done", self.bus.keys.tick_done(), done)
+                    for done in tick_done_parts(tick, commanded, self.owned_teams):
+                        self.bus.publish("tick_done", self.bus.keys.tick_done(), {
+                            "v": 1, "t": now, "seq": self._seq_for(self.bus.keys.tick_done()), **done})
                 except Exception:
                     # A bug in one tick must not end the service: log it; the world times out and
                     # the vehicles run out their last command, then hold.

@@ -177,11 +177,13 @@ class Clock(_Base, kw_only=True):
 
 class TickDone(_Base, kw_only=True):
     """``<p>/service/tick_done``: the service has answered a tick (``teams``: the teams a shard answered
-    for, when several service processes share the teams; absent: all)."""
+    for, when several service processes share the teams; absent: all). More agents than one list holds: in
+    ``parts`` messages, each with a share of ``agents`` (the same ``teams``)."""
 
     tick: Tick
     agents: IdList | UnsetType = UNSET
     teams: IdList | UnsetType = UNSET
+    parts: Annotated[int, Meta(ge=1, le=1024, description="tick_done messages of this tick")] | UnsetType = UNSET
 
 
 class Truth(_Base, kw_only=True):

@@ -383,7 +383,8 @@ SCHEMAS: dict[str, Schema] = {
         "parts": (_integer(1, 1024), False),  # (optional, added within v1 for worlds too large for one message)
     },
     "tick_done": {**_COMMON, "tick": (_TICK, True), "agents": (_id_list(), False),
-                  "teams": (_id_list(), False)},  # (optional, added within v1 for sharded services)
+                  "teams": (_id_list(), False),  # (optional, added within v1 for sharded services)
+                  "parts": (_integer(1, 1024), False)},  # (optional, added within v1 for > 1024 agents)
     "truth": {
         **_COMMON,
         "tick": (_TICK, True),

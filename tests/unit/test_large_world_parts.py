@@ -73,3 +73,46 @@ def test_the_lockstep_service_merges_a_ticks_clock_parts() -> None:
     # no part comes: the wait ends after lockstep_timeout_s
     svc.cfg = svc.cfg.replace(service=dataclasses.replace(svc.cfg.service, lockstep_timeout_s=0.05))
     assert svc._whole_clock(msgs[0])["agents"] == msgs[0]["agents"]
+
+
+def test_tick_done_of_more_agents_than_a_list_holds_comes_in_parts_and_the_world_waits_for_all() -> None:
+    import threading
+    from types import SimpleNamespace
+
+    from groundstation.drivers.sitl_runner import SimRunner
+    from groundstation.service.service import TICK_DONE_PART_AGENTS, tick_done_parts
+
+    agents = [f"a{i}" for i in range(2 * TICK_DONE_PART_AGENTS + 5)]  # > 1024: one list cannot name them
+    for teams in (None, ("target0", "target2")):
+        parts = tick_done_parts(7, agents, teams)
+        assert len(parts) == 3 and [a for p in parts for a in p["agents"]] == agents
+        for i, p in enumerate(parts):
+            msg = validate("tick_done", {"v": 1, "t": 0.7, "seq": i, **p})  # each a valid message
+            assert msg["parts"] == 3 and msg["tick"] == 7 and msg.get("teams") == (None if teams is None
+                                                                                    else list(teams))
+    assert tick_done_parts(7, agents[:4], None) == [{"tick": 7, "agents": agents[:4]}]  # as before: no parts
+    assert tick_done_parts(7, [], None) == [{"tick": 7, "agents": []}]
+    long_ids = [f"agent-{i:03d}-" + "x" * 50 for i in range(400)]  # 400 ids of 61 characters: over 16 KiB in one
+    parts = tick_done_parts(7, long_ids, None)
+    assert len(parts) == 3 and [a for p in parts for a in p["agents"]] == long_ids  # (25 KiB of ids)
+    for i, p in enumerate(parts):
+        encode("tick_done", {"v": 1, "t": 0.7, "seq": i, **p})  # each under the size limit
+
+    # the world (SimRunner's own handlers, on a stand-in world) counts a tick answered only with every part
+    runner = SimRunner.__new__(SimRunner)
+    runner.world = SimpleNamespace(tick=7, vehicles=set(agents))  # type: ignore[assignment]
+    runner._done, runner._parts_left, runner._cond = {}, {}, threading.Condition()
+    runner._teams_here = frozenset({"target0"})
+    for p in tick_done_parts(7, agents, None)[:2]:
+        runner._on_tick_done("tick_done", {}, p)
+    assert not runner._covered(7)  # the third part (its agents' commands) is still to come
+    runner._on_tick_done("tick_done", {}, tick_done_parts(7, agents, None)[2])
+    assert runner._covered(7) and runner._done[7][1] == agents
+    # sharded: each shard's parts are counted on their own
+    runner._teams_here = frozenset({"target0", "target1"})
+    a_parts, b_parts = tick_done_parts(8, agents, ("target0",)), tick_done_parts(8, agents[:3], ("target1",))
+    for p in a_parts[:2] + b_parts:
+        runner._on_tick_done("tick_done", {}, p)
+    assert not runner._covered(8)
+    runner._on_tick_done("tick_done", {}, a_parts[2])
+    assert runner._covered(8)
