@@ -14,7 +14,7 @@ jumps.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -151,6 +151,8 @@ class SimWorld:
         self._substep = 0
         self.range_targets: dict[str, tuple[str, ...]] = {}
         """Per agent, the targets its range sensor measures (absent: every target)."""
+        self._sensed: dict[str, tuple[tuple[str, ...], int, list[str]]] = {}
+        """Per agent: (its ``range_targets`` entry, the number of targets then, the targets it senses in order)."""
         self.before_substep: list[Callable[[], None]] = []
         """Called before every physics step (a SITL link's watchdog and set-point stream run here)."""
         self.tick_listeners: list[Callable[[], None]] = []
@@ -177,14 +179,26 @@ class SimWorld:
         veh = self.vehicles[agent_id]
         out = []
         wanted = self.range_targets.get(agent_id)
-        for tid, tgt in self.targets.items():
-            if wanted is not None and tid not in wanted:
-                continue
+        for tid in self._sensed_targets(agent_id, wanted):
+            tgt = self.targets[tid]
             d = float(np.linalg.norm(veh.position_m[:2] - tgt.position_m))
             noise = float(self._noise_rng.normal(0.0, self.range_noise_m)) if self.range_noise_m > 0 else 0.0
             dropped = self.dropout_probability > 0 and float(self._drop_rng.random()) < self.dropout_probability
             out.append(RangeSample(tid, None if dropped else abs(d + noise), self.range_noise_m, self.tick, self.t_s))
         return out
+
+    def _sensed_targets(self, agent_id: str, wanted: tuple[str, ...] | None) -> Iterable[str]:
+        """The targets ``agent_id`` senses, in the order of :attr:`targets` (the order the noise and dropout
+        draws are made in): ``wanted``'s, or every target. Kept per agent (until its ``range_targets`` entry or
+        the targets change), so a tick of N agents among N/2 targets costs O(N), not O(N**2) (1000 agents:
+        ~37 ms a tick before)."""
+        if wanted is None:
+            return self.targets
+        got = self._sensed.get(agent_id)
+        if got is None or got[0] is not wanted or got[1] != len(self.targets):
+            got = (wanted, len(self.targets), [tid for tid in self.targets if tid in wanted])
+            self._sensed[agent_id] = got
+        return got[2]
 
     def jumping_now(self) -> list[str]:
         """Targets whose displacement at the current tick includes a jump (the paper's k_m)."""
