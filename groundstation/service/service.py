@@ -229,6 +229,32 @@ class _TeamStep:
     """Its estimator update is due and goes in the step's one batched call."""
 
 
+TICK_DONE_PART_AGENTS = 1000
+"""Agents per ``tick_done`` message at most (the id lists' limit is 1024)."""
+TICK_DONE_PART_BYTES = 12 * 1024
+"""Bytes of agent ids (with their quotes and commas) per ``tick_done`` message at most (a message's limit: 16 KiB)."""
+
+
+def tick_done_parts(tick: int, commanded: list[str], teams: tuple[str, ...] | None) -> list[dict[str, Any]]:
+    """The ``tick_done`` fields of lockstep tick ``tick`` (without ``v``, ``t``, ``seq``): ``agents`` = the agents
+    commanded, in as many messages as :data:`TICK_DONE_PART_AGENTS` and :data:`TICK_DONE_PART_BYTES` need (each
+    then with ``parts``, the count, and the same ``teams``: a shard's own, None: every team); one message, as
+    before, for a swarm that fits."""
+    chunks: list[list[str]] = [[]]
+    size = 0
+    for a in commanded:
+        n = len(a.encode("utf-8")) + 3
+        if chunks[-1] and (len(chunks[-1]) >= TICK_DONE_PART_AGENTS or size + n > TICK_DONE_PART_BYTES):
+            chunks.append([])
+            size = 0
+        chunks[-1].append(a)
+        size += n
+    extra: dict[str, Any] = {} if teams is None else {"teams": list(teams)}  # a shard answers for its own teams
+    if len(chunks) > 1:
+        extra["parts"] = len(chunks)
+    return [{"tick": tick, "agents": c, **extra} for c in chunks]
+
+
 def make_estimator(cfg: Config, target: TargetConfig) -> AnyEstimator:
     """The estimator ``estimator.kind`` names, for one target."""
     e = cfg.estimator
@@ -357,8 +383,8 @@ class Service:
             res = batch.update(rows, pos, rng, now, sigma, range_t_s=rt)
         else:
             res = batch.update(rows, pos, rng, now, sigma)
-        for i, p in enumerate(steps):
-            est = p.team.estimate = res.estimate(i)
+        for p, est in zip(steps, res.estimates(), strict=True):
+            p.team.estimate = est
             p.team.estimate_agents = [p.active[j].id for j in est.agents_used]
 
     def _batch_commands(self, plans: list[_TeamStep], k: int, step_s: float
@@ -373,8 +399,9 @@ class Service:
                 or not batch_control_supports(cfg.controller, cfg.limits, step_s)):
             return {}
         groups: dict[int, list[_TeamStep]] = {}
+        own = self._own_limits
         for p in plans:
-            if not any(tr.id in self._own_limits for tr in p.active):
+            if not own or not any(tr.id in own for tr in p.active):
                 groups.setdefault(len(p.active), []).append(p)
         got: dict[int, tuple[list[tuple[float, float, float]], list[float], bool | None]] = {}
         for n, group in groups.items():
@@ -772,15 +799,16 @@ class Service:
                 members = [self.agents[a] for a in team.members if a in self.agents]
                 out: list[tuple[str, str, dict[str, Any]]] = []
                 outs.append(out)
-                active = [tr for tr in members if self._active(tr, now, tick)]
-                for tr in members:
-                    if tr.odom is not None and tr not in active and tr.alive:
+                is_active = [self._active(tr, now, tick) for tr in members]
+                active = [tr for tr, a in zip(members, is_active, strict=True) if a]
+                for tr, a in zip(members, is_active, strict=True):  # (a flag, not `tr in active`: a dataclass's
+                    if not a and tr.odom is not None and tr.alive:  # __eq__ compares every field)
                         out.append(("cmd", keys.cmd(tr.id), self._hold_cmd(tr.id, now, tick)))
                         if tr.id not in self._holding:
                             self._holding.add(tr.id)
                             self._event(f"agent {tr.id!r}: no fresh odometry, commanding hold", "failsafe_hold",
                                         level="warning", agent=tr.id, target=tid, tick=tick)
-                    elif tr in active and tr.id in self._holding:
+                    elif a and tr.id in self._holding:
                         self._holding.discard(tr.id)
                         self._event(f"agent {tr.id!r}: fresh odometry again, flying it again", "failsafe_resume",
                                     agent=tr.id, target=tid, tick=tick)
@@ -826,7 +854,9 @@ class Service:
                 range_t = np.full(len(active), now) if tick is None and team.takes_range_times else None
                 sigma = 0.0
                 new_range = False
-                trusted = self._trusted_estimate(team)
+                # (only a team with an outside agent checks ranges against its estimate)
+                trusted = (self._trusted_estimate(team) if team.virtual is None
+                           and not all(tr.configured for tr in active) else None)
                 for i, tr in enumerate(active):
                     got = tr.ranges.get(tid)
                     if got is None:
@@ -1136,11 +1166,9 @@ class Service:
                 now = float(msg["t"])
                 try:
                     commanded = self.step(tick, now, tick)
-                    done: dict[str, Any] = {"v": 1, "t": now, "seq": self._seq_for(self.bus.keys.tick_done()),
-                                            "tick": tick, "agents": commanded}
-                    if self.owned_teams is not None:
-                        done["teams"] = list(self.owned_teams)  # a shard answers for its own teams only
-                    self.bus.publish("tick_done", self.bus.keys.tick_done(), done)
+                    for done in tick_done_parts(tick, commanded, self.owned_teams):
+                        self.bus.publish("tick_done", self.bus.keys.tick_done(), {
+                            "v": 1, "t": now, "seq": self._seq_for(self.bus.keys.tick_done()), **done})
                 except Exception:
                     # A bug in one tick must not end the service: log it; the world times out and
                     # the vehicles run out their last command, then hold.
