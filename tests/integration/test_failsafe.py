@@ -143,7 +143,9 @@ def test_service_crash_hold_then_land(make_stack: Callable[..., Stack]) -> None:
 
 
 class CommandWatcher:
-    """An observer session that records every command, opened at the world's first tick."""
+    """An observer session that records every command, opened from the world's first tick (the service listens
+    by then) in a thread of its own: opened in the world's tick callback itself, a slow Zenoh open (seen: over
+    2 s, 1 run in 30-50) stalled the world's odometry until the service dropped the agents and they landed."""
 
     def __init__(self, cfg: Config) -> None:
         self.cfg = cfg
@@ -151,13 +153,18 @@ class CommandWatcher:
         self.cmds: dict[str, list[dict[str, Any]]] = {}
         self._lock = threading.Lock()
         self.error: BaseException | None = None
+        self._opener: threading.Thread | None = None
 
     def on_tick(self, k: int) -> None:
-        if self.bus is not None:
-            return
+        if self._opener is None:
+            self._opener = threading.Thread(target=self._open, name="watcher-open", daemon=True)
+            self._opener.start()
+
+    def _open(self) -> None:
         try:
-            self.bus = Bus(peer_settings(self.cfg.zenoh), Keys(self.cfg.zenoh.prefix), name="watcher").open()
-            self.bus.subscribe(f"{self.cfg.zenoh.prefix}/agent/*/cmd", self._on_cmd)
+            bus = Bus(peer_settings(self.cfg.zenoh), Keys(self.cfg.zenoh.prefix), name="watcher").open()
+            bus.subscribe(f"{self.cfg.zenoh.prefix}/agent/*/cmd", self._on_cmd)
+            self.bus = bus
         except BaseException as exc:  # noqa: BLE001 - reported by the test
             self.error = exc
 
@@ -170,6 +177,8 @@ class CommandWatcher:
             return [m["mode"] for m in self.cmds.get(agent, [])]
 
     def close(self) -> None:
+        if self._opener is not None:
+            self._opener.join(10.0)
         if self.bus is not None:
             self.bus.close()
 
