@@ -143,12 +143,15 @@ def test_service_crash_hold_then_land(make_stack: Callable[..., Stack]) -> None:
 
 
 class CommandWatcher:
-    """An observer session that records every command, opened from the world's first tick (the service listens
-    by then) in a thread of its own: opened in the world's tick callback itself, a slow Zenoh open (seen: over
-    2 s, 1 run in 30-50) stalled the world's odometry until the service dropped the agents and they landed."""
+    """An observer session that records every command, opened at the world's first tick (the service listens by
+    then). ``background``: in a thread of its own, for real-time runs: there, opened in the world's tick callback
+    itself, a slow Zenoh open (seen: over 2 s, 1 run in 25-50) stalled the world's odometry until the service
+    dropped the agents and they landed. In lockstep the world waits for the service anyway, and opening in the
+    callback records every command from the first tick on."""
 
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, cfg: Config, background: bool = False) -> None:
         self.cfg = cfg
+        self.background = background
         self.bus: Bus | None = None
         self.cmds: dict[str, list[dict[str, Any]]] = {}
         self._lock = threading.Lock()
@@ -156,9 +159,13 @@ class CommandWatcher:
         self._opener: threading.Thread | None = None
 
     def on_tick(self, k: int) -> None:
-        if self._opener is None:
-            self._opener = threading.Thread(target=self._open, name="watcher-open", daemon=True)
-            self._opener.start()
+        if self._opener is not None or self.bus is not None or self.error is not None:
+            return
+        if not self.background:
+            self._open()
+            return
+        self._opener = threading.Thread(target=self._open, name="watcher-open", daemon=True)
+        self._opener.start()
 
     def _open(self) -> None:
         try:
@@ -236,7 +243,7 @@ def test_service_shutdown_lands_every_vehicle_while_the_world_runs(make_stack: C
 def test_realtime_run_completes_with_finite_errors_and_ttl_on_every_command(tmp_path: Path) -> None:
     cfg = with_loopback_port(paper_scenario())
     cfg = cfg.replace(service=dataclasses.replace(cfg.service, mode="realtime"))
-    watcher = CommandWatcher(cfg)
+    watcher = CommandWatcher(cfg, background=True)
     steps = 80
     try:
         summary = run_sitl(cfg, RunOptions(steps=steps, speed=4.0, headless=True, plots=False,
