@@ -35,8 +35,8 @@ FACE_MAX_S = 4.0
 
 @dataclass(frozen=True)
 class SearchState:
-    """Where one agent's search is: ``phase`` ("face", "sweep" or "look") since ``t0_s`` [s], from ``yaw0_rad``
-    [rad, world] (the sweep's start, the heading kept while looking)."""
+    """Where one agent's search is: ``phase`` ("face", "sweep", "look" or "sight") since ``t0_s`` [s], from
+    ``yaw0_rad`` [rad, world] (the sweep's start, the heading kept while looking, the bearing to the sighting)."""
 
     phase: str
     t0_s: float

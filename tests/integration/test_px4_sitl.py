@@ -206,15 +206,20 @@ def px4_dir(tmp: Path) -> Path:
     return tmp / "px4-sitl"
 
 
-def run_in_namespace(tmp_path: Path, client_src: str, instance: int, params: str = ""
-                     ) -> subprocess.CompletedProcess[str]:
-    """PX4 SITL instance ``instance`` (``params``: ``PX4_PARAM_<NAME>=<value>`` words) and ``client_src`` (Python) in
-    one loopback-only namespace; the result."""
+def require_loopback_namespace() -> None:
+    """Skip unless this machine lets us run PX4 in a loopback-only network namespace (``unshare -n``, ``ip``)."""
     if shutil.which("unshare") is None or shutil.which("ip") is None:
         pytest.skip("needs unshare and ip (a loopback-only network namespace)")
     probe = subprocess.run(["unshare", "-n", "true"], capture_output=True, text=True)
     if probe.returncode != 0:
         pytest.skip(f"unshare -n not allowed here: {probe.stderr.strip()}")
+
+
+def run_in_namespace(tmp_path: Path, client_src: str, instance: int, params: str = ""
+                     ) -> subprocess.CompletedProcess[str]:
+    """PX4 SITL instance ``instance`` (``params``: ``PX4_PARAM_<NAME>=<value>`` words) and ``client_src`` (Python) in
+    one loopback-only namespace; the result."""
+    require_loopback_namespace()
     d = px4_dir(tmp_path)
     client = tmp_path / "client.py"
     client.write_text(client_src)
@@ -459,11 +464,7 @@ def test_groundstation_fly_encircles_a_virtual_target_with_two_real_px4s(tmp_pat
 
     pytest.importorskip("mavsdk")
     pytest.importorskip("pymavlink")
-    if shutil.which("unshare") is None or shutil.which("ip") is None:
-        pytest.skip("needs unshare and ip (a loopback-only network namespace)")
-    ns = subprocess.run(["unshare", "-n", "true"], capture_output=True, text=True)
-    if ns.returncode != 0:
-        pytest.skip(f"unshare -n not allowed here: {ns.stderr.strip()}")
+    require_loopback_namespace()
     d = px4_dir(tmp_path)
     cfg = tmp_path / "px4-two-sitl.toml"
     cfg.write_text(TWO_PX4_TOML.format(east=A2_EAST_M, half=A2_EAST_M / 2))
