@@ -34,16 +34,28 @@ from itertools import combinations
 import numpy as np
 from numpy.typing import NDArray
 
-from groundstation.core.estimator import MAX_REGRESSOR_M2, Estimate, EstimateHealth, TpeParams
-from groundstation.core.window_estimator import WindowParams
+from groundstation.core.estimator import MAX_REGRESSOR_M2, Estimate, TpeParams
+from groundstation.core.window_estimator import WindowParams, kernel_params
+from groundstation.core.window_kernel import (
+    F_M,
+    F_S,
+    F_T,
+    F_V,
+    HEALTHS,
+    I_HAS_M,
+    I_JUMPS,
+    I_LAST_JUMP,
+    JUMP_TEST,
+    WindowState,
+    kernel,
+    update_teams,
+)
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
-HEALTHS: tuple[EstimateHealth, ...] = (EstimateHealth.OK, EstimateHealth.UNEXCITED, EstimateHealth.NO_BASELINE,
-                                       EstimateHealth.NO_DATA, EstimateHealth.AMBIGUOUS)
-"""``BatchEstimate.health`` codes index this tuple."""
+# ``BatchEstimate.health`` codes index HEALTHS (groundstation.core.window_kernel's)
 _OK, _UNEXCITED, _NO_BASELINE, _NO_DATA, _AMBIGUOUS = range(5)
 
 
@@ -293,12 +305,15 @@ def _check(team_indices: IntArray | list[int], positions_m: FloatArray, ranges_m
 
 class BatchWindowEstimator:
     """The window estimator (:class:`groundstation.core.window_estimator.WindowEstimator`) for N teams of A
-    agents, state as stacked arrays (attributes indexed by team: ``s_m`` (N, 2), ``v_mps`` (N, 2),
-    ``t_s`` (N,) NaN before the first update, ``jumps_detected`` (N,), ``last_jump`` (N,)).
+    agents: their state packed in one :class:`~groundstation.core.window_kernel.WindowState` (one row per team),
+    every update one call of the compiled kernel that the per-team estimator runs on its one-team state, so
+    each team's results are the per-team ones to the last bit. Views of the state, indexed by team: ``s_m``
+    (N, 2) [m], ``v_mps`` (N, 2) [m/s], ``t_s`` (N,) [s] (NaN before the first update), ``jumps_detected``
+    (N,); copies: ``last_jump`` (N,), ``has_mirror`` (N,).
 
-    ``fallbacks`` counts the Gauss-Newton problems solved one at a time (a singular batch), and
-    ``multi_start_teams`` the team updates that needed the several-start branch (after a jump, while
-    ambiguous): the rare branches, vectorized as masks.
+    ``multi_start_teams`` counts the team updates that took the several-start branch (after a jump, while
+    ambiguous); ``fallbacks`` is 0 (kept for the benchmark's report: the numpy batch it counted for solved
+    singular batches one problem at a time; the kernel solves every problem on its own).
     """
 
     name = "window"
@@ -307,176 +322,53 @@ class BatchWindowEstimator:
                  tpe: TpeParams | None = None) -> None:
         s0 = np.asarray(s_hat0_m, dtype=float).reshape(-1, 2)
         self.params = params
-        self.n_teams, self.n_agents = n, a = s0.shape[0], n_agents
-        self.W = w = max(2, params.window_ticks)
-        self.s_m = s0.copy()
-        self.v_mps = np.zeros((n, 2))
-        self.t_s = np.full(n, np.nan)
-        self.jumps_detected = np.zeros(n, dtype=np.int64)
-        self.last_jump = np.zeros(n, dtype=bool)
-        self.has_mirror = np.zeros(n, dtype=bool)
-        self._mirror = np.zeros((n, 2))
-        self._since_jump = np.zeros(n, dtype=np.int64)
-        self._count = np.zeros(n, dtype=np.int64)
-        self._X = np.zeros((n, w, a, 2))
-        self._D = np.zeros((n, w, a))
-        self._T = np.zeros((n, w, a))
-        self._Wt = np.zeros((n, w, a))
-        self.tpe = BatchPaperTpe(tpe or TpeParams(), s0, n_agents)
+        self.n_teams = s0.shape[0]
+        self.W = max(2, params.window_ticks)
+        tpe = tpe or TpeParams()
+        self._prm = kernel_params(params, tpe)
+        self._state = WindowState(s0, n_agents, self.W, tpe)
         self.fallbacks = 0
         self.multi_start_teams = 0
+        kernel()  # compiled (or loaded from the cache) now, not in the first tick
+
+    @property
+    def n_agents(self) -> int:
+        """Agents per team row (teams with fewer pass NaN for the rest)."""
+        return self._state.n_agents
+
+    @property
+    def s_m(self) -> FloatArray:
+        return self._state.fs[:, F_S:F_S + 2]
+
+    @property
+    def v_mps(self) -> FloatArray:
+        return self._state.fs[:, F_V:F_V + 2]
+
+    @property
+    def t_s(self) -> FloatArray:
+        return self._state.fs[:, F_T]
+
+    @property
+    def jumps_detected(self) -> IntArray:
+        return self._state.ist[:, I_JUMPS]
+
+    @property
+    def last_jump(self) -> BoolArray:
+        return self._state.ist[:, I_LAST_JUMP] != 0
+
+    @property
+    def has_mirror(self) -> BoolArray:
+        return self._state.ist[:, I_HAS_M] != 0
 
     def widen(self, n_agents: int) -> None:
-        """Room for ``n_agents`` agents per team (a team that grew: an outside agent joined): the windows get
-        weightless slots for the added agents, the padding of a smaller team, so the results stay the
-        per-team ones (the sums run over the weighted rows only, in window order)."""
-        if n_agents <= self.n_agents:
-            return
-        extra = n_agents - self.n_agents
-        self._X = np.concatenate([self._X, np.zeros((*self._X.shape[:2], extra, 2))], axis=2)
-        self._D, self._T, self._Wt = (np.concatenate([x, np.zeros((*x.shape[:2], extra))], axis=2)
-                                      for x in (self._D, self._T, self._Wt))
-        self.n_agents = n_agents
-        self.tpe.widen(n_agents)
+        """Room for ``n_agents`` agents per team (a team that grew: an outside agent joined); the results stay
+        the per-team ones (the kernel reads each tick's valid ranges only)."""
+        self._state.widen(n_agents)
 
     def mirror_m(self, team: int) -> FloatArray | None:
         """While team ``team`` is ambiguous, its other (mirror-image) solution [m, world xy]; else None."""
-        return self._mirror[team].copy() if self.has_mirror[team] else None
+        return self._state.fs[team, F_M:F_M + 2].copy() if self._state.ist[team, I_HAS_M] else None
 
-    # ------------------------------------------------------------------ model
-    @staticmethod
-    def _residuals(X0: FloatArray, X1: FloatArray, D: FloatArray, T: FloatArray, Wt: FloatArray, s: FloatArray,
-                   v: FloatArray, t: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Whitened residuals (P, M) and Jacobians (P, M, 4) of P problems over their windows (x, y of the
-        agents, ranges, times, weights: (P, M) each); ``WindowEstimator._residuals``' arithmetic per element."""
-        dt = T - t[:, None]
-        dx = s[:, 0:1] + dt * v[:, 0:1] - X0
-        dy = s[:, 1:2] + dt * v[:, 1:2] - X1
-        dist = np.maximum(np.sqrt(dx * dx + dy * dy), 1e-9)
-        J = np.empty((*D.shape, 4))
-        j0 = -(dx / dist) * Wt
-        j1 = -(dy / dist) * Wt
-        J[:, :, 0], J[:, :, 1], J[:, :, 2], J[:, :, 3] = j0, j1, j0 * dt, j1 * dt
-        return (D - dist) * Wt, J
-
-    @staticmethod
-    def _compact(win: tuple[FloatArray, FloatArray, FloatArray, FloatArray]
-                 ) -> tuple[tuple[FloatArray, ...], IntArray]:
-        """Each problem's window rows with a range first, in window order (the per-team estimator's rows),
-        as (x, y, ranges, times, weights), and their number per problem: the sums then run over exactly
-        the per-team rows."""
-        live = win[3] > 0.0
-        order = np.argsort(~live, axis=1, kind="stable")
-        m = live.sum(axis=1)
-        order = order[:, :int(m.max(initial=0))]
-        return (np.take_along_axis(win[0][:, :, 0], order, axis=1), np.take_along_axis(win[0][:, :, 1], order, axis=1),
-                *(np.take_along_axis(x, order, axis=1) for x in win[1:])), m
-
-    @staticmethod
-    def _groups(m: IntArray, *masks: BoolArray) -> list[tuple[int, IntArray]]:
-        """(row count, problem indices) of the problems with equal row counts (and equal masks)."""
-        key = m.astype(np.int64)
-        for k, mk in enumerate(masks):
-            key = key + (np.int64(1) << (40 + k)) * mk
-        out = []
-        for kv in np.unique(key):
-            idx = np.flatnonzero(key == kv)
-            out.append((int(m[idx[0]]), idx))
-        return out
-
-    @staticmethod
-    def _gram2(J: FloatArray, m: IntArray) -> FloatArray:
-        """``J[:, :2].T @ J[:, :2]`` of each problem over its m rows (P, 2, 2), as numpy computes it alone."""
-        info = np.zeros((len(J), 2, 2))
-        for mm, idx in BatchWindowEstimator._groups(m):
-            if mm:
-                J2 = J[idx, :mm][:, :, :2]  # a view into rows of 4, as the per-team J[:, :2] (BLAS follows strides)
-                info[idx] = np.matmul(np.swapaxes(J2, 1, 2), J2)
-        return info
-
-    def _solve(self, win: tuple[FloatArray, FloatArray, FloatArray, FloatArray], s0: FloatArray,
-               v_prior: FloatArray, t: FloatArray, fit_v: BoolArray) -> tuple[FloatArray, FloatArray, FloatArray,
-                                                                              FloatArray, IntArray]:
-        """Gauss-Newton of P problems at once (``WindowEstimator._solve`` per row, its branches as masks);
-        ``win``: the padded windows (X (P, M, 2), D, T, Wt), compacted here (:meth:`_compact`). Returns
-        (s, v, cost, J, rows per problem)."""
-        p = self.params
-        win, m = self._compact(win)
-        n_p = len(s0)
-        s, v = s0.copy(), v_prior.copy()
-        wv2 = 1.0 / (p.sigma_v_mps * p.sigma_v_mps)
-        cost = np.full(n_p, np.inf)
-        n = np.full(n_p, np.inf)
-        J = np.zeros((*win[2].shape, 4))
-        r = np.zeros(win[2].shape)
-        active = np.ones(n_p, dtype=bool)
-
-        def evaluate(rows: IntArray) -> None:
-            if len(rows) == n_p:  # every problem: no gather
-                r[:], J[:] = self._residuals(*win, s, v, t)
-            else:
-                r[rows], J[rows] = self._residuals(*(x[rows] for x in win), s[rows], v[rows], t[rows])
-            dv = v[rows] - v_prior[rows]
-            for mm, g_idx in self._groups(m[rows]):
-                q = rows[g_idx]
-                rr = r[q, :mm]
-                cost[q] = np.matmul(rr[:, None, :], rr[:, :, None])[:, 0, 0] + np.where(
-                    fit_v[q], wv2 * dot2(dv[g_idx], dv[g_idx]), 0.0)
-
-        for _ in range(p.iterations):
-            a_idx = np.flatnonzero(active)
-            if not len(a_idx):
-                break
-            evaluate(a_idx)
-            step = np.zeros((len(a_idx), 4))
-            ok = np.ones(len(a_idx), dtype=bool)
-            fa = fit_v[a_idx]
-            H_all = np.zeros((len(a_idx), 4, 4))
-            g_all = np.zeros((len(a_idx), 4))
-            for mm, g_idx in self._groups(m[a_idx], fa):  # the sums: per row count (BLAS over m rows)
-                q = a_idx[g_idx]
-                size = 4 if fa[g_idx[0]] else 2
-                Jq, rq = J[q, :mm][:, :, :size], r[q, :mm]  # the per-team layout: a view into rows of 4
-                Jt = np.swapaxes(Jq, 1, 2)
-                H_all[g_idx, :size, :size] = np.matmul(Jt, Jq)
-                g_all[g_idx, :size] = np.matmul(Jt, rq[:, :, None])[:, :, 0]
-            for fv, size in ((True, 4), (False, 2)):  # the solves: one LAPACK call per matrix, in one batch
-                g_idx = np.flatnonzero(fa == fv)
-                if not len(g_idx):
-                    continue
-                H = H_all[g_idx, :size, :size]
-                g = g_all[g_idx, :size]
-                if fv:  # the normal equations with the prior on v: residual (v_prior - v) / sigma_v
-                    q = a_idx[g_idx]
-                    H[:, 2, 2] += wv2
-                    H[:, 3, 3] += wv2
-                    g[:, 2:] += wv2 * (v[q] - v_prior[q])
-                H[:, range(size), range(size)] += 1e-9
-                try:
-                    step[g_idx, :size] = -np.linalg.solve(H, g[:, :, None])[:, :, 0]
-                except np.linalg.LinAlgError:  # the rare branch: one at a time; a singular one stops here
-                    for k, row in enumerate(g_idx):
-                        self.fallbacks += 1
-                        try:
-                            step[row, :size] = -np.linalg.solve(H[k], g[k])
-                        except np.linalg.LinAlgError:
-                            ok[row] = False
-            nn = hypot(step[:, 0], step[:, 1])
-            big = nn > 2.0  # damp huge steps (far-off starts): at most 2 m per iteration
-            step[big] = step[big] * (2.0 / nn[big])[:, None]
-            upd = a_idx[ok]
-            s[upd] = s[upd] + step[ok, :2]
-            fv_upd = fit_v[upd]
-            v[upd[fv_upd]] = v[upd[fv_upd]] + step[ok][fv_upd, 2:]
-            n[upd] = nn[ok]
-            active[a_idx[~ok]] = False
-            active[upd[nn[ok] < 1e-6]] = False
-        again = np.flatnonzero(n > 1e-4)  # the last step moved: the cost of where it ended
-        if len(again):
-            evaluate(again)
-        return s, v, cost, J, m
-
-    # ------------------------------------------------------------------ update
     def update(self, team_indices: IntArray | list[int], positions_m: FloatArray, ranges_m: FloatArray,
                t_s: float | FloatArray | None = None, sigma_m: float | FloatArray | None = None,
                range_t_s: FloatArray | None = None) -> BatchEstimate:
@@ -485,186 +377,25 @@ class BatchWindowEstimator:
         ``sigma_m`` [m] (scalar or (K,), a floor below ``params.sigma_m``), ``range_t_s`` (K, A) each
         range's measurement time [s] (None: all at ``t_s``); as ``WindowEstimator.update`` per team
         (its own innovation test decides the jumps)."""
-        p = self.params
         idx, pos, rng = _check(team_indices, positions_m, ranges_m, self.n_teams, self.n_agents)
-        k_n, a_n, w_n = len(idx), self.n_agents, self.W
-        t_prev = self.t_s[idx]
+        k_n = len(idx)
         if t_s is None:
+            t_prev = self.t_s[idx]
             t = np.where(np.isnan(t_prev), 0.0, t_prev + 1.0)
         else:
-            t = np.broadcast_to(np.asarray(t_s, dtype=float), (k_n,)).copy()
-        valid = np.isfinite(rng) & np.all(np.isfinite(pos), axis=2)
-        if range_t_s is not None:
-            times = np.asarray(range_t_s, dtype=float)
-            if times.shape != rng.shape:
-                raise ValueError(f"range_t_s has shape {times.shape} but ranges_m has {rng.shape}")
-            times = np.minimum(np.where(np.isfinite(times), times, t[:, None]), t[:, None])
+            t = np.array(np.broadcast_to(np.asarray(t_s, dtype=float), (k_n,)))
+        sm = np.array(np.broadcast_to(np.asarray(0.0 if sigma_m is None else sigma_m, dtype=float), (k_n,)))
+        if range_t_s is None:
+            rt = np.full(rng.shape, np.nan)
         else:
-            times = np.broadcast_to(t[:, None], (k_n, a_n))
-        tpe_s, tpe_info, tpe_est = self.tpe._step(self.tpe.s_hat_m[idx], self.tpe.information[idx], pos, rng)
-        self.tpe.s_hat_m[idx], self.tpe.information[idx] = tpe_s, tpe_info
-        self.tpe.updates[idx] += 1
-        sm = np.broadcast_to(np.asarray(0.0 if sigma_m is None else sigma_m, dtype=float), (k_n,))
-        sm = np.where(np.isnan(sm) | (sm == 0.0), 0.0, sm)
-        sig = np.where(sm > p.sigma_m, sm, p.sigma_m)
-        dt = np.where(np.isnan(t_prev), 0.0, t - t_prev)
-        s, v = self.s_m[idx], self.v_mps[idx]
-        s_pred = s + v * dt[:, None]
-        has_m = self.has_mirror[idx]
-        mirror_pred = self._mirror[idx] + v * dt[:, None]
-        count = self._count[idx]
-        since = self._since_jump[idx]
-        X, D, T, Wt = self._X[idx], self._D[idx], self._T[idx], self._Wt[idx]
-        last_jump = np.zeros(k_n, dtype=bool)
-        any_v = valid.any(axis=1)
-        nv = valid.sum(axis=1)
-        # --- empty ticks: propagate; the oldest observation leaves the window
-        empty = ~any_v
-        pop = empty & (count > 1)
-        if pop.any():
-            for arr in (X, D, T, Wt):
-                arr[pop, :-1] = arr[pop, 1:]
-            count = np.where(pop, count - 1, count)
-        # --- innovation test against every live hypothesis (the best and, while ambiguous, its mirror)
-        back = times - t[:, None]
-        sig2 = sig * sig
-        with np.errstate(all="ignore"):
-            nis_min = np.full(k_n, np.inf)
-            res_max = np.full(k_n, np.inf)
-            for h, live in ((s_pred, np.ones(k_n, dtype=bool)), (mirror_pred, has_m)):
-                d = h[:, None, :] + back[:, :, None] * v[:, None, :] - pos
-                pred_d = np.sqrt(d[:, :, 0] ** 2 + d[:, :, 1] ** 2)
-                res = np.where(valid, rng - pred_d, 0.0)
-                nis = np.sum(res * res, axis=1) / sig2
-                better = live & (nis < nis_min)
-                nis_min = np.where(better, nis, nis_min)
-                res_max = np.where(better, np.max(np.abs(res), axis=1), res_max)
-        jumped = any_v & (count > 0) & (nis_min > p.jump_gate * nv) & (res_max > p.jump_min_m)
-        count = np.where(jumped, 0, count)
-        since = np.where(jumped, 0, since)
-        last_jump |= jumped
-        # --- append the tick's observations (a full window drops its oldest)
-        full = any_v & (count == w_n)
-        if full.any():
-            for arr in (X, D, T, Wt):
-                arr[full, :-1] = arr[full, 1:]
-            count = np.where(full, count - 1, count)
-        ap = np.flatnonzero(any_v)
-        slot = count[ap]
-        vv = valid[ap]
-        X[ap, slot] = np.where(vv[:, :, None], pos[ap], 0.0)
-        D[ap, slot] = np.where(vv, rng[ap], 0.0)
-        T[ap, slot] = np.where(vv, times[ap], t[ap, None])
-        Wt[ap, slot] = np.where(vv, (1.0 / sig[ap])[:, None], 0.0)
-        count = np.where(any_v, count + 1, count)
-        since = np.where(any_v, since + 1, since)
-        Wt[np.arange(w_n)[None, :] >= count[:, None]] = 0.0  # slots past the window (cleared, popped) weigh 0
-        # --- starts: the prediction; after a jump or while ambiguous also the mirror, the circle
-        # intersections of the widest pair of the newest tick (late ranges carried to t) and the TPE
-        multi = any_v & (has_m | (since < p.window_ticks))
-        self.multi_start_teams += int(multi.sum())
-        n_s = 5
-        starts = np.zeros((k_n, n_s, 2))
-        present = np.zeros((k_n, n_s), dtype=bool)
-        starts[:, 0], present[:, 0] = s_pred, any_v
-        starts[:, 1], present[:, 1] = mirror_pred, multi & has_m
-        if a_n >= 2 and multi.any():
-            best_d = np.full(k_n, -1.0)
-            pi = np.zeros(k_n, dtype=np.int64)
-            pj = np.ones(k_n, dtype=np.int64)
-            for i, j in combinations(range(a_n), 2):
-                dd = pos[:, i] - pos[:, j]
-                d2 = np.where(valid[:, i] & valid[:, j], dd[:, 0] ** 2 + dd[:, 1] ** 2, -1.0)
-                wider = d2 > best_d
-                best_d, pi, pj = np.where(wider, d2, best_d), np.where(wider, i, pi), np.where(wider, j, pj)
-            rows = np.arange(k_n)
-            c1, c2 = pos[rows, pi], pos[rows, pj]
-            r1, r2 = rng[rows, pi], rng[rows, pj]
-            ahead = v * (t - np.maximum(times[rows, pi], times[rows, pj]))[:, None]
-            with np.errstate(all="ignore"):
-                d_vec = c2 - c1
-                d = hypot(d_vec[:, 0], d_vec[:, 1])
-                meet = multi & (nv >= 2) & ~(d < 1e-9)
-                dsafe = np.where(meet, d, 1.0)
-                aa = (r1 * r1 - r2 * r2 + dsafe * dsafe) / (2 * dsafe)
-                h2 = r1 * r1 - aa * aa
-                e = d_vec / dsafe[:, None]
-                base = c1 + aa[:, None] * e
-                two = meet & (h2 > 0)
-                hh = np.sqrt(np.where(two, h2, 0.0))
-                perp = np.stack([-e[:, 1], e[:, 0]], axis=1)
-                starts[:, 2] = np.where(two[:, None], base + hh[:, None] * perp, base) + ahead
-                starts[:, 3] = base - hh[:, None] * perp + ahead
-            present[:, 2], present[:, 3] = meet, two
-        starts[:, 4], present[:, 4] = tpe_est[0], multi
-        fit_v = np.full(k_n, p.velocity) & (count >= 3)
-        # --- Gauss-Newton, one flat batch of (team, start) problems
-        pk, ps = np.nonzero(present)
-        mw = w_n * a_n  # rows of a padded window
-        win = (X.reshape(k_n, mw, 2)[pk], D.reshape(k_n, mw)[pk], T.reshape(k_n, mw)[pk], Wt.reshape(k_n, mw)[pk])
-        sol_s, sol_v, sol_c, sol_J, sol_m = self._solve(win, starts[pk, ps], v[pk], t[pk], fit_v[pk])
-        cost = np.full((k_n, n_s), np.inf)
-        cost[pk, ps] = sol_c
-        prob = np.full((k_n, n_s), -1, dtype=np.int64)
-        prob[pk, ps] = np.arange(len(pk))
-        order = np.argsort(cost, axis=1, kind="stable")
-        n_present = present.sum(axis=1)
-        ranked = np.take_along_axis(prob, order, axis=1)  # problem index by rank (-1: absent, at the end)
-        best = ranked[:, 0]
-        new_has_m = np.zeros(k_n, dtype=bool)
-        new_mirror = np.zeros((k_n, 2))
-        decided = ~any_v
-        for rk in range(1, n_s):
-            q = ranked[:, rk]
-            live = ~decided & (rk < n_present)
-            if not live.any():
-                break
-            qs = np.where(live, q, 0)
-            bs = np.where(live, best, 0)
-            dd = sol_s[qs] - sol_s[bs]
-            distinct = live & (np.sqrt(dot2(dd, dd)) > 3 * sig + 0.05)  # np.linalg.norm's sqrt(x @ x)
-            amb = distinct & (sol_c[qs] - sol_c[bs] < p.ambiguity_chi2)
-            new_has_m |= amb
-            new_mirror = np.where(amb[:, None], sol_s[qs], new_mirror)
-            decided |= distinct
-        # --- the new state
-        if len(pk):
-            bsafe = np.where(any_v, best, 0)
-            s_new = np.where(any_v[:, None], sol_s[bsafe], s_pred)
-            v_new = np.where(any_v[:, None], sol_v[bsafe], v)
-        else:  # every team's tick is empty (no problem to solve): all propagate
-            s_new, v_new = s_pred.copy(), v.copy()
-        info = np.zeros((k_n, 2, 2))
-        if any_v.any():
-            vi = np.flatnonzero(any_v)
-            info[vi] = self._gram2(sol_J[best[vi]], sol_m[best[vi]])
-        # empty ticks: the Jacobian at the propagated state over what is left of the window
-        e_idx = np.flatnonzero(empty & (count > 0))
-        if len(e_idx):
-            ewin, em = self._compact((X.reshape(k_n, w_n * a_n, 2)[e_idx], D.reshape(k_n, w_n * a_n)[e_idx],
-                                      T.reshape(k_n, w_n * a_n)[e_idx], Wt.reshape(k_n, w_n * a_n)[e_idx]))
-            _, eJ = self._residuals(*ewin, s_new[e_idx], v_new[e_idx], t[e_idx])
-            info[e_idx] = self._gram2(eJ, em)
-        mirror_keep = empty & has_m
-        has_m_out = np.where(any_v, new_has_m, has_m)
-        mirror_out = np.where(any_v[:, None], new_mirror,
-                              np.where(mirror_keep[:, None], mirror_pred, self._mirror[idx]))
-        # --- write back
-        self.s_m[idx], self.v_mps[idx], self.t_s[idx] = s_new, v_new, t
-        self.has_mirror[idx], self._mirror[idx] = has_m_out, mirror_out
-        self._count[idx], self._since_jump[idx] = count, since
-        self._X[idx], self._D[idx], self._T[idx], self._Wt[idx] = X, D, T, Wt
-        self.jumps_detected[idx] += jumped
-        self.last_jump[idx] = last_jump
-        # --- the estimates and their health
-        eig, cov = eig_pinv_2x2_batch(info)
-        min_eig = np.where(np.isfinite(eig[:, 0]), np.maximum(eig[:, 0], 0.0), 0.0)
-        health = np.where(empty, _NO_DATA, np.where(has_m_out, _AMBIGUOUS, _OK))
-        health = np.where((health == _OK) & (min_eig < p.excitation_threshold_m2), _UNEXCITED, health)
-        shown = np.where(has_m_out[:, None], 0.5 * (s_new + mirror_out), s_new)
-        pairs = np.where(any_v, np.maximum(nv - 1, 0), 0)
-        return BatchEstimate(idx, shown, cov, info, min_eig, health, pairs, valid & any_v[:, None],
-                             v_new.copy() if p.velocity else None)
+            rt = np.ascontiguousarray(range_t_s, dtype=float)
+            if rt.shape != rng.shape:
+                raise ValueError(f"range_t_s has shape {rt.shape} but ranges_m has {rng.shape}")
+        out = update_teams(self._state, self._prm, idx, np.ascontiguousarray(pos), np.ascontiguousarray(rng), t, sm,
+                           rt, np.full(k_n, JUMP_TEST, dtype=np.int64))
+        self.multi_start_teams += out.multi_start
+        return BatchEstimate(idx, out.position_m, out.covariance, out.information, out.min_information_eig, out.health,
+                             out.pairs_used, out.agents_used, out.velocity_mps if self.params.velocity else None)
 
 
 class BatchTeamView:
