@@ -22,6 +22,7 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -108,6 +109,7 @@ class SitlVehicle(Vehicle):
         if world is None or self._name not in world.vehicles:
             raise DriverError(f"SITL vehicle {self.agent_id!r}: no vehicle {self._name!r} in the SITL world")
         self._connected = True
+        self._link.look_again()
 
     def preflight(self, timeout_s: float) -> tuple[PreflightCheck, ...]:
         v = self._v
@@ -133,13 +135,16 @@ class SitlVehicle(Vehicle):
             if takeoff_s == 0.0:  # instant: lockstep runs stay exact
                 v.position_m[2] = z_world
                 self._hold_since_s = self._clock()  # the watchdog lands it if no command ever comes
+                self._link.look_again()
                 return
             v.climb_to_m, v.climb_mps = z_world, max(z_world - float(v.position_m[2]), 0.05) / takeoff_s
+            self._link.look_again()
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             with self._link.lock:
                 if not v.taking_off:
                     self._hold_since_s = self._clock()
+                    self._link.look_again()
                     return
             time.sleep(0.01)
         raise DriverError(f"SITL vehicle {self.agent_id!r}: take-off did not finish within {timeout_s:.1f} s")
@@ -152,6 +157,7 @@ class SitlVehicle(Vehicle):
                 v.landing = True
                 v.climb_to_m = None
             v.command((0.0, 0.0, 0.0), None)
+            self._link.look_again()
 
     def emergency_stop(self) -> None:
         with self._link.lock:
@@ -160,6 +166,7 @@ class SitlVehicle(Vehicle):
             v.climb_to_m = None
             v.position_m[2] = 0.0
             self._cmd = None
+            self._link.look_again()
 
     # ----------------------------------------------------------- control
     def command(self, cmd: VelocityCommand) -> None:
@@ -174,6 +181,7 @@ class SitlVehicle(Vehicle):
                 return
             self._cmd = VelocityCommand(vx, vy, vz, cmd.yaw_rad, cmd.valid_until_s)
             self._hold_since_s = None
+            self._link.due_by(cmd.valid_until_s)
             if cmd.yaw_rad is not None:
                 self._yaw_sp_native = cmd.yaw_rad
             self._apply(v)
@@ -185,6 +193,7 @@ class SitlVehicle(Vehicle):
             self._hold_since_s = self._clock() if self._hold_since_s is None else self._hold_since_s
             if not v.landing:
                 v.command((0.0, 0.0, 0.0), None)
+            self._link.look_again()
 
     def status(self) -> VehicleStatus:
         if not self._connected:
@@ -248,6 +257,19 @@ class SitlVehicle(Vehicle):
             self._watchdog_landed = True
             v.landing = True
 
+    def _due_s(self) -> float:
+        """The earliest instant [s, host clock] at which :meth:`_before_step` may do more than send again the
+        set-point it sent last (a command's deadline, the land-after-hold timer; the link's lock is held)."""
+        if not self._connected:
+            return math.inf
+        due = math.inf if self._cmd is None else self._cmd.valid_until_s
+        if self._hold_since_s is not None and not self._watchdog_landed:
+            v = self._link.world.vehicles[self._name]
+            if v.flying and not v.landing:  # (a change of these is an assignment: the link looks again then)
+                t = self._hold_since_s + self._link.context.land_after_s
+                due = min(due, t - 1e-6 * (1.0 + abs(t)))  # before the exact test (now - since >= land_after)
+        return due
+
     def _measure(self) -> tuple[Odometry, list[RangeReading]] | None:
         """This tick's odometry [native frame] and ranges (the link's lock is held)."""
         if not self._connected:
@@ -278,6 +300,11 @@ class SitlLink(Link):
         self.lock = threading.RLock()
         self._open = False
         self._world: SimWorld | None = None
+        self._assigned: deque[str] | None = None
+        """The world's queue of the vehicles assigned to (:meth:`SimWorld.watch_assignments`)."""
+        self._next_due_s = -math.inf
+        """No vehicle of this link has a deadline or a timer before this [s, host clock] (it may be earlier)."""
+        self._by_name: dict[str, list[SitlVehicle]] = {}
 
     @property
     def world_or_none(self) -> SimWorld | None:
@@ -303,6 +330,8 @@ class SitlLink(Link):
             raise DriverError(f"{self.uri}: no SITL world to attach to (the sitl:// link runs inside a process "
                               "that simulates the world: groundstation fly / --sitl / sim)")
         self._world = world
+        self._assigned = world.watch_assignments()
+        self._next_due_s = -math.inf
         world.before_substep.append(self._before_substep)
         world.tick_listeners.append(self._on_tick)
         self._open = True
@@ -318,11 +347,48 @@ class SitlLink(Link):
             v._connected = False
         self._open = False
 
+    def look_again(self) -> None:
+        """A vehicle's command, hold or watchdog state changed: every vehicle's step runs before the next physics
+        step (the lock is held)."""
+        self._next_due_s = -math.inf
+
+    def due_by(self, t_s: float) -> None:
+        """A vehicle has a deadline at ``t_s`` [s, host clock] (the lock is held)."""
+        self._next_due_s = min(self._next_due_s, t_s)
+
     def _before_substep(self) -> None:
+        """Every vehicle's :meth:`SitlVehicle._before_step`, or (``velocity`` control, in a world that reports
+        assignments) only those of the vehicles something was assigned to since, while no deadline or timer is
+        due: the others' step would send the very set-point they hold again, which changes nothing."""
         now = self.context.clock()
         with self.lock:
-            for v in self.vehicles.values():
-                v._before_step(now)
+            world, queue = self._world, self._assigned
+            if (self.options.control != "velocity" or world is None or queue is None
+                    or not world.tracks_assignments or now >= self._next_due_s):
+                due = math.inf
+                for v in self.vehicles.values():
+                    v._before_step(now)
+                    due = min(due, v._due_s())
+                self._next_due_s = due
+                if queue is not None:
+                    queue.clear()
+                return
+            if not queue:
+                return
+            names = set()
+            while queue:
+                names.add(queue.popleft())
+            if len(self._by_name) != len(self.vehicles):
+                self._by_name = {}
+                for v in self.vehicles.values():
+                    self._by_name.setdefault(v._name, []).append(v)
+            due = self._next_due_s
+            for name in names:
+                for v in self._by_name.get(name, ()):
+                    v._before_step(now)
+                    due = min(due, v._due_s())
+            self._next_due_s = due
+            queue.clear()  # (what the steps just now assigned: what they sent)
 
     def _on_tick(self) -> None:
         with self.lock:

@@ -14,8 +14,11 @@ jumps.
 from __future__ import annotations
 
 import math
+import operator
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,6 +28,14 @@ from groundstation.core.target import EscapingTarget, TargetParams, target_seed
 FloatArray = NDArray[np.float64]
 
 LANDING_SPEED_MPS = 0.5
+
+_GROUND, _PLAIN, _LAGGED, _SLOW = 0, 1, 2, 3
+"""How the fast path steps a vehicle: on the ground (velocity zeroed), flying at its set-point (instantly, or
+with its response lag), or one by one (landing, climbing, body-frame set-point, unusual arrays)."""
+
+
+def _is_vec3(a: object) -> bool:
+    return type(a) is np.ndarray and a.shape == (3,) and a.dtype == np.float64
 
 
 @dataclass
@@ -54,6 +65,15 @@ class SimVehicle:
     climb_to_m: float | None = None
     """A timed take-off in progress: the altitude [m] being climbed to at ``climb_mps``."""
     climb_mps: float = 0.0
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        # The world that steps this vehicle on its array fast path (SimWorld) is told of every assignment, so that
+        # it reads the vehicle again before its next physics step. (In-place writes into position_m and
+        # velocity_mps need no telling: while the world steps the vehicle they are views of its arrays.)
+        object.__setattr__(self, name, value)
+        owner = self.__dict__.get("_owner")
+        if owner is not None:
+            owner._touched(self)
 
     @property
     def taking_off(self) -> bool:
@@ -133,6 +153,7 @@ class SimWorld:
         range_noise_m: float = 0.0,
         dropout_probability: float = 0.0,
         substeps: int = 1,
+        fast: bool = True,
     ) -> None:
         self.dt_s = dt_s
         self.substeps = max(1, int(substeps))
@@ -162,7 +183,230 @@ class SimWorld:
         without a landing phase, e.g. an emergency stop), ``from_z_m``, then ``touchdown_t_s`` (simulated
         time at the end of the physics step in which it touched down). See :meth:`landing_report`."""
         self._airborne: dict[str, float] = {}
-        """Vehicles seen flying at the last physics step, with their height then [m]."""
+        """Vehicles seen flying at the last physics step, with their height then [m] (per vehicle: without the
+        fast path; with it, in ``_air`` and ``_zb``)."""
+        # The fast path: the vehicles' state as arrays, stepped all at once (see _step_fast).
+        self._fast = fast
+        self._vlist: list[SimVehicle] = []
+        self._keys: list[str] = []
+        self._dirty: deque[int] = deque()
+        self._watchers: list[deque[str]] = []
+        if fast:
+            self._adopt()
+
+    # ------------------------------------------------------------------ the fast path's bookkeeping
+    @property
+    def tracks_assignments(self) -> bool:
+        """Whether :meth:`watch_assignments` queues see every assignment to a vehicle's attributes (the fast
+        path is on: every vehicle of :attr:`vehicles` reports to this world)."""
+        return self._fast
+
+    def watch_assignments(self) -> deque[str]:
+        """A queue that gets the key (in :attr:`vehicles`) of every vehicle an attribute of which is assigned
+        from now on (while :attr:`tracks_assignments`; all of them at once when the vehicles change). The
+        reader pops from it; a SITL link uses it to leave the vehicles nothing happened to alone."""
+        q: deque[str] = deque(self._keys)
+        self._watchers.append(q)
+        return q
+
+    def _touched(self, v: SimVehicle) -> None:
+        """A vehicle's attribute was assigned (:meth:`SimVehicle.__setattr__`; any thread)."""
+        self._dirty.append(v.__dict__["_slot"])
+        if self._watchers:
+            key = v.__dict__["_key"]
+            for q in self._watchers:
+                q.append(key)
+
+    def _release(self) -> None:
+        for v in self._vlist:
+            if v.__dict__.get("_owner") is self:
+                object.__setattr__(v, "_owner", None)
+
+    def _adopt(self) -> None:
+        """Take the vehicles of :attr:`vehicles` (again): arrays for their state, and every vehicle reporting
+        its assignments here. A vehicle another world steps this way turns the fast path off here."""
+        prev_air = self._airborne_map() if self._vlist else dict(self._airborne)
+        self._release()
+        vl, keys = list(self.vehicles.values()), list(self.vehicles)
+        if any(v.__dict__.get("_owner") not in (None, self) for v in vl):
+            self._fast, self._vlist, self._keys, self._airborne = False, [], [], prev_air
+            return
+        n = len(vl)
+        self._vlist, self._keys = vl, keys
+        self._P, self._V, self._C = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+        self._pv = [self._P[i] for i in range(n)]
+        self._vv = [self._V[i] for i in range(n)]
+        self._cat = [_SLOW] * n
+        self._lag = [0.0] * n
+        self._lock_ok = [False] * n
+        self._air = np.zeros(n, dtype=bool)
+        self._zb = np.zeros(n)
+        for i, k in enumerate(keys):
+            if k in prev_air:
+                self._air[i], self._zb[i] = True, prev_air[k]
+        self._airborne = {}
+        self._yaw_pending: list[tuple[SimVehicle, float]] = []
+        self._lag_a: dict[float, FloatArray] = {}
+        for i, (k, v) in enumerate(zip(keys, vl, strict=True)):
+            object.__setattr__(v, "_slot", i)
+            object.__setattr__(v, "_key", k)
+            object.__setattr__(v, "_owner", self)
+        self._dirty = deque(range(n))
+        self._synced: set[int] = set()
+        for q in self._watchers:
+            q.extend(keys)
+        self._reindex()
+
+    def _reindex(self) -> None:
+        cat = self._cat
+        self._i_plain = np.array([i for i, c in enumerate(cat) if c == _PLAIN], dtype=np.intp)
+        self._i_lag = np.array([i for i, c in enumerate(cat) if c == _LAGGED], dtype=np.intp)
+        self._i_ground = np.array([i for i, c in enumerate(cat) if c == _GROUND], dtype=np.intp)
+        self._i_fly = np.array([i for i, c in enumerate(cat) if c in (_PLAIN, _LAGGED)], dtype=np.intp)
+        self._slow = [i for i, c in enumerate(cat) if c == _SLOW]
+        self._all_plain = len(self._i_plain) == len(cat)
+        self._lock_bad = self._lock_ok.count(False)
+        self._lag_a = {}
+
+    def _sync(self) -> None:
+        """Read again every vehicle assigned to since the last call (and all, if :attr:`vehicles` changed),
+        adding their indices to ``_synced`` (for the next watch's touchdowns). A vehicle in the common state
+        (flying at a velocity set-point, or on the ground) gets rows of the world's arrays as its
+        ``position_m`` / ``velocity_mps``; the others are stepped one by one (:meth:`SimVehicle.integrate`)."""
+        vl = self._vlist
+        if len(self.vehicles) != len(vl) or not all(map(operator.is_, self.vehicles.values(), vl)):
+            self._adopt()
+            if not self._fast:
+                return
+            vl = self._vlist
+        dq = self._dirty
+        if not dq:
+            return
+        seen = self._synced
+        changed = False
+        P, V, C, pv, vv, cat = self._P, self._V, self._C, self._pv, self._vv, self._cat
+        done: set[int] = set()
+        while dq:
+            i = dq.popleft()
+            if i in done:
+                continue
+            done.add(i)
+            seen.add(i)
+            v = vl[i]
+            d = v.__dict__
+            p, vel = d["position_m"], d["velocity_mps"]
+            if not v.flying:
+                c = _GROUND
+                if _is_vec3(p) and p is not pv[i]:
+                    P[i] = p
+                    object.__setattr__(v, "position_m", pv[i])
+                if vel is not vv[i]:
+                    object.__setattr__(v, "velocity_mps", vv[i])  # (zeroed by the step, as integrate does)
+            elif (v.landing or v.body_mps is not None or v.climb_to_m is not None
+                  or not (_is_vec3(p) and _is_vec3(vel) and _is_vec3(d["commanded_mps"]))):
+                c = _SLOW
+            else:
+                lag = v.response_lag_s
+                c = _LAGGED if lag > 0.0 else _PLAIN
+                if c == _LAGGED and lag != self._lag[i]:
+                    self._lag[i] = lag
+                    changed = True
+                if p is not pv[i]:
+                    P[i] = p
+                    object.__setattr__(v, "position_m", pv[i])
+                if vel is not vv[i]:
+                    V[i] = vel
+                    object.__setattr__(v, "velocity_mps", vv[i])
+                C[i] = d["commanded_mps"]  # (copied, never a view: assign commanded_mps, do not write into it)
+                if v.commanded_yaw_rad is not None:
+                    self._yaw_pending.append((v, v.commanded_yaw_rad))
+            ok = v.response_lag_s == 0.0 and v.body_mps is None and v.climb_to_m is None and not v.landing
+            if c != cat[i] or ok != self._lock_ok[i]:
+                cat[i], self._lock_ok[i] = c, ok
+                changed = True
+        if changed:
+            self._reindex()
+
+    def _lag_factor(self, h: float) -> FloatArray:
+        a = self._lag_a.get(h)
+        if a is None:  # per vehicle as integrate computes it (math.exp, not numpy's)
+            a = self._lag_a[h] = np.array([1.0 - math.exp(-h / self._lag[i]) for i in self._i_lag])[:, None]
+        return a
+
+    def _watch_fast(self) -> None:
+        """:meth:`_watch_landings_before` on the fast path (after :meth:`_sync`)."""
+        P, air, zb, vl = self._P, self._air, self._zb, self._vlist
+        idx = self._i_fly
+        if idx.size:
+            air[idx] = True
+            zb[idx] = P[idx, 2]
+        t = None
+        for i in self._slow:
+            v = vl[i]
+            if v.flying:
+                z = float(v.position_m[2])
+                air[i], zb[i] = True, z
+                if v.landing:
+                    key = self._keys[i]
+                    rec = self.landings.get(key)
+                    if rec is None or rec.get("touchdown_t_s") is not None:
+                        t = self.t_s if t is None else t
+                        self.landings[key] = {"landing_started_t_s": t, "from_z_m": z}
+        synced, self._synced = self._synced, set()
+        gone = [i for i in sorted(synced) if air[i] and not vl[i].flying]
+        if gone:
+            self._touched_down(gone, self.t_s)
+
+    def _touched_down(self, idx: Iterable[int], t_s: float) -> None:
+        """Record, at ``t_s``, each of ``idx`` (vehicles seen flying, and not flying any more)."""
+        for i in idx:
+            self._air[i] = False
+            key = self._keys[i]
+            rec = self.landings.get(key)
+            if rec is None or rec.get("touchdown_t_s") is not None:
+                rec = self.landings[key] = {"landing_started_t_s": None, "from_z_m": float(self._zb[i])}
+            rec["touchdown_t_s"] = t_s
+
+    def _airborne_map(self) -> dict[str, float]:
+        """The vehicles seen flying at the last physics step, with their height then [m]."""
+        if not self._fast:
+            return self._airborne
+        return {self._keys[i]: float(self._zb[i]) for i in np.flatnonzero(self._air)}
+
+    def _step_fast(self, h: float) -> None:
+        """Integrate every vehicle over ``h`` [s]: those in the common state all at once, with the arithmetic of
+        :meth:`SimVehicle.integrate` element by element (so bit for bit the same), the others one by one."""
+        P, V, C = self._P, self._V, self._C
+        if self._all_plain:
+            np.copyto(V, C)
+            P += V * h
+        else:
+            i0 = self._i_plain
+            if i0.size:
+                V[i0] = C[i0]
+                P[i0] = P[i0] + V[i0] * h
+            il = self._i_lag
+            if il.size:
+                a = self._lag_factor(h)
+                V[il] = V[il] + a * (C[il] - V[il])
+                P[il] = P[il] + V[il] * h
+            ig = self._i_ground
+            if ig.size:
+                V[ig] = 0.0
+            vl = self._vlist
+            for i in self._slow:
+                vl[i].integrate(h)
+        if self._yaw_pending:
+            for v, yaw in self._yaw_pending:
+                object.__setattr__(v, "yaw_rad", yaw)
+            self._yaw_pending.clear()
+
+    def _after_step_fast(self, t_s: float) -> None:
+        if self._slow:
+            vl, air = self._vlist, self._air
+            gone = [i for i in self._slow if air[i] and not vl[i].flying]
+            if gone:
+                self._touched_down(gone, t_s)
 
     def notify_tick(self) -> None:
         """Tell the listeners (the SITL links) that the current tick's state is ready to be measured."""
@@ -229,6 +473,17 @@ class SimWorld:
         h = self.dt_s / self.substeps
         for fn in self.before_substep:
             fn()
+        if self._fast:
+            self._sync()
+            if self._fast:
+                self._watch_fast()
+                self._step_fast(h)
+                self._substep += 1
+                self._after_step_fast(self.t_s)
+                if self._substep < self.substeps:
+                    return False
+                self._finish_tick()
+                return True
         self._watch_landings_before()
         for v in self.vehicles.values():
             v.integrate(h)
@@ -243,13 +498,20 @@ class SimWorld:
     def landing_report(self) -> dict[str, dict[str, float | None]]:
         """Per vehicle that has flown: its latest landing (see :attr:`landings`), ``descent_s`` (touchdown minus
         landing start) and its height now (``z_m``); a vehicle still in the air has ``touchdown_t_s`` None."""
-        self._touchdowns(self.t_s)  # one stopped between steps (an emergency stop) touched down now
+        if self._fast:
+            self._sync()
+        if self._fast:  # one stopped between steps (an emergency stop) touched down now
+            vl = self._vlist
+            self._touched_down([i for i in np.flatnonzero(self._air) if not vl[i].flying], self.t_s)
+        else:
+            self._touchdowns(self.t_s)
+        airborne = self._airborne_map()
         out: dict[str, dict[str, float | None]] = {}
         for aid, v in self.vehicles.items():
             rec = dict(self.landings.get(aid, {}))
-            if not rec and aid not in self._airborne:
+            if not rec and aid not in airborne:
                 continue  # never flew
-            if aid in self._airborne:  # in the air (again): no touchdown yet
+            if aid in airborne:  # in the air (again): no touchdown yet
                 rec = {"landing_started_t_s": rec.get("landing_started_t_s") if v.landing else None,
                        "from_z_m": rec.get("from_z_m") if v.landing else None}
             t0, t1 = rec.get("landing_started_t_s"), rec.get("touchdown_t_s")
@@ -260,20 +522,42 @@ class SimWorld:
 
     def advance(self) -> None:
         """Integrate the rest of the tick (lockstep: commands are constant over it)."""
+        if self._fast:
+            self._sync()
+        if self._fast:
+            if self._substep == 0 and self._lock_bad == 0:
+                for fn in self.before_substep:
+                    fn()
+                self._sync()
+                if self._fast:
+                    self._watch_fast()
+                    self._step_fast(self.dt_s)
+                    self._after_step_fast((self.tick + 1) * self.dt_s)
+                    self._finish_tick()
+                    return
+                self._watch_landings_before()  # (the vehicles changed in a callback: one by one from here)
+                self._one_step_each()
+                return
+            while not self.substep():
+                pass
+            return
         if self._substep == 0 and all(v.response_lag_s == 0.0 and v.body_mps is None and v.climb_to_m is None
                                       and not v.landing for v in self.vehicles.values()):
             # Constant velocity over the tick: one exact step, x(k+1) = x(k) + v dt.
             for fn in self.before_substep:
                 fn()
             self._watch_landings_before()
-            for v in self.vehicles.values():
-                v.integrate(self.dt_s)
-            if self._airborne:
-                self._touchdowns((self.tick + 1) * self.dt_s)
-            self._finish_tick()
+            self._one_step_each()
             return
         while not self.substep():
             pass
+
+    def _one_step_each(self) -> None:
+        for v in self.vehicles.values():
+            v.integrate(self.dt_s)
+        if self._airborne:
+            self._touchdowns((self.tick + 1) * self.dt_s)
+        self._finish_tick()
 
     def _finish_tick(self) -> None:
         self._substep = 0
