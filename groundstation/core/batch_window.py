@@ -1,22 +1,17 @@
-"""All teams' estimator updates in one vectorized numpy pass. Pure numpy, no I/O.
+"""All teams' estimator updates in one call. Pure (numpy, the window kernel), no I/O.
 
 :class:`BatchWindowEstimator` holds the state of ``N`` teams of the window estimator
-(:class:`groundstation.core.window_estimator.WindowEstimator`) as stacked arrays and updates any
-subset of them at once per tick; :class:`BatchPaperTpe` does the same for the paper's RLS
-(:func:`groundstation.core.estimator.tpe_update`). Same model, same branches, same results as the
-per-team estimators: each team's result equals its per-team estimator's up to the summation order
-of the batched sums (``einsum`` over the padded window against BLAS ``J.T @ J`` / ``r @ r`` over
-the team's rows; a difference of a few ulp per sum, far below 1e-9 m in the estimate;
-``tests/unit/test_batch_estimators.py`` bounds it).
+(:class:`groundstation.core.window_estimator.WindowEstimator`) packed in one
+:class:`~groundstation.core.window_kernel.WindowState` and updates any subset of them at once per tick
+with the compiled kernel of :mod:`groundstation.core.window_kernel`: a compiled loop over the teams of
+the very function the per-team estimator runs on its one-team state, so each team's results are the
+per-team ones to the last bit by construction (``tests/unit/test_batch_estimators.py``).
+:class:`BatchPaperTpe` does the same for the paper's RLS (:func:`groundstation.core.estimator.tpe_update`)
+as one vectorized numpy pass, equal to the per-team RLS to the last bit through the same arithmetic in
+the same order (:func:`hypot` is CPython's ``math.hypot`` in numpy; ``batch_control`` uses it too).
 
 Layout: every team has the same number of agents ``A`` (a team with fewer passes NaN ranges for the
-missing ones). The window of a team is ``W = max(2, window_ticks)`` slots of ``A`` ranges, oldest
-first, ``count`` of them live; a missing range (NaN, or a non-finite position) is a slot row with
-weight 0, which adds exact zeros to every sum (so a partly missing tick is the per-team estimator's
-shorter tick). Per-team branching is vectorized as masks: the multi-start Gauss-Newton (after a
-jump, while ambiguous) solves one flat batch of (team, start) problems; only a singular normal
-matrix (never seen in practice: the diagonal is loaded) falls back to per-problem solves, counted in
-``fallbacks``.
+missing ones; ``widen`` makes room for more).
 
 API for a service: ``update(team_indices, positions_m (K, A, 2), ranges_m (K, A), t_s, sigma_m)``
 once per step for the K teams with a tick, returning a :class:`BatchEstimate` whose
