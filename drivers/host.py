@@ -32,9 +32,12 @@ import secrets
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
+
+import msgspec
+from msgspec import UNSET
 
 from groundstation.bus import Bus, shard_of_token
 from groundstation.core.failsafe import Action, Command, CommandGate
@@ -56,11 +59,31 @@ from groundstation.wire.protocol import (
     MAX_BATCH_ITEMS,
     ProtocolError,
     batch_item_size,
+    decode,
     encode_message,
     prepare_batch,
+    to_dict,
 )
+from groundstation.wire.schema import Odom as OdomMsg
+from groundstation.wire.schema import Range as RangeMsg
 
 log = logging.getLogger("groundstation.drivers")
+
+_ENCODE = msgspec.json.Encoder().encode
+_CHECK = {"odom": msgspec.json.Decoder(list[OdomMsg]), "range": msgspec.json.Decoder(list[RangeMsg])}
+"""Check a tick's odometry (range) messages at once, as :func:`decode` checks each: the structs' constraints."""
+
+
+_Pending = tuple[str, str, bytes, Any]
+"""A message queued for the next telemetry batch: its key under the prefix, kind, bytes and struct."""
+
+
+def _valid(kind: str, data: bytes) -> bool:
+    try:
+        decode(kind, data)
+    except ProtocolError:
+        return False
+    return True
 
 HOST_ACTIONS = frozenset({"hold", "resume", "land", "emergency_stop"})
 """The ``control`` actions a driver host answers (the others are a flight's: ``groundstation fly``)."""
@@ -161,6 +184,8 @@ class DriverHost:
         self.host_id = f"h{secrets.token_hex(6)}"
         """This host's id in batch keys (random per host)."""
         self._pending: list[tuple[str, str, bytes, Any]] = []
+        self._rel_keys: dict[tuple[str, str], tuple[str, str]] = {}
+        """(agent, target or "" for odometry) -> the telemetry key and its ``seq`` counter (:meth:`telemetry_tick`)."""
         self._pending_bytes = 0
         self._batch_seq = 0
         self.batches_published = 0
@@ -520,6 +545,101 @@ class DriverHost:
                 if self._publish(slot, "range", self.bus.keys.range(agent_id, r.target_id), msg):
                     self._published_ranges.setdefault(agent_id, []).append(r.target_id)
 
+    def telemetry_tick(self, t_s: float, agent_ids: Sequence[str], positions_m: Sequence[Sequence[float]],
+                       yaws_rad: Sequence[float], velocities_mps: Sequence[Sequence[float]],
+                       ranges: tuple[Sequence[int], Sequence[str], Sequence[float | None]], range_sigma_m: float,
+                       tick: int | None = None, position_sigma_m: float | None = None,
+                       position_source: str = "") -> None:
+        """A tick of many vehicles pushed at once (a SITL link): exactly what :meth:`ranges` for every agent with
+        readings, in order, then :meth:`odometry` for every agent do, with the same messages, checks and
+        refusals, for less per agent (batched telemetry: each message is built as its struct, encoded once, and
+        the tick's messages are checked against their schema in one decoding; a message that fails is
+        published, or refused, by the one-by-one path, which names what is wrong).
+
+        ``agent_ids[i]``'s odometry: ``positions_m[i]`` [m], ``yaws_rad[i]`` [rad], ``velocities_mps[i]`` [m/s],
+        all floats in the vehicle's native frame, measured at ``t_s`` [s, host clock], with ``tick``,
+        ``position_sigma_m`` and ``position_source`` (as :class:`Odometry`'s). ``ranges``: per reading, the index
+        of its agent in ``agent_ids``, the target and the range [m] (None: none, skipped), with ``range_sigma_m``,
+        ``t_s`` and ``tick``. Any thread."""
+        who, tids, rngs = ranges
+        if not (self.batch_telemetry and self.batch_agents is None):
+            per_agent: dict[int, list[RangeReading]] = {}
+            for i, tid, r in zip(who, tids, rngs, strict=True):
+                if r is not None:
+                    per_agent.setdefault(i, []).append(RangeReading(t_s, tid, r, range_sigma_m, tick))
+            for i, readings in per_agent.items():
+                self.ranges(agent_ids[i], readings)
+            for aid, p, yaw, vel in zip(agent_ids, positions_m, yaws_rad, velocities_mps, strict=True):
+                self.odometry(aid, Odometry(t_s, (p[0], p[1], p[2]), yaw, (vel[0], vel[1], vel[2]),
+                                            position_sigma_m, position_source, tick))
+            return
+        prof = PROFILE.on
+        if prof:
+            t0 = perf_ns()
+        slots, keys, rel = self._slots, self.bus.keys, self._rel_keys
+        cut = len(keys.prefix) + 1
+        tick_field: Any = UNSET if tick is None else tick
+        wall = time.monotonic()
+        with self._pub_lock:
+            # per message: (slot, kind, key, target or "", struct); the ranges first, then the odometry
+            out: list[tuple[_Slot, str, str, str, msgspec.Struct]] = []
+            add = out.append
+            for i, tid, r in zip(who, tids, rngs, strict=True):
+                if r is None:
+                    continue
+                aid = agent_ids[i]
+                slot = slots.get(aid)
+                if slot is None:
+                    continue
+                k = rel.get((aid, tid))
+                if k is None:
+                    k = rel[(aid, tid)] = (keys.range(aid, tid), "range/" + tid)
+                seqs = slot.seq
+                n = seqs.get(k[1], 0)
+                seqs[k[1]] = n + 1
+                add((slot, "range", k[0], tid, RangeMsg(v=1, t=t_s, seq=n, range_m=r, sigma_m=range_sigma_m,
+                                                        tick=tick_field)))
+            n_ranges = len(out)
+            sigma: Any = UNSET if position_sigma_m is None else position_sigma_m
+            source: Any = position_source[:32] if position_source else UNSET
+            hypot = math.hypot
+            for aid, p, yaw, vel in zip(agent_ids, positions_m, yaws_rad, velocities_mps, strict=True):
+                slot = slots.get(aid)
+                if slot is None:
+                    continue
+                f = slot.frame
+                pw = f.position_to_world(p)
+                vw = f.velocity_to_world(vel)
+                slot.speed_mps, slot.speed_wall_s = hypot(vw[0], vw[1]), wall
+                k = rel.get((aid, ""))
+                if k is None:
+                    k = rel[(aid, "")] = (keys.odom(aid), "odom")
+                seqs = slot.seq
+                n = seqs.get("odom", 0)
+                seqs["odom"] = n + 1
+                add((slot, "odom", k[0], "", OdomMsg(
+                    v=1, t=t_s, seq=n, frame="world", x=pw[0], y=pw[1], z=pw[2], yaw=f.yaw_to_world(yaw),
+                    vx=vw[0], vy=vw[1], vz=vw[2], tick=tick_field, pos_sigma_m=sigma, pos_source=source)))
+            enc = _ENCODE
+            data = [enc(item[4]) for item in out]
+            try:  # every message against its schema at once (as each would be alone: the same decoder's checks)
+                _CHECK["range"].decode(b"[" + b",".join(data[:n_ranges]) + b"]")
+                _CHECK["odom"].decode(b"[" + b",".join(data[n_ranges:]) + b"]")
+                ok = None
+            except msgspec.MsgspecError:
+                ok = [_valid(item[1], d) for item, d in zip(out, data, strict=True)]
+            pending, published = self._pending, self._published_ranges
+            for j, (slot, kind, key, tid, st) in enumerate(out):
+                if ok is not None and not ok[j]:  # the one-by-one path: published if it takes it, else refused
+                    if self._publish(slot, kind, key, to_dict(st)) and kind == "range":
+                        published.setdefault(slot.vehicle.agent_id, []).append(tid)
+                    continue
+                pending.append((key[cut:], kind, data[j], st))
+                if tid:
+                    published.setdefault(slot.vehicle.agent_id, []).append(tid)
+        if prof:
+            PROFILE.add("publish", perf_ns() - t0)
+
     def status(self, agent_id: str, status: VehicleStatus) -> None:
         """A vehicle pushed a status change: publish it now."""
         slot = self._slots.get(agent_id)
@@ -540,15 +660,11 @@ class DriverHost:
             pending, self._pending, self._pending_bytes = self._pending, [], 0
             if not pending:
                 return 0
-            chunks: list[list[tuple[str, str, bytes, Any]]] = [[]]
-            size = 0
-            for item in pending:
-                n = batch_item_size(item[0], item[2])
-                if chunks[-1] and (size + n > MAX_BATCH_BYTES - 256 or len(chunks[-1]) >= MAX_BATCH_ITEMS):
-                    chunks.append([])
-                    size = 0
-                chunks[-1].append(item)
-                size += n
+            sizes = [batch_item_size(item[0], item[2]) for item in pending]
+            if sum(sizes) <= MAX_BATCH_BYTES - 256 and len(pending) <= MAX_BATCH_ITEMS:
+                chunks = [pending]  # (what the loop below gives when everything fits in one batch)
+            else:
+                chunks = self._chunks(pending, sizes)
             seqs = list(range(self._batch_seq, self._batch_seq + len(chunks)))
             self._batch_seq += len(chunks)
         key = self.bus.keys.batch_telemetry(self.host_id)
@@ -560,6 +676,19 @@ class DriverHost:
             except Exception as exc:  # noqa: BLE001 - a failed batch must not stop the host
                 log.warning("not publishing a telemetry batch of %d messages: %s", len(chunk), exc)
         return len(chunks)
+
+    @staticmethod
+    def _chunks(pending: list[_Pending], sizes: list[int]) -> list[list[_Pending]]:
+        """``pending`` in batches of at most ``MAX_BATCH_BYTES`` - 256 bytes and ``MAX_BATCH_ITEMS`` items."""
+        chunks: list[list[_Pending]] = [[]]
+        size = 0
+        for item, n in zip(pending, sizes, strict=True):
+            if chunks[-1] and (size + n > MAX_BATCH_BYTES - 256 or len(chunks[-1]) >= MAX_BATCH_ITEMS):
+                chunks.append([])
+                size = 0
+            chunks[-1].append(item)
+            size += n
+        return chunks
 
     def _publish_status(self, slot: _Slot, st: VehicleStatus, now_s: float) -> None:
         slot.last_status = st

@@ -305,6 +305,7 @@ class SitlLink(Link):
         self._next_due_s = -math.inf
         """No vehicle of this link has a deadline or a timer before this [s, host clock] (it may be earlier)."""
         self._by_name: dict[str, list[SitlVehicle]] = {}
+        self._alike: tuple[int, bool] | None = None
 
     @property
     def world_or_none(self) -> SimWorld | None:
@@ -391,6 +392,10 @@ class SitlLink(Link):
             queue.clear()  # (what the steps just now assigned: what they sent)
 
     def _on_tick(self) -> None:
+        push = getattr(self.context.sink, "telemetry_tick", None)
+        if push is not None and self._measures_alike():
+            self._on_tick_at_once(push)
+            return
         with self.lock:
             measured = [(aid, v._measure()) for aid, v in self.vehicles.items()]
         sink = self.context.sink
@@ -402,6 +407,36 @@ class SitlLink(Link):
         for aid, m in measured:
             if m is not None:
                 sink.odometry(aid, m[0])
+
+    def _measures_alike(self) -> bool:
+        """Every vehicle measures as :meth:`SitlVehicle._measure` does (not a subclass that measures otherwise)."""
+        n = len(self.vehicles)
+        if self._alike is None or self._alike[0] != n:
+            self._alike = (n, all(type(v)._measure is SitlVehicle._measure for v in self.vehicles.values()))
+        return self._alike[1]
+
+    def _on_tick_at_once(self, push: Any) -> None:
+        """:meth:`_on_tick` for the whole link at once: what every vehicle's :meth:`SitlVehicle._measure` gives,
+        pushed in one :meth:`DriverHost.telemetry_tick` (ranges first, then odometry, as one by one). One clock
+        reading stamps the tick (one by one, each vehicle read the clock: the same instant on the world's clock,
+        microseconds apart on a wall clock)."""
+        with self.lock:
+            w = self.world
+            vs = [v for v in self.vehicles.values() if v._connected]
+            if not vs:
+                return
+            names = [v._name for v in vs]
+            t = self.context.clock()
+            pos, vel, yaw = w.kinematics(names)
+            pos_l, vel_l = pos.tolist(), vel.tolist()
+            yaw_l = [v._native.yaw_to_vehicle(float(y)) for v, y in zip(vs, yaw, strict=True)]
+            for j, v in enumerate(vs):
+                if not v._native.is_identity:
+                    pos_l[j] = list(v._native.position_to_vehicle(tuple(pos_l[j])))
+                    vel_l[j] = list(v._native.velocity_to_vehicle(tuple(vel_l[j])))
+            ranges = w.sense_many(names)
+            tick, sigma = w.tick, w.range_noise_m
+        push(t, [v.agent_id for v in vs], pos_l, yaw_l, vel_l, ranges, sigma, tick, 0.0, "simulation")
 
 
 register_link("sitl")(SitlLink)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import operator
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -295,14 +295,15 @@ class SimWorld:
             v = vl[i]
             d = v.__dict__
             p, vel = d["position_m"], d["velocity_mps"]
-            if not v.flying:
+            if not v.flying and _is_vec3(p) and _is_vec3(vel):
                 c = _GROUND
-                if _is_vec3(p) and p is not pv[i]:
+                if p is not pv[i]:
                     P[i] = p
                     object.__setattr__(v, "position_m", pv[i])
                 if vel is not vv[i]:
-                    object.__setattr__(v, "velocity_mps", vv[i])  # (zeroed by the step, as integrate does)
-            elif (v.landing or v.body_mps is not None or v.climb_to_m is not None
+                    V[i] = vel  # (zeroed by the next step, as integrate does)
+                    object.__setattr__(v, "velocity_mps", vv[i])
+            elif (not v.flying or v.landing or v.body_mps is not None or v.climb_to_m is not None
                   or not (_is_vec3(p) and _is_vec3(vel) and _is_vec3(d["commanded_mps"]))):
                 c = _SLOW
             else:
@@ -430,6 +431,78 @@ class SimWorld:
             dropped = self.dropout_probability > 0 and float(self._drop_rng.random()) < self.dropout_probability
             out.append(RangeSample(tid, None if dropped else abs(d + noise), self.range_noise_m, self.tick, self.t_s))
         return out
+
+    def sense_many(self, agent_ids: Sequence[str]) -> tuple[list[int], list[str], list[float | None]]:
+        """``[self.sense(a) for a in agent_ids]`` at once, flattened: per reading, the index in ``agent_ids`` of
+        the agent, the target, and the range [m] (None: dropped out), in the order :meth:`sense` would give them
+        one agent after the other, with the same draws and the same arithmetic (every reading's ``sigma_m`` is
+        :attr:`range_noise_m`, its tick and time the current ones)."""
+        plan = self._sense_plan(agent_ids)
+        agent_ix, target_ix, tids = plan[1], plan[2], plan[3]
+        n = len(tids)
+        if n == 0:
+            return [], [], []
+        xy = self._positions(agent_ids)[:, :2]
+        tp = np.array([t.position_m for t in self.targets.values()], dtype=float).reshape(-1, 2)
+        d = xy[agent_ix] - tp[target_ix]
+        r = np.sqrt(np.vecdot(d, d))  # = np.linalg.norm of each row: the same dot product, then sqrt
+        sigma, p_drop = self.range_noise_m, self.dropout_probability
+        noise = self._noise_rng.normal(0.0, sigma, size=n) if sigma > 0 else 0.0
+        out: list[float | None] = np.abs(r + noise).tolist()
+        if p_drop > 0:
+            for i in np.flatnonzero(self._drop_rng.random(size=n) < p_drop).tolist():
+                out[i] = None
+        return plan[4], tids, out
+
+    def _sense_plan(self, agent_ids: Sequence[str]) -> tuple[Any, ...]:
+        """Who senses what (agent and target indices, in :meth:`sense`'s order), kept while the agents, their
+        ``range_targets`` entries and the targets stay the same."""
+        entries = list(map(self.range_targets.get, agent_ids))
+        plan = getattr(self, "_plan", None)
+        if (plan is not None and plan[0] == len(self.targets) and len(plan[5]) == len(entries)
+                and plan[6] == agent_ids and all(map(operator.is_, entries, plan[5]))):
+            return plan
+        order = {tid: j for j, tid in enumerate(self.targets)}
+        who: list[int] = []
+        tids: list[str] = []
+        for i, (a, wanted) in enumerate(zip(agent_ids, entries, strict=True)):
+            for tid in self._sensed_targets(a, wanted):
+                who.append(i)
+                tids.append(tid)
+        plan = (len(self.targets), np.array(who, dtype=np.intp), np.array([order[t] for t in tids], dtype=np.intp),
+                tids, who, entries, list(agent_ids))
+        self._plan = plan
+        return plan
+
+    def kinematics(self, agent_ids: Sequence[str]) -> tuple[FloatArray, FloatArray, list[float]]:
+        """Positions [m] and velocities [m/s] (world frame, one row per agent) and headings [rad] of
+        ``agent_ids``, read now: the vehicles' ``position_m``, ``velocity_mps`` and ``yaw_rad``."""
+        return self._positions(agent_ids), self._positions(agent_ids, "velocity_mps"), \
+            [self.vehicles[a].yaw_rad for a in agent_ids]
+
+    def _positions(self, agent_ids: Sequence[str], attr: str = "position_m") -> FloatArray:
+        """The ``position_m`` (or ``velocity_mps``) of ``agent_ids`` as rows, read now."""
+        if self._fast:
+            self._sync()
+        if not self._fast:
+            return np.array([getattr(self.vehicles[a], attr) for a in agent_ids], dtype=float).reshape(-1, 3)
+        rows = self._rows_of(agent_ids)
+        out = (self._P if attr == "position_m" else self._V)[rows]
+        if self._slow:  # the vehicles stepped one by one have arrays of their own
+            vl = self._vlist
+            for j, i in enumerate(rows.tolist()):
+                if self._cat[i] == _SLOW:
+                    out[j] = getattr(vl[i], attr)
+        return out
+
+    def _rows_of(self, agent_ids: Sequence[str]) -> NDArray[np.intp]:
+        cached = getattr(self, "_rows_cache", None)
+        if cached is not None and cached[0] == agent_ids and cached[2] is self._vlist:
+            return cached[1]
+        ix = {k: i for i, k in enumerate(self._keys)}
+        rows = np.array([ix[a] for a in agent_ids], dtype=np.intp)
+        self._rows_cache = (list(agent_ids), rows, self._vlist)
+        return rows
 
     def _sensed_targets(self, agent_id: str, wanted: tuple[str, ...] | None) -> Iterable[str]:
         """The targets ``agent_id`` senses, in the order of :attr:`targets` (the order the noise and dropout
