@@ -41,7 +41,7 @@ from msgspec import UNSET
 
 from groundstation.bus import Bus, shard_of_token
 from groundstation.core.failsafe import Action, Command, CommandGate
-from groundstation.core.frames import IDENTITY, VehicleFrame
+from groundstation.core.frames import IDENTITY, VehicleFrame, wrap_angle
 from groundstation.drivers.base import (
     DriverError,
     LandedState,
@@ -126,6 +126,11 @@ class _Slot:
     speed_mps: float | None = None
     """Horizontal speed of the latest odometry [m/s, world frame], and when it came [s, ``time.monotonic``]."""
     speed_wall_s: float = -1e18
+    identity: bool = False
+    """``frame`` is the identity (vehicle frame = world frame)."""
+
+    def __post_init__(self) -> None:
+        self.identity = self.frame.is_identity
 
 
 class DriverHost:
@@ -608,8 +613,10 @@ class DriverHost:
                 if slot is None:
                     continue
                 f = slot.frame
-                pw = f.position_to_world(p)
-                vw = f.velocity_to_world(vel)
+                if slot.identity:  # (what the frame's methods give for floats, without the calls)
+                    pw, vw, yaw_w = p, vel, wrap_angle(yaw)
+                else:
+                    pw, vw, yaw_w = f.position_to_world(p), f.velocity_to_world(vel), f.yaw_to_world(yaw)
                 slot.speed_mps, slot.speed_wall_s = hypot(vw[0], vw[1]), wall
                 k = rel.get((aid, ""))
                 if k is None:
@@ -618,7 +625,7 @@ class DriverHost:
                 n = seqs.get("odom", 0)
                 seqs["odom"] = n + 1
                 add((slot, "odom", k[0], "", OdomMsg(
-                    v=1, t=t_s, seq=n, frame="world", x=pw[0], y=pw[1], z=pw[2], yaw=f.yaw_to_world(yaw),
+                    v=1, t=t_s, seq=n, frame="world", x=pw[0], y=pw[1], z=pw[2], yaw=yaw_w,
                     vx=vw[0], vy=vw[1], vz=vw[2], tick=tick_field, pos_sigma_m=sigma, pos_source=source)))
             enc = _ENCODE
             data = [enc(item[4]) for item in out]

@@ -429,11 +429,14 @@ class SitlLink(Link):
             t = self.context.clock()
             pos, vel, yaw = w.kinematics(names)
             pos_l, vel_l = pos.tolist(), vel.tolist()
-            yaw_l = [v._native.yaw_to_vehicle(float(y)) for v, y in zip(vs, yaw, strict=True)]
-            for j, v in enumerate(vs):
-                if not v._native.is_identity:
-                    pos_l[j] = list(v._native.position_to_vehicle(tuple(pos_l[j])))
-                    vel_l[j] = list(v._native.velocity_to_vehicle(tuple(vel_l[j])))
+            if all(v._native.is_identity for v in vs):  # (the frames' methods give these floats as they are)
+                yaw_l = [wrap_angle(float(y)) for y in yaw]
+            else:
+                yaw_l = [v._native.yaw_to_vehicle(float(y)) for v, y in zip(vs, yaw, strict=True)]
+                for j, v in enumerate(vs):
+                    if not v._native.is_identity:
+                        pos_l[j] = list(v._native.position_to_vehicle(tuple(pos_l[j])))
+                        vel_l[j] = list(v._native.velocity_to_vehicle(tuple(vel_l[j])))
             ranges = w.sense_many(names)
             tick, sigma = w.tick, w.range_noise_m
         push(t, [v.agent_id for v in vs], pos_l, yaw_l, vel_l, ranges, sigma, tick, 0.0, "simulation")

@@ -640,6 +640,17 @@ class SimWorld:
 
     def truth(self) -> dict[str, object]:
         """Ground truth of the current tick, shaped as the ``truth`` bus payload (without v/t/seq)."""
+        if self._fast:
+            self._sync()
+        if self._fast and len(self._keys) > 8:  # (the same floats, read as rows)
+            tp = np.array([t.position_m for t in self.targets.values()], dtype=float).reshape(-1, 2).tolist()
+            return {
+                "tick": self.tick,
+                "targets": {tid: {"x": x, "y": y} for tid, (x, y) in zip(self.targets, tp, strict=True)},
+                "agents": {aid: {"x": x, "y": y, "z": z}
+                           for aid, (x, y, z) in zip(self._keys, self._positions(self._keys).tolist(), strict=True)},
+                "jumped": self.jumping_now(),
+            }
         return {
             "tick": self.tick,
             "targets": {tid: {"x": float(t.position_m[0]), "y": float(t.position_m[1])}
