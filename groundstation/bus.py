@@ -61,6 +61,8 @@ log = logging.getLogger("groundstation.bus")
 
 Handler = Callable[[str, dict[str, str], dict[str, Any]], None]
 """``handler(kind, ids, msg)``: ``kind`` as in :meth:`Keys.classify`, ``ids`` the ids in the key."""
+BatchHandler = Callable[[list[tuple[str, dict[str, str], dict[str, Any]]]], None]
+"""Gets a batch's valid items at once, each ``(kind, ids, msg)`` as :data:`Handler` would get it alone."""
 
 _MEMO_SIZE = 2048
 _published = threading.local()
@@ -470,9 +472,11 @@ class Bus:
         return entries
 
     def _deliver_batch(self, kind: str, key: str, ids: dict[str, str], payload: bytes, handler: Handler,
-                       kinds: frozenset[str] | None, t0: int | None) -> None:
+                       kinds: frozenset[str] | None, t0: int | None,
+                       batch_handler: BatchHandler | None = None) -> None:
         """Each item of a batch to ``handler`` as if it had come alone on its own key (``ids`` with the batch's
-        ``host``, and ``sid`` when signed); a bad item is rejected under its own key, the others stand."""
+        ``host``, and ``sid`` when signed); a bad item is rejected under its own key, the others stand.
+        With ``batch_handler``, the valid items go to it in one call instead, in the batch's order."""
         try:
             entries = self._decode_batch(kind, key, payload)
         except ProtocolError as exc:
@@ -484,6 +488,7 @@ class Bus:
         if t0 is not None:
             t1 = perf_ns()
             PROFILE.add("decode", t1 - t0, len(entries))
+        items: list[tuple[str, dict[str, str], dict[str, Any]]] = []
         for e in entries:
             if e.error is not None:
                 self.reject(f"{self.keys.prefix}/{e.key}", e.error.reason,
@@ -491,16 +496,25 @@ class Bus:
                 continue
             if kinds is not None and e.kind not in kinds:
                 continue
+            if batch_handler is not None:
+                items.append((e.kind, {**e.ids, **extra}, e.msg))  # type: ignore[arg-type]
+                continue
             try:
                 handler(e.kind, {**e.ids, **extra}, e.msg)  # type: ignore[arg-type]
             except Exception:  # a handler bug must not kill Zenoh's thread
                 self.stats.handler_errors += 1
                 log.exception("%s: handler for %s (in the batch on %s) failed", self.name, e.key, key)
+        if batch_handler is not None and items:
+            try:
+                batch_handler(items)
+            except Exception:  # a handler bug must not kill Zenoh's thread
+                self.stats.handler_errors += 1
+                log.exception("%s: batch handler for the batch on %s failed", self.name, key)
         if t0 is not None:
             PROFILE.add("apply" if kind == "cmd_batch" else "ingest", perf_ns() - t1, len(entries))
 
     def subscribe(self, key_expr: str, handler: Handler, kinds: frozenset[str] | None = None,
-                  require_signed: bool = False) -> None:
+                  require_signed: bool = False, batch_handler: BatchHandler | None = None) -> None:
         """Deliver every valid sample under ``key_expr`` to ``handler(kind, ids, msg)``.
 
         kinds: if given, samples of other kinds are skipped unread (neither received nor rejected);
@@ -509,7 +523,9 @@ class Bus:
         the handler gets the signer's session id as ``ids["sid"]``.
         Batches (``<p>/batch/<host>/telemetry``, ``<p>/batch/<host>/cmd``; docs/protocol.md): each item is
         handed over as the message it carries, with the kind and ids of its own key plus ``ids["host"]``;
-        ``kinds`` then filters the items.
+        ``kinds`` then filters the items. ``batch_handler(items)``, when given, gets a batch's valid items at
+        once, as a list of ``(kind, ids, msg)`` (a receiver that takes a lock per message takes it once a batch);
+        single messages still go to ``handler``.
         """
         verifier = self.verifier
         if require_signed and verifier is None:
@@ -544,7 +560,7 @@ class Bus:
                     return
                 ids = {**ids, "sid": sid}
             if batch:
-                self._deliver_batch(kind, key, ids, payload, handler, kinds, t0 if prof else None)
+                self._deliver_batch(kind, key, ids, payload, handler, kinds, t0 if prof else None, batch_handler)
                 return
             try:
                 msg = self._decode(kind, key, payload)

@@ -441,7 +441,8 @@ class Service:
                 self.bus.subscribe(f"{keys.prefix}/agent/{aid}/**", self._on_agent_msg, kinds=telemetry)
         else:
             self.bus.subscribe(keys.all_agents(), self._on_agent_msg, kinds=telemetry)
-        self.bus.subscribe(keys.all_batch_telemetry(), self._on_agent_msg, kinds=frozenset({"odom", "range", "status"}))
+        self.bus.subscribe(keys.all_batch_telemetry(), self._on_agent_msg, kinds=frozenset({"odom", "range", "status"}),
+                           batch_handler=self._on_agent_batch)
         self.bus.watch_presence(keys.all_alive_agents(), self._on_presence)
         if self.cfg.service.mode == "lockstep":
             self.bus.subscribe(keys.clock(), self._on_clock)
@@ -569,76 +570,91 @@ class Service:
         return (ref[0], ref[1], self.cfg.dt_s) if ref is not None else (None, None, self.cfg.dt_s)
 
     def _on_agent_msg(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+        """One telemetry message (odometry, a range, a status) of an agent, on its own key."""
+        now = self.clock()
+        with self._lock:
+            self._take_agent_msg(kind, ids, msg, now)
+            self._odom_cond.notify_all()
+
+    def _on_agent_batch(self, items: list[tuple[str, dict[str, str], dict[str, Any]]]) -> None:
+        """A telemetry batch's valid items, in its order: each as :meth:`_on_agent_msg` takes it alone, under one
+        taking of the lock and with one wake-up of the loop (not one per item: 2000 at 1000 agents), all at the
+        batch's receipt time."""
+        now = self.clock()
+        with self._lock:
+            for kind, ids, msg in items:
+                try:
+                    self._take_agent_msg(kind, ids, msg, now)
+                except Exception:  # one item's bug must not lose the rest of the batch
+                    log.exception("telemetry item %s %s failed", kind, ids)
+            self._odom_cond.notify_all()
+
+    def _take_agent_msg(self, kind: str, ids: dict[str, str], msg: dict[str, Any], now: float) -> None:
+        """:meth:`_on_agent_msg`'s work, under the lock, received at ``now`` [s, the service's clock]."""
         aid = ids["agent"]
         if aid in self._foreign_agents or (kind == "range" and ids["target"] in self._foreign_targets):
             return  # another shard's (for an outside agent: a range to another shard's target joins nothing here)
-        now = self.clock()
-        with self._lock:
-            keys = self.bus.keys
-            key = keys.range(aid, ids["target"]) if kind == "range" else f"{keys.prefix}/agent/{aid}/{kind}"
-            tr = self._track(aid, key, kind)
-            if tr is None:
+        keys = self.bus.keys
+        key = keys.range(aid, ids["target"]) if kind == "range" else f"{keys.prefix}/agent/{aid}/{kind}"
+        tr = self._track(aid, key, kind)
+        if tr is None:
+            return
+        tr.last_seen_s = now
+        tr.ever_seen = True
+        ref_s, clock_tick, tick_s = self._reference()
+        if kind == "odom":
+            host = ids.get("host")  # answer in the form it was sent: a batch's agents get a command batch
+            if host is None:
+                self._cmd_host.pop(aid, None)
+            elif self._cmd_host.get(aid) != host:
+                self._cmd_host[aid] = host
+            self._odom_since_step.add(aid)  # (rejected or not: the real-time round does not wait for it)
+            v = tr.gate.odom(msg["t"], msg["x"], msg["y"], ref_s, msg.get("tick"), clock_tick, tick_s)
+            if v.reason not in ("tick_ahead", "tick_behind"):
+                tr.rx_odom_ticks.append(msg.get("tick"))
+            if not v.ok:
+                self._reject(tr, key, v, "odometry", target=tr.team, tick=msg.get("tick"))
                 return
-            tr.last_seen_s = now
-            tr.ever_seen = True
-            ref_s, clock_tick, tick_s = self._reference()
-            if kind == "odom":
-                host = ids.get("host")  # answer in the form it was sent: a batch's agents get a command batch
-                if host is None:
-                    self._cmd_host.pop(aid, None)
-                elif self._cmd_host.get(aid) != host:
-                    self._cmd_host[aid] = host
-                self._odom_since_step.add(aid)  # (rejected or not: the real-time round does not wait for it)
-                v = tr.gate.odom(msg["t"], msg["x"], msg["y"], ref_s, msg.get("tick"), clock_tick, tick_s)
-                if v.reason not in ("tick_ahead", "tick_behind"):
-                    tr.rx_odom_ticks.append(msg.get("tick"))
-                if not v.ok:
-                    self._reject(tr, key, v, "odometry", target=tr.team, tick=msg.get("tick"))
-                    self._odom_cond.notify_all()
-                    return
-                if v.note is not None:
-                    if v.note != POSITION_REANCHORED:
-                        tr.history.clear()  # the agent's clock changed: its old samples are on another
-                    if (aid, v.note) not in self._reported:  # (once per agent: later ones are logged only)
-                        self._reported.add((aid, v.note))
-                        self._event(f"agent {aid!r}: {v.detail}", v.note, level="warning", agent=aid,
-                                    target=tr.team, tick=msg.get("tick"))
-                    else:
-                        log.debug("agent %r: %s", aid, v.detail)
-                tr.odom, tr.odom_rx_s = msg, now
-                tr.history.add(msg["t"], msg["x"], msg["y"], msg["vx"], msg["vy"])
-                tr.has_odometry = True
-                self._maybe_join(tr)
-                self._odom_cond.notify_all()
-            elif kind == "range":
-                tid = ids["target"]
-                if tid not in self.teams:
-                    self.bus.reject(self.bus.keys.range(aid, tid), "unknown_target",
-                                    f"range from agent {aid!r} to target {tid!r}, which is not in the config")
-                    return
-                if self.teams[tid].virtual is not None:
-                    self.bus.reject(self.bus.keys.range(aid, tid), "virtual_target",
-                                    f"range from agent {aid!r} to target {tid!r}, which is virtual: the service "
-                                    "computes its ranges from odometry (join its team with status.target)")
-                    return
-                v = tr.gate.range(msg["t"], msg["range_m"], ref_s, msg.get("tick"), clock_tick, tick_s)
-                if v.reason not in ("tick_ahead", "tick_behind"):
-                    tr.rx_range_ticks.setdefault(tid, deque(maxlen=16)).append(msg.get("tick"))
-                if not v.ok:
-                    self._reject(tr, key, v, f"range to {tid!r}", target=tid, tick=msg.get("tick"))
-                    self._odom_cond.notify_all()
-                    return
-                tr.ranges[tid] = (msg, now)
-                self._odom_cond.notify_all()
-                if tr.wants is None:
-                    tr.wants = tid
-                self._maybe_join(tr)
-            elif kind == "status":
-                tr.status = msg
-                want = msg.get("target")
-                if want in self.teams and tr.team is None:
-                    tr.wants = want
-                self._maybe_join(tr)
+            if v.note is not None:
+                if v.note != POSITION_REANCHORED:
+                    tr.history.clear()  # the agent's clock changed: its old samples are on another
+                if (aid, v.note) not in self._reported:  # (once per agent: later ones are logged only)
+                    self._reported.add((aid, v.note))
+                    self._event(f"agent {aid!r}: {v.detail}", v.note, level="warning", agent=aid,
+                                target=tr.team, tick=msg.get("tick"))
+                else:
+                    log.debug("agent %r: %s", aid, v.detail)
+            tr.odom, tr.odom_rx_s = msg, now
+            tr.history.add(msg["t"], msg["x"], msg["y"], msg["vx"], msg["vy"])
+            tr.has_odometry = True
+            self._maybe_join(tr)
+        elif kind == "range":
+            tid = ids["target"]
+            if tid not in self.teams:
+                self.bus.reject(self.bus.keys.range(aid, tid), "unknown_target",
+                                f"range from agent {aid!r} to target {tid!r}, which is not in the config")
+                return
+            if self.teams[tid].virtual is not None:
+                self.bus.reject(self.bus.keys.range(aid, tid), "virtual_target",
+                                f"range from agent {aid!r} to target {tid!r}, which is virtual: the service "
+                                "computes its ranges from odometry (join its team with status.target)")
+                return
+            v = tr.gate.range(msg["t"], msg["range_m"], ref_s, msg.get("tick"), clock_tick, tick_s)
+            if v.reason not in ("tick_ahead", "tick_behind"):
+                tr.rx_range_ticks.setdefault(tid, deque(maxlen=16)).append(msg.get("tick"))
+            if not v.ok:
+                self._reject(tr, key, v, f"range to {tid!r}", target=tid, tick=msg.get("tick"))
+                return
+            tr.ranges[tid] = (msg, now)
+            if tr.wants is None:
+                tr.wants = tid
+            self._maybe_join(tr)
+        elif kind == "status":
+            tr.status = msg
+            want = msg.get("target")
+            if want in self.teams and tr.team is None:
+                tr.wants = want
+            self._maybe_join(tr)
 
     def _join(self, tr: AgentTrack, target_id: str) -> None:
         team = self.teams[target_id]

@@ -113,15 +113,29 @@ def test_batched_and_single_mixed_in_one_run_give_the_same_commands(single: dict
     assert res["commands"] == single["commands"]
 
 
-def test_a_bad_item_is_rejected_alone() -> None:
+@pytest.mark.parametrize("at_once", [False, True], ids=["item_by_item", "batch_handler"])
+def test_a_bad_item_is_rejected_alone(at_once: bool) -> None:
     """A batch with one item that breaks the contract: that item is rejected under its own key (counted, logged),
-    the others reach the handler as if they had come alone."""
+    the others reach the handler as if they had come alone; with a ``batch_handler``, in one call, in order."""
     a, b = loopback_pair()
     keys = Keys()
     got: list[tuple[str, dict[str, str], dict[str, Any]]] = []
+    calls: list[int] = []
+
+    def at_once_handler(items: list[tuple[str, dict[str, str], dict[str, Any]]]) -> None:
+        calls.append(len(items))
+        got.extend(items)
+
+    def never(kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+        raise AssertionError(f"a batch item went to the per-item handler: {kind} {ids}")
+
     with Bus(a, keys, name="svc") as svc, Bus(b, keys, name="drv") as drv:
-        svc.subscribe(keys.all_batch_telemetry(), lambda kind, ids, msg: got.append((kind, ids, msg)),
-                      kinds=frozenset({"odom", "range"}))
+        if at_once:
+            svc.subscribe(keys.all_batch_telemetry(), never, kinds=frozenset({"odom", "range"}),
+                          batch_handler=at_once_handler)
+        else:
+            svc.subscribe(keys.all_batch_telemetry(), lambda kind, ids, msg: got.append((kind, ids, msg)),
+                          kinds=frozenset({"odom", "range"}))
         time.sleep(0.3)
         odom = {"v": 1, "t": 1.0, "seq": 0, "x": 1.0, "y": 2.0, "z": 1.0, "yaw": 0.0, "vx": 0.0, "vy": 0.0,
                 "vz": 0.0}
@@ -144,6 +158,9 @@ def test_a_bad_item_is_rejected_alone() -> None:
         assert svc.stats.rejected_by_reason == {"out_of_range": 1, "bad_key": 1}
         assert svc.stats.received == 5
         assert svc.last_rejection is not None
+        assert svc.stats.handler_errors == 0
+        if at_once:
+            assert calls == [2]
 
 
 def test_a_forged_command_batch_is_not_flown() -> None:
