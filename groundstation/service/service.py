@@ -212,18 +212,18 @@ class _TeamStep:
 
     team: Team
     active: list[AgentTrack]
-    pos: np.ndarray
+    pos: list[list[float]]
     """(n, 2) the active agents' latest positions [m, world xy]."""
     out: list[tuple[str, str, dict[str, Any]]]
     """The team's messages of the step (appended to in order)."""
     label: int
     tick_field: dict[str, int]
-    pos_at_range: np.ndarray | None = None
+    pos_at_range: list[Any] | None = None
     """(n, 2) each agent where it was when its range was taken [m] (a batched update's input)."""
-    rng: np.ndarray | None = None
+    rng: list[float] | None = None
     """(n,) ranges [m], NaN: none."""
     sigma_m: float = 0.0
-    range_t_s: np.ndarray | None = None
+    range_t_s: list[float] | None = None
     """(n,) each range's measurement time [s, service clock], or None (all at the step's time)."""
     batched: bool = False
     """Its estimator update is due and goes in the step's one batched call."""
@@ -292,6 +292,9 @@ class Service:
         self._foreign_targets = frozenset(t.id for t in cfg.targets if t.id not in owned)
         self._foreign_agents = frozenset(a for t in cfg.targets if t.id not in owned for a in t.agents)
         """Another shard's targets and configured agents: ignored here."""
+        self._had_outside = False
+        """An outside (not configured) agent has been tracked: only then do teams check ranges against their
+        estimate."""
         self.agents: dict[str, AgentTrack] = {a.id: self._new_track(a.id, True) for a in cfg.agents
                                               if a.id not in self._foreign_agents}
         self.rejected_by_reason: Counter[str] = Counter()
@@ -416,10 +419,12 @@ class Service:
             vel = res.velocity_mps.tolist()
             yaw = res.yaw_rad.tolist()
             for j, p in enumerate(group):
-                got[id(p)] = ([tuple(v) for v in vel[j]], yaw[j], res.boost_changed[j])  # type: ignore[misc]
+                got[id(p)] = (vel[j], yaw[j], res.boost_changed[j])  # type: ignore[misc]
         return got
 
     def _new_track(self, agent_id: str, configured: bool) -> AgentTrack:
+        if not configured:
+            self._had_outside = True
         return AgentTrack(agent_id, configured=configured, gate=AgentGate(self.plausibility))
 
     def input_report(self) -> dict[str, Any]:
@@ -855,23 +860,25 @@ class Service:
                                         "it flies again", "failsafe_agent_lost_resume", target=tid, tick=tick)
                 if not active:
                     continue
-                pos = np.array([[tr.odom["x"], tr.odom["y"]] for tr in active])  # type: ignore[index]
+                # (plain lists here, arrays only where an estimator or the controller takes them: a few small
+                # numpy arrays a team cost more than the rest of its gathering)
+                pos = [[tr.odom["x"], tr.odom["y"]] for tr in active]  # type: ignore[index]
                 # the tick the outputs answer: lockstep's, or in real time the newest SITL tick seen (if any)
                 label = tick if tick is not None else max(
                     (tr.odom.get("tick", -1) for tr in active), default=-1)  # type: ignore[union-attr]
                 if label < 0 and vtick is not None:
                     label = vtick  # no SITL tick: a virtual target's team is labelled with its tick
                 tick_field = {"tick": label} if label is not None and label >= 0 else {}
-                rng = np.full(len(active), np.nan)
-                pos_at_range = pos.copy()  # each agent where it was when its range was taken
+                rng = [math.nan] * len(active)
+                pos_at_range: list[Any] = list(pos)  # each agent where it was when its range was taken
                 # real time: each range's measurement time on the service's clock (the sender's t plus the
                 # offset its gate learnt: clock offset and least latency), so a late range (a camera's) is
                 # used as of when it was taken, not as of now (issue 11 part 3); lockstep: all at the tick
-                range_t = np.full(len(active), now) if tick is None and team.takes_range_times else None
+                range_t = [now] * len(active) if tick is None and team.takes_range_times else None
                 sigma = 0.0
                 new_range = False
                 # (only a team with an outside agent checks ranges against its estimate)
-                trusted = (self._trusted_estimate(team) if team.virtual is None
+                trusted = (self._trusted_estimate(team) if team.virtual is None and self._had_outside
                            and not all(tr.configured for tr in active) else None)
                 for i, tr in enumerate(active):
                     got = tr.ranges.get(tid)
@@ -905,7 +912,7 @@ class Service:
                 # lockstep: once per tick, even when every range dropped out (the estimator then
                 # predicts and its health figure falls); real time: only on new ranges, so that
                 # a range is never counted twice
-                if int(np.count_nonzero(np.isfinite(rng))) >= 2 or team.ranged_s is None:
+                if sum(map(math.isfinite, rng)) >= 2 or team.ranged_s is None:
                     team.ranged_s = now  # (from the first step: a team that never ranged starts its clock)
                 due = bool(new_range or tick is not None or team.estimate is None)
                 if due and team.batch_row is not None and self._batch is not None:  # updated with the others below
@@ -915,10 +922,12 @@ class Service:
                 if due:
                     if prof:
                         t_est = perf_ns()
+                    pos_a, rng_a = np.array(pos_at_range, dtype=float), np.array(rng, dtype=float)
                     if range_t is not None:
-                        team.estimate = team.estimator.update(pos_at_range, rng, now, sigma, range_t_s=range_t)
+                        team.estimate = team.estimator.update(pos_a, rng_a, now, sigma,
+                                                              range_t_s=np.array(range_t, dtype=float))
                     else:
-                        team.estimate = team.estimator.update(pos_at_range, rng, now, sigma)
+                        team.estimate = team.estimator.update(pos_a, rng_a, now, sigma)
                     if prof:
                         est_ns += perf_ns() - t_est
                     # ids now: the indices refer to this step's list of active agents
@@ -955,7 +964,8 @@ class Service:
                 }))
                 got = batched_cmds.get(id(p))
                 if got is None:
-                    tc = team_commands(k, pos, [float(tr.odom["z"]) for tr in active],  # type: ignore[index]
+                    tc = team_commands(k, np.array(pos, dtype=float),
+                                       [float(tr.odom["z"]) for tr in active],  # type: ignore[index]
                                        s_hat, est.health, team.boost, cfg.controller,
                                        [self._limits.get(tr.id, cfg.limits) for tr in active], step_s,
                                        [self._last_velocity.get(tr.id) for tr in active], est.velocity_mps,
