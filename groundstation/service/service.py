@@ -326,6 +326,11 @@ class Service:
         self._clock_q: queue.Queue[dict[str, Any]] = queue.Queue()
         self._odom_cond = threading.Condition(self._lock)
         self._odom_since_step: set[str] = set()
+        self._round_ids: frozenset[str] | None = None
+        """The agents a real-time round waits for (:meth:`_round_state`), None: to be worked out again (an agent
+        came or went, joined or left a team, sent its first odometry)."""
+        self._round_have = 0
+        """How many of :attr:`_round_ids` are in :attr:`_odom_since_step`."""
         self._seq: dict[str, int] = {}
         self._cmd_host: dict[str, str] = {}
         """Agent -> the driver host whose telemetry batch brought its latest odometry: its commands go in that
@@ -554,6 +559,7 @@ class Service:
         self.rejected_by_agent.pop(agent_id, None)
         self._reported = {t for t in self._reported if t[0] != agent_id}
         self._odom_since_step.discard(agent_id)
+        self._round_ids = None
         log.info("agent %r forgotten (%s)", agent_id, why)
 
     def _forget_idle(self, now: float) -> None:
@@ -613,7 +619,10 @@ class Service:
                 self._cmd_host.pop(aid, None)
             elif self._cmd_host.get(aid) != host:
                 self._cmd_host[aid] = host
-            self._odom_since_step.add(aid)  # (rejected or not: the real-time round does not wait for it)
+            if aid not in self._odom_since_step:  # (rejected or not: the real-time round does not wait for it)
+                self._odom_since_step.add(aid)
+                if self._round_ids is not None and aid in self._round_ids:
+                    self._round_have += 1
             v = tr.gate.odom(msg["t"], msg["x"], msg["y"], ref_s, msg.get("tick"), clock_tick, tick_s)
             if v.reason not in ("tick_ahead", "tick_behind"):
                 tr.rx_odom_ticks.append(msg.get("tick"))
@@ -629,6 +638,8 @@ class Service:
                                 target=tr.team, tick=msg.get("tick"))
                 else:
                     log.debug("agent %r: %s", aid, v.detail)
+            if tr.odom is None:
+                self._round_ids = None  # its first odometry: the round waits for it from now on
             tr.odom, tr.odom_rx_s = msg, now
             tr.history.add(msg["t"], msg["x"], msg["y"], msg["vx"], msg["vy"])
             tr.has_odometry = True
@@ -666,6 +677,7 @@ class Service:
         tr.team = target_id
         if tr.id not in team.members:
             team.members.append(tr.id)
+            self._round_ids = None
         self._event(f"agent {tr.id!r} joined the team of target {target_id!r}", "agent_joined", agent=tr.id,
                     target=target_id)
 
@@ -683,6 +695,8 @@ class Service:
                     return
             was = tr.alive
             tr.alive = alive
+            if alive != was:
+                self._round_ids = None
             if alive and not was:
                 tr.last_seen_s = self.clock()
                 if tr.configured and tr.team is not None:
@@ -709,6 +723,7 @@ class Service:
             tr.team = None
             tr.wants = None
         tr.odom = None
+        self._round_ids = None
         tr.ranges.clear()
         tr.gate.reset()
         tr.vrange_odom.clear()
@@ -1202,13 +1217,23 @@ class Service:
         finally:
             self.shutdown("service stopped")
 
+    def _new_round(self) -> None:
+        """A real-time step is taking this round's odometry: the next round waits for new odometry again."""
+        self._odom_since_step.clear()
+        self._round_have = 0
+
     def _round_state(self) -> tuple[bool, bool]:
         """(anyone to wait for, round complete): the agents of the teams that are present (liveliness
         token) and have sent odometry, and whether every one of them has sent new odometry since the
-        last step."""
-        waiting = [tr.id for team in self.teams.values() for a in team.members
-                   if (tr := self.agents.get(a)) is not None and tr.alive and tr.odom is not None]
-        return bool(waiting), bool(waiting) and all(a in self._odom_since_step for a in waiting)
+        last step. O(1) between changes of who that is (the loop asks on every message: 2000 a tick at
+        1000 agents sending one message each)."""
+        ids = self._round_ids
+        if ids is None:
+            ids = self._round_ids = frozenset(
+                tr.id for team in self.teams.values() for a in team.members
+                if (tr := self.agents.get(a)) is not None and tr.alive and tr.odom is not None)
+            self._round_have = len(ids & self._odom_since_step)
+        return bool(ids), bool(ids) and self._round_have >= len(ids)
 
     def run_realtime(self, speed: float = 1.0) -> None:
         """Real-time loop until :attr:`stop_event`; ends in :meth:`shutdown`.
@@ -1240,7 +1265,7 @@ class Service:
                         if (complete and t >= last + 0.9 * period) or t >= latest:
                             break
                         self._odom_cond.wait((last + 0.9 * period if complete else latest) - t)
-                    self._odom_since_step.clear()
+                    self._new_round()
                 if self.stop_event.is_set():
                     break
                 last = time.monotonic()

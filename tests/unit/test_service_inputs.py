@@ -176,3 +176,63 @@ def test_a_flood_of_refused_ids_is_counted_but_reported_a_bounded_number_of_time
     refused = [m for m in svc._outbox if m["code"] == "agent_refused"]
     assert len(refused) == 17 and "agent" not in refused[-1]  # 16 by name, then one for the rest
     assert set(svc.agents) == {"a1", "a2"} and len(svc._refused_ids) == 17
+
+
+def _round_brute_force(svc: Service) -> tuple[bool, bool]:
+    """What the real-time round waits for, worked out from scratch (the service keeps it up to date)."""
+    waiting = [tr.id for team in svc.teams.values() for a in team.members
+               if (tr := svc.agents.get(a)) is not None and tr.alive and tr.odom is not None]
+    return bool(waiting), bool(waiting) and all(a in svc._odom_since_step for a in waiting)
+
+
+def test_realtime_round_state_follows_arrivals_presence_and_outside_agents() -> None:
+    """The real-time loop's 'every agent has sent new odometry' is kept incrementally (it is asked on every
+    message); after each change of who is waited for it must be what a full recount gives."""
+    svc, _bus, now = make("realtime", accept_new_agents=True, drop_after_s=1.0)
+    steps: list[tuple[str, Any]] = [
+        ("odom", ("a1", 49.95, 0.0, 0.0)), ("odom", ("a2", 49.95, 1.0, 0.0)),  # a round completes
+        ("new_round", None),
+        ("odom", ("a1", 50.05, 0.0, 0.0)),  # half a round
+        ("presence", ("a2", False)),  # a2 leaves: the round is a1 alone, and complete
+        ("new_round", None),
+        ("odom", ("a2", 50.15, 1.0, 0.0)),  # odometry before its token: not waited for yet
+        ("presence", ("a2", True)),  # its token: waited for from now on
+        ("new_round", None),
+        ("odom", ("a1", 50.15, 0.0, 0.0)),  # a1 alone is not the whole round any more
+        ("odom", ("a2", 50.2, 1.0, 0.0)),
+        ("new_round", None),
+        ("presence", ("x9", True)), ("odom", ("x9", 50.25, 2.0, 0.0)),  # an outside agent, in no team yet
+        ("odom", ("a1", 50.25, 0.0, 0.0)), ("odom", ("a2", 50.25, 1.0, 0.0)),
+        ("status", ("x9", "target")),  # it joins: 3 to wait for, x9 already in the round
+        ("new_round", None),
+        ("odom", ("a1", 50.35, 0.0, 0.0)), ("odom", ("x9", 50.35, 2.0, 0.0)),
+        ("odom", ("a1", 50.35, 0.0, 0.0)),  # again in the round: counted once
+        ("wait", 1.5), ("odom", ("a1", 50.35 + 1.5, 0.0, 0.0)),
+        ("drop_silent", None),  # a2 and x9 silent for 1.5 s: dropped, their tokens still there
+    ]
+    seen: list[tuple[bool, bool]] = []
+    sizes: list[int] = []
+    for what, arg in steps:
+        now[0] += 0.01
+        if what == "odom":
+            odom(svc, *arg)
+        elif what == "presence":
+            svc._on_presence(f"gs/alive/agent/{arg[0]}", arg[1])
+        elif what == "wait":
+            now[0] += arg
+        elif what == "drop_silent":
+            svc._drop_silent(now[0])
+        elif what == "status":
+            svc._on_agent_msg("status", {"agent": arg[0]}, {"v": 1, "t": now[0], "seq": 0, "armed": True,
+                                                             "flying": True, "mode": "in_air", "link_ok": True,
+                                                             "target": arg[1]})
+        else:
+            with svc._odom_cond:
+                svc._new_round()
+        got = svc._round_state()
+        assert got == _round_brute_force(svc), f"after {what} {arg}"
+        seen.append(got)
+        sizes.append(len(svc._round_ids or ()))
+    assert (True, True) in seen and (True, False) in seen  # both states were reached
+    assert sizes[[w for w, _a in steps].index("status")] == 3  # x9 joined the round
+    assert sizes[-1] == 1  # a2 and x9 dropped as silent
