@@ -212,18 +212,18 @@ class _TeamStep:
 
     team: Team
     active: list[AgentTrack]
-    pos: np.ndarray
+    pos: list[list[float]]
     """(n, 2) the active agents' latest positions [m, world xy]."""
     out: list[tuple[str, str, dict[str, Any]]]
     """The team's messages of the step (appended to in order)."""
     label: int
     tick_field: dict[str, int]
-    pos_at_range: np.ndarray | None = None
+    pos_at_range: list[Any] | None = None
     """(n, 2) each agent where it was when its range was taken [m] (a batched update's input)."""
-    rng: np.ndarray | None = None
+    rng: list[float] | None = None
     """(n,) ranges [m], NaN: none."""
     sigma_m: float = 0.0
-    range_t_s: np.ndarray | None = None
+    range_t_s: list[float] | None = None
     """(n,) each range's measurement time [s, service clock], or None (all at the step's time)."""
     batched: bool = False
     """Its estimator update is due and goes in the step's one batched call."""
@@ -292,6 +292,9 @@ class Service:
         self._foreign_targets = frozenset(t.id for t in cfg.targets if t.id not in owned)
         self._foreign_agents = frozenset(a for t in cfg.targets if t.id not in owned for a in t.agents)
         """Another shard's targets and configured agents: ignored here."""
+        self._had_outside = False
+        """An outside (not configured) agent has been tracked: only then do teams check ranges against their
+        estimate."""
         self.agents: dict[str, AgentTrack] = {a.id: self._new_track(a.id, True) for a in cfg.agents
                                               if a.id not in self._foreign_agents}
         self.rejected_by_reason: Counter[str] = Counter()
@@ -323,6 +326,11 @@ class Service:
         self._clock_q: queue.Queue[dict[str, Any]] = queue.Queue()
         self._odom_cond = threading.Condition(self._lock)
         self._odom_since_step: set[str] = set()
+        self._round_ids: frozenset[str] | None = None
+        """The agents a real-time round waits for (:meth:`_round_state`), None: to be worked out again (an agent
+        came or went, joined or left a team, sent its first odometry)."""
+        self._round_have = 0
+        """How many of :attr:`_round_ids` are in :attr:`_odom_since_step`."""
         self._seq: dict[str, int] = {}
         self._cmd_host: dict[str, str] = {}
         """Agent -> the driver host whose telemetry batch brought its latest odometry: its commands go in that
@@ -416,10 +424,12 @@ class Service:
             vel = res.velocity_mps.tolist()
             yaw = res.yaw_rad.tolist()
             for j, p in enumerate(group):
-                got[id(p)] = ([tuple(v) for v in vel[j]], yaw[j], res.boost_changed[j])  # type: ignore[misc]
+                got[id(p)] = (vel[j], yaw[j], res.boost_changed[j])  # type: ignore[misc]
         return got
 
     def _new_track(self, agent_id: str, configured: bool) -> AgentTrack:
+        if not configured:
+            self._had_outside = True
         return AgentTrack(agent_id, configured=configured, gate=AgentGate(self.plausibility))
 
     def input_report(self) -> dict[str, Any]:
@@ -441,7 +451,8 @@ class Service:
                 self.bus.subscribe(f"{keys.prefix}/agent/{aid}/**", self._on_agent_msg, kinds=telemetry)
         else:
             self.bus.subscribe(keys.all_agents(), self._on_agent_msg, kinds=telemetry)
-        self.bus.subscribe(keys.all_batch_telemetry(), self._on_agent_msg, kinds=frozenset({"odom", "range", "status"}))
+        self.bus.subscribe(keys.all_batch_telemetry(), self._on_agent_msg, kinds=frozenset({"odom", "range", "status"}),
+                           batch_handler=self._on_agent_batch)
         self.bus.watch_presence(keys.all_alive_agents(), self._on_presence)
         if self.cfg.service.mode == "lockstep":
             self.bus.subscribe(keys.clock(), self._on_clock)
@@ -548,6 +559,7 @@ class Service:
         self.rejected_by_agent.pop(agent_id, None)
         self._reported = {t for t in self._reported if t[0] != agent_id}
         self._odom_since_step.discard(agent_id)
+        self._round_ids = None
         log.info("agent %r forgotten (%s)", agent_id, why)
 
     def _forget_idle(self, now: float) -> None:
@@ -569,82 +581,103 @@ class Service:
         return (ref[0], ref[1], self.cfg.dt_s) if ref is not None else (None, None, self.cfg.dt_s)
 
     def _on_agent_msg(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
+        """One telemetry message (odometry, a range, a status) of an agent, on its own key."""
+        now = self.clock()
+        with self._lock:
+            self._take_agent_msg(kind, ids, msg, now)
+            self._odom_cond.notify_all()
+
+    def _on_agent_batch(self, items: list[tuple[str, dict[str, str], dict[str, Any]]]) -> None:
+        """A telemetry batch's valid items, in its order: each as :meth:`_on_agent_msg` takes it alone, under one
+        taking of the lock and with one wake-up of the loop (not one per item: 2000 at 1000 agents), all at the
+        batch's receipt time."""
+        now = self.clock()
+        with self._lock:
+            for kind, ids, msg in items:
+                try:
+                    self._take_agent_msg(kind, ids, msg, now)
+                except Exception:  # one item's bug must not lose the rest of the batch
+                    log.exception("telemetry item %s %s failed", kind, ids)
+            self._odom_cond.notify_all()
+
+    def _take_agent_msg(self, kind: str, ids: dict[str, str], msg: dict[str, Any], now: float) -> None:
+        """:meth:`_on_agent_msg`'s work, under the lock, received at ``now`` [s, the service's clock]."""
         aid = ids["agent"]
         if aid in self._foreign_agents or (kind == "range" and ids["target"] in self._foreign_targets):
             return  # another shard's (for an outside agent: a range to another shard's target joins nothing here)
-        now = self.clock()
-        with self._lock:
-            keys = self.bus.keys
-            key = keys.range(aid, ids["target"]) if kind == "range" else f"{keys.prefix}/agent/{aid}/{kind}"
-            tr = self._track(aid, key, kind)
-            if tr is None:
+        keys = self.bus.keys
+        key = keys.range(aid, ids["target"]) if kind == "range" else f"{keys.prefix}/agent/{aid}/{kind}"
+        tr = self._track(aid, key, kind)
+        if tr is None:
+            return
+        tr.last_seen_s = now
+        tr.ever_seen = True
+        ref_s, clock_tick, tick_s = self._reference()
+        if kind == "odom":
+            host = ids.get("host")  # answer in the form it was sent: a batch's agents get a command batch
+            if host is None:
+                self._cmd_host.pop(aid, None)
+            elif self._cmd_host.get(aid) != host:
+                self._cmd_host[aid] = host
+            if aid not in self._odom_since_step:  # (rejected or not: the real-time round does not wait for it)
+                self._odom_since_step.add(aid)
+                if self._round_ids is not None and aid in self._round_ids:
+                    self._round_have += 1
+            v = tr.gate.odom(msg["t"], msg["x"], msg["y"], ref_s, msg.get("tick"), clock_tick, tick_s)
+            if v.reason not in ("tick_ahead", "tick_behind"):
+                tr.rx_odom_ticks.append(msg.get("tick"))
+            if not v.ok:
+                self._reject(tr, key, v, "odometry", target=tr.team, tick=msg.get("tick"))
                 return
-            tr.last_seen_s = now
-            tr.ever_seen = True
-            ref_s, clock_tick, tick_s = self._reference()
-            if kind == "odom":
-                host = ids.get("host")  # answer in the form it was sent: a batch's agents get a command batch
-                if host is None:
-                    self._cmd_host.pop(aid, None)
-                elif self._cmd_host.get(aid) != host:
-                    self._cmd_host[aid] = host
-                self._odom_since_step.add(aid)  # (rejected or not: the real-time round does not wait for it)
-                v = tr.gate.odom(msg["t"], msg["x"], msg["y"], ref_s, msg.get("tick"), clock_tick, tick_s)
-                if v.reason not in ("tick_ahead", "tick_behind"):
-                    tr.rx_odom_ticks.append(msg.get("tick"))
-                if not v.ok:
-                    self._reject(tr, key, v, "odometry", target=tr.team, tick=msg.get("tick"))
-                    self._odom_cond.notify_all()
-                    return
-                if v.note is not None:
-                    if v.note != POSITION_REANCHORED:
-                        tr.history.clear()  # the agent's clock changed: its old samples are on another
-                    if (aid, v.note) not in self._reported:  # (once per agent: later ones are logged only)
-                        self._reported.add((aid, v.note))
-                        self._event(f"agent {aid!r}: {v.detail}", v.note, level="warning", agent=aid,
-                                    target=tr.team, tick=msg.get("tick"))
-                    else:
-                        log.debug("agent %r: %s", aid, v.detail)
-                tr.odom, tr.odom_rx_s = msg, now
-                tr.history.add(msg["t"], msg["x"], msg["y"], msg["vx"], msg["vy"])
-                tr.has_odometry = True
-                self._maybe_join(tr)
-                self._odom_cond.notify_all()
-            elif kind == "range":
-                tid = ids["target"]
-                if tid not in self.teams:
-                    self.bus.reject(self.bus.keys.range(aid, tid), "unknown_target",
-                                    f"range from agent {aid!r} to target {tid!r}, which is not in the config")
-                    return
-                if self.teams[tid].virtual is not None:
-                    self.bus.reject(self.bus.keys.range(aid, tid), "virtual_target",
-                                    f"range from agent {aid!r} to target {tid!r}, which is virtual: the service "
-                                    "computes its ranges from odometry (join its team with status.target)")
-                    return
-                v = tr.gate.range(msg["t"], msg["range_m"], ref_s, msg.get("tick"), clock_tick, tick_s)
-                if v.reason not in ("tick_ahead", "tick_behind"):
-                    tr.rx_range_ticks.setdefault(tid, deque(maxlen=16)).append(msg.get("tick"))
-                if not v.ok:
-                    self._reject(tr, key, v, f"range to {tid!r}", target=tid, tick=msg.get("tick"))
-                    self._odom_cond.notify_all()
-                    return
-                tr.ranges[tid] = (msg, now)
-                self._odom_cond.notify_all()
-                if tr.wants is None:
-                    tr.wants = tid
-                self._maybe_join(tr)
-            elif kind == "status":
-                tr.status = msg
-                want = msg.get("target")
-                if want in self.teams and tr.team is None:
-                    tr.wants = want
-                self._maybe_join(tr)
+            if v.note is not None:
+                if v.note != POSITION_REANCHORED:
+                    tr.history.clear()  # the agent's clock changed: its old samples are on another
+                if (aid, v.note) not in self._reported:  # (once per agent: later ones are logged only)
+                    self._reported.add((aid, v.note))
+                    self._event(f"agent {aid!r}: {v.detail}", v.note, level="warning", agent=aid,
+                                target=tr.team, tick=msg.get("tick"))
+                else:
+                    log.debug("agent %r: %s", aid, v.detail)
+            if tr.odom is None:
+                self._round_ids = None  # its first odometry: the round waits for it from now on
+            tr.odom, tr.odom_rx_s = msg, now
+            tr.history.add(msg["t"], msg["x"], msg["y"], msg["vx"], msg["vy"])
+            tr.has_odometry = True
+            self._maybe_join(tr)
+        elif kind == "range":
+            tid = ids["target"]
+            if tid not in self.teams:
+                self.bus.reject(self.bus.keys.range(aid, tid), "unknown_target",
+                                f"range from agent {aid!r} to target {tid!r}, which is not in the config")
+                return
+            if self.teams[tid].virtual is not None:
+                self.bus.reject(self.bus.keys.range(aid, tid), "virtual_target",
+                                f"range from agent {aid!r} to target {tid!r}, which is virtual: the service "
+                                "computes its ranges from odometry (join its team with status.target)")
+                return
+            v = tr.gate.range(msg["t"], msg["range_m"], ref_s, msg.get("tick"), clock_tick, tick_s)
+            if v.reason not in ("tick_ahead", "tick_behind"):
+                tr.rx_range_ticks.setdefault(tid, deque(maxlen=16)).append(msg.get("tick"))
+            if not v.ok:
+                self._reject(tr, key, v, f"range to {tid!r}", target=tid, tick=msg.get("tick"))
+                return
+            tr.ranges[tid] = (msg, now)
+            if tr.wants is None:
+                tr.wants = tid
+            self._maybe_join(tr)
+        elif kind == "status":
+            tr.status = msg
+            want = msg.get("target")
+            if want in self.teams and tr.team is None:
+                tr.wants = want
+            self._maybe_join(tr)
 
     def _join(self, tr: AgentTrack, target_id: str) -> None:
         team = self.teams[target_id]
         tr.team = target_id
         if tr.id not in team.members:
             team.members.append(tr.id)
+            self._round_ids = None
         self._event(f"agent {tr.id!r} joined the team of target {target_id!r}", "agent_joined", agent=tr.id,
                     target=target_id)
 
@@ -662,6 +695,8 @@ class Service:
                     return
             was = tr.alive
             tr.alive = alive
+            if alive != was:
+                self._round_ids = None
             if alive and not was:
                 tr.last_seen_s = self.clock()
                 if tr.configured and tr.team is not None:
@@ -688,6 +723,7 @@ class Service:
             tr.team = None
             tr.wants = None
         tr.odom = None
+        self._round_ids = None
         tr.ranges.clear()
         tr.gate.reset()
         tr.vrange_odom.clear()
@@ -839,23 +875,25 @@ class Service:
                                         "it flies again", "failsafe_agent_lost_resume", target=tid, tick=tick)
                 if not active:
                     continue
-                pos = np.array([[tr.odom["x"], tr.odom["y"]] for tr in active])  # type: ignore[index]
+                # (plain lists here, arrays only where an estimator or the controller takes them: a few small
+                # numpy arrays a team cost more than the rest of its gathering)
+                pos = [[tr.odom["x"], tr.odom["y"]] for tr in active]  # type: ignore[index]
                 # the tick the outputs answer: lockstep's, or in real time the newest SITL tick seen (if any)
                 label = tick if tick is not None else max(
                     (tr.odom.get("tick", -1) for tr in active), default=-1)  # type: ignore[union-attr]
                 if label < 0 and vtick is not None:
                     label = vtick  # no SITL tick: a virtual target's team is labelled with its tick
                 tick_field = {"tick": label} if label is not None and label >= 0 else {}
-                rng = np.full(len(active), np.nan)
-                pos_at_range = pos.copy()  # each agent where it was when its range was taken
+                rng = [math.nan] * len(active)
+                pos_at_range: list[Any] = list(pos)  # each agent where it was when its range was taken
                 # real time: each range's measurement time on the service's clock (the sender's t plus the
                 # offset its gate learnt: clock offset and least latency), so a late range (a camera's) is
                 # used as of when it was taken, not as of now (issue 11 part 3); lockstep: all at the tick
-                range_t = np.full(len(active), now) if tick is None and team.takes_range_times else None
+                range_t = [now] * len(active) if tick is None and team.takes_range_times else None
                 sigma = 0.0
                 new_range = False
                 # (only a team with an outside agent checks ranges against its estimate)
-                trusted = (self._trusted_estimate(team) if team.virtual is None
+                trusted = (self._trusted_estimate(team) if team.virtual is None and self._had_outside
                            and not all(tr.configured for tr in active) else None)
                 for i, tr in enumerate(active):
                     got = tr.ranges.get(tid)
@@ -889,7 +927,7 @@ class Service:
                 # lockstep: once per tick, even when every range dropped out (the estimator then
                 # predicts and its health figure falls); real time: only on new ranges, so that
                 # a range is never counted twice
-                if int(np.count_nonzero(np.isfinite(rng))) >= 2 or team.ranged_s is None:
+                if sum(map(math.isfinite, rng)) >= 2 or team.ranged_s is None:
                     team.ranged_s = now  # (from the first step: a team that never ranged starts its clock)
                 due = bool(new_range or tick is not None or team.estimate is None)
                 if due and team.batch_row is not None and self._batch is not None:  # updated with the others below
@@ -899,10 +937,12 @@ class Service:
                 if due:
                     if prof:
                         t_est = perf_ns()
+                    pos_a, rng_a = np.array(pos_at_range, dtype=float), np.array(rng, dtype=float)
                     if range_t is not None:
-                        team.estimate = team.estimator.update(pos_at_range, rng, now, sigma, range_t_s=range_t)
+                        team.estimate = team.estimator.update(pos_a, rng_a, now, sigma,
+                                                              range_t_s=np.array(range_t, dtype=float))
                     else:
-                        team.estimate = team.estimator.update(pos_at_range, rng, now, sigma)
+                        team.estimate = team.estimator.update(pos_a, rng_a, now, sigma)
                     if prof:
                         est_ns += perf_ns() - t_est
                     # ids now: the indices refer to this step's list of active agents
@@ -939,7 +979,8 @@ class Service:
                 }))
                 got = batched_cmds.get(id(p))
                 if got is None:
-                    tc = team_commands(k, pos, [float(tr.odom["z"]) for tr in active],  # type: ignore[index]
+                    tc = team_commands(k, np.array(pos, dtype=float),
+                                       [float(tr.odom["z"]) for tr in active],  # type: ignore[index]
                                        s_hat, est.health, team.boost, cfg.controller,
                                        [self._limits.get(tr.id, cfg.limits) for tr in active], step_s,
                                        [self._last_velocity.get(tr.id) for tr in active], est.velocity_mps,
@@ -1176,13 +1217,23 @@ class Service:
         finally:
             self.shutdown("service stopped")
 
+    def _new_round(self) -> None:
+        """A real-time step is taking this round's odometry: the next round waits for new odometry again."""
+        self._odom_since_step.clear()
+        self._round_have = 0
+
     def _round_state(self) -> tuple[bool, bool]:
         """(anyone to wait for, round complete): the agents of the teams that are present (liveliness
         token) and have sent odometry, and whether every one of them has sent new odometry since the
-        last step."""
-        waiting = [tr.id for team in self.teams.values() for a in team.members
-                   if (tr := self.agents.get(a)) is not None and tr.alive and tr.odom is not None]
-        return bool(waiting), bool(waiting) and all(a in self._odom_since_step for a in waiting)
+        last step. O(1) between changes of who that is (the loop asks on every message: 2000 a tick at
+        1000 agents sending one message each)."""
+        ids = self._round_ids
+        if ids is None:
+            ids = self._round_ids = frozenset(
+                tr.id for team in self.teams.values() for a in team.members
+                if (tr := self.agents.get(a)) is not None and tr.alive and tr.odom is not None)
+            self._round_have = len(ids & self._odom_since_step)
+        return bool(ids), bool(ids) and self._round_have >= len(ids)
 
     def run_realtime(self, speed: float = 1.0) -> None:
         """Real-time loop until :attr:`stop_event`; ends in :meth:`shutdown`.
@@ -1214,7 +1265,7 @@ class Service:
                         if (complete and t >= last + 0.9 * period) or t >= latest:
                             break
                         self._odom_cond.wait((last + 0.9 * period if complete else latest) - t)
-                    self._odom_since_step.clear()
+                    self._new_round()
                 if self.stop_event.is_set():
                     break
                 last = time.monotonic()
