@@ -113,11 +113,12 @@ OBSERVER_BATCH_ITEMS = 1024
 MAX_REFUSED_REPORTED = 16
 """Refused outside agents reported by id (an event, a log line); further ones are only counted."""
 
-BATCH_MIN_TEAMS: dict[str, int] = {"window": 6, "paper": 16}
-"""From how many teams a service updates their estimators in one vectorized call
-(:mod:`groundstation.core.batch_window`) by default: the batch costs a fixed ~1.5 ms (window) / ~0.3 ms (paper)
-a call, a per-team update ~0.4 ms / ~0.03 ms; the batch is faster from about 6 / 12 teams
-(``docs/benchmarks.md``, Estimators batched). The results are the same either way, to the last bit."""
+BATCH_MIN_TEAMS: dict[str, int] = {"window": 2, "paper": 16}
+"""From how many teams a service updates their estimators in one call (:mod:`groundstation.core.batch_window`)
+by default. Window: the compiled kernel's loop over teams costs ~20 us a call plus ~2 us a team, a team's own
+update ~15 us, so the batch pays from 2 teams (``python -m groundstation.app.bench_window_kernel``); the two
+paths run the same compiled update, so the results are the same to the last bit. Paper (numpy): ~0.3 ms a
+call against ~0.03 ms a team, from about 12 teams (``docs/benchmarks.md``, Estimators batched)."""
 
 BATCH_MIN_TEAMS_CONTROL = 16
 """From how many teams of one size a step computes their commands in one numpy pass

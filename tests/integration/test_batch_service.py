@@ -1,7 +1,7 @@
-"""A lockstep run over Zenoh of a service that batches its teams' estimators (6 teams: on by default,
-``groundstation.service.service.BATCH_MIN_TEAMS``) is the offline loop's per-team run, tick for tick
-(the estimator batch in the service as a whole, its bus path included; the bit-for-bit comparison of
-the two service paths is tests/unit/test_service_batched.py)."""
+"""A lockstep run over Zenoh of a service that batches its teams' estimators (as many teams as it takes to
+be on by default, ``groundstation.service.service.BATCH_MIN_TEAMS``) is the offline loop's per-team run,
+tick for tick (the estimator batch in the service as a whole, its bus path included; the bit-for-bit
+comparison of the two service paths is tests/unit/test_service_batched.py)."""
 
 from __future__ import annotations
 
