@@ -92,6 +92,8 @@ class SitlVehicle(Vehicle):
         self._hold_since_s: float | None = None
         self._watchdog_landed = False
         self._yaw_sp_native: float | None = None
+        self._sent: tuple[VelocityCommand, Any, float | None] | None = None
+        """The command last sent as a set-point, and the set-point's arrays as the vehicle took them."""
 
     # ----------------------------------------------------------- helpers
     @property
@@ -223,7 +225,9 @@ class SitlVehicle(Vehicle):
         if self._link.options.control == "velocity":
             yaw_w = None if cmd.yaw_rad is None else self._native.yaw_to_world(cmd.yaw_rad)
             v.command(vw, yaw_w)
+            self._sent = (cmd, v.commanded_mps, v.commanded_yaw_rad)
             return
+        self._sent = None
         # body_rate: forward/left with the heading of *this* instant, and a yaw rate towards the set-point.
         # Both in the world frame (z up, yaw counter-clockwise): in a NED native frame (n, e) with a clockwise
         # yaw, world_to_body would give "right" for "left" and the yaw error would have the wrong sign.
@@ -256,6 +260,17 @@ class SitlVehicle(Vehicle):
                         self.agent_id, now_s - self._hold_since_s)
             self._watchdog_landed = True
             v.landing = True
+
+    def _resend_changes_nothing(self, now_s: float) -> bool:
+        """:meth:`_before_step` at ``now_s`` would only send again the set-point the vehicle holds, the very one
+        sent last (the same arrays, not equal ones: nothing was assigned since; the link's lock is held)."""
+        sent, cmd = self._sent, self._cmd
+        if sent is None or cmd is None or sent[0] is not cmd or self._hold_since_s is not None \
+                or now_s >= cmd.valid_until_s or not self._connected:
+            return False
+        v = self._link.world.vehicles[self._name]
+        return (v.commanded_mps is sent[1] and v.commanded_yaw_rad is sent[2] and v.body_mps is None
+                and v.yaw_rate_rad_s == 0.0)
 
     def _due_s(self) -> float:
         """The earliest instant [s, host clock] at which :meth:`_before_step` may do more than send again the
@@ -386,7 +401,8 @@ class SitlLink(Link):
             due = self._next_due_s
             for name in names:
                 for v in self._by_name.get(name, ()):
-                    v._before_step(now)
+                    if not v._resend_changes_nothing(now):  # (a command that came since was sent as it came)
+                        v._before_step(now)
                     due = min(due, v._due_s())
             self._next_due_s = due
             queue.clear()  # (what the steps just now assigned: what they sent)

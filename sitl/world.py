@@ -82,17 +82,25 @@ class SimVehicle:
     def command(self, v_mps: tuple[float, float, float], yaw_rad: float | None) -> None:
         """A world-frame velocity set-point [m/s] and heading [rad] (None: keep the heading)."""
         lim = self.max_axis_speed_mps
-        self.commanded_mps = np.clip(np.array(v_mps, dtype=float), -lim, lim)
-        self.commanded_yaw_rad = yaw_rad
-        self.body_mps = None
-        self.yaw_rate_rad_s = 0.0
+        d = self.__dict__  # (four assignments, one report to the world that steps it)
+        d["commanded_mps"] = np.clip(np.array(v_mps, dtype=float), -lim, lim)
+        d["commanded_yaw_rad"] = yaw_rad
+        d["body_mps"] = None
+        d["yaw_rate_rad_s"] = 0.0
+        owner = d.get("_owner")
+        if owner is not None:
+            owner._touched(self)
 
     def command_body(self, forward_mps: float, left_mps: float, up_mps: float, yaw_rate_rad_s: float) -> None:
         """A body-frame set-point, as a Tello's ``rc``: it stays fixed to the body while the vehicle turns."""
         lim = self.max_axis_speed_mps
-        self.body_mps = np.clip(np.array([forward_mps, left_mps, up_mps], dtype=float), -lim, lim)
-        self.yaw_rate_rad_s = yaw_rate_rad_s
-        self.commanded_yaw_rad = None
+        d = self.__dict__
+        d["body_mps"] = np.clip(np.array([forward_mps, left_mps, up_mps], dtype=float), -lim, lim)
+        d["yaw_rate_rad_s"] = yaw_rate_rad_s
+        d["commanded_yaw_rad"] = None
+        owner = d.get("_owner")
+        if owner is not None:
+            owner._touched(self)
 
     def integrate(self, dt_s: float) -> None:
         if not self.flying:
