@@ -34,7 +34,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import msgspec
 from msgspec import UNSET
@@ -133,6 +133,19 @@ class _Slot:
         self.identity = self.frame.is_identity
 
 
+class _TelemetryKey(NamedTuple):
+    """One telemetry key of one vehicle (:meth:`DriverHost.telemetry_tick`): its slot, the kind, the key, the key
+    under the prefix (in a batch), the ``seq`` counter's name, the agent and the target ("" for odometry)."""
+
+    slot: _Slot
+    kind: str
+    key: str
+    rel_key: str
+    seq_key: str
+    agent_id: str
+    target_id: str
+
+
 class DriverHost:
     """Bridges vehicles to the bus. ``clock()`` returns seconds (wall or simulated): the host clock that every
     timestamp and deadline of its vehicles is on."""
@@ -189,8 +202,8 @@ class DriverHost:
         self.host_id = f"h{secrets.token_hex(6)}"
         """This host's id in batch keys (random per host)."""
         self._pending: list[tuple[str, str, bytes, Any]] = []
-        self._rel_keys: dict[tuple[str, str], tuple[str, str]] = {}
-        """(agent, target or "" for odometry) -> the telemetry key and its ``seq`` counter (:meth:`telemetry_tick`)."""
+        self._rel_keys: dict[tuple[str, str], _TelemetryKey] = {}
+        """(agent, target or "" for odometry) -> its telemetry key (:meth:`telemetry_tick`)."""
         self._pending_bytes = 0
         self._batch_seq = 0
         self.batches_published = 0
@@ -199,6 +212,7 @@ class DriverHost:
     def add(self, vehicle: Vehicle, frame: VehicleFrame = IDENTITY) -> None:
         """Serve ``vehicle`` (before :meth:`start`), mapping its native frame to the world through ``frame``."""
         self._slots[vehicle.agent_id] = _Slot(vehicle, frame, CommandGate(self.land_after_s, self.lost_after_s))
+        self._rel_keys.clear()
 
     def add_all(self, vehicles: Iterable[Vehicle], frames: dict[str, VehicleFrame] | None = None) -> None:
         for v in vehicles:
@@ -581,71 +595,83 @@ class DriverHost:
         prof = PROFILE.on
         if prof:
             t0 = perf_ns()
-        slots, keys, rel = self._slots, self.bus.keys, self._rel_keys
-        cut = len(keys.prefix) + 1
+        rel = self._rel_keys
         tick_field: Any = UNSET if tick is None else tick
         wall = time.monotonic()
         with self._pub_lock:
-            # per message: (slot, kind, key, target or "", struct); the ranges first, then the odometry
-            out: list[tuple[_Slot, str, str, str, msgspec.Struct]] = []
-            add = out.append
+            # per message: its _TelemetryKey and struct; the ranges first, then the odometry
+            ks: list[_TelemetryKey] = []
+            msgs: list[msgspec.Struct] = []
+            add_k, add_m = ks.append, msgs.append
             for i, tid, r in zip(who, tids, rngs, strict=True):
                 if r is None:
                     continue
                 aid = agent_ids[i]
-                slot = slots.get(aid)
-                if slot is None:
-                    continue
-                k = rel.get((aid, tid))
+                k = rel.get((aid, tid)) or self._telemetry_key(aid, tid)
                 if k is None:
-                    k = rel[(aid, tid)] = (keys.range(aid, tid), "range/" + tid)
-                seqs = slot.seq
-                n = seqs.get(k[1], 0)
-                seqs[k[1]] = n + 1
-                add((slot, "range", k[0], tid, RangeMsg(v=1, t=t_s, seq=n, range_m=r, sigma_m=range_sigma_m,
-                                                        tick=tick_field)))
-            n_ranges = len(out)
+                    continue
+                seqs = k.slot.seq
+                n = seqs.get(k.seq_key, 0)
+                seqs[k.seq_key] = n + 1
+                add_k(k)
+                add_m(RangeMsg(v=1, t=t_s, seq=n, range_m=r, sigma_m=range_sigma_m, tick=tick_field))
+            n_ranges = len(ks)
             sigma: Any = UNSET if position_sigma_m is None else position_sigma_m
             source: Any = position_source[:32] if position_source else UNSET
             hypot = math.hypot
             for aid, p, yaw, vel in zip(agent_ids, positions_m, yaws_rad, velocities_mps, strict=True):
-                slot = slots.get(aid)
-                if slot is None:
+                k = rel.get((aid, "")) or self._telemetry_key(aid, "")
+                if k is None:
                     continue
-                f = slot.frame
+                slot = k.slot
                 if slot.identity:  # (what the frame's methods give for floats, without the calls)
                     pw, vw, yaw_w = p, vel, wrap_angle(yaw)
                 else:
+                    f = slot.frame
                     pw, vw, yaw_w = f.position_to_world(p), f.velocity_to_world(vel), f.yaw_to_world(yaw)
                 slot.speed_mps, slot.speed_wall_s = hypot(vw[0], vw[1]), wall
-                k = rel.get((aid, ""))
-                if k is None:
-                    k = rel[(aid, "")] = (keys.odom(aid), "odom")
                 seqs = slot.seq
                 n = seqs.get("odom", 0)
                 seqs["odom"] = n + 1
-                add((slot, "odom", k[0], "", OdomMsg(
-                    v=1, t=t_s, seq=n, frame="world", x=pw[0], y=pw[1], z=pw[2], yaw=yaw_w,
-                    vx=vw[0], vy=vw[1], vz=vw[2], tick=tick_field, pos_sigma_m=sigma, pos_source=source)))
+                add_k(k)
+                add_m(OdomMsg(v=1, t=t_s, seq=n, frame="world", x=pw[0], y=pw[1], z=pw[2], yaw=yaw_w, vx=vw[0],
+                              vy=vw[1], vz=vw[2], tick=tick_field, pos_sigma_m=sigma, pos_source=source))
             enc = _ENCODE
-            data = [enc(item[4]) for item in out]
+            data = [enc(m) for m in msgs]
             try:  # every message against its schema at once (as each would be alone: the same decoder's checks)
                 _CHECK["range"].decode(b"[" + b",".join(data[:n_ranges]) + b"]")
                 _CHECK["odom"].decode(b"[" + b",".join(data[n_ranges:]) + b"]")
                 ok = None
             except msgspec.MsgspecError:
-                ok = [_valid(item[1], d) for item, d in zip(out, data, strict=True)]
-            pending, published = self._pending, self._published_ranges
-            for j, (slot, kind, key, tid, st) in enumerate(out):
-                if ok is not None and not ok[j]:  # the one-by-one path: published if it takes it, else refused
-                    if self._publish(slot, kind, key, to_dict(st)) and kind == "range":
-                        published.setdefault(slot.vehicle.agent_id, []).append(tid)
-                    continue
-                pending.append((key[cut:], kind, data[j], st))
-                if tid:
-                    published.setdefault(slot.vehicle.agent_id, []).append(tid)
+                ok = [_valid(k.kind, d) for k, d in zip(ks, data, strict=True)]
+            published = self._published_ranges
+            if ok is None:
+                self._pending.extend(zip([k.rel_key for k in ks], [k.kind for k in ks], data, msgs, strict=True))
+                for k in ks[:n_ranges]:
+                    published.setdefault(k.agent_id, []).append(k.target_id)
+            else:
+                for k, d, m, good in zip(ks, data, msgs, ok, strict=True):
+                    if good:
+                        self._pending.append((k.rel_key, k.kind, d, m))
+                    elif not self._publish(k.slot, k.kind, k.key, to_dict(m)):
+                        continue  # (the one-by-one path refused it, and said why)
+                    if k.kind == "range":
+                        published.setdefault(k.agent_id, []).append(k.target_id)
         if prof:
             PROFILE.add("publish", perf_ns() - t0)
+
+    def _telemetry_key(self, agent_id: str, target_id: str) -> _TelemetryKey | None:
+        """The :class:`_TelemetryKey` of ``agent_id``'s range to ``target_id`` ("": its odometry), kept; None
+        for an agent this host does not serve."""
+        slot = self._slots.get(agent_id)
+        if slot is None:
+            return None
+        keys = self.bus.keys
+        key = keys.range(agent_id, target_id) if target_id else keys.odom(agent_id)
+        k = _TelemetryKey(slot, "range" if target_id else "odom", key, key[len(keys.prefix) + 1:],
+                          "range/" + target_id if target_id else "odom", agent_id, target_id)
+        self._rel_keys[(agent_id, target_id)] = k
+        return k
 
     def status(self, agent_id: str, status: VehicleStatus) -> None:
         """A vehicle pushed a status change: publish it now."""
