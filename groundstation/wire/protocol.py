@@ -813,6 +813,19 @@ def _not_utf8(payload: bytes) -> bool:
     return False
 
 
+_LIST_DECODERS: dict[str, msgspec.json.Decoder[Any]] = {
+    kind: msgspec.json.Decoder(list[cls]) for kind, cls in STRUCTS.items() if kind not in BATCH_KINDS}
+"""A JSON list of one kind's payloads to their structs (the batch items of that kind at once)."""
+
+
+def _batch_entry(key: str, item_kind: str, ids: dict[str, str], raw: bytes) -> BatchEntry:
+    """One batch item judged alone, as :func:`decode` judges a message on its own key."""
+    try:
+        return BatchEntry(key, item_kind, ids, decode(item_kind, raw), None)
+    except ProtocolError as exc:
+        return BatchEntry(key, "", {}, None, exc)
+
+
 def decode_batch(kind: str, payload: bytes) -> tuple[dict[str, Any], list[BatchEntry]]:
     """A batch's bytes to its envelope (``v``, ``t``, ``seq``) and its items, each judged as it would be alone
     (a bad item is an entry with its error; the others stand). Raises ProtocolError when the batch itself is
@@ -833,12 +846,34 @@ def decode_batch(kind: str, payload: bytes) -> tuple[dict[str, Any], list[BatchE
             env = None
     entries: list[BatchEntry] = []
     if env is not None:
+        # Items of one kind are validated together, in one typed decoding of them as a JSON list (one C call for
+        # 1000 odometries instead of 1000: ~5x faster); a kind whose list is refused, and any item msgspec
+        # might judge differently from the contract (_unusual), go one by one through decode(), which names
+        # what is wrong with each, as before.
+        groups: dict[str, list[tuple[int, str, dict[str, str], bytes]]] = {}
+        slots: list[BatchEntry | None] = []
         for it in env.items:
             try:
                 item_kind, ids = batch_item_kind(kind, it.key)
-                entries.append(BatchEntry(it.key, item_kind, ids, decode(item_kind, bytes(it.msg)), None))
             except ProtocolError as exc:
-                entries.append(BatchEntry(it.key, "", {}, None, exc))
+                slots.append(BatchEntry(it.key, "", {}, None, exc))
+                continue
+            raw = bytes(it.msg)
+            if item_kind in _LIST_DECODERS and len(raw) <= MAX_PAYLOAD_BYTES and not _unusual(raw):
+                groups.setdefault(item_kind, []).append((len(slots), it.key, ids, raw))
+                slots.append(None)
+            else:
+                slots.append(_batch_entry(it.key, item_kind, ids, raw))
+        for item_kind, members in groups.items():
+            try:
+                structs = _LIST_DECODERS[item_kind].decode(b"[" + b",".join([m[3] for m in members]) + b"]")
+            except _MSGSPEC_REFUSED:
+                for i, key, ids, raw in members:
+                    slots[i] = _batch_entry(key, item_kind, ids, raw)
+                continue
+            for (i, key, ids, _raw), msg in zip(members, _to_builtins(structs), strict=True):
+                slots[i] = BatchEntry(key, item_kind, ids, msg, None)
+        entries = slots  # type: ignore[assignment]  (every slot is filled by now)
         return {"v": SCHEMA_VERSION, "t": env.t, "seq": env.seq}, entries
     try:  # the checks' path: the standard library's JSON, the envelope, then each item
         obj = json.loads(payload.decode("utf-8"), parse_constant=_reject_constant)

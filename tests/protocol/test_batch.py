@@ -62,6 +62,24 @@ def test_an_item_is_judged_as_the_message_alone(batch_kind: str, kind: str, data
     assert got == alone(kind, payload)
 
 
+@pytest.mark.parametrize(("batch_kind", "kind"), [("telemetry_batch", "odom"), ("telemetry_batch", "range"),
+                                                  ("cmd_batch", "cmd"), ("estimate_batch", "estimate")])
+@fuzz(60)
+@given(data=st.data())
+def test_items_of_one_kind_are_each_judged_as_alone(batch_kind: str, kind: str, data: st.DataObject) -> None:
+    """Several items of one kind in a batch (validated together, one by one only when that fails): each is
+    judged as it would be alone, whichever of its neighbours is bad."""
+    payloads = data.draw(st.lists(near_valid_payloads(kind), min_size=2, max_size=5))
+    items = b",".join(b'{"key":' + json.dumps(ITEM_KEYS[kind]).encode() + b',"msg":' + p + b"}" for p in payloads)
+    try:
+        _head, entries = decode_batch(batch_kind, b'{"v":1,"t":1.0,"seq":0,"items":[' + items + b"]}")
+    except ProtocolError:  # one item is not JSON, or not UTF-8, or holds NaN: so is the whole batch
+        assert any(isinstance(alone(kind, p), tuple) for p in payloads)
+        return
+    got = [e.msg if e.error is None else (e.error.reason, e.error.detail) for e in entries]
+    assert got == [alone(kind, p) for p in payloads]
+
+
 @pytest.mark.parametrize(("batch_kind", "key", "reason"), [
     ("telemetry_batch", "agent/a1/cmd", "bad_key"),
     ("telemetry_batch", "agent/a1/vrange/t", "bad_key"),
