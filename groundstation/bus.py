@@ -31,7 +31,7 @@ import os
 import socket
 import stat
 import threading
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,6 +65,7 @@ BatchHandler = Callable[[list[tuple[str, dict[str, str], dict[str, Any]]]], None
 """Gets a batch's valid items at once, each ``(kind, ids, msg)`` as :data:`Handler` would get it alone."""
 
 _MEMO_SIZE = 2048
+_MEMO_BATCHES = 8
 _published = threading.local()
 
 
@@ -348,6 +349,10 @@ class Bus:
         self._memo: dict[tuple[str, bytes], Any] = {}
         """(key, payload) -> its validated dict (or struct): samples decoded, and samples this bus published (a
         session receives its own publications when it subscribes to their keys: validated once, on the way out)."""
+        self._memo_batches: deque[tuple[str, bytes]] = deque(maxlen=_MEMO_BATCHES)
+        """The memo's keys of the batches this bus published or decoded last (older ones leave the memo: a 1000-agent
+        telemetry batch holds 2000 structs, and 2048 of them kept a world's heap growing to hundreds of
+        thousands of objects, each full garbage collection tens of ms)."""
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> Bus:
@@ -415,6 +420,11 @@ class Bus:
         if len(memo) >= _MEMO_SIZE:
             memo.clear()
         memo[(key, data)] = st
+        if kind in BATCH_KINDS:  # a batch holds every item's struct: keep the last few, not 2048 of them
+            recent = self._memo_batches
+            if len(recent) == recent.maxlen:
+                memo.pop(recent[0], None)
+            recent.append((key, data))
         if prof:
             t1 = perf_ns()
             PROFILE.add("publish" if kind in TELEMETRY_KINDS else "command", t1 - t0)
@@ -469,6 +479,10 @@ class Bus:
         if len(self._memo) >= _MEMO_SIZE:
             self._memo.clear()
         self._memo[memo_key] = entries
+        recent = self._memo_batches  # (as for the batches published: the last few only)
+        if len(recent) == recent.maxlen:
+            self._memo.pop(recent[0], None)
+        recent.append(memo_key)
         return entries
 
     def _deliver_batch(self, kind: str, key: str, ids: dict[str, str], payload: bytes, handler: Handler,
