@@ -66,6 +66,9 @@ BatchHandler = Callable[[list[tuple[str, dict[str, str], dict[str, Any]]]], None
 
 _MEMO_SIZE = 2048
 _MEMO_BATCHES = 8
+"""The memo keeps only this many of the last batches and large messages (see ``Bus._memo_batches``)."""
+_MEMO_LARGE_BYTES = 2048
+"""A message beyond this [bytes] (a large world's ``truth`` or ``clock`` part) counts as large for the memo."""
 _published = threading.local()
 
 
@@ -350,9 +353,9 @@ class Bus:
         """(key, payload) -> its validated dict (or struct): samples decoded, and samples this bus published (a
         session receives its own publications when it subscribes to their keys: validated once, on the way out)."""
         self._memo_batches: deque[tuple[str, bytes]] = deque(maxlen=_MEMO_BATCHES)
-        """The memo's keys of the batches this bus published or decoded last (older ones leave the memo: a 1000-agent
-        telemetry batch holds 2000 structs, and 2048 of them kept a world's heap growing to hundreds of
-        thousands of objects, each full garbage collection tens of ms)."""
+        """The memo's keys of the batches and large messages this bus published or decoded last (older ones leave
+        the memo: a 1000-agent telemetry batch holds 2000 structs, a clock part 300 lists, and 2048 of them kept
+        a world's heap growing by 1000s of objects a tick, each full garbage collection tens of ms)."""
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> Bus:
@@ -420,11 +423,8 @@ class Bus:
         if len(memo) >= _MEMO_SIZE:
             memo.clear()
         memo[(key, data)] = st
-        if kind in BATCH_KINDS:  # a batch holds every item's struct: keep the last few, not 2048 of them
-            recent = self._memo_batches
-            if len(recent) == recent.maxlen:
-                memo.pop(recent[0], None)
-            recent.append((key, data))
+        if kind in BATCH_KINDS or len(data) > _MEMO_LARGE_BYTES:  # keep the last few of these, not 2048
+            self._memo_recent((key, data))
         if prof:
             t1 = perf_ns()
             PROFILE.add("publish" if kind in TELEMETRY_KINDS else "command", t1 - t0)
@@ -466,6 +466,8 @@ class Bus:
         if len(self._memo) >= _MEMO_SIZE:
             self._memo.clear()
         self._memo[memo_key] = msg
+        if len(data) > _MEMO_LARGE_BYTES:
+            self._memo_recent(memo_key)
         return msg
 
     def _decode_batch(self, kind: str, key: str, data: bytes) -> list[BatchEntry]:
@@ -479,11 +481,15 @@ class Bus:
         if len(self._memo) >= _MEMO_SIZE:
             self._memo.clear()
         self._memo[memo_key] = entries
-        recent = self._memo_batches  # (as for the batches published: the last few only)
+        self._memo_recent(memo_key)
+        return entries
+
+    def _memo_recent(self, memo_key: tuple[str, bytes]) -> None:
+        """Keep ``memo_key`` (a batch or a large message) in the memo among the last :data:`_MEMO_BATCHES` only."""
+        recent = self._memo_batches
         if len(recent) == recent.maxlen:
             self._memo.pop(recent[0], None)
         recent.append(memo_key)
-        return entries
 
     def _deliver_batch(self, kind: str, key: str, ids: dict[str, str], payload: bytes, handler: Handler,
                        kinds: frozenset[str] | None, t0: int | None,
