@@ -30,6 +30,7 @@ time; :data:`EMERGENCY` tells the code still running on the main thread to skip 
 from __future__ import annotations
 
 import dataclasses
+import gc
 import logging
 import math
 import os
@@ -60,6 +61,32 @@ EMERGENCY = threading.Event()
 """Set once an emergency exit has begun (a second Ctrl-C or SIGTERM): skip what is slow (plots, waits)."""
 _OPEN_STACKS: list[Stack] = []
 _OPEN_LOCK = threading.Lock()
+_FROZEN_BY: set[int] = set()
+"""The stacks (by ``id``) that hold the process's heap frozen (:func:`_freeze_heap`)."""
+
+
+def _freeze_heap(stack: Stack) -> None:
+    """Once a stack is built: collect, then freeze every object alive (the imported libraries, numba's among
+    them, the config, the world), so that the collector's full passes during the run scan only what the run
+    allocates. A full pass over the ~100 000 objects a service holds takes ~20 ms, a whole 50 Hz period: one
+    every few seconds was a latency spike of that size. Undone when the last such stack closes."""
+    with _OPEN_LOCK:
+        if id(stack) in _FROZEN_BY:
+            return
+        _FROZEN_BY.add(id(stack))
+    gc.collect()
+    gc.freeze()
+
+
+def _thaw_heap(stack: Stack) -> None:
+    """The stack's part of :func:`_freeze_heap` undone; the heap thaws when no stack holds it frozen (what was
+    frozen and is garbage since is then collected as usual)."""
+    with _OPEN_LOCK:
+        if id(stack) not in _FROZEN_BY:
+            return
+        _FROZEN_BY.discard(id(stack))
+        if not _FROZEN_BY:
+            gc.unfreeze()
 
 
 def open_stacks() -> list[Stack]:
@@ -232,6 +259,7 @@ class Stack:
             self.service = Service(cfg, svc_side, clock=self.service_clock())
             self.service.start()
         if self.role == "service":
+            _freeze_heap(self)
             return self
         self.drv_bus = Bus(peer_settings(cfg.zenoh), self.keys, name="drivers", bus_key=self.bus_key).open()
         if not self.drv_bus.wait_for_presence(self.keys.alive_service(), wait_service_s):
@@ -268,6 +296,7 @@ class Stack:
             self.fleet.host.bind_service(self.svc_bus.sid)
         if takeoff and wait_agents_s > 0 and self.service is not None:
             self.wait_agents_seen(wait_agents_s)
+        _freeze_heap(self)
         return self
 
     @property
@@ -403,3 +432,4 @@ class Stack:
             self.svc_bus.close()
         with _OPEN_LOCK:
             _OPEN_STACKS[:] = [st for st in _OPEN_STACKS if st is not self]
+        _thaw_heap(self)
