@@ -1,13 +1,14 @@
-"""Many teams' :func:`groundstation.core.encircle.team_commands` in one numpy pass. Pure numpy, no I/O.
+"""Many teams' :func:`groundstation.core.encircle.team_commands` in one call. Pure, no I/O.
 
 :func:`batch_team_commands` computes, for K teams of N agents each, what ``team_commands`` computes
 team by team: excitation boost, the DASC of eq. (10) (N evenly spaced offsets), displacement per tick
 to velocity, altitude hold, the central safety filter (:func:`groundstation.core.safety.filter_velocity`:
 non-finite hold, axis and horizontal speed clamps, vertical clamp, the box geofence) and the minimum
-separation within each team (:func:`groundstation.core.swarm_safety.keep_separation`). The results are
-the per-team ones **to the last bit**: the same operations in the same order elementwise, the formation
-offsets by the same (stacked) ``matmul``, ``math.hypot`` by :func:`groundstation.core.batch_window.hypot`,
-and Python's ``min``/``max`` by comparisons with its tie rules (``tests/unit/test_batch_control.py``).
+separation within each team (:func:`groundstation.core.swarm_safety.keep_separation`). Both run the
+same compiled kernel (:mod:`groundstation.core.control_kernel`: a compiled loop over the teams of the
+per-team kernel ``team_commands`` calls for one team), so the results are the per-team ones **to the
+last bit** by construction (``tests/unit/test_batch_control.py``); the boost is stepped by the same
+:func:`groundstation.core.encircle.boost_phase`.
 
 What it does not do (:func:`supports` says False; the caller steps those teams with ``team_commands``):
 the predictive DASC, the acceleration limit (``max_accel_mps2 > 0``) and the polygon geofence. All
@@ -20,16 +21,15 @@ is one controller tick [s].
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from groundstation.core.batch_window import hypot
-from groundstation.core.controller import DascParams, rotation
-from groundstation.core.encircle import ALTITUDE_GAIN_PER_S, POORLY_OBSERVED, BoostState
+from groundstation.core import control_kernel
+from groundstation.core.controller import DascParams
+from groundstation.core.encircle import ALTITUDE_GAIN_PER_S, BoostState, boost_phase
 from groundstation.core.estimator import EstimateHealth
 from groundstation.core.safety import SafetyLimits
 
@@ -49,18 +49,7 @@ class BatchCommands:
 def supports(controller: DascParams, limits: SafetyLimits, step_s: float) -> bool:
     """Whether :func:`batch_team_commands` computes what ``team_commands`` does with these parameters
     (not the predictive DASC, no acceleration limit, no polygon geofence, a positive tick)."""
-    return (not controller.predictive and limits.max_accel_mps2 <= 0 and not limits.geofence_polygon_m
-            and step_s > 0)
-
-
-def _py_min(a: FloatArray | float, b: FloatArray) -> FloatArray:
-    """Python's ``min(a, b)`` elementwise: ``b`` when ``b < a``, else ``a``."""
-    return np.where(b < a, b, a)
-
-
-def _py_max(a: FloatArray | float, b: FloatArray) -> FloatArray:
-    """Python's ``max(a, b)`` elementwise: ``b`` when ``b > a``, else ``a``."""
-    return np.where(b > a, b, a)
+    return control_kernel.supports(controller, limits, step_s)
 
 
 def batch_team_commands(k: int, positions_m: FloatArray, altitudes_m: FloatArray, s_hat_m: FloatArray,
@@ -72,9 +61,9 @@ def batch_team_commands(k: int, positions_m: FloatArray, altitudes_m: FloatArray
     if not supports(controller, limits, step_s):
         raise ValueError("batch_team_commands: the predictive DASC, max_accel_mps2 > 0, a polygon geofence or "
                          "step_s <= 0 need team_commands (team by team)")
-    x = np.asarray(positions_m, dtype=float)
-    z_alt = np.asarray(altitudes_m, dtype=float)
-    s_hat = np.asarray(s_hat_m, dtype=float)
+    x = np.ascontiguousarray(positions_m, dtype=np.float64)
+    z_alt = np.ascontiguousarray(altitudes_m, dtype=np.float64)
+    s_hat = np.ascontiguousarray(s_hat_m, dtype=np.float64)
     k_n = len(boosts)
     if x.ndim != 3 or x.shape[0] != k_n or x.shape[2] != 2:
         raise ValueError(f"positions_m has shape {x.shape}, expected ({k_n}, N, 2) (teams, agents, xy)")
@@ -82,82 +71,11 @@ def batch_team_commands(k: int, positions_m: FloatArray, altitudes_m: FloatArray
     if z_alt.shape != (k_n, n) or s_hat.shape != (k_n, 2) or len(health) != k_n:
         raise ValueError(f"altitudes_m {z_alt.shape}, s_hat_m {s_hat.shape}, health ({len(health)}) do not match "
                          f"{k_n} teams of {n} agents")
-    # --- the excitation boost, and each team's zeta(r, k) with its own phase (math.sin/cos, as zeta())
-    z = np.empty((k_n, 2))
+    phase = np.empty(k_n)
     changed: list[bool | None] = []
-    boost_rate = controller.excitation_boost_rad_per_tick
     for j, (h, b) in enumerate(zip(health, boosts, strict=True)):
-        poor = h in POORLY_OBSERVED
-        if poor:
-            b.extra_phase_rad += boost_rate
-        ch: bool | None = None
-        if poor != b.boosting and boost_rate > 0:
-            b.boosting = poor
-            ch = poor
+        phase[j], ch = boost_phase(h, b, controller)
         changed.append(ch)
-        phase = controller.phase_rad if b.extra_phase_rad == 0.0 else controller.phase_rad + b.extra_phase_rad
-        a = controller.omega_rad_per_tick * k + phase
-        z[j, 0], z[j, 1] = controller.radius_m * math.sin(a), controller.radius_m * math.cos(a)
-    # --- eq. (10): alpha (x_i - s_hat + R(2 pi i / N) zeta), saturated; eq. (11) yaw
-    offsets = np.empty((k_n, n, 2))
-    for i in range(n):  # the stacked matmul of formation_offsets' rotation(...) @ z (the same kernel)
-        offsets[:, i] = np.matmul(rotation(2.0 * math.pi * i / n)[None], z[:, :, None])[:, :, 0]
-    u = controller.alpha * (x - s_hat[:, None, :] + offsets)
-    if math.isfinite(controller.max_step_m):
-        u = np.clip(u, -controller.max_step_m, controller.max_step_m)
-    d = s_hat[:, None, :] - x
-    yaw = np.arctan2(d[:, :, 1], d[:, :, 0])
-    v = u / step_s
-    vx, vy = v[:, :, 0], v[:, :, 1]
-    vz = ALTITUDE_GAIN_PER_S * (limits.altitude_m - z_alt)
-    # --- filter_velocity, elementwise
-    finite = np.isfinite(vx) & np.isfinite(vy) & np.isfinite(vz)
-    a_lim = limits.max_axis_speed_mps
-    vx = _py_max(-a_lim, _py_min(a_lim, vx))
-    vy = _py_max(-a_lim, _py_min(a_lim, vy))
-    with np.errstate(all="ignore"):
-        hh = hypot(vx, vy)
-        over = hh > limits.max_horizontal_speed_mps
-        kk = limits.max_horizontal_speed_mps / hh
-        vx = np.where(over, vx * kk, vx)
-        vy = np.where(over, vy * kk, vy)
-        vz = _py_max(-limits.max_vertical_speed_mps, _py_min(limits.max_vertical_speed_mps, vz))
-        p_all = (x[:, :, 0], x[:, :, 1], z_alt)
-        inside = np.isfinite(p_all[0]) & np.isfinite(p_all[1]) & np.isfinite(p_all[2])
-        out = [vx, vy, vz]
-        for ax in range(3):
-            lo, hi, p = limits.geofence_min_m[ax], limits.geofence_max_m[ax], p_all[ax]
-            w = out[ax]
-            up = inside & (w > 0) & (p + w * step_s > hi)
-            down = inside & ~up & (w < 0) & (p + w * step_s < lo)
-            w = np.where(up, _py_max(0.0, (hi - p) / step_s), w)
-            out[ax] = np.where(down, _py_min(0.0, (lo - p) / step_s), w)
-    vx, vy, vz = (np.where(finite, c, 0.0) for c in out)
-    # --- keep_separation within each team (agent a against its neighbours b, in order, as per team)
-    sep = limits.min_separation_m
-    if sep > 0 and n > 1:
-        px, py = x[:, :, 0], x[:, :, 1]
-        pos_ok = np.isfinite(px) & np.isfinite(py)
-        new_vx, new_vy = vx.copy(), vy.copy()
-        with np.errstate(all="ignore"):
-            for a in range(n):
-                wx, wy = vx[:, a].copy(), vy[:, a].copy()
-                for b in range(n):
-                    if b == a:
-                        continue
-                    act = pos_ok[:, a] & pos_ok[:, b]
-                    dx, dy = px[:, b] - px[:, a], py[:, b] - py[:, a]
-                    dd = hypot(dx, dy)
-                    near = ~(dd > sep + hypot(wx, wy) * step_s + 1e-9)
-                    end_x, end_y = px[:, a] + wx * step_s, py[:, a] + wy * step_s
-                    closer = ~(hypot(end_x - px[:, b], end_y - py[:, b]) >= sep)
-                    hit = act & near & closer
-                    on_top = hit & (dd == 0)
-                    ux, uy = dx / dd, dy / dd
-                    toward = wx * ux + wy * uy
-                    push = hit & ~on_top & (toward > 0)
-                    wx = np.where(on_top, 0.0, np.where(push, wx - toward * ux, wx))
-                    wy = np.where(on_top, 0.0, np.where(push, wy - toward * uy, wy))
-                new_vx[:, a], new_vy[:, a] = wx, wy
-        vx, vy = new_vx, new_vy
-    return BatchCommands(np.stack([vx, vy, vz], axis=2), yaw, changed)
+    prm = control_kernel.cached_params(controller, limits, step_s, ALTITUDE_GAIN_PER_S)
+    vel, yaw, _ = control_kernel.control_teams(prm, k, phase, control_kernel.rotation_table(n), x, z_alt, s_hat)
+    return BatchCommands(vel, yaw, changed)

@@ -5,6 +5,12 @@ The service (over the bus) and the offline loop (benchmarks, no bus) both call
 boost -> DASC (eq. 10, N evenly spaced offsets) -> displacement per tick to velocity
 -> altitude hold -> the central safety filter.
 
+Two paths, chosen per call: parameters in the subset :func:`groundstation.core.control_kernel.supports`
+accepts (eq. 10, no acceleration limit, no polygon geofence, one set of limits for the team's agents)
+run the compiled kernel that :func:`groundstation.core.batch_control.batch_team_commands` runs too (so
+per team and batched agree to the last bit by construction); the rest (the predictive DASC, the
+acceleration limit, the polygon geofence, per-agent limits) the numpy path below.
+
 Frames and units: positions [m] and velocities [m/s] in the ``world`` frame (x east,
 y north, z up); yaw [rad, counter-clockwise from +x]; ``step_s`` is one controller tick [s].
 """
@@ -17,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from groundstation.core import control_kernel
 from groundstation.core.controller import DascParams, dasc_step, displacement_to_velocity
 from groundstation.core.estimator import EstimateHealth, PaperTpe, TpeParams
 from groundstation.core.safety import FilteredCommand, SafetyLimits, filter_velocity
@@ -48,6 +55,11 @@ class BoostState:
 
     extra_phase_rad: float = 0.0
     boosting: bool = False
+
+    def __post_init__(self) -> None:
+        # a team's controller state is built with the team: load the controller's compiled kernel now (once per
+        # process; numba compiles it on a machine's first run), not in the first tick that needs it
+        control_kernel.kernel()
 
 
 @dataclass(frozen=True)
@@ -82,6 +94,67 @@ def team_commands(k: int, positions_m: NDArray[np.float64], altitudes_m: list[fl
     separation within the team and the polygon geofence (``groundstation/core/swarm_safety.py``).
     Updates ``boost`` in place.
     """
+    lim = _team_limits(limits)
+    x = np.asarray(positions_m, dtype=np.float64)
+    n = len(altitudes_m)
+    if (lim is not None and n > 0 and x.shape == (n, 2) and control_kernel.supports(controller, lim, step_s)):
+        return _kernel_commands(k, x, altitudes_m, s_hat_m, health, boost, controller, lim, step_s)
+    return _numpy_commands(k, positions_m, altitudes_m, s_hat_m, health, boost, controller, limits, step_s,
+                           previous_mps, velocity_mps, measured_mps)
+
+
+def _team_limits(limits: SafetyLimits | list[SafetyLimits]) -> SafetyLimits | None:
+    """The one set of limits every agent of the team has (a list of equal ones included), or None."""
+    if not isinstance(limits, list):
+        return limits
+    if not limits:
+        return None
+    first = limits[0]
+    for lim in limits:
+        if lim is not first and lim != first:
+            return None
+    return first
+
+
+def boost_phase(health: EstimateHealth, boost: BoostState, controller: DascParams) -> tuple[float, bool | None]:
+    """The excitation boost's step (``boost`` updated in place): the formation's phase [rad] for this tick and the
+    boost change (None, or the new boosting state). Both paths and ``batch_team_commands`` step it here."""
+    poor = health in POORLY_OBSERVED
+    rate = controller.excitation_boost_rad_per_tick
+    if poor:
+        boost.extra_phase_rad += rate
+    changed: bool | None = None
+    if poor != boost.boosting and rate > 0:
+        boost.boosting = poor
+        changed = poor
+    extra = boost.extra_phase_rad
+    return (controller.phase_rad if extra == 0.0 else controller.phase_rad + extra), changed
+
+
+def _kernel_commands(k: int, x: NDArray[np.float64], altitudes_m: list[float], s_hat_m: NDArray[np.float64],
+                     health: EstimateHealth, boost: BoostState, controller: DascParams, limits: SafetyLimits,
+                     step_s: float) -> TeamCommands:
+    """:func:`team_commands` through the compiled kernel (its parameters are in the kernel's subset)."""
+    phase, changed = boost_phase(health, boost, controller)
+    n = x.shape[0]
+    prm = control_kernel.cached_params(controller, limits, step_s, ALTITUDE_GAIN_PER_S)
+    vel, yaw, flags = control_kernel.control_teams(
+        prm, k, np.array([phase]), control_kernel.rotation_table(n), np.ascontiguousarray(x).reshape(1, n, 2),
+        np.array(altitudes_m, dtype=np.float64).reshape(1, n),
+        np.array(s_hat_m, dtype=np.float64).reshape(1, 2))
+    names = control_kernel.LIMITED
+    cmds = [FilteredCommand(v[0], v[1], v[2], names[f])
+            for v, f in zip(vel[0].tolist(), flags[0].tolist(), strict=True)]
+    return TeamCommands(cmds, yaw[0], changed)
+
+
+def _numpy_commands(k: int, positions_m: NDArray[np.float64], altitudes_m: list[float], s_hat_m: NDArray[np.float64],
+                    health: EstimateHealth, boost: BoostState, controller: DascParams,
+                    limits: SafetyLimits | list[SafetyLimits], step_s: float,
+                    previous_mps: list[tuple[float, float, float] | None] | None = None,
+                    velocity_mps: NDArray[np.float64] | None = None,
+                    measured_mps: list[tuple[float, float] | None] | None = None) -> TeamCommands:
+    """:func:`team_commands` in numpy, every feature (the path for what the compiled kernel does not do)."""
     poor = health in POORLY_OBSERVED
     if poor:
         boost.extra_phase_rad += controller.excitation_boost_rad_per_tick
