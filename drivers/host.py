@@ -693,11 +693,12 @@ class DriverHost:
             pending, self._pending, self._pending_bytes = self._pending, [], 0
             if not pending:
                 return 0
-            sizes = [batch_item_size(item[0], item[2]) for item in pending]
-            if sum(sizes) <= MAX_BATCH_BYTES - 256 and len(pending) <= MAX_BATCH_ITEMS:
-                chunks = [pending]  # (what the loop below gives when everything fits in one batch)
+            # the items' batch_item_size summed (it is len(key) + len(data) + a constant)
+            total = sum(len(item[0]) + len(item[2]) for item in pending) + len(pending) * batch_item_size("", b"")
+            if total <= MAX_BATCH_BYTES - 256 and len(pending) <= MAX_BATCH_ITEMS:
+                chunks = [pending]  # (what _chunks gives when everything fits in one batch)
             else:
-                chunks = self._chunks(pending, sizes)
+                chunks = self._chunks(pending, [batch_item_size(item[0], item[2]) for item in pending])
             seqs = list(range(self._batch_seq, self._batch_seq + len(chunks)))
             self._batch_seq += len(chunks)
         key = self.bus.keys.batch_telemetry(self.host_id)

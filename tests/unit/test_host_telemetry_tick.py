@@ -125,3 +125,24 @@ def test_sense_many_is_sense_agent_after_agent(fast: bool) -> None:
         assert any(r is None for r in rng) and any(r is not None for r in rng)
         for w in worlds:
             w.advance()
+
+
+@pytest.mark.parametrize("limit", ["items", "bytes"])
+def test_a_flush_beyond_a_batchs_limits_splits_it_in_order(limit: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    from groundstation.drivers import host as host_mod
+    from groundstation.wire.protocol import decode_batch
+
+    if limit == "items":
+        monkeypatch.setattr(host_mod, "MAX_BATCH_ITEMS", 4)
+    else:
+        monkeypatch.setattr(host_mod, "MAX_BATCH_BYTES", 256 + 700)  # (the host keeps 256 bytes for the envelope)
+    h = _host(True)
+    h.telemetry_tick(**_tick(0), position_sigma_m=0.0, position_source="simulation")
+    queued = [(key, data) for key, _kind, data, _st in h._pending]
+    assert h.flush_telemetry() == len(h.bus.published) > 2  # type: ignore[attr-defined]
+    items = []
+    for kind, _key, payload in h.bus.published:  # type: ignore[attr-defined]
+        got = decode_batch(kind, payload)[1]
+        assert got and (len(got) <= 4 if limit == "items" else len(payload) <= 256 + 700)
+        items += [e.key for e in got]
+    assert items == [key for key, _data in queued]
