@@ -34,6 +34,14 @@ _GROUND, _PLAIN, _LAGGED, _SLOW = 0, 1, 2, 3
 with its response lag), or one by one (landing, climbing, body-frame set-point, unusual arrays)."""
 
 
+def _clip(v: Iterable[float], lim: float) -> FloatArray:
+    """``np.clip(np.array(v, dtype=float), -lim, lim)``, the same floats (NaN stays NaN), without numpy's calls
+    for three numbers (a positive ``lim``; otherwise it is that np.clip)."""
+    if lim > 0.0:
+        return np.array([min(max(float(x), -lim), lim) for x in v])
+    return np.clip(np.array(v, dtype=float), -lim, lim)
+
+
 def _is_vec3(a: object) -> bool:
     return type(a) is np.ndarray and a.shape == (3,) and a.dtype == np.float64
 
@@ -83,7 +91,7 @@ class SimVehicle:
         """A world-frame velocity set-point [m/s] and heading [rad] (None: keep the heading)."""
         lim = self.max_axis_speed_mps
         d = self.__dict__  # (four assignments, one report to the world that steps it)
-        d["commanded_mps"] = np.clip(np.array(v_mps, dtype=float), -lim, lim)
+        d["commanded_mps"] = _clip(v_mps, lim)
         d["commanded_yaw_rad"] = yaw_rad
         d["body_mps"] = None
         d["yaw_rate_rad_s"] = 0.0
@@ -95,7 +103,7 @@ class SimVehicle:
         """A body-frame set-point, as a Tello's ``rc``: it stays fixed to the body while the vehicle turns."""
         lim = self.max_axis_speed_mps
         d = self.__dict__
-        d["body_mps"] = np.clip(np.array([forward_mps, left_mps, up_mps], dtype=float), -lim, lim)
+        d["body_mps"] = _clip((forward_mps, left_mps, up_mps), lim)
         d["yaw_rate_rad_s"] = yaw_rate_rad_s
         d["commanded_yaw_rad"] = None
         owner = d.get("_owner")

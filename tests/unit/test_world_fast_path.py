@@ -138,3 +138,18 @@ def test_lockstep_ticks_and_substeps_of_a_whole_flying_swarm_are_the_same_either
     """x(k+1) = x(k) + u: the lockstep tick of constant commands is one step of dt on both paths (and, with a
     response lag, ten substeps); every vehicle flying without lag is the all-at-once case."""
     assert _run(lambda: _world(True, 6, 10, lag_s)) == _run(lambda: _world(False, 6, 10, lag_s))
+
+
+def test_a_set_point_is_clipped_as_np_clip_clips_it() -> None:
+    rng = np.random.default_rng(4)
+    lim = 5.0
+    odd = [lim, -lim, 0.0, -0.0, math.nan, math.inf, -math.inf, 5.000000000000001, -4.999999999999999]
+    values = [*odd, *rng.normal(0.0, 6.0, 300).tolist(), 3, True]
+    for i in range(0, len(values) - 2):
+        v = values[i:i + 3]
+        ref = np.clip(np.array(v, dtype=float), -lim, lim)
+        got = SimVehicle("c", np.zeros(3), max_axis_speed_mps=lim)
+        got.command((v[0], v[1], v[2]), None)
+        assert got.commanded_mps.tobytes() == ref.tobytes() and got.commanded_mps.dtype == ref.dtype
+        got.command_body(v[0], v[1], v[2], 0.0)
+        assert got.body_mps is not None and got.body_mps.tobytes() == ref.tobytes()
