@@ -299,7 +299,9 @@ def _gauss_newton(X: FloatArray, D: FloatArray, T: FloatArray, WS: FloatArray, N
 def _tpe_step(prm: FloatArray, pos: FloatArray, rng: FloatArray, valid: BoolArray, a_n: int, f: FloatArray
               ) -> None:
     """The paper's RLS step (``estimator.tpe_update``) on the team's TPE state in ``f`` (s_hat, information),
-    every pair of valid agents in index order; a step that gives non-finite figures is not taken."""
+    every pair of valid agents in index order; a step that gives non-finite figures is not taken. The gain is
+    the standard RLS form, not the paper's eq. (7) as printed (an index typo there): see
+    :mod:`groundstation.core.estimator`."""
     g1, g2, min_base = prm[P_G1], prm[P_G2], prm[P_MIN_BASE]
     i00, i01, i10, i11 = g1 * f[F_TI], g1 * f[F_TI + 1], g1 * f[F_TI + 2], g1 * f[F_TI + 3]
     sx, sy = f[F_TS], f[F_TS + 1]
