@@ -89,19 +89,22 @@ def params_vector(controller: DascParams, limits: SafetyLimits, step_s: float, a
     return out
 
 
-_last_params: list[Any] = [None, None, None, None, None]
+_last_params: tuple[DascParams, SafetyLimits, float, float, FloatArray] | None = None
 
 
 def cached_params(controller: DascParams, limits: SafetyLimits, step_s: float, altitude_gain_per_s: float
                   ) -> FloatArray:
     """:func:`params_vector`, kept for the last (controller, limits) objects, tick and gain (a service or loop
-    calls with the same ones every tick). Do not write to the vector returned."""
+    calls with the same ones every tick; one entry, read and replaced whole, so threads with different
+    parameters each get their own). Do not write to the vector returned."""
+    global _last_params
     last = _last_params
-    if (last[0] is controller and last[1] is limits and last[2] == step_s and last[3] == altitude_gain_per_s
-            and last[4] is not None):
-        return last[4]  # type: ignore[no-any-return]
+    if (last is not None and last[0] is controller and last[1] is limits and last[2] == step_s
+            and last[3] == altitude_gain_per_s):
+        return last[4]
     prm = params_vector(controller, limits, step_s, altitude_gain_per_s)
-    last[:] = [controller, limits, step_s, altitude_gain_per_s, prm]
+    prm.setflags(write=False)
+    _last_params = (controller, limits, step_s, altitude_gain_per_s, prm)
     return prm
 
 
@@ -121,12 +124,22 @@ def control_teams(prm: FloatArray, k: int, phase_rad: FloatArray, rot: FloatArra
     estimates (K, 2) [m], each team's formation phase (K,) [rad] (the boost's included), ``rot`` the
     :func:`rotation_table` of N; all C-contiguous float64. Returns velocities (K, N, 3) [m/s, world], yaws
     (K, N) [rad] and the ``L_*`` flags (K, N)."""
+    positions_m, altitudes_m, s_hat_m, phase_rad = (_plain(positions_m), _plain(altitudes_m), _plain(s_hat_m),
+                                                    _plain(phase_rad))
     k_n, n = positions_m.shape[0], positions_m.shape[1]
     vel = np.empty((k_n, n, 3))
     yaw = np.empty((k_n, n))
     flags = np.empty((k_n, n), dtype=np.int64)
     kernel()(prm, float(k), phase_rad, rot, positions_m, altitudes_m, s_hat_m, vel, yaw, flags)
     return vel, yaw, flags
+
+
+def _plain(a: FloatArray) -> FloatArray:
+    """``a`` as the kernel was compiled for (C-contiguous, writable float64: a read-only or strided array would
+    make numba compile another version in the middle of a tick), copied only when it is not."""
+    if a.dtype == np.float64 and a.flags.c_contiguous and a.flags.writeable:
+        return a
+    return np.array(a, dtype=np.float64, order="C")
 
 
 # ---------------------------------------------------------------------------------------------------- the kernel
@@ -265,5 +278,6 @@ def kernel() -> Any:
 def _warm(fn: Any) -> None:
     """Compile (or load) the kernel for the argument types every caller passes: one two-agent team."""
     prm = params_vector(DascParams(), SafetyLimits(), 0.1, 1.0)
+    prm.setflags(write=False)  # as cached_params hands it out
     fn(prm, 0.0, np.zeros(1), rotation_table(2), np.zeros((1, 2, 2)), np.zeros((1, 2)), np.zeros((1, 2)),
        np.empty((1, 2, 3)), np.empty((1, 2)), np.empty((1, 2), dtype=np.int64))

@@ -158,3 +158,18 @@ def test_numba_is_not_imported_by_importing_the_controller() -> None:
             "groundstation.core.control_kernel; print('numba' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_every_caller_runs_the_one_compiled_version() -> None:
+    """Read-only, strided or integer inputs are copied to what the kernel was compiled for, so no call compiles
+    another version of it in the middle of a tick."""
+    x = np.zeros((3, 2, 2))
+    x[:, 1, 0] = 1.0
+    x.setflags(write=False)
+    s_hat = np.ones((3, 4))[:, ::2]
+    batch_team_commands(1, x, np.ones((3, 2), dtype=np.int64), s_hat, [HEALTHS[0]] * 3,
+                        [BoostState() for _ in range(3)], DascParams(), LIM, 0.1)
+    team_commands(1, np.zeros((2, 4))[:, ::2], [1.0, 1.0], np.array([1, 1]), HEALTHS[0], BoostState(), DascParams(),
+                  LIM, 0.1)
+    team_commands(1, x[0], [1.0, 1.0], s_hat[0], HEALTHS[0], BoostState(), DascParams(), [LIM, LIM], 0.1)
+    assert len(control_kernel.kernel().signatures) == 1
