@@ -97,7 +97,7 @@ def team_commands(k: int, positions_m: NDArray[np.float64], altitudes_m: list[fl
     lim = _team_limits(limits)
     x = np.asarray(positions_m, dtype=np.float64)
     n = len(altitudes_m)
-    if (lim is not None and n > 0 and x.shape == (n, 2) and control_kernel.supports(controller, lim, step_s)):
+    if lim is not None and n > 0 and x.shape == (n, 2) and control_kernel.supports(controller, lim, step_s):
         return _kernel_commands(k, x, altitudes_m, s_hat_m, health, boost, controller, lim, step_s)
     return _numpy_commands(k, positions_m, altitudes_m, s_hat_m, health, boost, controller, limits, step_s,
                            previous_mps, velocity_mps, measured_mps)
@@ -118,7 +118,8 @@ def _team_limits(limits: SafetyLimits | list[SafetyLimits]) -> SafetyLimits | No
 
 def boost_phase(health: EstimateHealth, boost: BoostState, controller: DascParams) -> tuple[float, bool | None]:
     """The excitation boost's step (``boost`` updated in place): the formation's phase [rad] for this tick and the
-    boost change (None, or the new boosting state). Both paths and ``batch_team_commands`` step it here."""
+    boost change (None, or the new boosting state). The kernel path and ``batch_team_commands`` step it here (the
+    numpy path takes the same steps inline)."""
     poor = health in POORLY_OBSERVED
     rate = controller.excitation_boost_rad_per_tick
     if poor:
