@@ -380,7 +380,8 @@ class SitlLink(Link):
         with self.lock:
             world, queue = self._world, self._assigned
             if (self.options.control != "velocity" or world is None or queue is None
-                    or not world.tracks_assignments or now >= self._next_due_s):
+                    or not world.tracks_assignments or now >= self._next_due_s
+                    or len(queue) == queue.maxlen):  # (a full queue may have lost some: look at everyone)
                 due = math.inf
                 for v in self.vehicles.values():
                     v._before_step(now)

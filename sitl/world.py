@@ -29,6 +29,9 @@ FloatArray = NDArray[np.float64]
 
 LANDING_SPEED_MPS = 0.5
 
+WATCH_QUEUE_LEN = 65536
+"""The most keys a :meth:`SimWorld.watch_assignments` queue holds (beyond: its oldest are dropped)."""
+
 _GROUND, _PLAIN, _LAGGED, _SLOW = 0, 1, 2, 3
 """How the fast path steps a vehicle: on the ground (velocity zeroed), flying at its set-point (instantly, or
 with its response lag), or one by one (landing, climbing, body-frame set-point, unusual arrays)."""
@@ -220,14 +223,19 @@ class SimWorld:
     def watch_assignments(self) -> deque[str]:
         """A queue that gets the key (in :attr:`vehicles`) of every vehicle an attribute of which is assigned
         from now on (while :attr:`tracks_assignments`; all of them at once when the vehicles change). The
-        reader pops from it; a SITL link uses it to leave the vehicles nothing happened to alone."""
-        q: deque[str] = deque(self._keys)
+        reader pops from it; a SITL link uses it to leave the vehicles nothing happened to alone. It holds
+        :data:`WATCH_QUEUE_LEN` keys at most: a full queue has lost its oldest ones (read it as "any vehicle
+        may have changed")."""
+        q: deque[str] = deque(self._keys, maxlen=WATCH_QUEUE_LEN)
         self._watchers.append(q)
         return q
 
     def _touched(self, v: SimVehicle) -> None:
         """A vehicle's attribute was assigned (:meth:`SimVehicle.__setattr__`; any thread)."""
-        self._dirty.append(v.__dict__["_slot"])
+        d = v.__dict__
+        if not d.get("_to_sync"):  # (once until the next _sync reads it: a world nobody steps does not grow)
+            d["_to_sync"] = True
+            self._dirty.append(d["_slot"])
         if self._watchers:
             key = v.__dict__["_key"]
             for q in self._watchers:
@@ -264,6 +272,7 @@ class SimWorld:
         self._yaw_pending: list[tuple[SimVehicle, float]] = []
         self._lag_a: dict[float, FloatArray] = {}
         for i, (k, v) in enumerate(zip(keys, vl, strict=True)):
+            object.__setattr__(v, "_to_sync", True)
             object.__setattr__(v, "_slot", i)
             object.__setattr__(v, "_key", k)
             object.__setattr__(v, "_owner", self)
@@ -301,15 +310,12 @@ class SimWorld:
         seen = self._synced
         changed = False
         P, V, C, pv, vv, cat = self._P, self._V, self._C, self._pv, self._vv, self._cat
-        done: set[int] = set()
         while dq:
             i = dq.popleft()
-            if i in done:
-                continue
-            done.add(i)
             seen.add(i)
             v = vl[i]
             d = v.__dict__
+            d["_to_sync"] = False  # (before reading it: an assignment from now on queues it again)
             p, vel = d["position_m"], d["velocity_mps"]
             if not v.flying and _is_vec3(p) and _is_vec3(vel):
                 c = _GROUND

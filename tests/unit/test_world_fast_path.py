@@ -153,3 +153,22 @@ def test_a_set_point_is_clipped_as_np_clip_clips_it() -> None:
         assert got.commanded_mps.tobytes() == ref.tobytes() and got.commanded_mps.dtype == ref.dtype
         got.command_body(v[0], v[1], v[2], 0.0)
         assert got.body_mps is not None and got.body_mps.tobytes() == ref.tobytes()
+
+
+def test_a_world_nobody_steps_does_not_grow_with_its_vehicles_assignments() -> None:
+    """An emulator steps its vehicles itself (``integrate``) in a world it only senses with: the world's queue
+    of vehicles to read again holds each vehicle once, however often it is assigned to."""
+    w = _world(True, 3, 10)
+    v = w.vehicles["v0"]
+    v.flying = True
+    for _ in range(500):
+        v.command((0.1, 0.0, 0.0), None)
+        v.integrate(0.01)
+    assert len(w._dirty) <= 3
+    w.substep()  # and a step after all that reads v0 again
+    ref = SimVehicle("r", v.position_m.copy(), velocity_mps=v.velocity_mps.copy(), flying=True, yaw_rad=v.yaw_rad)
+    ref.command((0.1, 0.0, 0.0), None)
+    v.command((0.1, 0.0, 0.0), None)
+    w.substep()
+    ref.integrate(0.01)
+    assert v.position_m.tobytes() == ref.position_m.tobytes()
