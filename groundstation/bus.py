@@ -25,6 +25,7 @@ Transport security (:func:`zenoh_config`, docs/security.md): a Zenoh config file
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -534,7 +535,8 @@ class Bus:
             PROFILE.add("apply" if kind == "cmd_batch" else "ingest", perf_ns() - t1, len(entries))
 
     def subscribe(self, key_expr: str, handler: Handler, kinds: frozenset[str] | None = None,
-                  require_signed: bool = False, batch_handler: BatchHandler | None = None) -> None:
+                  require_signed: bool = False, batch_handler: BatchHandler | None = None,
+                  executor: Callable[[Callable[[], None]], None] | None = None) -> None:
         """Deliver every valid sample under ``key_expr`` to ``handler(kind, ids, msg)``.
 
         kinds: if given, samples of other kinds are skipped unread (neither received nor rejected);
@@ -546,16 +548,28 @@ class Bus:
         ``kinds`` then filters the items. ``batch_handler(items)``, when given, gets a batch's valid items at
         once, as a list of ``(kind, ids, msg)`` (a receiver that takes a lock per message takes it once a batch);
         single messages still go to ``handler``.
+        executor: when given, Zenoh's thread only copies the sample's bytes and hands ``executor`` the rest of
+        the work (checking, decoding, the handler) as a callable to run on a thread of the receiver's choosing
+        (the real-time service runs it on its loop's thread, between its steps: see :class:`Inbox`).
         """
         verifier = self.verifier
         if require_signed and verifier is None:
             raise ValueError(f"{self.name}: require_signed needs a bus made with a bus key")
 
         def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            payload = sample.payload.to_bytes()
+            att = sample.attachment
+            att_bytes = att.to_bytes() if att is not None else None
+            if executor is None:
+                process(key, payload, att_bytes)
+            else:
+                executor(functools.partial(process, key, payload, att_bytes))
+
+        def process(key: str, payload: bytes, att_bytes: bytes | None) -> None:
             prof = PROFILE.on
             if prof:
                 t0 = perf_ns()
-            key = str(sample.key_expr)
             try:
                 kind, ids = classify_kind_cached(self.keys, key)
             except ProtocolError as exc:
@@ -567,12 +581,10 @@ class Bus:
                 return
             if not batch:
                 self.stats.received += 1
-            payload = sample.payload.to_bytes()
             if require_signed:
                 assert verifier is not None
-                att = sample.attachment
                 try:
-                    sid = verifier.verify(key, payload, att.to_bytes() if att is not None else None)
+                    sid = verifier.verify(key, payload, att_bytes)
                 except ProtocolError as exc:
                     if batch:
                         self.stats.received += 1

@@ -90,6 +90,7 @@ from groundstation.core.search import SearchState, search_yaw, sighting
 from groundstation.core.timealign import PoseHistory
 from groundstation.core.virtual_target import VirtualTarget
 from groundstation.profiling import PROFILE, perf_ns
+from groundstation.service.inbox import Inbox
 from groundstation.wire.auth import ReplayGuard
 from groundstation.wire.protocol import ProtocolError
 
@@ -326,6 +327,11 @@ class Service:
         """Every team's estimator state as one batch (None: each team has its own estimator)."""
         self._clock_q: queue.Queue[dict[str, Any]] = queue.Queue()
         self._odom_cond = threading.Condition(self._lock)
+        self._inbox = Inbox(self.clock)
+        """Telemetry waiting for the real-time loop's thread (:mod:`groundstation.service.inbox`), while it runs."""
+        self._inbox_on = False
+        self._rx = threading.local()
+        """``t``: the arrival time [s] of the inbox item the loop's thread is applying (else unset)."""
         self._odom_since_step: set[str] = set()
         self._round_ids: frozenset[str] | None = None
         """The agents a real-time round waits for (:meth:`_round_state`), None: to be worked out again (an agent
@@ -449,11 +455,12 @@ class Service:
             # a shard that admits no outside agent: only its own agents' keys, so that the router forwards it
             # only their samples (not every agent's, decoded here to be ignored)
             for aid in self.agents:
-                self.bus.subscribe(f"{keys.prefix}/agent/{aid}/**", self._on_agent_msg, kinds=telemetry)
+                self.bus.subscribe(f"{keys.prefix}/agent/{aid}/**", self._on_agent_msg, kinds=telemetry,
+                                   executor=self._receive)
         else:
-            self.bus.subscribe(keys.all_agents(), self._on_agent_msg, kinds=telemetry)
+            self.bus.subscribe(keys.all_agents(), self._on_agent_msg, kinds=telemetry, executor=self._receive)
         self.bus.subscribe(keys.all_batch_telemetry(), self._on_agent_msg, kinds=frozenset({"odom", "range", "status"}),
-                           batch_handler=self._on_agent_batch)
+                           batch_handler=self._on_agent_batch, executor=self._receive)
         self.bus.watch_presence(keys.all_alive_agents(), self._on_presence)
         if self.cfg.service.mode == "lockstep":
             self.bus.subscribe(keys.clock(), self._on_clock)
@@ -573,17 +580,42 @@ class Service:
         if tr.team is None and tr.has_odometry and tr.wants in self.teams:
             self._join(tr, tr.wants)  # type: ignore[arg-type]
 
+    def _receive(self, work: Callable[[], None]) -> None:
+        """A telemetry sample's work (decoding, handling), from Zenoh's thread: to the inbox while the real-time
+        loop runs (its thread applies it between steps), else done at once, on this thread."""
+        if self._inbox_on:
+            self._inbox.put(work)
+        else:
+            work()
+
+    def _apply_inbox(self) -> None:
+        """Apply the telemetry queued in the inbox, oldest first, each at its arrival time (the loop's thread)."""
+        for t_rx, work in self._inbox.take():
+            self._rx.t = t_rx
+            try:
+                work()
+            except Exception:  # the bus catches its handlers' errors: this is the bus's own
+                log.exception("a queued telemetry sample failed")
+            finally:
+                self._rx.t = None
+
+    def _rx_time(self) -> float:
+        """When the sample being handled arrived [s, the service's clock]: its inbox stamp, else now."""
+        t = getattr(self._rx, "t", None)
+        return self.clock() if t is None else t
+
     def _reference(self) -> tuple[float | None, int | None, float | None]:
         """(receiver time [s], clock tick, tick length [s]) the time checks compare a sample with:
-        the service's clock in real time; the latest lockstep clock (None before the first)."""
+        the service's clock in real time (the sample's arrival); the latest lockstep clock (None before the
+        first)."""
         if self.cfg.service.mode != "lockstep":
-            return self.clock(), None, None
+            return self._rx_time(), None, None
         ref = self._clock_ref
         return (ref[0], ref[1], self.cfg.dt_s) if ref is not None else (None, None, self.cfg.dt_s)
 
     def _on_agent_msg(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
         """One telemetry message (odometry, a range, a status) of an agent, on its own key."""
-        now = self.clock()
+        now = self._rx_time()
         with self._lock:
             self._take_agent_msg(kind, ids, msg, now)
             self._odom_cond.notify_all()
@@ -592,7 +624,7 @@ class Service:
         """A telemetry batch's valid items, in its order: each as :meth:`_on_agent_msg` takes it alone, under one
         taking of the lock and with one wake-up of the loop (not one per item: 2000 at 1000 agents), all at the
         batch's receipt time."""
-        now = self.clock()
+        now = self._rx_time()
         with self._lock:
             for kind, ids, msg in items:
                 try:
@@ -1255,17 +1287,20 @@ class Service:
         with self._lock:
             if self._t0 is None:
                 self._t0 = self.clock()  # virtual targets start moving now
+        self._inbox_on = True  # from now on this thread applies the telemetry, between its steps
         try:
             while not self.stop_event.is_set():
-                with self._odom_cond:
-                    while not self.stop_event.is_set():
-                        t = time.monotonic()
+                while not self.stop_event.is_set():
+                    self._apply_inbox()
+                    with self._lock:
                         waitable, complete = self._round_state()
-                        # nobody to wait for (agents without liveliness tokens): a fixed period
-                        latest = last + (1.5 if waitable else 1.0) * period
-                        if (complete and t >= last + 0.9 * period) or t >= latest:
-                            break
-                        self._odom_cond.wait((last + 0.9 * period if complete else latest) - t)
+                    t = time.monotonic()
+                    # nobody to wait for (agents without liveliness tokens): a fixed period
+                    latest = last + (1.5 if waitable else 1.0) * period
+                    if (complete and t >= last + 0.9 * period) or t >= latest:
+                        break
+                    self._inbox.wait((last + 0.9 * period if complete else latest) - t)
+                with self._lock:
                     self._new_round()
                 if self.stop_event.is_set():
                     break
@@ -1278,6 +1313,8 @@ class Service:
                 except Exception:
                     log.exception("real-time step %d failed", k)
         finally:
+            self._inbox_on = False
+            self._inbox.close()
             self.shutdown("service stopped")
 
     def run(self, speed: float = 1.0) -> None:

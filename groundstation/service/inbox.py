@@ -1,0 +1,80 @@
+"""The real-time service's inbox: received telemetry waits here, undecoded, for the service's loop thread.
+
+Zenoh calls a subscriber on its own threads. If those threads decode and apply the telemetry themselves,
+they hold Python's GIL against the service's step (a 1000-agent tick is 2000 items, several milliseconds of
+decoding): the step, 30 ms of CPU, then took 100 ms of wall time, and the telemetry handlers waited for the
+service's lock anyway. With the inbox, a Zenoh thread only copies a sample's bytes, notes when it arrived,
+and queues the rest of the work (:meth:`groundstation.bus.Bus.subscribe`'s ``executor``); the loop thread runs
+the queued work between its steps, each item with its arrival time, so one thread does all of the service's
+Python work in turn: decode, apply, step, publish.
+
+The inbox is bounded: when it is full a Zenoh thread waits for room (as it waited for the service's lock
+before), so a flood slows its sender down instead of growing the queue without limit. Once closed it drops
+what comes (the service is stopping).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+
+INBOX_MAX_ITEMS = 4096
+"""Samples queued at most (a sample is a telemetry batch or one message)."""
+
+
+class Inbox:
+    """A bounded queue of (arrival time [s, the service's clock], work) between Zenoh's threads and one
+    consumer thread."""
+
+    def __init__(self, clock: Callable[[], float], max_items: int = INBOX_MAX_ITEMS,
+                 full_wait_s: float = 1.0) -> None:
+        self._clock = clock
+        self._items: deque[tuple[float, Callable[[], None]]] = deque()
+        self._cond = threading.Condition(threading.Lock())
+        self._max = max_items
+        self._full_wait_s = full_wait_s
+        self._closed = False
+        self.dropped = 0
+        """Work dropped: put while closed, or while full for longer than ``full_wait_s``."""
+
+    def put(self, work: Callable[[], None]) -> None:
+        """Queue ``work`` (called from Zenoh's threads), stamped with its arrival time."""
+        t_rx = self._clock()
+        with self._cond:
+            if len(self._items) >= self._max and not self._closed:
+                deadline = time.monotonic() + self._full_wait_s
+                while len(self._items) >= self._max and not self._closed:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._cond.wait(left)
+            if self._closed or len(self._items) >= self._max:
+                self.dropped += 1
+                return
+            self._items.append((t_rx, work))
+            self._cond.notify_all()
+
+    def wait(self, timeout_s: float) -> bool:
+        """Block until something is queued or ``timeout_s`` passes; True when something is queued."""
+        with self._cond:
+            if not self._items and not self._closed and timeout_s > 0:
+                self._cond.wait(timeout_s)
+            return bool(self._items)
+
+    def take(self) -> list[tuple[float, Callable[[], None]]]:
+        """Everything queued, oldest first (the consumer then runs each, at its arrival time)."""
+        with self._cond:
+            items = list(self._items)
+            self._items.clear()
+            self._cond.notify_all()  # room again for a waiting producer
+            return items
+
+    def close(self) -> None:
+        """Drop what is queued and whatever comes from now on; wake every waiter."""
+        with self._cond:
+            self._closed = True
+            self.dropped += len(self._items)
+            self._items.clear()
+            self._cond.notify_all()
