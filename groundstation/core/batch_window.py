@@ -8,7 +8,7 @@ the very function the per-team estimator runs on its one-team state, so each tea
 per-team ones to the last bit by construction (``tests/unit/test_batch_estimators.py``).
 :class:`BatchPaperTpe` does the same for the paper's RLS (:func:`groundstation.core.estimator.tpe_update`)
 as one vectorized numpy pass, equal to the per-team RLS to the last bit through the same arithmetic in
-the same order (:func:`hypot` is CPython's ``math.hypot`` in numpy; ``batch_control`` uses it too).
+the same order (:func:`hypot` is CPython's ``math.hypot`` in numpy).
 
 Layout: every team has the same number of agents ``A`` (a team with fewer passes NaN ranges for the
 missing ones; ``widen`` makes room for more).

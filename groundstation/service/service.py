@@ -121,13 +121,13 @@ update ~15 us, so the batch pays from 2 teams (``python -m groundstation.app.ben
 paths run the same compiled update, so the results are the same to the last bit. Paper (numpy): ~0.3 ms a
 call against ~0.03 ms a team, from about 12 teams (``docs/benchmarks.md``, Estimators batched)."""
 
-BATCH_MIN_TEAMS_CONTROL = 16
-"""From how many teams of one size a step computes their commands in one numpy pass
-(:func:`groundstation.core.batch_control.batch_team_commands`, the same results as ``team_commands``
-to the last bit) when the controller and limits allow it (not predictive, no acceleration limit, no
-polygon geofence, the agents on the central limits): measured, a batch call costs ~2.5-3 ms whatever
-the number of teams up to 32 (its exact ``math.hypot`` is ~40 numpy operations, five of them a call),
-``team_commands`` ~0.2 ms a two-agent team: the batch is the faster from ~16 teams."""
+BATCH_MIN_TEAMS_CONTROL = 2
+"""From how many teams of one size a step computes their commands in one call
+(:func:`groundstation.core.batch_control.batch_team_commands`) when the controller and limits allow it (not
+predictive, no acceleration limit, no polygon geofence, the agents on the central limits). Both that and
+``team_commands`` run the compiled kernel of :mod:`groundstation.core.control_kernel`, so the results are the
+same to the last bit; a batch call costs ~5 us for one team and ~0.2 ms for 500, ``team_commands`` ~8.5 us a
+team (``python -m groundstation.app.bench_control_kernel``): the batch pays from 2 teams."""
 
 
 @dataclass
