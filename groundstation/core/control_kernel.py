@@ -41,7 +41,6 @@ one controller tick [s].
 from __future__ import annotations
 
 import math
-import warnings
 from functools import lru_cache
 from typing import Any
 
@@ -49,6 +48,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from groundstation.core.controller import DascParams, rotation
+from groundstation.core.jit import compile_in_place
 from groundstation.core.safety import SafetyLimits
 
 FloatArray = NDArray[np.float64]
@@ -260,16 +260,7 @@ def kernel() -> Any:
     from numba's cache, on the first call; ~0.1 s from the cache, a few seconds cold)."""
     global _compiled
     if _compiled is None:
-        import numba
-
-        mod = globals()
-        try:
-            jitted = {n: numba.njit(cache=True, error_model="numpy")(mod[n]) for n in _JIT}
-        except RuntimeError as exc:  # no writable cache location at all (source tree and home read-only)
-            warnings.warn(f"control kernel: numba cannot cache ({exc}); compiling in memory: set "
-                          "NUMBA_CACHE_DIR to a writable folder to keep the compiled code", stacklevel=2)
-            jitted = {n: numba.njit(cache=False, error_model="numpy")(mod[n]) for n in _JIT}
-        mod.update(jitted)
+        jitted = compile_in_place(globals(), _JIT, "control kernel")
         _warm(jitted["_control_teams"])
         _compiled = jitted["_control_teams"]
     return _compiled

@@ -31,13 +31,13 @@ Frames and units: world xy [m], time [s], ranges [m].
 from __future__ import annotations
 
 import math
-import warnings
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from groundstation.core.estimator import MAX_REGRESSOR_M2, EstimateHealth, TpeParams
+from groundstation.core.jit import compile_in_place
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -557,16 +557,7 @@ def kernel() -> Any:
     from numba's cache, on the first call; ~0.2 s from the cache, a few seconds cold)."""
     global _compiled
     if _compiled is None:
-        import numba
-
-        mod = globals()
-        try:
-            jitted = {n: numba.njit(cache=True, error_model="numpy")(mod[n]) for n in _JIT}
-        except RuntimeError as exc:  # no writable cache location at all (source tree and home read-only)
-            warnings.warn(f"window kernel: numba cannot cache ({exc}); compiling in memory: set "
-                          "NUMBA_CACHE_DIR to a writable folder to keep the compiled code", stacklevel=2)
-            jitted = {n: numba.njit(cache=False, error_model="numpy")(mod[n]) for n in _JIT}
-        mod.update(jitted)
+        jitted = compile_in_place(globals(), _JIT, "window kernel")
         _warm(jitted["_update_teams"])
         _compiled = jitted["_update_teams"]
     return _compiled
