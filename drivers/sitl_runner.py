@@ -22,7 +22,6 @@ host's own loop (:meth:`DriverHost.run`, run by whoever runs the stack) does the
 
 from __future__ import annotations
 
-import gc
 import logging
 import math
 import threading
@@ -281,11 +280,8 @@ class SimRunner:
         w = self.world
         sub_wall_s = w.dt_s / w.substeps / speed
         start_tick = w.tick
-        # What exists now (the world, the links, the host, Zenoh's objects: ~100 000 objects at 1000 agents) stays
-        # out of the garbage collector's full passes while the loop runs: those took ~15 ms each, every few
-        # ticks, in the middle of a tick's publish; the loop's own objects are collected as before.
-        gc.collect()
-        gc.freeze()
+        # (the launcher's Stack keeps what exists by now out of the garbage collector's full passes: launcher.py,
+        # _freeze_heap; at 1000 agents each pass over it took ~15 ms, every few ticks, in the middle of a publish)
         t0 = time.monotonic()
         n = 0
         try:
@@ -305,7 +301,6 @@ class SimRunner:
                 elif delay < -1.0:  # fell behind (a stalled machine): do not race to catch up
                     t0, n = time.monotonic(), 0
         finally:
-            gc.unfreeze()
             if self.land_on_exit:
                 self.land_silently("simulation ended")  # the world steps on until every vehicle is down
 

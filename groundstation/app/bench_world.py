@@ -7,8 +7,8 @@ Builds what ``groundstation sim`` runs in the world's process for ``--agents`` a
 ``sitl://`` links, the :class:`~groundstation.drivers.host.DriverHost` on a real Zenoh session (loopback,
 no subscriber), the :class:`~groundstation.drivers.sitl_runner.SimRunner`. Every tick each vehicle gets a
 velocity command through the host's command handler (as a service's would arrive), then the tick runs as
-:meth:`SimRunner.run_realtime` runs it (its objects frozen out of the full garbage collections, as there), unpaced,
-each part timed with ``time.perf_counter``:
+:meth:`SimRunner.run_realtime` runs it (its objects frozen out of the full garbage collections, as a stack
+does), unpaced, each part timed with ``time.perf_counter``:
 
 - ``publish``: :meth:`SimRunner._publish_tick` (the tick's odometry and ranges measured and published as
   telemetry batches, the truth and the clock): what ``bench scale`` counts from the first odometry on;
@@ -79,7 +79,7 @@ def run(agents: int, ticks: int, digest: bool = False) -> dict[str, Any]:
     try:
         runner.start(takeoff=True)
         gc.collect()
-        gc.freeze()  # (as SimRunner.run_realtime does for its loop)
+        gc.freeze()  # (as launcher.Stack does for the life of a stack)
         host, world = runner.host, runner.world
         ids = host.agent_ids
         runner._publish_tick()
