@@ -15,10 +15,13 @@ what comes (the service is stopping).
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
+
+log = logging.getLogger("groundstation.service.inbox")
 
 INBOX_MAX_ITEMS = 4096
 """Samples queued at most (a sample is a telemetry batch or one message)."""
@@ -52,6 +55,9 @@ class Inbox:
                     self._cond.wait(left)
             if self._closed or len(self._items) >= self._max:
                 self.dropped += 1
+                if not self._closed and self.dropped % 1000 == 1:  # the first, then one line a thousand
+                    log.warning("telemetry inbox full for %.1f s (%d samples waiting for the service's loop): "
+                                "dropped a sample (%d dropped so far)", self._full_wait_s, self._max, self.dropped)
                 return
             self._items.append((t_rx, work))
             self._cond.notify_all()

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
+
+import pytest
 
 from groundstation.service.inbox import Inbox
 
@@ -37,11 +40,13 @@ def test_a_full_inbox_makes_the_producer_wait_for_room() -> None:
     assert not third.is_alive() and len(box.take()) == 1 and box.dropped == 0
 
 
-def test_a_producer_waits_only_so_long_then_drops_and_counts() -> None:
+def test_a_producer_waits_only_so_long_then_drops_counts_and_says_so(caplog: pytest.LogCaptureFixture) -> None:
     box = Inbox(time.monotonic, max_items=1, full_wait_s=0.05)
     box.put(lambda: None)
-    box.put(lambda: None)
+    with caplog.at_level(logging.WARNING, logger="groundstation.service.inbox"):
+        box.put(lambda: None)
     assert box.dropped == 1 and len(box.take()) == 1
+    assert "telemetry inbox full" in caplog.text and "1 dropped so far" in caplog.text
 
 
 def test_closing_drops_what_waits_and_what_comes_and_wakes_the_waiters() -> None:
