@@ -383,15 +383,16 @@ class Service:
         batch.widen(max(len(p.active) for p in steps))  # (a team an outside agent joined)
         a_n = batch.n_agents
         k_n = len(steps)
-        pos = np.full((k_n, a_n, 2), np.nan)
-        rng = np.full((k_n, a_n), np.nan)
-        rt = np.full((k_n, a_n), np.nan) if any(p.range_t_s is not None for p in steps) else None
-        for i, p in enumerate(steps):
-            n = len(p.active)
-            pos[i, :n] = p.pos_at_range
-            rng[i, :n] = p.rng
-            if rt is not None and p.range_t_s is not None:
-                rt[i, :n] = p.range_t_s  # (NaN: at the step's time, as a team given no range times)
+        # each team's lists padded with NaN to the batch's width, then one array each (one conversion, not
+        # one slice assignment a team)
+        nan, no_pos = math.nan, [math.nan, math.nan]
+        pos = np.array([p.pos_at_range + [no_pos] * (a_n - len(p.active)) for p in steps],  # type: ignore[operator]
+                       dtype=float).reshape(k_n, a_n, 2)
+        rng = np.array([p.rng + [nan] * (a_n - len(p.active)) for p in steps],  # type: ignore[operator]
+                       dtype=float).reshape(k_n, a_n)
+        rt = (np.array([(p.range_t_s if p.range_t_s is not None else [nan] * len(p.active))
+                        + [nan] * (a_n - len(p.active)) for p in steps], dtype=float).reshape(k_n, a_n)
+              if any(p.range_t_s is not None for p in steps) else None)  # (NaN: at the step's time)
         rows = [p.team.batch_row for p in steps]
         sigma = np.array([p.sigma_m for p in steps])
         if isinstance(batch, BatchWindowEstimator):
