@@ -536,7 +536,7 @@ class Bus:
 
     def subscribe(self, key_expr: str, handler: Handler, kinds: frozenset[str] | None = None,
                   require_signed: bool = False, batch_handler: BatchHandler | None = None,
-                  executor: Callable[[Callable[[], None]], None] | None = None) -> None:
+                  executor: Callable[[Callable[[], None], int], None] | None = None) -> None:
         """Deliver every valid sample under ``key_expr`` to ``handler(kind, ids, msg)``.
 
         kinds: if given, samples of other kinds are skipped unread (neither received nor rejected);
@@ -548,9 +548,10 @@ class Bus:
         ``kinds`` then filters the items. ``batch_handler(items)``, when given, gets a batch's valid items at
         once, as a list of ``(kind, ids, msg)`` (a receiver that takes a lock per message takes it once a batch);
         single messages still go to ``handler``.
-        executor: when given, Zenoh's thread only copies the sample's bytes and hands ``executor`` the rest of
-        the work (checking, decoding, the handler) as a callable to run on a thread of the receiver's choosing
-        (the real-time service runs it on its loop's thread, between its steps: see :class:`Inbox`).
+        executor: when given, Zenoh's thread only copies the sample's bytes and calls ``executor(work, nbytes)``
+        with the rest of the work (checking, decoding, the handler) as a callable to run on a thread of the
+        receiver's choosing and the sample's size (the real-time service runs it on its loop's thread, between
+        its steps: :mod:`groundstation.service.inbox`).
         """
         verifier = self.verifier
         if require_signed and verifier is None:
@@ -564,7 +565,7 @@ class Bus:
             if executor is None:
                 process(key, payload, att_bytes)
             else:
-                executor(functools.partial(process, key, payload, att_bytes))
+                executor(functools.partial(process, key, payload, att_bytes), len(payload))
 
         def process(key: str, payload: bytes, att_bytes: bytes | None) -> None:
             prof = PROFILE.on

@@ -8,9 +8,10 @@ and queues the rest of the work (:meth:`groundstation.bus.Bus.subscribe`'s ``exe
 the queued work between its steps, each item with its arrival time, so one thread does all of the service's
 Python work in turn: decode, apply, step, publish.
 
-The inbox is bounded: when it is full a Zenoh thread waits for room (as it waited for the service's lock
-before), so a flood slows its sender down instead of growing the queue without limit. Once closed it drops
-what comes (the service is stopping).
+The inbox is bounded, in samples and in bytes: when it is full a Zenoh thread waits for room (as it waited
+for the service's lock before), so a flood (a stranger's 1 MiB batches, say) slows its sender down instead of
+growing the queue without limit; after ``full_wait_s`` it drops the sample, counts and logs it. Once closed
+it drops what comes (the service is stopping).
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ log = logging.getLogger("groundstation.service.inbox")
 
 INBOX_MAX_ITEMS = 4096
 """Samples queued at most (a sample is a telemetry batch or one message)."""
+INBOX_MAX_BYTES = 32 * 1024 * 1024
+"""Payload bytes queued at most (a 1000-agent telemetry batch is ~0.3 MiB; a batch is at most 1 MiB)."""
 
 
 class Inbox:
@@ -32,34 +35,42 @@ class Inbox:
     consumer thread."""
 
     def __init__(self, clock: Callable[[], float], max_items: int = INBOX_MAX_ITEMS,
-                 full_wait_s: float = 1.0) -> None:
+                 full_wait_s: float = 1.0, max_bytes: int = INBOX_MAX_BYTES) -> None:
         self._clock = clock
         self._items: deque[tuple[float, Callable[[], None]]] = deque()
         self._cond = threading.Condition(threading.Lock())
         self._max = max_items
+        self._max_bytes = max_bytes
+        self._bytes = 0
         self._full_wait_s = full_wait_s
         self._closed = False
         self.dropped = 0
         """Work dropped: put while closed, or while full for longer than ``full_wait_s``."""
 
-    def put(self, work: Callable[[], None]) -> None:
-        """Queue ``work`` (called from Zenoh's threads), stamped with its arrival time."""
+    def _full(self, nbytes: int) -> bool:
+        return len(self._items) >= self._max or (bool(self._items) and self._bytes + nbytes > self._max_bytes)
+
+    def put(self, work: Callable[[], None], nbytes: int = 0) -> None:
+        """Queue ``work`` (called from Zenoh's threads) for a sample of ``nbytes``, stamped with its arrival
+        time."""
         t_rx = self._clock()
         with self._cond:
-            if len(self._items) >= self._max and not self._closed:
+            if self._full(nbytes) and not self._closed:
                 deadline = time.monotonic() + self._full_wait_s
-                while len(self._items) >= self._max and not self._closed:
+                while self._full(nbytes) and not self._closed:
                     left = deadline - time.monotonic()
                     if left <= 0:
                         break
                     self._cond.wait(left)
-            if self._closed or len(self._items) >= self._max:
+            if self._closed or self._full(nbytes):
                 self.dropped += 1
                 if not self._closed and self.dropped % 1000 == 1:  # the first, then one line a thousand
-                    log.warning("telemetry inbox full for %.1f s (%d samples waiting for the service's loop): "
-                                "dropped a sample (%d dropped so far)", self._full_wait_s, self._max, self.dropped)
+                    log.warning("telemetry inbox full for %.1f s (%d samples, %d bytes waiting for the service's "
+                                "loop): dropped a sample of %d bytes (%d dropped so far)", self._full_wait_s,
+                                len(self._items), self._bytes, nbytes, self.dropped)
                 return
             self._items.append((t_rx, work))
+            self._bytes += nbytes
             self._cond.notify_all()
 
     def wait(self, timeout_s: float) -> bool:
@@ -74,6 +85,7 @@ class Inbox:
         with self._cond:
             items = list(self._items)
             self._items.clear()
+            self._bytes = 0
             self._cond.notify_all()  # room again for a waiting producer
             return items
 
@@ -83,4 +95,5 @@ class Inbox:
             self._closed = True
             self.dropped += len(self._items)
             self._items.clear()
+            self._bytes = 0
             self._cond.notify_all()

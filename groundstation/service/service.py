@@ -581,11 +581,11 @@ class Service:
         if tr.team is None and tr.has_odometry and tr.wants in self.teams:
             self._join(tr, tr.wants)  # type: ignore[arg-type]
 
-    def _receive(self, work: Callable[[], None]) -> None:
-        """A telemetry sample's work (decoding, handling), from Zenoh's thread: to the inbox while the real-time
-        loop runs (its thread applies it between steps), else done at once, on this thread."""
+    def _receive(self, work: Callable[[], None], nbytes: int) -> None:
+        """A telemetry sample's work (decoding, handling; ``nbytes`` its payload), from Zenoh's thread: to the
+        inbox while the real-time loop runs (its thread applies it between steps), else done at once, here."""
         if self._inbox_on:
-            self._inbox.put(work)
+            self._inbox.put(work, nbytes)
         else:
             work()
 

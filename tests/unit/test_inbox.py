@@ -65,3 +65,18 @@ def test_closing_drops_what_waits_and_what_comes_and_wakes_the_waiters() -> None
     assert not waiter.is_alive() and waiter_result == [False]
     box.put(lambda: None)
     assert box.take() == [] and box.dropped == 3
+
+
+def test_the_inbox_is_bounded_in_bytes_too_but_always_takes_one_sample() -> None:
+    """A flood of large samples (a stranger's 1 MiB batches) waits for room by bytes, not only by count; a
+    sample larger than the whole bound still goes in when the inbox is empty (it is at most a batch's 1 MiB)."""
+    box = Inbox(time.monotonic, max_items=100, full_wait_s=0.05, max_bytes=1000)
+    box.put(lambda: None, 600)
+    box.put(lambda: None, 600)  # 1200 > 1000 bytes: no room within 0.05 s, dropped
+    assert box.dropped == 1
+    assert len(box.take()) == 1
+    box.put(lambda: None, 5000)  # empty: taken whatever its size
+    assert box.dropped == 1 and len(box.take()) == 1
+    box.put(lambda: None, 400)
+    box.put(lambda: None, 600)  # exactly 1000: fits
+    assert box.dropped == 1 and len(box.take()) == 2

@@ -243,12 +243,12 @@ def test_realtime_telemetry_waits_in_the_inbox_and_counts_as_received_on_arrival
     when it arrived (the inbox's stamp), not when the loop got to it."""
     svc, _bus, now = make("realtime")
     svc._inbox_on = True
-    svc._receive(lambda: odom(svc, "a1", 49.99, 0.0, 0.0))
+    svc._receive(lambda: odom(svc, "a1", 49.99, 0.0, 0.0), 120)
     assert svc.agents["a1"].odom is None  # queued, not applied on the receiving thread
     now[0] += 0.2  # the loop is busy stepping for 0.2 s
     svc._apply_inbox()
     tr = svc.agents["a1"]
     assert tr.odom is not None and tr.odom_rx_s == 50.0
     svc._inbox_on = False
-    svc._receive(lambda: odom(svc, "a2", 50.19, 1.0, 0.0))  # the loop is not running: applied at once
+    svc._receive(lambda: odom(svc, "a2", 50.19, 1.0, 0.0), 120)  # the loop is not running: applied at once
     assert svc.agents["a2"].odom_rx_s == 50.2
