@@ -558,19 +558,9 @@ class Bus:
             raise ValueError(f"{self.name}: require_signed needs a bus made with a bus key")
 
         def on_sample(sample: zenoh.Sample) -> None:
+            # on Zenoh's thread: the key's kind and the filter (cheap: the classification is cached), so that a
+            # sample of a kind this subscriber skips is neither copied nor queued; the rest in process()
             key = str(sample.key_expr)
-            payload = sample.payload.to_bytes()
-            att = sample.attachment
-            att_bytes = att.to_bytes() if att is not None else None
-            if executor is None:
-                process(key, payload, att_bytes)
-            else:
-                executor(functools.partial(process, key, payload, att_bytes), len(payload))
-
-        def process(key: str, payload: bytes, att_bytes: bytes | None) -> None:
-            prof = PROFILE.on
-            if prof:
-                t0 = perf_ns()
             try:
                 kind, ids = classify_kind_cached(self.keys, key)
             except ProtocolError as exc:
@@ -580,6 +570,19 @@ class Bus:
             batch = kind in BATCH_KINDS
             if kinds is not None and not (BATCH_KINDS[kind] & kinds if batch else kind in kinds):
                 return
+            payload = sample.payload.to_bytes()
+            att = sample.attachment if require_signed else None
+            att_bytes = att.to_bytes() if att is not None else None
+            if executor is None:
+                process(key, kind, ids, payload, att_bytes)
+            else:
+                executor(functools.partial(process, key, kind, ids, payload, att_bytes), len(payload))
+
+        def process(key: str, kind: str, ids: dict[str, str], payload: bytes, att_bytes: bytes | None) -> None:
+            prof = PROFILE.on
+            if prof:
+                t0 = perf_ns()
+            batch = kind in BATCH_KINDS
             if not batch:
                 self.stats.received += 1
             if require_signed:
