@@ -496,9 +496,9 @@ def _main(argv: list[str] | None = None) -> int:
             return bench_main(args)
         cfg = _load(args)
         if args.command in ("service", "fly") or (args.command is None and args.sitl):
-            from groundstation.app.warmup import warm_estimator_kernel
+            from groundstation.app.warmup import warm_kernels
 
-            warm_estimator_kernel(estimator=cfg.estimator.kind in ("window", "track"))  # (those run the window's)
+            warm_kernels(estimator=cfg.estimator.kind in ("window", "track"))  # (those run the window's)
         if args.command == "control":
             from groundstation.app.control import default_timeout_s, send_control
 

@@ -19,7 +19,7 @@ NOTICE_AFTER_S = 1.0
 """Print the notice only when loading takes longer than this [s] (a warm cache takes ~0.4 s)."""
 
 
-def warm_estimator_kernel(out: TextIO | None = None, notice_after_s: float = NOTICE_AFTER_S,
+def warm_kernels(out: TextIO | None = None, notice_after_s: float = NOTICE_AFTER_S,
                           estimator: bool = True) -> float:
     """Load (or compile and cache) the controller's kernel and (``estimator``) the window estimator's; returns
     the seconds it took.
