@@ -204,7 +204,6 @@ class DriverHost:
         self._pending: list[tuple[str, str, bytes, Any]] = []
         self._rel_keys: dict[tuple[str, str], _TelemetryKey] = {}
         """(agent, target or "" for odometry) -> its telemetry key (:meth:`telemetry_tick`)."""
-        self._pending_bytes = 0
         self._batch_seq = 0
         self.batches_published = 0
 
@@ -690,7 +689,7 @@ class DriverHost:
         """Publish the telemetry batched since the last flush (as one batch, or several beyond
         ``MAX_BATCH_BYTES``); returns the number of batches published. Any thread."""
         with self._pub_lock:
-            pending, self._pending, self._pending_bytes = self._pending, [], 0
+            pending, self._pending = self._pending, []
             if not pending:
                 return 0
             # the items' batch_item_size summed (it is len(key) + len(data) + a constant)
