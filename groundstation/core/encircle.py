@@ -118,8 +118,8 @@ def _team_limits(limits: SafetyLimits | list[SafetyLimits]) -> SafetyLimits | No
 
 def boost_phase(health: EstimateHealth, boost: BoostState, controller: DascParams) -> tuple[float, bool | None]:
     """The excitation boost's step (``boost`` updated in place): the formation's phase [rad] for this tick and the
-    boost change (None, or the new boosting state). The kernel path and ``batch_team_commands`` step it here (the
-    numpy path takes the same steps inline)."""
+    boost change (None, or the new boosting state). Every path steps it here: the kernel's, the numpy one and
+    ``batch_team_commands``."""
     poor = health in POORLY_OBSERVED
     rate = controller.excitation_boost_rad_per_tick
     if poor:
@@ -156,15 +156,8 @@ def _numpy_commands(k: int, positions_m: NDArray[np.float64], altitudes_m: list[
                     velocity_mps: NDArray[np.float64] | None = None,
                     measured_mps: list[tuple[float, float] | None] | None = None) -> TeamCommands:
     """:func:`team_commands` in numpy, every feature (the path for what the compiled kernel does not do)."""
-    poor = health in POORLY_OBSERVED
-    if poor:
-        boost.extra_phase_rad += controller.excitation_boost_rad_per_tick
-    changed: bool | None = None
-    if poor != boost.boosting and controller.excitation_boost_rad_per_tick > 0:
-        boost.boosting = poor
-        changed = poor
-    params = controller if boost.extra_phase_rad == 0.0 else dataclasses.replace(
-        controller, phase_rad=controller.phase_rad + boost.extra_phase_rad)
+    phase, changed = boost_phase(health, boost, controller)
+    params = controller if boost.extra_phase_rad == 0.0 else dataclasses.replace(controller, phase_rad=phase)
     if controller.predictive and velocity_mps is not None:
         agent_v = None if previous_mps is None else np.array(
             [(0.0, 0.0) if p is None else (p[0], p[1]) for p in previous_mps], dtype=float).reshape(-1, 2)
