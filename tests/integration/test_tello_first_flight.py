@@ -19,6 +19,7 @@ from groundstation.app.run import with_loopback_port
 from groundstation.config import load
 from groundstation.sitl.tello_emulator import TelloEmulator, TelloEmulatorOptions, free_udp_port
 from groundstation.sitl.world import SimVehicle
+from integration.stack_helpers import wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.slow  # a 15 s real-time flight of three drones: about 25 s
@@ -51,6 +52,9 @@ def test_the_documented_room_config_flies_three_emulated_tellos_around_the_virtu
     th.start()
     try:
         summary, code = run_fly(cfg, FlyOptions(duration_s=15.0, headless=True, plots=False, out_dir=tmp_path / "r"))
+        # the driver calls a drone on the ground at h <= LANDED_HEIGHT_M (5 cm); the emulated one touches down
+        # ~0.1 s later (0.5 m/s): give it that (under load, longer) before the emulator stops stepping it
+        touched_down = wait_until(lambda: all(not d.flying for d in emu.drones.values()), 3.0)
     finally:
         stop.set()
         th.join()
@@ -59,7 +63,7 @@ def test_the_documented_room_config_flies_three_emulated_tellos_around_the_virtu
     assert summary["final_state"] == {"t1": "landed", "t2": "landed", "t3": "landed"}
     assert all(p["ok"] for p in summary["phases"]), [p for p in summary["phases"] if not p["ok"]]
     assert summary["as_error_m"]["settled_p95"] < 0.5, summary["as_error_m"]  # 0.26 m measured once
-    assert all(not d.flying for d in emu.drones.values())
+    assert touched_down, {n: emu.truth(n) for n, d in emu.drones.items() if d.flying}
     for aid, a in angles.items():  # each really went round: more than a quarter turn (0.4 rad/s for ~15 s)
         swept = float(np.sum(np.abs(np.diff(np.unwrap(a)))))
         assert swept > math.pi / 2, (aid, swept)
