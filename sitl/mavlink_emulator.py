@@ -575,7 +575,12 @@ class MavlinkEmulator:
             try:
                 readable, _, _ = select.select(list(socks) + list(tcp), [], [], timeout)
             except (OSError, ValueError):
-                return
+                if self._stop.is_set():
+                    return
+                # a socket closed by another thread since the list was made (a test dropping the TCP client, as
+                # a bridge restarting would): look again without it, rather than end the emulator's thread
+                time.sleep(0.001)
+                continue
             now = self.now()
             with self.lock:
                 for sk in readable:
@@ -625,10 +630,9 @@ def _tcp_sockets(autopilots: object) -> dict[socket.socket, _Autopilot]:
     """The TCP server sockets (listening, and the connected client's) of the vehicles that have one."""
     out: dict[socket.socket, _Autopilot] = {}
     for ap in autopilots:  # type: ignore[attr-defined]
-        if ap.tcp_listen is not None:
-            out[ap.tcp_listen] = ap
-        if ap.tcp_conn is not None:
-            out[ap.tcp_conn] = ap
+        for sk in (ap.tcp_listen, ap.tcp_conn):
+            if sk is not None and sk.fileno() >= 0:  # (-1: closed)
+                out[sk] = ap
     return out
 
 

@@ -160,6 +160,45 @@ def test_serial_over_a_pseudo_terminal_connects_and_flies() -> None:
         missing.open(0.5)
 
 
+def test_the_emulator_survives_a_socket_closed_between_its_list_and_select(monkeypatch: pytest.MonkeyPatch
+                                                                           ) -> None:
+    """The race the reconnect test below met in a loaded CI run: the TCP client closed by another thread after the
+    emulator listed its sockets, before its ``select``, which then raises (a closed socket's fd is -1). The
+    emulator's thread ended there, so nothing accepted the reconnection. Forced here: one such ``select``."""
+    w = world()
+    emu = MavlinkEmulator(w, [EmulatedVehicle("v0", 1, free_udp_port(), native=HOME, tcp_server=True)]).start()
+    link, v = link_for(f"mavlink+tcp://127.0.0.1:{emu.tcp_port_of(1)}")
+    real_select = select.select
+    raised = threading.Event()
+
+    def racing_select(r: list, wl: list, x: list, timeout: float | None = None) -> tuple[list, list, list]:
+        if threading.current_thread().name == "mavlink-emulator" and not raised.is_set():
+            ap = emu.vehicle(1)
+            if ap.tcp_conn is not None and ap.tcp_conn in r:
+                with emu.lock:
+                    ap.tcp_conn.close()
+                    ap.tcp_conn = None
+                raised.set()
+                return real_select(r, wl, x, timeout)  # (raises: the listed socket is closed)
+        return real_select(r, wl, x, timeout)
+
+    try:
+        link.open(2.0)
+        v.connect(5.0)
+        t_drop = time.monotonic()
+        monkeypatch.setattr(select, "select", racing_select)
+        assert wait(raised.is_set, 3.0)
+        monkeypatch.setattr(select, "select", real_select)
+        ap = emu.vehicle(1)
+        assert wait(lambda: ap.tcp_conn is not None, 3.0)  # the emulator is still there and took the new connection
+        assert wait(lambda: v._hb_wall_s is not None and v._hb_wall_s > t_drop + 0.1, 3.0)
+        v.arm(3.0)
+        assert w.vehicles["v0"].armed
+    finally:
+        link.close()
+        emu.stop()
+
+
 def test_tcp_reconnects_after_the_server_drops_the_connection() -> None:
     w = world()
     emu = MavlinkEmulator(w, [EmulatedVehicle("v0", 1, free_udp_port(), native=HOME, tcp_server=True)]).start()
