@@ -128,6 +128,9 @@ class _Slot:
     speed_wall_s: float = -1e18
     identity: bool = False
     """``frame`` is the identity (vehicle frame = world frame)."""
+    applied: Command | None = None
+    """The gate's command the vehicle last took (its ``command`` returned): not handed to it again while the gate
+    decides that same command (a vehicle flies a command until its deadline: once is enough)."""
 
     def __post_init__(self) -> None:
         self.identity = self.frame.is_identity
@@ -243,7 +246,7 @@ class DriverHost:
             self.bus.subscribe(keys.cmd(aid), self._on_cmd, require_signed=self.require_signed)
         if self.batch_telemetry:  # the service answers a batching host with command batches
             self.bus.subscribe(keys.batch_cmd(self.host_id), self._on_cmd, kinds=frozenset({"cmd"}),
-                               require_signed=self.require_signed)
+                               require_signed=self.require_signed, batch_handler=self._on_cmd_batch)
         self.bus.watch_presence(keys.alive_service(), self._on_service_presence)
         if self.shard_of:
             self.watch_shards()
@@ -783,45 +786,73 @@ class DriverHost:
         if slot is None:
             return
         with self._lock:
-            sid = ids.get("sid")
-            if sid is not None:  # signed (the bus checked the signature): bound service only, no replays
-                aid = slot.vehicle.agent_id
-                bound = self._bound.get(aid)
-                if bound is None:
-                    self._bind_first(slot, sid)
-                    bound = self._bound.get(aid)
-                if sid != bound:
-                    self._refuse("other_service", f"{aid}: signed by session {sid}, not by the service this "
-                                                  f"vehicle is bound to ({bound}); a restarted service is flown "
-                                                  "only after an operator resumes")
-                    return
+            cmd = self._take_cmd(slot, ids, msg)
+        self._flush_events()
+        if cmd is not None and self.on_command is not None:
+            self.on_command(slot.vehicle.agent_id, cmd)
+
+    def _on_cmd_batch(self, items: list[tuple[str, dict[str, str], dict[str, Any]]]) -> None:
+        """A command batch's valid items (``Bus.subscribe``'s ``batch_handler``): each as :meth:`_on_cmd` takes
+        a single command, under one taking of the host's lock, with one flush of the events after; an item
+        whose handling fails is logged and the others stand."""
+        taken: list[tuple[str, Command]] = []
+        with self._lock:
+            for _kind, ids, msg in items:
+                slot = self._slots.get(ids.get("agent", ""))
+                if slot is None:
+                    continue
                 try:
-                    self._replay.check(sid, self.bus.keys.cmd(slot.vehicle.agent_id), int(msg["seq"]))
-                except ProtocolError as exc:
-                    self._refuse("replayed", str(exc))
-                    return
-            cmd = Command(mode=msg["mode"], vx_mps=msg["vx"], vy_mps=msg["vy"], vz_mps=msg["vz"], yaw_rad=msg["yaw"],
-                          ttl_s=msg["ttl_s"], received_s=self.clock(), tick=msg.get("tick"))
-            self.commands_received += 1
-            if not slot.flight_armed:
-                slot.ignored_before_takeoff += 1
-                if slot.ignored_before_takeoff == 1:
-                    log.info("%s: commands before its take-off ended are not flown", slot.vehicle.agent_id)
-            else:
-                was_lost = slot.gate.lost
-                slot.gate.receive(cmd)
-                if slot.gate.lost and not was_lost and not slot.gate.landed:
-                    aid = slot.vehicle.agent_id
-                    log.warning("%s: the service counts as lost (%s): holding, landing in %.1f s unless an operator "
-                                "resumes", aid, slot.gate.lost, self.land_after_s)
-                    self._failsafe_event(aid, "failsafe_service_lost", f"the service counts as lost "
-                                         f"({slot.gate.lost}): holding, landing in {self.land_after_s:g} s unless "
-                                         "an operator resumes")
-                self._act(slot, cmd.received_s)
-            slot.last_cmd_tick = cmd.tick
+                    cmd = self._take_cmd(slot, ids, msg)
+                except Exception:  # a bug on one item must not lose the others
+                    log.exception("%s: handling its command (in a batch) failed", slot.vehicle.agent_id)
+                    continue
+                if cmd is not None:
+                    taken.append((slot.vehicle.agent_id, cmd))
         self._flush_events()
         if self.on_command is not None:
-            self.on_command(slot.vehicle.agent_id, cmd)
+            for aid, cmd in taken:
+                self.on_command(aid, cmd)
+
+    def _take_cmd(self, slot: _Slot, ids: dict[str, str], msg: dict[str, Any]) -> Command | None:
+        """One command for ``slot`` (the host lock is held): refused (None) when signed by another service than
+        the bound one or replayed; else handed to the gate and acted on. Returns the command taken."""
+        sid = ids.get("sid")
+        if sid is not None:  # signed (the bus checked the signature): bound service only, no replays
+            aid = slot.vehicle.agent_id
+            bound = self._bound.get(aid)
+            if bound is None:
+                self._bind_first(slot, sid)
+                bound = self._bound.get(aid)
+            if sid != bound:
+                self._refuse("other_service", f"{aid}: signed by session {sid}, not by the service this "
+                                              f"vehicle is bound to ({bound}); a restarted service is flown "
+                                              "only after an operator resumes")
+                return None
+            try:
+                self._replay.check(sid, self.bus.keys.cmd(slot.vehicle.agent_id), int(msg["seq"]))
+            except ProtocolError as exc:
+                self._refuse("replayed", str(exc))
+                return None
+        cmd = Command(mode=msg["mode"], vx_mps=msg["vx"], vy_mps=msg["vy"], vz_mps=msg["vz"], yaw_rad=msg["yaw"],
+                      ttl_s=msg["ttl_s"], received_s=self.clock(), tick=msg.get("tick"))
+        self.commands_received += 1
+        if not slot.flight_armed:
+            slot.ignored_before_takeoff += 1
+            if slot.ignored_before_takeoff == 1:
+                log.info("%s: commands before its take-off ended are not flown", slot.vehicle.agent_id)
+        else:
+            was_lost = slot.gate.lost
+            slot.gate.receive(cmd)
+            if slot.gate.lost and not was_lost and not slot.gate.landed:
+                aid = slot.vehicle.agent_id
+                log.warning("%s: the service counts as lost (%s): holding, landing in %.1f s unless an operator "
+                            "resumes", aid, slot.gate.lost, self.land_after_s)
+                self._failsafe_event(aid, "failsafe_service_lost", f"the service counts as lost "
+                                     f"({slot.gate.lost}): holding, landing in {self.land_after_s:g} s unless "
+                                     "an operator resumes")
+            self._act(slot, cmd.received_s)
+        slot.last_cmd_tick = cmd.tick
+        return cmd
 
     def _bind_first(self, slot: _Slot, sid: str) -> None:
         """The first signed command for an unbound vehicle (host lock held): one service (``max_services`` 1)
@@ -948,6 +979,9 @@ class DriverHost:
         v = slot.vehicle
         if decision.action is Action.VELOCITY and decision.command is not None:
             c = decision.command
+            if c is slot.applied and prev is Action.VELOCITY:
+                return  # (the host's tick after the command's arrival: the vehicle has it)
+            slot.applied = None
             vn = slot.frame.velocity_to_vehicle((c.vx_mps, c.vy_mps, c.vz_mps))
             yaw = None if c.yaw_rad is None else slot.frame.yaw_to_vehicle(c.yaw_rad)
             vc = VelocityCommand(vn[0], vn[1], vn[2], yaw, c.expires_s)
@@ -955,7 +989,11 @@ class DriverHost:
                 self._call(slot, "hold", v.hold)  # refused: never leave the previous velocity standing
                 slot.last_action = Action.HOLD
                 self._failsafe_event(v.agent_id, "failsafe_refused", "the vehicle refused a command: holding")
-        elif decision.action is Action.HOLD:
+            else:
+                slot.applied = c
+            return
+        slot.applied = None
+        if decision.action is Action.HOLD:
             if prev is not Action.HOLD:
                 log.info("%s: holding (%s)", v.agent_id, decision.reason)
                 self._call(slot, "hold", v.hold)

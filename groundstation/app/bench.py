@@ -81,8 +81,8 @@ class LatencyCase:
     batch: bool = False
     """``zenoh.batch = true`` whatever ``--batch`` says (the scale cases)."""
     probe_obs: bool = True
-    """Time the odometry's arrival at the service's session (a second subscriber there, which decodes every
-    telemetry message again: left out of the scale cases, where it would double the service's decoding)."""
+    """Time the odometry's arrival at the service's session (a second, raw subscriber there: it keeps each
+    sample's bytes, decoded after the run; left out of the scale cases, whose tables do not show it)."""
 
     @property
     def agents(self) -> int:
@@ -595,7 +595,14 @@ def bench_wire(console: Console, quick: bool = False) -> list[WireResult]:
 
 
 class _LatencyProbe:
-    """Publication instants per tick (world side) and first command arrival per (agent, tick)."""
+    """Publication instants per tick (world side), first command arrival per (agent, tick) and odometry arrival
+    per tick at the service's session.
+
+    The arrivals are stamped by raw Zenoh subscribers (:meth:`listen_commands`, :meth:`listen_odometry`) that
+    only keep the instant and the sample's bytes; :meth:`resolve` decodes them after the run. A probe that
+    decoded as samples came (as it did before) did the receiver's decoding a second time, on the same GIL as
+    the receiver, while it was being measured: at 64 agents it added the decoding of every batch to the
+    service's tick (the odometry probe) and to the driver host's (the command probe)."""
 
     def __init__(self) -> None:
         self.published: dict[int, float] = {}
@@ -603,24 +610,69 @@ class _LatencyProbe:
         self.arrived: dict[tuple[str, int], float] = {}
         self.other_cmds = 0
         self.odom_in: dict[int, list[float]] = {}  # tick -> arrival instants of its odometry at the service session
+        self._raw_cmds: list[tuple[float, str, bytes]] = []
+        self._raw_odom: list[tuple[float, str, bytes]] = []
+        self._subs: list[Any] = []
 
     def on_published(self, tick: int, t: float) -> None:
         self.publish_span_s.setdefault(tick, time.perf_counter() - t)
         self.published.setdefault(tick, t)
 
-    def on_odom_at_service(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
-        t = time.perf_counter()
-        tick = msg.get("tick")
-        if kind == "odom" and tick is not None:
-            self.odom_in.setdefault(int(tick), []).append(t)
+    def listen_commands(self, bus: Any) -> None:
+        """Stamp every command (single or batched) arriving on ``bus``'s session."""
+        keys = bus.keys
+        for expr in (f"{keys.prefix}/agent/*/cmd", keys.all_batch_cmd()):
+            self._subs.append(bus.session.declare_subscriber(expr, self._keep(self._raw_cmds)))
 
-    def on_cmd(self, kind: str, ids: dict[str, str], msg: dict[str, Any]) -> None:
-        t = time.perf_counter()
-        tick = msg.get("tick")
-        if kind != "cmd" or tick is None:
-            self.other_cmds += 1
-            return
-        self.arrived.setdefault((ids["agent"], int(tick)), t)
+    def listen_odometry(self, bus: Any) -> None:
+        """Stamp every odometry (single or in a telemetry batch) arriving on ``bus``'s session."""
+        keys = bus.keys
+        for expr in (f"{keys.prefix}/agent/*/odom", keys.all_batch_telemetry()):
+            self._subs.append(bus.session.declare_subscriber(expr, self._keep(self._raw_odom)))
+
+    @staticmethod
+    def _keep(into: list[tuple[float, str, bytes]]) -> Any:
+        def on_sample(sample: Any) -> None:
+            into.append((time.perf_counter(), str(sample.key_expr), sample.payload.to_bytes()))
+        return on_sample
+
+    def close(self) -> None:
+        for sub in self._subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        self._subs.clear()
+
+    def resolve(self, keys: Any) -> None:
+        """Decode what the raw subscribers kept (after the run) into :attr:`arrived` and :attr:`odom_in`."""
+        self.close()
+        for t, _key, kind, ids, msg in self._messages(keys, self._raw_cmds):
+            tick = msg.get("tick")
+            if kind != "cmd" or tick is None:
+                self.other_cmds += 1
+                continue
+            self.arrived.setdefault((ids["agent"], int(tick)), t)
+        for t, _key, kind, _ids, msg in self._messages(keys, self._raw_odom):
+            tick = msg.get("tick")
+            if kind == "odom" and tick is not None:
+                self.odom_in.setdefault(int(tick), []).append(t)
+        self._raw_cmds.clear()
+        self._raw_odom.clear()
+
+    @staticmethod
+    def _messages(keys: Any, raw: list[tuple[float, str, bytes]]) -> Any:
+        from groundstation.wire.protocol import BATCH_KINDS, ProtocolError, classify_kind_cached, decode, decode_batch
+
+        for t, key, payload in raw:
+            try:
+                kind, ids = classify_kind_cached(keys, key)
+                if kind in BATCH_KINDS:
+                    for e in decode_batch(kind, payload)[1]:
+                        if e.error is None:
+                            yield t, e.key, e.kind, e.ids, e.msg
+                else:
+                    yield t, key, kind, ids, decode(kind, payload)
+            except ProtocolError:
+                continue
 
 
 @dataclass
@@ -654,10 +706,8 @@ def _latency_run(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str | Non
     try:
         stack.open(takeoff=True)
         assert stack.svc_bus is not None and stack.drv_bus is not None and stack.runner is not None
-        stack.svc_bus.subscribe(f"{keys.prefix}/agent/*/odom", probe.on_odom_at_service)
-        stack.drv_bus.subscribe(f"{keys.prefix}/agent/*/cmd", probe.on_cmd)
-        stack.svc_bus.subscribe(keys.all_batch_telemetry(), probe.on_odom_at_service, kinds=frozenset({"odom"}))
-        stack.drv_bus.subscribe(keys.all_batch_cmd(), probe.on_cmd)
+        probe.listen_odometry(stack.svc_bus)
+        probe.listen_commands(stack.drv_bus)
         stack.runner.on_published = probe.on_published
         svc_thread = stack.start_service()
         sim_thread = stack.start_world(steps, 1.0)
@@ -670,7 +720,9 @@ def _latency_run(cfg: Config, steps: int) -> tuple[_LatencyProbe, int, str | Non
     except RuntimeError as exc:
         failure.append(str(exc))
     finally:
+        probe.close()
         stack.close("benchmark ended")
+    probe.resolve(keys)
     return probe, stack.service.ticks_done if stack.service is not None else 0, failure[0] if failure else None
 
 
@@ -684,8 +736,7 @@ def _world_process(cfg: Config, steps: int, conn: Any) -> None:
     try:
         stack.open(takeoff=True)
         assert stack.drv_bus is not None and stack.runner is not None
-        stack.drv_bus.subscribe(f"{stack.keys.prefix}/agent/*/cmd", probe.on_cmd)
-        stack.drv_bus.subscribe(stack.keys.all_batch_cmd(), probe.on_cmd)
+        probe.listen_commands(stack.drv_bus)
         stack.runner.on_published = probe.on_published
         conn.send("started")
         conn.recv()  # the service has seen the agents
@@ -695,7 +746,9 @@ def _world_process(cfg: Config, steps: int, conn: Any) -> None:
     except Exception as exc:  # noqa: BLE001 - reported as the case's failure
         failure = f"{type(exc).__name__}: {exc}"
     finally:
+        probe.close()
         stack.close("benchmark ended")
+    probe.resolve(stack.keys)
     conn.send((probe.published, probe.publish_span_s, probe.arrived, failure))
     conn.close()
 
@@ -732,8 +785,7 @@ def _latency_run_split(cfg: Config, steps: int, probe_obs: bool = True,
     cpu0 = time.process_time()
     try:
         if probe_obs:
-            svc_bus.subscribe(f"{keys.prefix}/agent/*/odom", probe.on_odom_at_service)
-            svc_bus.subscribe(keys.all_batch_telemetry(), probe.on_odom_at_service, kinds=frozenset({"odom"}))
+            probe.listen_odometry(svc_bus)
         proc = ctx.Process(target=_world_process, args=(cfg, steps, child), daemon=True)
         proc.start()
         try:
@@ -761,7 +813,9 @@ def _latency_run_split(cfg: Config, steps: int, probe_obs: bool = True,
             if proc.is_alive():
                 proc.kill()
     finally:
+        probe.close()
         stack.close("benchmark ended")
+    probe.resolve(keys)
     if timing is not None:
         timing["step_ms"] = step_ms
     return probe, service.ticks_done, failure

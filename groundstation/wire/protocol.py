@@ -747,6 +747,10 @@ def encode_batch(kind: str, t: float, seq: int,
     Raises ProtocolError naming the item."""
     if len(items) > MAX_BATCH_ITEMS:
         raise ProtocolError("out_of_range", f"a {kind} carries at most {MAX_BATCH_ITEMS} items, not {len(items)}")
+    grouped = _encode_grouped(kind, items)
+    if grouped is not None:
+        batch = prepare_batch(kind, t, seq, grouped)
+        return batch.data, batch
     done: list[tuple[str, str, bytes, msgspec.Struct]] = []
     for i, (key, item_kind, msg) in enumerate(items):
         try:
@@ -759,6 +763,39 @@ def encode_batch(kind: str, t: float, seq: int,
         done.append((key, item_kind, data, st))
     batch = prepare_batch(kind, t, seq, done)
     return batch.data, batch
+
+
+_LIST_TYPES: dict[str, Any] = {kind: list[cls] for kind, cls in STRUCTS.items() if kind not in BATCH_KINDS}
+
+
+def _encode_grouped(kind: str, items: Sequence[tuple[str, str, Mapping[str, Any] | msgspec.Struct]]
+                    ) -> list[tuple[str, str, bytes, msgspec.Struct]] | None:
+    """:func:`encode_batch`'s items when each is a plain dict on a key of its kind: the items of one kind validated
+    together (one ``msgspec.convert`` of them as a list: what converting each alone accepts, item for item), then
+    each encoded. None when any item is not so, or a kind's list is refused: the caller then goes item by item,
+    which names the first bad item as before."""
+    groups: dict[str, list[int]] = {}
+    for i, (key, item_kind, msg) in enumerate(items):
+        if type(msg) is not dict or item_kind not in _LIST_TYPES:
+            return None
+        try:
+            if batch_item_kind(kind, key)[0] != item_kind:
+                return None
+        except ProtocolError:
+            return None
+        groups.setdefault(item_kind, []).append(i)
+    done: list[Any] = [None] * len(items)
+    for item_kind, idx in groups.items():
+        try:
+            structs = msgspec.convert([items[i][2] for i in idx], _LIST_TYPES[item_kind])
+        except _MSGSPEC_REFUSED:
+            return None
+        for i, st in zip(idx, structs, strict=True):
+            data = _ENCODER.encode(st)
+            if len(data) > MAX_PAYLOAD_BYTES:
+                return None
+            done[i] = (items[i][0], item_kind, data, st)
+    return done
 
 
 def batch_item_size(key: str, data: bytes) -> int:

@@ -4,6 +4,7 @@ as the message it carries would be alone, a bad item is rejected alone, and the 
 from __future__ import annotations
 
 import json
+import math
 from typing import Any
 
 import pytest
@@ -160,6 +161,74 @@ def test_encode_batch_validates_each_item_once_and_round_trips() -> None:
     with pytest.raises(ProtocolError) as info:
         encode_batch("telemetry_batch", 2.0, 6, [("agent/a1/odom", "range", FULL["range"])])
     assert info.value.reason == "bad_key"
+
+
+def _one_by_one(batch_kind: str, items: list[tuple[str, str, Any]]) -> Any:
+    """encode_batch as it was before items of one kind were validated together: each item alone, in order."""
+    done = []
+    try:
+        for i, (key, kind, msg) in enumerate(items):
+            try:
+                k = batch_item_kind(batch_kind, key)[0]
+                if k != kind:
+                    raise ProtocolError("bad_key", f"item key {key!r} is a key of {k}, not of {kind}")
+                done.append((key, kind, *encode_message(kind, msg)))
+            except ProtocolError as exc:
+                raise ProtocolError(exc.reason, f"field 'items'[{i}] ({key!r}): {exc.detail}") from None
+        return prepare_batch(batch_kind, 1.0, 0, done).data
+    except ProtocolError as exc:
+        return (exc.reason, exc.detail)
+
+
+def _together(batch_kind: str, items: list[tuple[str, str, Any]]) -> Any:
+    try:
+        return encode_batch(batch_kind, 1.0, 0, items)[0]
+    except ProtocolError as exc:
+        return (exc.reason, exc.detail)
+
+
+@pytest.mark.parametrize(("batch_kind", "kinds"), [("telemetry_batch", ("odom", "range", "status")),
+                                                   ("cmd_batch", ("cmd",)),
+                                                   ("estimate_batch", ("estimate", "target_truth", "vrange"))])
+@fuzz(60)
+@given(data=st.data())
+def test_encode_batch_of_dicts_judges_as_item_by_item(batch_kind: str, kinds: tuple[str, ...],
+                                                      data: st.DataObject) -> None:
+    """Items of one kind validated together give the bytes (or the error, naming the same item) that validating
+    them one by one gave: near-valid messages as dicts, mixed kinds, some on keys of another kind."""
+    n = data.draw(st.integers(1, 6))
+    items: list[tuple[str, str, Any]] = []
+    for i in range(n):
+        kind = data.draw(st.sampled_from(kinds))
+        if data.draw(st.integers(0, 3)) == 0:
+            msg: Any = dict(FULL[kind])
+        else:
+            try:
+                msg = json.loads(data.draw(near_valid_payloads(kind)))
+            except ValueError:
+                msg = dict(FULL[kind])
+        key = ITEM_KEYS[kind].replace("a1", f"a{i}")
+        if data.draw(st.integers(0, 9)) == 0:
+            key = ITEM_KEYS[data.draw(st.sampled_from(sorted(ITEM_KEYS)))]
+        items.append((key, kind, msg))
+    assert _together(batch_kind, items) == _one_by_one(batch_kind, items)
+
+
+@pytest.mark.parametrize("case", ["key_of_another_kind", "item_too_large", "one_bad_item", "all_good"])
+def test_encode_batch_of_dicts_judges_as_item_by_item_in_the_edge_cases(case: str) -> None:
+    items: list[tuple[str, str, Any]] = [("agent/a1/odom", "odom", dict(FULL["odom"])),
+                                         ("agent/a1/range/target", "range", dict(FULL["range"])),
+                                         ("agent/a2/odom", "odom", dict(FULL["odom"], x=3.0))]
+    if case == "key_of_another_kind":
+        items.insert(1, ("agent/a3/status", "odom", dict(FULL["odom"])))
+    elif case == "item_too_large":
+        items = [("target/t1/estimate", "estimate", dict(FULL["estimate"], agents=[f"a{i:060d}" for i in range(300)]))]
+    elif case == "one_bad_item":
+        items.append(("agent/a3/odom", "odom", dict(FULL["odom"], z=math.nan)))
+    batch_kind = "estimate_batch" if case == "item_too_large" else "telemetry_batch"
+    got = _together(batch_kind, items)
+    assert got == _one_by_one(batch_kind, items)
+    assert isinstance(got, bytes) == (case == "all_good"), got
 
 
 def test_limits() -> None:
