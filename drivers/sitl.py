@@ -18,6 +18,7 @@ agent's ``frame`` must describe the same frame for the world odometry to be righ
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 import threading
@@ -50,6 +51,9 @@ log = logging.getLogger("groundstation.drivers.sitl")
 
 YAW_GAIN_PER_S = 4.0
 """Heading controller of a ``body_rate`` vehicle: yaw rate = gain * heading error [1/s]."""
+TICK_CHUNK_AGENTS = 256
+"""A link with more vehicles pushes a tick in slices of this many, each slice's telemetry batch published as
+soon as it is built (:meth:`SitlLink._on_tick_at_once`)."""
 
 
 @dataclass(frozen=True)
@@ -456,7 +460,23 @@ class SitlLink(Link):
                         vel_l[j] = list(v._native.velocity_to_vehicle(tuple(vel_l[j])))
             ranges = w.sense_many(names)
             tick, sigma = w.tick, w.range_noise_m
-        push(t, [v.agent_id for v in vs], pos_l, yaw_l, vel_l, ranges, sigma, tick, 0.0, "simulation")
+        ids = [v.agent_id for v in vs]
+        n = len(ids)
+        flush = getattr(self.context.sink, "flush_telemetry", None)
+        if n <= TICK_CHUNK_AGENTS or flush is None:
+            push(t, ids, pos_l, yaw_l, vel_l, ranges, sigma, tick, 0.0, "simulation")
+            return
+        # a large link's tick in slices of agents, each slice's batch sent as soon as it is built (its ranges,
+        # then its odometry): a receiver in another process decodes and applies the first slices while the
+        # rest is built (at 1000 agents the whole tick took ~10 ms to build before its first byte went out)
+        who, tids, rngs = ranges
+        for a0 in range(0, n, TICK_CHUNK_AGENTS):
+            a1 = min(n, a0 + TICK_CHUNK_AGENTS)
+            r0, r1 = bisect.bisect_left(who, a0), bisect.bisect_left(who, a1)  # (who: non-decreasing)
+            push(t, ids[a0:a1], pos_l[a0:a1], yaw_l[a0:a1], vel_l[a0:a1],
+                 ([i - a0 for i in who[r0:r1]], tids[r0:r1], rngs[r0:r1]), sigma, tick, 0.0, "simulation")
+            if a1 < n:
+                flush()  # (the last slice goes with whatever flushes the tick: the lockstep clock names it)
 
 
 register_link("sitl")(SitlLink)

@@ -105,6 +105,22 @@ def test_batched_gives_the_same_commands(single: dict[str, Any]) -> None:
     assert res["estimates"] == single["estimates"]
 
 
+def test_a_tick_sent_in_slices_gives_the_same_commands(single: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+                                                       ) -> None:
+    """A SITL link of more than ``TICK_CHUNK_AGENTS`` vehicles sends a tick's telemetry in several batches (each
+    as soon as it is built): here 4 agents in slices of 3, so two telemetry batches a tick; the same commands
+    and estimates as single messages."""
+    from groundstation.drivers import sitl
+
+    monkeypatch.setattr(sitl, "TICK_CHUNK_AGENTS", 3)
+    res = lockstep_run(batch=True)
+    assert res["timeouts"] == 0 and res["rejected"] == 0
+    assert res["batches_published"] >= 2 * STEPS
+    assert res["seen"]["telemetry"] >= 4 * STEPS  # (every item still arrives: counted per item)
+    assert res["commands"] == single["commands"]
+    assert res["estimates"] == single["estimates"]
+
+
 def test_batched_and_single_mixed_in_one_run_give_the_same_commands(single: dict[str, Any]) -> None:
     res = lockstep_run(batch=True, batch_agents={"t0a0", "t1a1"})
     assert res["timeouts"] == 0 and res["rejected"] == 0
