@@ -843,13 +843,17 @@ class Service:
         tr.ranges[tid] = (msg, tr.odom_rx_s)  # as fresh as the odometry it comes from
         return [("vrange", key, msg)]
 
-    def step(self, k: int, now: float, tick: int | None = None, step_s: float | None = None) -> list[str]:
+    def step(self, k: int, now: float, tick: int | None = None, step_s: float | None = None,
+             on_commanded: Callable[[list[str]], None] | None = None) -> list[str]:
         """Compute and publish one tick: estimates per target, commands per agent.
 
         k: the controller's tick index (zeta(k)). tick: in lockstep, the SITL tick whose
         observations must be used (others are ignored); None in real time (freshest data).
         step_s: the duration of one controller tick [s], which turns the DASC's displacement
         per tick into a velocity: ``dt_s`` in lockstep, ``1 / rate_hz`` in real time.
+        on_commanded: called with the agents commanded as soon as the commands are published, before the
+        outputs for observers (estimates, virtual truths and ranges) are built and published.
+        Returns the agents commanded.
         """
         cfg = self.cfg
         keys = self.bus.keys
@@ -1001,16 +1005,6 @@ class Service:
                                 target=tid, tick=label if label >= 0 else None)
                 team.jumps_detected = detected
                 s_hat = est.position_m
-                out.append(("estimate", keys.estimate(tid), {
-                    "v": 1, "t": now, "seq": self._seq_for(keys.estimate(tid)),
-                    "x": float(s_hat[0]), "y": float(s_hat[1]),
-                    "cov": est.covariance.tolist(), "min_info_eig": est.min_information_eig,
-                    "health": est.health.value,
-                    "agents": team.estimate_agents,
-                    "team": [tr.id for tr in active],
-                    "estimator": team.estimator.name,
-                    **tick_field,
-                }))
                 got = batched_cmds.get(id(p))
                 if got is None:
                     tc = team_commands(k, np.array(pos, dtype=float),
@@ -1062,20 +1056,18 @@ class Service:
                         "ttl_s": cfg.service.cmd_ttl_s, **tick_field,
                     }))
                 team.k = k
-        out = [m for team_out in outs for m in team_out]
         if prof:
             PROFILE.add("estimate", est_ns, len(self.teams))
             PROFILE.add("control", perf_ns() - t_step - est_ns)
         # the commands first (the vehicles wait for them; estimates and truths are for observers): each host's
-        # command batch, then the single ones, then the rest in the order computed
+        # command batch, then the single ones; then (on_commanded, lockstep's tick_done) the estimate messages
+        # are built and the rest goes out in the order computed
         commanded: list[str] = []
         batches: dict[str, list[tuple[str, str, dict[str, Any]]]] = {}
         singles: list[tuple[str, str, dict[str, Any]]] = []
-        rest: list[tuple[str, str, dict[str, Any]]] = []
         skip = len(keys.prefix) + 1
-        for kind, key, msg in out:
+        for kind, key, msg in (m for team_out in outs for m in team_out):
             if kind != "cmd":
-                rest.append((kind, key, msg))
                 continue
             aid = key.split("/")[-2]
             host = self._cmd_host.get(aid)
@@ -1097,6 +1089,17 @@ class Service:
                 commanded.append(aid)
             except Exception:
                 log.exception("could not publish cmd on %s", key)
+        if on_commanded is not None:
+            on_commanded(commanded)
+        # each team's outputs for observers in the order of a team-by-team step (its virtual target's truth, its
+        # virtual ranges, then its estimate), the estimates built only now: after the commands went out
+        plan_of = {id(p.out): p for p in plans}
+        rest: list[tuple[str, str, dict[str, Any]]] = []
+        for team_out in outs:
+            rest.extend(m for m in team_out if m[0] != "cmd")
+            p = plan_of.get(id(team_out))
+            if p is not None:
+                rest.append(self._estimate_msg(p, now))
         if cfg.zenoh.batch:  # the estimates, truths and virtual ranges as one batch (docs/protocol.md, Batches)
             observed = [(k_, m) for kind, k_, m in rest if kind in OBSERVER_KINDS]
             rest = [r for r in rest if r[0] not in OBSERVER_KINDS]
@@ -1116,6 +1119,24 @@ class Service:
         self.flush_events()
         self.ticks_done += 1
         return commanded
+
+    def _estimate_msg(self, p: _TeamStep, now: float) -> tuple[str, str, dict[str, Any]]:
+        """The ``estimate`` message of a team's step (its estimate is this step's)."""
+        team = p.team
+        est = team.estimate
+        assert est is not None
+        key = self.bus.keys.estimate(team.target.id)
+        s_hat = est.position_m
+        return ("estimate", key, {
+            "v": 1, "t": now, "seq": self._seq_for(key),
+            "x": float(s_hat[0]), "y": float(s_hat[1]),
+            "cov": est.covariance.tolist(), "min_info_eig": est.min_information_eig,
+            "health": est.health.value,
+            "agents": team.estimate_agents,
+            "team": [tr.id for tr in p.active],
+            "estimator": team.estimator.name,
+            **p.tick_field,
+        })
 
     def _trusted_estimate(self, team: Team) -> np.ndarray | None:
         """The team's estimate [m, world xy] when outside agents' ranges are checked against it: at
@@ -1239,11 +1260,15 @@ class Service:
                         self._event(f"tick {tick}: observations missing after {self.cfg.service.lockstep_timeout_s} s"
                                     ", stepping without them", "lockstep_timeout", level="warning", tick=tick)
                 now = float(msg["t"])
-                try:
-                    commanded = self.step(tick, now, tick)
-                    for done in tick_done_parts(tick, commanded, self.owned_teams):
+
+                def done(commanded: list[str], tick: int = tick, now: float = now) -> None:
+                    # as soon as the commands are out: the world waits for these, not for the estimates
+                    for part in tick_done_parts(tick, commanded, self.owned_teams):
                         self.bus.publish("tick_done", self.bus.keys.tick_done(), {
-                            "v": 1, "t": now, "seq": self._seq_for(self.bus.keys.tick_done()), **done})
+                            "v": 1, "t": now, "seq": self._seq_for(self.bus.keys.tick_done()), **part})
+
+                try:
+                    self.step(tick, now, tick, on_commanded=done)
                 except Exception:
                     # A bug in one tick must not end the service: log it; the world times out and
                     # the vehicles run out their last command, then hold.

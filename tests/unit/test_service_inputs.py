@@ -252,3 +252,23 @@ def test_realtime_telemetry_waits_in_the_inbox_and_counts_as_received_on_arrival
     svc._inbox_on = False
     svc._receive(lambda: odom(svc, "a2", 50.19, 1.0, 0.0), 120)  # the loop is not running: applied at once
     assert svc.agents["a2"].odom_rx_s == 50.2
+
+
+def test_a_step_publishes_its_commands_then_calls_on_commanded_then_the_estimates() -> None:
+    """The vehicles (and lockstep's world, through ``tick_done``) wait for the commands, observers for the
+    estimates: the step puts the commands out, says so (``on_commanded``, with the agents commanded), and only
+    then builds and publishes the estimates."""
+    svc, bus, _ = make("lockstep")
+    svc._on_clock("clock", {}, {"t": 0.5, "tick": 5})
+    for aid, y in (("a1", 1.2), ("a2", 2.4)):
+        odom(svc, aid, 0.5, 0.0, y, tick=5)
+        rng(svc, aid, 0.5, y, tick=5)
+    seen: list[tuple[list[str], list[str]]] = []
+    commanded = svc.step(5, 0.5, tick=5,
+                         on_commanded=lambda who: seen.append((sorted(who), [k for k, _, _ in bus.published])))
+    assert sorted(commanded) == ["a1", "a2"]
+    assert seen == [(["a1", "a2"], ["cmd", "cmd"])]  # called once, after both commands, before the estimate
+    kinds = [k for k, _, _ in bus.published]
+    assert kinds[:2] == ["cmd", "cmd"] and "estimate" in kinds[2:]
+    est = next(m for k, _, m in bus.published if k == "estimate")
+    assert est["tick"] == 5 and est["team"] == ["a1", "a2"] and est["seq"] == 0
