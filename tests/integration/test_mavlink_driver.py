@@ -204,7 +204,7 @@ def test_a_mode_switch_away_from_offboard_is_not_undone(rig: Rig) -> None:
     fly(v0, (0.5, 0.0, 0.0), 0.3, ttl_s=5.0)
     with rig.emu.lock:
         emu_v.set_mode("auto", "loiter")  # a pilot's switch (RC or another GCS)
-    assert wait(lambda: v0.status().authority is Authority.PILOT, 1.5)
+    assert wait(lambda: v0.status().authority is Authority.PILOT, 3.0)  # (the mode comes with the 1 Hz heartbeat)
     n = emu_v.received.count("SET_POSITION_TARGET_LOCAL_NED")
     time.sleep(0.5)
     assert emu_v.received.count("SET_POSITION_TARGET_LOCAL_NED") <= n + 1

@@ -278,7 +278,8 @@ def test_after_an_offboard_loss_a_resumed_link_does_not_take_the_vehicle_back(ri
     assert ap.mode == "auto.loiter"  # PX4's offboard-loss failsafe fired
     with rig.emu.lock:
         ap.setpoint = real_setpoint  # the uplink is back: PX4 would return to OFFBOARD on the next set-point
-    assert wait(lambda: v.status().authority is Authority.PILOT, 1.5), v.status()
+    # (the mode comes with PX4's heartbeat, 1 Hz: seen within three of them, also when this machine is loaded)
+    assert wait(lambda: v.status().authority is Authority.PILOT, 3.0), v.status()
     assert "left offboard" in v.status().detail
     fly(v, (0.5, 0.0, 0.0), 0.8, ttl_s=5.0)
     assert ap.mode == "auto.loiter" and v.status().authority is Authority.PILOT  # not taken back
@@ -304,7 +305,7 @@ def test_a_stall_of_the_link_loop_is_a_loss_even_though_mavsdk_streamed_on(rig: 
         time.sleep(1.2)
         assert rig.setpoints() - n >= 15 and ap.mode == "offboard"
     assert wait(lambda: v.status().authority is Authority.PILOT, 0.5) and "stalled" in v.status().detail
-    assert wait(lambda: ap.mode == "auto.loiter", 1.5)  # stream stopped: PX4's own failsafe has the vehicle
+    assert wait(lambda: ap.mode == "auto.loiter", 3.0)  # stream stopped: PX4's own failsafe has the vehicle
     fly(v, (0.5, 0.0, 0.0), 0.5)
     assert ap.mode == "auto.loiter"
 
@@ -385,7 +386,7 @@ def test_after_a_frozen_process_mavsdk_retakes_offboard_until_the_driver_stops_i
     assert wait(lambda: float(np.linalg.norm(sim.velocity_mps)) == 0.0, 0.2)  # the driver's first tick: zero
     st = v.status()
     assert st.authority is Authority.PILOT and "stalled" in st.detail, st
-    assert wait(lambda: ap.mode == "auto.loiter", 1.5)  # the stream stopped: PX4 falls back again, for good
+    assert wait(lambda: ap.mode == "auto.loiter", 3.0)  # the stream stopped: PX4 falls back again, for good
     n = rig.setpoints()
     fly(v, (0.5, 0.0, 0.0), 0.5)
     assert ap.mode == "auto.loiter" and rig.setpoints() == n
