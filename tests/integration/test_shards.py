@@ -266,14 +266,26 @@ def test_a_shard_ignores_the_other_shards_agents_and_targets_without_rejecting_t
             abus.publish("odom", keys.odom(aid), {"v": 1, "t": 0.1 * seq, "seq": seq, "x": x, "y": 0.0, "z": 1.0,
                                                   "yaw": 0.0, "vx": 0.0, "vy": 0.0, "vz": 0.0, "frame": "world"})
 
-        for seq in range(20):
+        def has_odom(seq: int) -> bool:
+            got = svc.agents["t0a0"].odom
+            return got is not None and got["seq"] >= seq
+
+        # the link first: t0a0's odometry until the service has one (samples put before the service's
+        # subscription has reached this session are not delivered: a loaded machine lost all 20 once)
+        seq0, deadline = 0, time.monotonic() + 10.0
+        while not has_odom(0) and time.monotonic() < deadline:
+            odom("t0a0", seq0, 0.0)
+            seq0 += 1
+            time.sleep(0.02)
+        assert has_odom(0)
+        for seq in range(seq0, seq0 + 20):
             odom("t1a0", seq, 30.0)
             abus.publish("range", keys.range("t1a0", "target1"), {"v": 1, "t": 0.1 * seq, "seq": seq,
                                                                   "range_m": 2.0, "sigma_m": 0.1})
             abus.publish("range", keys.range("ext1", "target1"), {"v": 1, "t": 0.1 * seq, "seq": seq,
                                                                   "range_m": 2.0, "sigma_m": 0.1})
             odom("t0a0", seq, 0.0)
-        assert wait_until(lambda: svc.agents["t0a0"].odom is not None and svc.agents["t0a0"].alive, 10.0)
+        assert wait_until(lambda: has_odom(seq0 + 19) and svc.agents["t0a0"].alive, 10.0)
         time.sleep(0.3)  # (the last samples of the other agents, sent before t0a0's, are in by now)
         assert "t1a0" not in svc.agents and "ext1" not in svc.agents
         assert sbus.stats.rejected == 0 and not svc.rejected_by_reason
