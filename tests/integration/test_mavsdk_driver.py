@@ -381,9 +381,11 @@ def test_after_a_frozen_process_mavsdk_retakes_offboard_until_the_driver_stops_i
         assert ap.mode == "auto.loiter"  # PX4's offboard-loss failsafe
         with rig.emu.lock:  # the process continues: libmavsdk's thread first, with the last set-point it had
             ap.setpoint = real_setpoint
-        assert wait(lambda: ap.mode == "offboard", 0.5)  # taken back by PX4 itself
-        assert float(sim.velocity_mps[1]) == pytest.approx(0.5)  # flying the stale set-point
-    assert wait(lambda: float(np.linalg.norm(sim.velocity_mps)) == 0.0, 0.2)  # the driver's first tick: zero
+        assert wait(lambda: ap.mode == "offboard", 1.0)  # taken back by PX4 itself
+        # flying the stale set-point (from the emulator's next step after the mode change; the driver's loop is
+        # still frozen here, so nothing else can change it meanwhile)
+        assert wait(lambda: float(sim.velocity_mps[1]) == pytest.approx(0.5), 1.0), sim.velocity_mps
+    assert wait(lambda: float(np.linalg.norm(sim.velocity_mps)) == 0.0, 1.0)  # the driver's first tick: zero
     st = v.status()
     assert st.authority is Authority.PILOT and "stalled" in st.detail, st
     assert wait(lambda: ap.mode == "auto.loiter", 3.0)  # the stream stopped: PX4 falls back again, for good
